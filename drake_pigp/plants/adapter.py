@@ -1,0 +1,197 @@
+"""``MultibodyModel``: the model protocol of the project, evaluated by a ``MultibodyPlant``.
+
+The protocol (see ``contracts.md``) uses the convention of the seed and of Drake::
+
+    tau = M(q) vdot + C(q, v) v + g(q) + tau_f(q, v)
+
+with Drake's ``M vdot + C v = tau_g + tau + tau_elements`` so ``g = -tau_g`` and ``tau_f`` is the
+torque spent on the dissipative force elements (joint damping): ``tau_f = -tau_damping = +D v``.
+
+* ``gravity(q)`` is the potential force ``dV/dq``: ``-CalcGravityGeneralizedForces`` minus the
+  force elements (``CalcForceElementsContribution``) at ``v = 0``, i.e. gravity plus any
+  conservative element such as a ``RevoluteSpring``; for a plant without springs it is exactly
+  ``-CalcGravityGeneralizedForces``.
+* ``dissipation(q, v)`` is the negated velocity-dependent remainder of the force elements
+  (joint damping), so that the decomposition above is exact.
+* ``coriolis_matrix(q, v)`` is the Christoffel form ``C_ij = sum_k Gamma_ijk v_k`` with
+  ``Gamma_ijk = 1/2 (dM_ij/dq_k + dM_ik/dq_j - dM_jk/dq_i)``; ``dM/dq`` comes from Drake's
+  ``AutoDiffXd`` plant (``CalcMassMatrix`` with derivatives w.r.t. ``q``), so ``C v`` equals
+  ``CalcBiasTerm`` and ``dM/dt - 2 C`` is skew-symmetric (both tested).
+
+All methods take single states (1-D arrays); a leading batch axis is accepted and looped over.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.autodiffutils import AutoDiffXd, ExtractGradient, ExtractValue, InitializeAutoDiff
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.multibody.tree import MultibodyForces_
+
+__all__ = ["MultibodyModel"]
+
+
+def _check(name, x, n):
+    x = np.asarray(x, dtype=float)
+    if x.shape[-1:] != (n,) or x.ndim > 2:
+        raise ValueError(f"{name}: expected shape ({n},) or (batch, {n}), found {x.shape}")
+    if not np.all(np.isfinite(x)):
+        raise ValueError(f"{name}: expected finite values, found non-finite entries")
+    return x
+
+
+def _batched(*names):
+    """Decorator: validate the named arguments and loop a single-state method over a batch axis."""
+
+    def wrap(fn):
+        def method(self, *args):
+            if len(args) != len(names):
+                raise TypeError(f"{fn.__name__}: expected arguments {names}, found {len(args)}")
+            arrs = [_check(name, a, self.num_dof) for name, a in zip(names, args)]
+            if all(a.ndim == 1 for a in arrs):
+                return fn(self, *arrs)
+            batch = arrs[0].shape[0]
+            if any(a.shape != (batch, self.num_dof) for a in arrs):
+                raise ValueError(f"{', '.join(names)}: expected all ({self.num_dof},) or all "
+                                 f"(batch, {self.num_dof}), found {[a.shape for a in arrs]}")
+            outs = [fn(self, *row) for row in zip(*arrs)]
+            if isinstance(outs[0], tuple):
+                return tuple(np.stack(o) for o in zip(*outs))
+            return np.stack(outs)
+
+        method.__name__ = fn.__name__
+        method.__doc__ = fn.__doc__
+        return method
+
+    return wrap
+
+
+class MultibodyModel:
+    """The model protocol (``mass_matrix``, ``bias_term``, ``gravity``, ...) of a ``MultibodyPlant``.
+
+    ``MultibodyModel(plant)`` wraps a finalized continuous plant whose generalized positions and
+    velocities coincide (revolute/prismatic joints: ``num_positions == num_velocities``). The
+    plant may carry wrong parameters: that is how the project builds parametric baselines.
+    Evaluation uses one private context per scalar type (not thread-safe).
+    """
+
+    def __init__(self, plant: MultibodyPlant):
+        if not isinstance(plant, MultibodyPlant):
+            raise TypeError(f"plant: expected a pydrake MultibodyPlant, found {type(plant).__name__}")
+        if not plant.is_finalized():
+            raise ValueError("plant: expected a finalized MultibodyPlant, found one not finalized")
+        if plant.num_positions() != plant.num_velocities():
+            raise ValueError("plant: expected num_positions == num_velocities (no quaternion "
+                             f"floating joints), found {plant.num_positions()} and {plant.num_velocities()}")
+        self.plant = plant
+        self.num_dof = plant.num_velocities()
+        self._context = plant.CreateDefaultContext()
+        self._forces = MultibodyForces_[float](plant)
+        self._ad_plant = plant.ToAutoDiffXd()
+        self._ad_context = self._ad_plant.CreateDefaultContext()
+        self._n = self.num_dof
+
+    # --- internals -------------------------------------------------------------------------
+    def _set(self, q, v=None):
+        self.plant.SetPositions(self._context, q)
+        self.plant.SetVelocities(self._context, np.zeros(self._n) if v is None else v)
+
+    def _force_elements(self):
+        self.plant.CalcForceElementsContribution(self._context, self._forces)
+        return self._forces.generalized_forces().copy()
+
+    def _mass_matrix_gradient(self, q):
+        """``dM/dq`` as an (N, N, N) array ``[i, j, k] = dM_ij / dq_k`` (Drake AutoDiffXd)."""
+        n = self._n
+        self._ad_plant.SetPositions(self._ad_context, InitializeAutoDiff(q).reshape(-1))
+        self._ad_plant.SetVelocities(self._ad_context, np.zeros(n, dtype=object) + AutoDiffXd(0.0))
+        M_ad = self._ad_plant.CalcMassMatrix(self._ad_context)
+        grad = ExtractGradient(M_ad.reshape(-1))  # (N*N, N)
+        return grad.reshape(n, n, n)
+
+    # --- the protocol ----------------------------------------------------------------------
+    @_batched("q")
+    def mass_matrix(self, q):
+        """``M(q)`` (N, N), symmetric positive definite (``CalcMassMatrix``)."""
+        self._set(q)
+        return self.plant.CalcMassMatrix(self._context)
+
+    @_batched("q", "v")
+    def bias_term(self, q, v):
+        """``C(q, v) v`` (N,) (``CalcBiasTerm``)."""
+        self._set(q, v)
+        return self.plant.CalcBiasTerm(self._context)
+
+    @_batched("q")
+    def gravity(self, q):
+        """``g(q) = dV/dq`` (N,): ``-CalcGravityGeneralizedForces`` minus the force elements at ``v = 0`` (springs)."""
+        self._set(q)
+        return -self.plant.CalcGravityGeneralizedForces(self._context) - self._force_elements()
+
+    @_batched("q", "v")
+    def dissipation(self, q, v):
+        """``tau_f(q, v)`` (N,): torque spent on joint damping, ``tau_f = D v`` (adds to tau)."""
+        self._set(q, v)
+        f_v = self._force_elements()
+        self.plant.SetVelocities(self._context, np.zeros(self._n))
+        f_0 = self._force_elements()
+        return -(f_v - f_0)
+
+    @_batched("q", "v")
+    def coriolis_matrix(self, q, v):
+        """Christoffel ``C(q, v)`` (N, N): ``C_ij = sum_k 1/2 (dM_ij/dq_k + dM_ik/dq_j - dM_jk/dq_i) v_k``."""
+        dM = self._mass_matrix_gradient(q)  # [i, j, k] = dM_ij/dq_k
+        term1 = dM @ v  # sum_k dM_ij/dq_k v_k
+        term2 = np.einsum("ikj,k->ij", dM, v)  # sum_k dM_ik/dq_j v_k
+        term3 = np.einsum("jki,k->ij", dM, v)  # sum_k dM_jk/dq_i v_k
+        return 0.5 * (term1 + term2 - term3)
+
+    @_batched("q", "v")
+    def mass_matrix_derivative(self, q, v):
+        """``dM/dt = sum_k dM/dq_k v_k`` (N, N)."""
+        return self._mass_matrix_gradient(q) @ v
+
+    @_batched("q", "v", "vdot")
+    def inverse_dynamics(self, q, v, vdot):
+        """``tau = M vdot + C v + g + tau_f`` (N,) and its covariance (zeros: a parametric model)."""
+        self._set(q, v)
+        M = self.plant.CalcMassMatrix(self._context)
+        tau = (M @ vdot + self.plant.CalcBiasTerm(self._context)
+               - self.plant.CalcGravityGeneralizedForces(self._context) - self._force_elements())
+        return tau, np.zeros((self._n, self._n))
+
+    @_batched("q", "v", "tau")
+    def forward_dynamics(self, q, v, tau):
+        """``vdot = M^{-1} (tau - C v - g - tau_f)`` (N,)."""
+        self._set(q, v)
+        M = self.plant.CalcMassMatrix(self._context)
+        rhs = (tau - self.plant.CalcBiasTerm(self._context)
+               + self.plant.CalcGravityGeneralizedForces(self._context) + self._force_elements())
+        return np.linalg.solve(M, rhs)
+
+    def forward_dynamics_jacobian(self, q, v, tau):
+        """Jacobians ``(d vdot/dq, d vdot/dv, d vdot/dtau)``, each (N, N), by Drake's AutoDiffXd."""
+        n = self._n
+        q = _check("q", q, n)
+        v = _check("v", v, n)
+        tau = _check("tau", tau, n)
+        x = InitializeAutoDiff(np.concatenate([q, v, tau])).reshape(-1)
+        p, c = self._ad_plant, self._ad_context
+        p.SetPositions(c, x[:n])
+        p.SetVelocities(c, x[n:2 * n])
+        forces = MultibodyForces_[AutoDiffXd](p)
+        p.CalcForceElementsContribution(c, forces)
+        rhs = (x[2 * n:] - p.CalcBiasTerm(c) + p.CalcGravityGeneralizedForces(c)
+               + forces.generalized_forces())
+        M = p.CalcMassMatrix(c)
+        # vdot = M^{-1} rhs; d vdot = M^{-1} (d rhs - dM vdot)
+        M_val = ExtractValue(M)
+        rhs_val = ExtractValue(rhs).reshape(-1)
+        vdot = np.linalg.solve(M_val, rhs_val)
+        d_rhs = ExtractGradient(rhs)  # (N, 3N)
+        dM = ExtractGradient(M.reshape(-1)).reshape(n, n, 3 * n)
+        J = np.linalg.solve(M_val, d_rhs - np.einsum("ijk,j->ik", dM, vdot))
+        return J[:, :n], J[:, n:2 * n], J[:, 2 * n:]
+
+    def __repr__(self):
+        return f"MultibodyModel(num_dof={self.num_dof})"
