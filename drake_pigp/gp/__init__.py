@@ -1,4 +1,26 @@
-"""GP core (JAX, float64; never imports pydrake)."""
+"""GP core (JAX, float64; never imports pydrake).
+
+Kernels (:mod:`~drake_pigp.gp.kernels`), means (:mod:`~drake_pigp.gp.means`), exact
+regression and training (:mod:`~drake_pigp.gp.regression`), the log marginal likelihood
+with its fast exact derivative (:mod:`~drake_pigp.gp.likelihood`), dense linear algebra with
+a jitter policy (:mod:`~drake_pigp.gp.linalg`) and L-BFGS-B restarts
+(:mod:`~drake_pigp.gp.optimize`).
+"""
 
 from drake_pigp.gp.linalg import CholeskyError, JitterWarning, cho_solve, cholesky, logdet_from_cholesky
 from drake_pigp.gp.optimize import RestartResult, minimize_restarts
+from drake_pigp.gp.base import Module
+from drake_pigp.gp.kernels import Kernel, Linear, Periodic, Product, Scaled, SquaredExponential, Sum
+from drake_pigp.gp.means import AffineMean, CallableMean, ConstantMean, Mean, QuadraticMean, ZeroMean, as_mean
+from drake_pigp.gp.likelihood import cho_inverse, gaussian_log_likelihood, naive_gaussian_log_likelihood
+from drake_pigp.gp.regression import GaussianProcess, Posterior
+
+__all__ = [
+    "CholeskyError", "JitterWarning", "cho_solve", "cholesky", "logdet_from_cholesky",
+    "RestartResult", "minimize_restarts",
+    "Module",
+    "Kernel", "SquaredExponential", "Periodic", "Linear", "Sum", "Product", "Scaled",
+    "Mean", "ZeroMean", "ConstantMean", "AffineMean", "QuadraticMean", "CallableMean", "as_mean",
+    "gaussian_log_likelihood", "naive_gaussian_log_likelihood", "cho_inverse",
+    "GaussianProcess", "Posterior",
+]

@@ -1,0 +1,458 @@
+"""Covariance functions (seed 000, slide "Prior Model: Covariance Functions").
+
+A kernel ``k(ξ, ξ')`` is a small immutable JAX pytree (:class:`~drake_pigp.gp.base.Module`)
+whose leaves are its hyperparameters. It is callable on one pair of points and has a
+vectorised :meth:`Kernel.gram`::
+
+    k = SquaredExponential(lengthscale=[0.5, 2.0], variance=1.5)   # ARD
+    k(x, x2)          # scalar; x, x2 of shape (d,) (or scalars when d = 1)
+    k.gram(X, X2)     # (n, m) for X (n, d), X2 (m, d); (n,) means d = 1
+    k1 + k2, k1 * k2, 2.0 * k                                      # compose
+
+**Linear operators.** A GP is closed under differentiation: if ``f ~ GP(m, k)`` on a 1-D
+input ``t``, then ``Cov[f^(a)(t), f^(b)(t')] = ∂^a_t ∂^b_{t'} k(t, t')``.
+:meth:`Kernel.derivative_gram` returns these cross-covariances for any orders ``a, b``: in
+closed form for the squared-exponential, periodic and linear kernels and for sums, products
+and scalings of them (Leibniz rule), and by nested JAX autodiff of :meth:`Kernel.__call__`
+otherwise (``method="autodiff"`` forces autodiff; the tests check one against the other).
+
+The closed form for the stationary kernels ``k(r) = σ² exp(h(r))``, ``r = t - t'``, uses the
+derivatives of the exponent, which are elementary, and the recurrence for the derivatives of
+``g = exp(h)``:  ``g^(n) = Σ_{j=0}^{n-1} C(n-1, j) h^(n-j) g^(j)``  (differentiate ``g' = h' g``
+``n-1`` times with Leibniz). With ``∂_t = d/dr`` and ``∂_{t'} = -d/dr``:
+``∂^a_t ∂^b_{t'} k(t, t') = (-1)^b k^(a+b)(r)``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from drake_pigp.gp.base import Module, as_inputs, check_positive, is_tracer
+
+jax.config.update("jax_enable_x64", True)
+
+__all__ = [
+    "Kernel",
+    "SquaredExponential",
+    "Periodic",
+    "Linear",
+    "Sum",
+    "Product",
+    "Scaled",
+]
+
+
+def _as_point(x, name):
+    x = jnp.asarray(x, dtype=jnp.float64)
+    if x.ndim == 0:
+        x = x[None]
+    if x.ndim != 1:
+        raise ValueError(f"{name}: expected a single point of shape (d,) or a scalar, found shape {tuple(x.shape)}")
+    return x
+
+
+def _as_times(T, name):
+    """1-D inputs for derivative operators: (n,) or (n, 1) -> (n,)."""
+    T = as_inputs(T, name)
+    if T.shape[1] != 1:
+        raise ValueError(
+            f"{name}: derivative operators need 1-D inputs, expected shape (n,) or (n, 1), "
+            f"found shape {tuple(T.shape)}"
+        )
+    return T[:, 0]
+
+
+def _check_int_order(value, name):
+    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 0:
+        raise ValueError(f"{name}: expected a non-negative integer derivative order, found {value!r}")
+    return int(value)
+
+
+class Kernel(Module):
+    """Base class of scalar covariance functions ``k: R^d x R^d -> R``.
+
+    Subclasses implement :meth:`evaluate` (one pair of points of shape (d,)) and may
+    override :meth:`_gram` (vectorised) and :meth:`_closed_derivative` (1-D derivative
+    cross-covariances in closed form).
+    """
+
+    # --- evaluation ----------------------------------------------------------------------
+    def evaluate(self, x, x2):
+        """``k(x, x2)`` for two points of shape (d,)."""
+        raise NotImplementedError
+
+    def __call__(self, x, x2):
+        """``k(x, x2)``: a scalar, for points of shape (d,) or scalars (d = 1)."""
+        x = _as_point(x, "x")
+        x2 = _as_point(x2, "x2")
+        if x.shape != x2.shape:
+            raise ValueError(f"x2: expected shape {tuple(x.shape)} to match x, found {tuple(x2.shape)}")
+        self._check_dim(x.shape[0])
+        return self.evaluate(x, x2)
+
+    def gram(self, X, X2=None):
+        """Gram matrix ``K[i, j] = k(X[i], X2[j])``, shape (n, m); ``X2=None`` means ``X``."""
+        X = as_inputs(X, "X")
+        X2 = X if X2 is None else as_inputs(X2, "X2", dim=X.shape[1])
+        self._check_dim(X.shape[1])
+        return self._gram(X, X2)
+
+    def diag(self, X):
+        """``k(X[i], X[i])`` for every row, shape (n,)."""
+        X = as_inputs(X, "X")
+        self._check_dim(X.shape[1])
+        return self._diag(X)
+
+    def _gram(self, X, X2):
+        return jax.vmap(lambda x: jax.vmap(lambda x2: self.evaluate(x, x2))(X2))(X)
+
+    def _diag(self, X):
+        return jax.vmap(lambda x: self.evaluate(x, x))(X)
+
+    def _check_dim(self, d: int) -> None:
+        """Raise ``ValueError`` if the kernel's ARD parameters do not fit input dimension ``d``."""
+
+    # --- derivative operators (1-D inputs) -------------------------------------------------
+    def derivative(self, t, t2, a: int, b: int, *, method: str = "auto"):
+        """``∂^a_t ∂^b_{t'} k(t, t')`` at scalars ``t, t2``: ``Cov[f^(a)(t), f^(b)(t2)]``."""
+        t = jnp.asarray(t, dtype=jnp.float64).reshape(1)
+        t2 = jnp.asarray(t2, dtype=jnp.float64).reshape(1)
+        return self.derivative_gram(t, t2, a, b, method=method)[0, 0]
+
+    def derivative_gram(self, T, T2=None, a: int = 0, b: int = 0, *, method: str = "auto"):
+        """Cross-covariance ``Cov[f^(a)(T[i]), f^(b)(T2[j])] = ∂^a_t ∂^b_{t'} k(T[i], T2[j])``.
+
+        Args:
+          T, T2: 1-D inputs, shape (n,) or (n, 1); ``T2=None`` means ``T``.
+          a, b: derivative orders (non-negative ints) with respect to the first and second input.
+          method: ``"auto"`` (closed form where the kernel has one, else autodiff),
+            ``"closed"`` (raise if none) or ``"autodiff"`` (nested ``jax.grad``).
+
+        Returns:
+          (n, m) array.
+        """
+        a = _check_int_order(a, "a")
+        b = _check_int_order(b, "b")
+        T = _as_times(T, "T")
+        T2 = T if T2 is None else _as_times(T2, "T2")
+        self._check_dim(1)
+        return self._pairwise_derivative(T[:, None], T2[None, :], a, b, method)
+
+    def derivative_diag(self, T, a: int, *, method: str = "auto"):
+        """``Var[f^(a)(T[i])] = ∂^a_t ∂^a_{t'} k(t, t')`` at ``t = t' = T[i]``, shape (n,)."""
+        a = _check_int_order(a, "a")
+        T = _as_times(T, "T")
+        self._check_dim(1)
+        return self._pairwise_derivative(T, T, a, a, method)
+
+    def _pairwise_derivative(self, t, t2, a, b, method):
+        """Elementwise ``∂^a ∂^b k`` over broadcastable arrays of scalar inputs."""
+        if method not in ("auto", "closed", "autodiff"):
+            raise ValueError(f"method: expected 'auto', 'closed' or 'autodiff', found {method!r}")
+        if method != "autodiff":
+            out = self._closed_derivative(t, t2, a, b)
+            if out is not None:
+                return out
+            if method == "closed":
+                raise ValueError(f"method: {type(self).__name__} has no closed-form derivative; use 'auto'")
+        return self._autodiff_derivative(t, t2, a, b)
+
+    def _closed_derivative(self, t, t2, a, b):
+        """Closed-form ``∂^a_t ∂^b_{t'} k`` on broadcast arrays, or ``None`` if not available."""
+        return None
+
+    def _autodiff_derivative(self, t, t2, a, b):
+        def f(s, s2):
+            return self.evaluate(jnp.reshape(s, (1,)), jnp.reshape(s2, (1,)))
+
+        for _ in range(a):
+            f = jax.grad(f, argnums=0)
+        for _ in range(b):
+            f = jax.grad(f, argnums=1)
+        t, t2 = jnp.broadcast_arrays(t, t2)
+        flat = jax.vmap(f)(t.ravel(), t2.ravel())
+        return flat.reshape(t.shape)
+
+    # --- composition ---------------------------------------------------------------------
+    def __add__(self, other):
+        if isinstance(other, Kernel):
+            return Sum(self, other)
+        return NotImplemented
+
+    def __mul__(self, other):
+        if isinstance(other, Kernel):
+            return Product(self, other)
+        if isinstance(other, (int, float, np.floating, np.integer)) and not isinstance(other, bool):
+            return Scaled(self, float(other))
+        return NotImplemented
+
+    __rmul__ = __mul__
+
+
+def _ard(value, name, owner):
+    value = check_positive(value, name, owner)
+    if value.ndim > 1:
+        raise ValueError(f"{owner}: {name} must be a scalar or a (d,) vector, found shape {tuple(value.shape)}")
+    return value
+
+
+def _check_ard_dim(value, name, owner, d):
+    if jnp.ndim(value) == 1 and jnp.shape(value)[0] != d:
+        raise ValueError(
+            f"{owner}: {name} has shape {tuple(jnp.shape(value))} (ARD, d = {jnp.shape(value)[0]}) "
+            f"but the inputs have dimension d = {d}"
+        )
+
+
+def _exp_profile_derivatives(h_derivs, order):
+    """``[g, g', ..., g^(order)]`` for ``g = exp(h)`` from ``h_derivs = [h, h', ..., h^(order)]``.
+
+    Recurrence ``g^(n) = Σ_{j<n} C(n-1, j) h^(n-j) g^(j)`` (Leibniz on ``g' = h' g``).
+    """
+    g = [jnp.exp(h_derivs[0])]
+    for n in range(1, order + 1):
+        g.append(sum(math.comb(n - 1, j) * h_derivs[n - j] * g[j] for j in range(n)))
+    return g
+
+
+class SquaredExponential(Kernel):
+    """Squared-exponential kernel with ARD lengthscales.
+
+    ``k(ξ, ξ') = σ² exp(-½ Σ_i (ξ_i - ξ'_i)² / ℓ_i²)``
+
+    Sample functions are infinitely differentiable ("cont. differentiable fcn's", seed 000).
+
+    Args:
+      lengthscale: ``ℓ``, a positive scalar or a (d,) vector (one per input dimension).
+      variance: ``σ²``, the positive signal variance ``k(ξ, ξ)``.
+    """
+
+    _hyper = ("lengthscale", "variance")
+
+    def __init__(self, lengthscale=1.0, variance=1.0):
+        self._set(
+            lengthscale=_ard(lengthscale, "lengthscale", "SquaredExponential"),
+            variance=check_positive(variance, "variance", "SquaredExponential"),
+        )
+        if self.variance.ndim != 0:
+            raise ValueError(f"SquaredExponential: variance must be a scalar, found shape {tuple(self.variance.shape)}")
+
+    def _check_dim(self, d):
+        _check_ard_dim(self.lengthscale, "lengthscale", "SquaredExponential", d)
+
+    def evaluate(self, x, x2):
+        u = (x - x2) / self.lengthscale
+        return self.variance * jnp.exp(-0.5 * jnp.sum(u * u))
+
+    def _gram(self, X, X2):
+        ell = jnp.broadcast_to(self.lengthscale, (X.shape[1],))
+        sq = 0.0
+        for i in range(X.shape[1]):  # (n, m) per dimension: no (n, m, d) temporary
+            diff = (X[:, None, i] - X2[None, :, i]) / ell[i]
+            sq = sq + diff * diff
+        return self.variance * jnp.exp(-0.5 * sq)
+
+    def _diag(self, X):
+        return jnp.full((X.shape[0],), self.variance)
+
+    def _closed_derivative(self, t, t2, a, b):
+        ell = jnp.reshape(self.lengthscale, ())
+        r = t - t2
+        n = a + b
+        # h(r) = -r²/(2ℓ²): h' = -r/ℓ², h'' = -1/ℓ², higher derivatives vanish.
+        h = [-0.5 * (r / ell) ** 2, -r / ell**2, -jnp.ones_like(r) / ell**2] + [jnp.zeros_like(r)] * max(0, n - 2)
+        g = _exp_profile_derivatives(h, n)
+        return (-1.0) ** b * self.variance * g[n]
+
+
+class Periodic(Kernel):
+    """Stationary periodic kernel (MacKay 1998; Rasmussen & Williams 2006, eq. 4.31).
+
+    ``k(ξ, ξ') = σ² exp(-2 Σ_i sin²(π (ξ_i - ξ'_i) / T_i) / ℓ_i²)``
+
+    so ``k(t, t') = k(t, t' + n T_p)`` for every integer ``n`` (seed 000, "Example periodic
+    references"). For d > 1 it is the product of one periodic kernel per dimension.
+
+    Args:
+      period: ``T_p``, positive scalar or (d,).
+      lengthscale: ``ℓ``, positive scalar or (d,) (relative to the period's phase).
+      variance: ``σ²``, positive scalar.
+    """
+
+    _hyper = ("period", "lengthscale", "variance")
+
+    def __init__(self, period=1.0, lengthscale=1.0, variance=1.0):
+        self._set(
+            period=_ard(period, "period", "Periodic"),
+            lengthscale=_ard(lengthscale, "lengthscale", "Periodic"),
+            variance=check_positive(variance, "variance", "Periodic"),
+        )
+        if self.variance.ndim != 0:
+            raise ValueError(f"Periodic: variance must be a scalar, found shape {tuple(self.variance.shape)}")
+
+    def _check_dim(self, d):
+        _check_ard_dim(self.period, "period", "Periodic", d)
+        _check_ard_dim(self.lengthscale, "lengthscale", "Periodic", d)
+
+    def evaluate(self, x, x2):
+        s = jnp.sin(jnp.pi * (x - x2) / self.period) / self.lengthscale
+        return self.variance * jnp.exp(-2.0 * jnp.sum(s * s))
+
+    def _gram(self, X, X2):
+        d = X.shape[1]
+        T = jnp.broadcast_to(self.period, (d,))
+        ell = jnp.broadcast_to(self.lengthscale, (d,))
+        sq = 0.0
+        for i in range(d):
+            s = jnp.sin(jnp.pi * (X[:, None, i] - X2[None, :, i]) / T[i]) / ell[i]
+            sq = sq + s * s
+        return self.variance * jnp.exp(-2.0 * sq)
+
+    def _diag(self, X):
+        return jnp.full((X.shape[0],), self.variance)
+
+    def _closed_derivative(self, t, t2, a, b):
+        T = jnp.reshape(self.period, ())
+        ell2 = jnp.reshape(self.lengthscale, ()) ** 2
+        r = t - t2
+        n = a + b
+        omega = 2.0 * jnp.pi / T
+        # h(r) = -2 sin²(πr/T)/ℓ² = (cos(ωr) - 1)/ℓ²;  h^(j) = ω^j cos(ωr + jπ/2)/ℓ² for j ≥ 1.
+        h = [(jnp.cos(omega * r) - 1.0) / ell2]
+        for j in range(1, n + 1):
+            h.append(omega**j * jnp.cos(omega * r + j * jnp.pi / 2) / ell2)
+        g = _exp_profile_derivatives(h, n)
+        return (-1.0) ** b * self.variance * g[n]
+
+
+class Linear(Kernel):
+    """Linear (dot-product) kernel ``k(ξ, ξ') = σ² ξᵀξ'`` (samples are linear functions).
+
+    Args:
+      variance: ``σ²``, positive scalar (the prior variance of each slope).
+    """
+
+    _hyper = ("variance",)
+
+    def __init__(self, variance=1.0):
+        self._set(variance=check_positive(variance, "variance", "Linear"))
+        if self.variance.ndim != 0:
+            raise ValueError(f"Linear: variance must be a scalar, found shape {tuple(self.variance.shape)}")
+
+    def evaluate(self, x, x2):
+        return self.variance * jnp.dot(x, x2)
+
+    def _gram(self, X, X2):
+        return self.variance * (X @ X2.T)
+
+    def _diag(self, X):
+        return self.variance * jnp.sum(X * X, axis=1)
+
+    def _closed_derivative(self, t, t2, a, b):
+        if a > 1 or b > 1:
+            return jnp.zeros(jnp.broadcast_shapes(jnp.shape(t), jnp.shape(t2)))
+        left = t if a == 0 else jnp.ones_like(t)
+        right = t2 if b == 0 else jnp.ones_like(t2)
+        return self.variance * left * right
+
+
+class Sum(Kernel):
+    """``k(ξ, ξ') = k1(ξ, ξ') + k2(ξ, ξ')`` (hyperparameters named ``k1.*``, ``k2.*``)."""
+
+    _children = ("k1", "k2")
+
+    def __init__(self, k1: Kernel, k2: Kernel):
+        for name, k in (("k1", k1), ("k2", k2)):
+            if not isinstance(k, Kernel):
+                raise TypeError(f"Sum: {name} must be a Kernel, found {type(k).__name__}")
+        self._set(k1=k1, k2=k2)
+
+    def _check_dim(self, d):
+        self.k1._check_dim(d)
+        self.k2._check_dim(d)
+
+    def evaluate(self, x, x2):
+        return self.k1.evaluate(x, x2) + self.k2.evaluate(x, x2)
+
+    def _gram(self, X, X2):
+        return self.k1._gram(X, X2) + self.k2._gram(X, X2)
+
+    def _diag(self, X):
+        return self.k1._diag(X) + self.k2._diag(X)
+
+    def _closed_derivative(self, t, t2, a, b):
+        return self.k1._pairwise_derivative(t, t2, a, b, "auto") + self.k2._pairwise_derivative(t, t2, a, b, "auto")
+
+
+class Product(Kernel):
+    """``k(ξ, ξ') = k1(ξ, ξ') k2(ξ, ξ')``; derivatives by the Leibniz rule."""
+
+    _children = ("k1", "k2")
+
+    def __init__(self, k1: Kernel, k2: Kernel):
+        for name, k in (("k1", k1), ("k2", k2)):
+            if not isinstance(k, Kernel):
+                raise TypeError(f"Product: {name} must be a Kernel, found {type(k).__name__}")
+        self._set(k1=k1, k2=k2)
+
+    def _check_dim(self, d):
+        self.k1._check_dim(d)
+        self.k2._check_dim(d)
+
+    def evaluate(self, x, x2):
+        return self.k1.evaluate(x, x2) * self.k2.evaluate(x, x2)
+
+    def _gram(self, X, X2):
+        return self.k1._gram(X, X2) * self.k2._gram(X, X2)
+
+    def _diag(self, X):
+        return self.k1._diag(X) * self.k2._diag(X)
+
+    def _closed_derivative(self, t, t2, a, b):
+        # ∂^a ∂'^b (k1 k2) = Σ_{i≤a, j≤b} C(a,i) C(b,j) ∂^i∂'^j k1 · ∂^(a-i)∂'^(b-j) k2
+        total = 0.0
+        for i in range(a + 1):
+            for j in range(b + 1):
+                c = math.comb(a, i) * math.comb(b, j)
+                total = total + c * (
+                    self.k1._pairwise_derivative(t, t2, i, j, "auto")
+                    * self.k2._pairwise_derivative(t, t2, a - i, b - j, "auto")
+                )
+        return total
+
+
+class Scaled(Kernel):
+    """``k(ξ, ξ') = c · kernel(ξ, ξ')`` with a *fixed* positive factor ``c`` (``2.0 * k``).
+
+    The factor is not a hyperparameter (it is static and not trained); for a trainable
+    amplitude use the kernel's own ``variance``.
+    """
+
+    _children = ("kernel",)
+    _static = ("scale",)
+
+    def __init__(self, kernel: Kernel, scale: float):
+        if not isinstance(kernel, Kernel):
+            raise TypeError(f"Scaled: kernel must be a Kernel, found {type(kernel).__name__}")
+        if is_tracer(scale) or not np.isfinite(scale) or scale <= 0:
+            raise ValueError(f"Scaled: scale must be a positive finite number, found {scale!r}")
+        self._set(kernel=kernel, scale=float(scale))
+
+    def _check_dim(self, d):
+        self.kernel._check_dim(d)
+
+    def evaluate(self, x, x2):
+        return self.scale * self.kernel.evaluate(x, x2)
+
+    def _gram(self, X, X2):
+        return self.scale * self.kernel._gram(X, X2)
+
+    def _diag(self, X):
+        return self.scale * self.kernel._diag(X)
+
+    def _closed_derivative(self, t, t2, a, b):
+        return self.scale * self.kernel._pairwise_derivative(t, t2, a, b, "auto")

@@ -1,0 +1,363 @@
+"""Exact GP regression and hyperparameter training (seed 000, slides "Gaussian Process
+Posteriors" and "Hyperparameter Learning").
+
+Prior ``f ~ GP(m, k)``, data ``γ_i = f(ξ_i) + ε``, ``ε ~ N(0, σ_n²)``. With
+``Σ = [k(Ξ, Ξ) + σ_n² I]⁻¹`` the posterior is
+
+    m⁺(ξ*) = m(ξ*) + k(ξ*, Ξ) Σ (γ - m(Ξ))
+    k⁺(ξ*, ξ*') = k(ξ*, ξ*') - k(ξ*, Ξ) Σ k(Ξ, ξ*')
+
+:meth:`Posterior.predict` returns the *latent* ``f`` (the slide's ``k⁺`` adds ``σ_n²``, the
+variance of a new noisy observation: ``include_noise=True``). Derivatives ``f^(k)`` of a 1-D
+input GP are Gaussian too, with cross-covariances from
+:meth:`drake_pigp.gp.kernels.Kernel.derivative_gram` (:meth:`Posterior.predict_derivatives`).
+
+Training maximises the log marginal likelihood (:mod:`drake_pigp.gp.likelihood`) over the
+unconstrained vector :meth:`GaussianProcess.to_vector` with L-BFGS-B and seeded restarts
+(:func:`drake_pigp.gp.optimize.minimize_restarts`).
+"""
+
+from __future__ import annotations
+
+import fnmatch
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from drake_pigp.gp import linalg
+from drake_pigp.gp.base import POSITIVE, Module, as_inputs, as_targets, check_positive, is_tracer
+from drake_pigp.gp.kernels import Kernel, _as_times, _check_int_order
+from drake_pigp.gp.likelihood import gaussian_log_likelihood
+from drake_pigp.gp.means import Mean, as_mean
+from drake_pigp.gp.optimize import minimize_restarts
+
+jax.config.update("jax_enable_x64", True)
+
+__all__ = ["GaussianProcess", "Posterior"]
+
+_NOISY_NAME = "K(X, X) + noise² I"
+
+
+def _any_tracer(*trees) -> bool:
+    return any(is_tracer(leaf) for tree in trees for leaf in jax.tree_util.tree_leaves(tree))
+
+
+class GaussianProcess(Module):
+    """A GP prior ``GP(m, k)`` with Gaussian observation noise of standard deviation ``noise``.
+
+    Args:
+      kernel: a :class:`~drake_pigp.gp.kernels.Kernel`.
+      mean: ``None`` (zero), a number (trainable constant), a callable ``m(x)`` on one (d,)
+        point (e.g. a physics-based nominal model), or a :class:`~drake_pigp.gp.means.Mean`.
+      noise: observation noise standard deviation ``σ_n`` (>= 0). ``noise=0`` is noise-free
+        interpolation; the noise is then fixed (not a hyperparameter of :meth:`to_vector`).
+
+    Hyperparameters (:meth:`vector_names`): ``kernel.*``, ``mean.*``, ``noise``.
+    """
+
+    _children = ("kernel", "mean")
+    _hyper = ("noise",)
+
+    def __init__(self, kernel: Kernel, mean=None, noise=0.1):
+        if not isinstance(kernel, Kernel):
+            raise TypeError(f"GaussianProcess: kernel must be a Kernel, found {type(kernel).__name__}")
+        noise = check_positive(noise, "noise", "GaussianProcess", allow_zero=True)
+        if noise.ndim != 0:
+            raise ValueError(f"GaussianProcess: noise must be a scalar standard deviation, found shape {tuple(noise.shape)}")
+        self._set(kernel=kernel, mean=as_mean(mean), noise=noise)
+        if not is_tracer(noise) and float(noise) == 0.0:
+            # Noise-free: log(0) has no unconstrained value, so the noise is fixed at 0.
+            self._set(_instance_leaves=(("kernel", "mean"), ()))
+
+    def _tree_flatten(self):
+        leaves, aux = Module._tree_flatten(self)
+        fixed_noise = None if "noise" in aux[1] else 0.0  # noise-free: noise is static
+        return leaves, (aux, fixed_noise)
+
+    @classmethod
+    def _tree_unflatten(cls, aux, leaves):
+        aux, fixed_noise = aux
+        obj = super()._tree_unflatten(aux, leaves)
+        if fixed_noise is not None:
+            object.__setattr__(obj, "noise", fixed_noise)
+        return obj
+
+    # --- the Gram matrix of the observations --------------------------------------------------
+    def _inputs(self, X, y=None):
+        X = as_inputs(X, "X")
+        self.kernel._check_dim(X.shape[1])
+        if y is None:
+            return X
+        return X, as_targets(y, X.shape[0], "y")
+
+    def noisy_gram(self, X):
+        """``K = k(X, X) + σ_n² I``."""
+        X = self._inputs(X)
+        return self.kernel._gram(X, X) + self.noise**2 * jnp.eye(X.shape[0])
+
+    # --- likelihood ----------------------------------------------------------------------
+    def log_marginal_likelihood(self, X, y):
+        """``log p(y | X, θ) = -½ rᵀK⁻¹r - ½ log det K - (n/2) log 2π``, ``r = y - m(X)``.
+
+        Concrete inputs: the Cholesky jitter policy applies (a ``JitterWarning`` or a
+        ``CholeskyError`` naming the condition number) and a Python float is returned.
+        Traced (inside ``jax.grad``/``jit``): a JAX scalar with the fast exact derivative of
+        :func:`~drake_pigp.gp.likelihood.gaussian_log_likelihood`; NaN if ``K`` is not
+        positive definite.
+        """
+        X, y = self._inputs(X, y)
+        r = y - self.mean._batch(X)
+        K = self.kernel._gram(X, X) + self.noise**2 * jnp.eye(X.shape[0])
+        if _any_tracer(K, r):
+            return gaussian_log_likelihood(K, r)
+        L = linalg.cholesky(K, name=_NOISY_NAME)
+        alpha = linalg.cho_solve(L, r)
+        n = X.shape[0]
+        value = -0.5 * jnp.dot(r, alpha) - 0.5 * linalg.logdet_from_cholesky(L) - 0.5 * n * np.log(2 * np.pi)
+        return float(value)
+
+    # --- conditioning --------------------------------------------------------------------
+    def condition(self, X, y) -> "Posterior":
+        """The posterior given observations ``y`` (n,) at inputs ``X`` (n, d) or (n,)."""
+        X, y = self._inputs(X, y)
+        K = self.kernel._gram(X, X) + self.noise**2 * jnp.eye(X.shape[0])
+        L = linalg.cholesky(K, name=_NOISY_NAME)
+        alpha = linalg.cho_solve(L, y - self.mean._batch(X))
+        return Posterior(self, X, y, L, alpha)
+
+    # --- samples ---------------------------------------------------------------------------
+    def sample_prior(self, X, num_samples: int = 1, seed: int = 0, *, jitter: float = 1e-10):
+        """Draws of ``f(X)`` from the prior, shape (num_samples, n).
+
+        ``jitter`` (relative to the mean prior variance) is added to the covariance before
+        its Cholesky factorisation: dense inputs make it numerically singular. The jitter
+        policy escalates (with a warning) if that is not enough.
+        """
+        X = self._inputs(X)
+        cov = self.kernel._gram(X, X)
+        return _draw(self.mean._batch(X), cov, num_samples, seed, jitter, "prior covariance k(X, X)")
+
+    # --- training --------------------------------------------------------------------------
+    def fit(
+        self,
+        X,
+        y,
+        *,
+        restarts: int = 5,
+        seed: int = 0,
+        fixed: tuple[str, ...] = (),
+        bounds: dict[str, tuple[float | None, float | None]] | None = None,
+        maxiter: int = 500,
+        return_result: bool = False,
+    ):
+        """Maximise the log marginal likelihood; return a new :class:`GaussianProcess`.
+
+        Args:
+          X, y: training data, (n, d) or (n,), and (n,).
+          restarts: number of L-BFGS-B runs: the first from the current hyperparameters,
+            the others from random points ``θ₀ + N(0, 1)`` in the unconstrained space
+            (log space for positive parameters: factors of about e^±1; real parameters
+            are perturbed by ``std(y)``).
+          seed: seed of those random starting points.
+          fixed: names (or glob patterns) of :meth:`vector_names` held at their current
+            values, e.g. ``("kernel.period",)``, ``("noise",)`` or ``("mean.*",)``.
+          bounds: ``{name: (low, high)}`` in natural units (``None`` = unbounded), e.g.
+            ``{"kernel.period": (0.5, 2.0)}``; converted to log space for positive parameters.
+          maxiter: L-BFGS-B iterations per restart.
+          return_result: also return the :class:`~drake_pigp.gp.optimize.RestartResult`.
+
+        The objective is ``-log p / n`` (scaled so that L-BFGS-B's tolerances do not depend
+        on ``n``); its gradient is the exact custom-JVP gradient, jitted once per shape.
+        """
+        X, y = self._inputs(X, y)
+        if not isinstance(restarts, (int, np.integer)) or restarts < 1:
+            raise ValueError(f"restarts: expected a positive integer, found {restarts!r}")
+        names = self.vector_names()
+        transforms = []
+        for name, transform, shape in self.parameter_specs():
+            transforms += [transform] * int(np.prod(shape))
+        fixed = (fixed,) if isinstance(fixed, str) else tuple(fixed)
+        for pattern in fixed:
+            if not any(_name_matches(n, pattern) for n in names):
+                raise ValueError(f"fixed: {pattern!r} matches no hyperparameter; expected one of {names}")
+        free = np.array([i for i, n in enumerate(names) if not any(_name_matches(n, p) for p in fixed)], dtype=int)
+        theta0 = np.asarray(self.to_vector(), dtype=np.float64)
+        if free.size == 0:
+            return (self, None) if return_result else self
+
+        lbfgs_bounds = None
+        if bounds:
+            lbfgs_bounds = [(None, None)] * free.size
+            for pattern, (lo, hi) in bounds.items():
+                hit = False
+                for j, i in enumerate(free):
+                    if _name_matches(names[i], pattern):
+                        hit = True
+                        lbfgs_bounds[j] = _to_unconstrained_bounds(names[i], lo, hi, transforms[i])
+                if not hit:
+                    raise ValueError(f"bounds: {pattern!r} matches no free hyperparameter; expected one of "
+                                     f"{[names[i] for i in free]}")
+
+        rng = np.random.default_rng(seed)
+        y_scale = float(np.std(np.asarray(y))) or 1.0
+        scales = np.array([1.0 if transforms[i] == POSITIVE else y_scale for i in free])
+        starts = [theta0[free]]
+        for _ in range(restarts - 1):
+            starts.append(theta0[free] + scales * rng.standard_normal(free.size))
+        if lbfgs_bounds is not None:
+            lo = np.array([-np.inf if b[0] is None else b[0] for b in lbfgs_bounds])
+            hi = np.array([np.inf if b[1] is None else b[1] for b in lbfgs_bounds])
+            starts = [np.clip(s, lo, hi) for s in starts]  # starting points only, inside the user's box
+
+        theta_base = jnp.asarray(theta0)
+        free_index = jnp.asarray(free)
+
+        def value_and_grad(theta_free):
+            v, g = _neg_lml_value_and_grad(jnp.asarray(theta_free), theta_base, free_index, self, X, y)
+            return float(v), np.asarray(g)
+
+        result = minimize_restarts(value_and_grad, starts, bounds=lbfgs_bounds, maxiter=maxiter)
+        theta = theta0.copy()
+        theta[free] = result.x
+        trained = self.from_vector(jnp.asarray(theta))
+        return (trained, result) if return_result else trained
+
+
+def _name_matches(name: str, pattern: str) -> bool:
+    """``pattern`` matches ``name`` exactly, as a glob, or as the base of a vector (``a`` ~ ``a[0]``)."""
+    return name == pattern or fnmatch.fnmatchcase(name, pattern) or name.split("[")[0] == pattern
+
+
+def _to_unconstrained_bounds(name, lo, hi, transform):
+    if transform != POSITIVE:
+        return (lo, hi)
+    for label, v in (("low", lo), ("high", hi)):
+        if v is not None and v <= 0:
+            raise ValueError(f"bounds: {name} is positive, expected a positive {label} bound, found {v}")
+    return (None if lo is None else float(np.log(lo)), None if hi is None else float(np.log(hi)))
+
+
+@jax.jit
+def _neg_lml_value_and_grad(theta_free, theta_base, free_index, gp, X, y):
+    """``-log p / n`` and its gradient in the free coordinates (data passed as arguments, so
+    nothing is constant-folded and one compilation serves every call with these shapes)."""
+
+    def objective(tf):
+        theta = theta_base.at[free_index].set(tf)
+        return -gp.from_vector(theta).log_marginal_likelihood(X, y) / X.shape[0]
+
+    return jax.value_and_grad(objective)(theta_free)
+
+
+def _draw(mean, cov, num_samples, seed, jitter, name):
+    if not isinstance(num_samples, (int, np.integer)) or num_samples < 1:
+        raise ValueError(f"num_samples: expected a positive integer, found {num_samples!r}")
+    n = cov.shape[0]
+    if jitter < 0:
+        raise ValueError(f"jitter: expected a non-negative relative jitter, found {jitter}")
+    scale = jnp.mean(jnp.diag(cov))
+    L = linalg.cholesky(cov + jitter * scale * jnp.eye(n), name=name)
+    z = jnp.asarray(np.random.default_rng(seed).standard_normal((num_samples, n)))
+    return mean[None, :] + z @ L.T
+
+
+class Posterior:
+    """A GP conditioned on data (returned by :meth:`GaussianProcess.condition`).
+
+    Holds the training inputs ``X``, targets ``y``, the Cholesky factor ``L`` of
+    ``K = k(X, X) + σ_n² I`` and ``alpha = K⁻¹ (y - m(X))``. A JAX pytree.
+    """
+
+    def __init__(self, gp: GaussianProcess, X, y, L, alpha):
+        self.gp, self.X, self.y, self.L, self.alpha = gp, X, y, L, alpha
+
+    def _tree_flatten(self):
+        return (self.gp, self.X, self.y, self.L, self.alpha), None
+
+    @classmethod
+    def _tree_unflatten(cls, aux, leaves):
+        return cls(*leaves)
+
+    @property
+    def kernel(self):
+        return self.gp.kernel
+
+    def _test_inputs(self, Xs, name="Xs"):
+        return as_inputs(Xs, name, dim=self.X.shape[1])
+
+    def _solve_lower(self, B):
+        return jax.scipy.linalg.solve_triangular(self.L, B, lower=True)
+
+    # --- predictions -------------------------------------------------------------------
+    def mean(self, Xs):
+        """Posterior mean ``m⁺(Xs)``, shape (m,)."""
+        Xs = self._test_inputs(Xs)
+        return self.gp.mean._batch(Xs) + self.kernel._gram(Xs, self.X) @ self.alpha
+
+    def predict(self, Xs, *, full_cov: bool = False, include_noise: bool = False):
+        """Posterior mean and variance (or covariance) of the latent ``f`` at ``Xs``.
+
+        Returns:
+          ``(mean (m,), var (m,))``, or ``(mean, cov (m, m))`` with ``full_cov=True``.
+          ``include_noise=True`` adds ``σ_n²`` (the slide's ``k⁺`` for a new observation).
+        Variances are not clipped: round-off can leave values of order ``-1e-16 · k(x, x)``.
+        """
+        Xs = self._test_inputs(Xs)
+        Ks = self.kernel._gram(Xs, self.X)
+        mean = self.gp.mean._batch(Xs) + Ks @ self.alpha
+        V = self._solve_lower(Ks.T)
+        noise_var = self.gp.noise**2 if include_noise else 0.0
+        if full_cov:
+            cov = self.kernel._gram(Xs, Xs) - V.T @ V
+            return mean, cov + noise_var * jnp.eye(Xs.shape[0])
+        var = self.kernel._diag(Xs) - jnp.sum(V * V, axis=0)
+        return mean, var + noise_var
+
+    def predict_derivatives(self, ts, order: int = 3, *, return_var: bool = False, method: str = "auto"):
+        """Posterior means (and variances) of ``d^k f / dt^k`` at 1-D inputs, ``k = 0..order``.
+
+        ``E[f^(k)(t) | y] = m^(k)(t) + ∂^k_t k(t, X) α`` and
+        ``Var[f^(k)(t) | y] = ∂^k_t ∂^k_{t'} k(t, t) - ∂^k_t k(t, X) K⁻¹ ∂^k_t k(X, t)``.
+
+        Args:
+          ts: (m,) or (m, 1) test inputs (the GP must have 1-D inputs).
+          order: highest derivative order (non-negative int).
+          return_var: also return the variances.
+          method: passed to :meth:`Kernel.derivative_gram` (``"auto"``, ``"closed"``, ``"autodiff"``).
+
+        Returns:
+          ``means`` of shape (order+1, m), or ``(means, vars)`` with ``return_var=True``.
+        """
+        order = _check_int_order(order, "order")
+        if self.X.shape[1] != 1:
+            raise ValueError(f"predict_derivatives: needs a GP on 1-D inputs, the training inputs have d = {self.X.shape[1]}")
+        ts = _as_times(ts, "ts")
+        means, variances = [], []
+        for k in range(order + 1):
+            Kd = self.kernel._pairwise_derivative(ts[:, None], self.X[None, :, 0], k, 0, method)
+            means.append(self.gp.mean.derivative(ts, k) + Kd @ self.alpha)
+            if return_var:
+                V = self._solve_lower(Kd.T)
+                prior = self.kernel._pairwise_derivative(ts, ts, k, k, method)
+                variances.append(prior - jnp.sum(V * V, axis=0))
+        means = jnp.stack(means)
+        return (means, jnp.stack(variances)) if return_var else means
+
+    def sample(self, Xs, num_samples: int = 1, seed: int = 0, *, jitter: float = 1e-10):
+        """Posterior draws of the latent ``f(Xs)``, shape (num_samples, m), reproducible by ``seed``.
+
+        ``jitter`` as in :meth:`GaussianProcess.sample_prior`.
+        """
+        mean, cov = self.predict(Xs, full_cov=True)
+        return _draw(mean, cov, num_samples, seed, jitter, "posterior covariance k⁺(Xs, Xs)")
+
+    def log_marginal_likelihood(self):
+        """``log p(y | X, θ)`` of the training data from the stored factor."""
+        r = self.y - self.gp.mean._batch(self.X)
+        n = self.X.shape[0]
+        return -0.5 * jnp.dot(r, self.alpha) - 0.5 * linalg.logdet_from_cholesky(self.L) - 0.5 * n * np.log(2 * np.pi)
+
+
+jax.tree_util.register_pytree_node(Posterior, Posterior._tree_flatten, Posterior._tree_unflatten)
