@@ -1,0 +1,269 @@
+"""Matrix-valued torque kernels of the Lagrangian GP: closed form and the autodiff reference.
+
+Seed 001 ("L-GP Modeling Framework", "Differential Equation Embedding") and Evangelisti & Hirche
+(2022, 2024). The Lagrangian ``L = T - V`` is a GP with kernel ``k_L = k_T + k_V``:
+
+* kinetic:   ``k_T(x, x') = 1/4 Σ_ij q̇_i q̇_j q̇'_i q̇'_j Θ_ij(q, q')``, ``Θ = k_SE(q, q') Σ_T``,
+  ``Σ_T = (L∘L)(L∘L)ᵀ`` (PSD with non-negative entries), ARD squared exponential
+  ``k_SE(q, q') = exp(-1/2 Σ_k w_k (q_k - q'_k)²)`` with ``w = 1/ℓ²``;
+* potential: ``k_V(q, q') = σ_G² exp(-1/2 Σ_k w_Gk (q_k - q'_k)²)``.
+
+**Reading of the symmetric mass matrix.** ``k_T`` is exactly the covariance of
+``T = 1/2 q̇ᵀ M q̇`` when ``M`` is the *symmetric* matrix GP with
+``Cov(M_bc(q), M_b'c'(q')) = 1/2 Σ_bc (δ_bb' δ_cc' + δ_bc' δ_cb') k_SE(q, q')``, i.e. independent GPs
+on the upper-triangular entries, ``M_cb ≡ M_bc``, with variances ``Σ_bb`` on the diagonal and
+``Σ_bc / 2`` off it (that is what the seed's kernel implies: only the symmetric part of ``M``
+enters ``T``).
+
+The torque is the Lagrange operator ``𝓛_q = (∂/∂q̇ᵀ q̈ + ∂/∂qᵀ q̇) ∂/∂q̇ - ∂/∂q`` applied to ``L``
+(seed: ``k_τ = 𝓛_q 𝓛_q'ᵀ k_L``). For the kinetic part, in terms of the entries of ``M``::
+
+    τ_a = Σ_bc X^(a)_bc M_bc,   X^(a) = sym(e_a q̈ᵀ) + sym(e_a q̇ᵀ)(q̇·∂_q) - 1/2 q̇ q̇ᵀ ∂_a
+
+so ``Cov(τ_a, τ'_a') = Σ_bc Σ_bc X^(a)_bc X'^(a')_bc k_SE`` (the ``∂`` of ``X`` acting on ``q``, of
+``X'`` on ``q'``). With ``u = W (q - q')``, ``∂_m k = -u_m k``, ``∂'_m k = u_m k``,
+``∂_m ∂'_n k = (W_mn - u_m u_n) k`` and the inner products
+``⟨sym(e_a xᵀ), sym(e_a' yᵀ)⟩_Σ = 1/2 δ_aa' (Σ(x∘y))_a + 1/2 Σ_aa' x_a' y_a``,
+``⟨sym(e_a xᵀ), y yᵀ⟩_Σ = y_a (Σ(x∘y))_a``, every ``N×N`` block is a diagonal plus a few rank-one
+terms, some weighted elementwise by ``Σ`` (:func:`kinetic_torque_gram`). All pairs are evaluated at
+once as dense elementwise products and small batched matmuls over ``(n1, n2)`` — no per-pair
+autodiff. The potential part is the SE Hessian ``σ_G² (W_G - u u ᵀ) k_G``.
+
+:func:`autodiff_torque_gram` is the generic reference: ``𝓛_q 𝓛_q'ᵀ k_L`` from the scalar
+``k_L`` by JAX (a JVP of the gradient, i.e. Hessian-vector products, never a full Hessian),
+``lax.map`` over chunks of pairs. The tests check closed form = autodiff to 1e-10.
+
+Dissipation kernels (seed "L-GP: Dissipative Extension"), added to the torque kernel:
+
+* ``"viscous"``: ``τ_f = D_v q̇``, ``D_v = diag(d)``, ``d ~ N(d_0, diag(s_v))`` → ``δ_aa' s_v,a q̇_a q̇'_a``;
+* ``"viscous_coulomb"``: plus ``D_c sign(q̇)`` → ``+ δ_aa' s_c,a sign(q̇_a) sign(q̇'_a)``;
+* ``"rayleigh"``: ``R = 1/2 q̇ᵀ D(q) q̇``, ``τ_f = ∂R/∂q̇ = D(q) q̇``, ``D`` a symmetric matrix GP like ``M``
+  (``Σ_D``, ``w_D``) → ``(1/2 δ_aa' (Σ_D(q̇∘q̇'))_a + 1/2 Σ_D,aa' q̇_a' q̇'_a) k_D(q, q')``;
+* ``"black_box"``: ``(B) ∘ (q̇ q̇'ᵀ) k_SE(q̇, q̇'; w_F)``, ``B = L Lᵀ``, so ``τ_f(q̇ = 0) = 0``.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+jax.config.update("jax_enable_x64", True)
+
+__all__ = [
+    "DISSIPATIONS",
+    "se",
+    "kinetic_torque_gram",
+    "potential_torque_gram",
+    "dissipation_torque_gram",
+    "torque_gram",
+    "anchor_cross",
+    "anchor_gram",
+    "energy_kernel",
+    "autodiff_torque_gram",
+]
+
+DISSIPATIONS = (None, "viscous", "viscous_coulomb", "rayleigh", "black_box")
+
+
+def se(q1, q2, w):
+    """``k(q1_i, q2_j) = exp(-1/2 Σ_k w_k (q1_ik - q2_jk)²)`` (n1, n2) and ``u = w∘(q1_i - q2_j)`` (n1, n2, N)."""
+    d = q1[:, None, :] - q2[None, :, :]
+    u = d * w
+    k = jnp.exp(-0.5 * jnp.sum(d * u, axis=-1))
+    return k, u
+
+
+def _sigma_prod(S, x, y):
+    """``(Σ (x_i ∘ y_j))_a`` for all pairs: (n1, n2, N)."""
+    return jnp.einsum("ijc,ac->ija", x[:, None, :] * y[None, :, :], S)
+
+
+def kinetic_torque_gram(Sigma, w, q1, v1, a1, q2, v2, a2):
+    """Closed-form ``Cov(τ_T(x1_i), τ_T(x2_j))`` as (n1, n2, N, N), ``τ_T`` the kinetic torque.
+
+    Sum of the nine terms of ``⟨X^(a), X'^(a')⟩_Σ`` (module docstring), grouped as
+    ``k [diag + Σ ∘ (Σ_r y_r x_rᵀ) + Σ_r l_r r_rᵀ]`` per pair.
+    """
+    k, u = se(q1, q2, w)
+    s1 = jnp.einsum("ik,ijk->ij", v1, u)  # q̇ · u
+    s2 = jnp.einsum("jk,ijk->ij", v2, u)  # q̇' · u
+    vWv = (v1 * w) @ v2.T  # q̇ᵀ W q̇'
+    Saa = _sigma_prod(Sigma, a1, a2)
+    Sav = _sigma_prod(Sigma, a1, v2)
+    Sva = _sigma_prod(Sigma, v1, a2)
+    Svv = _sigma_prod(Sigma, v1, v2)
+    c9 = jnp.einsum("ik,jk,ijk->ij", v1, v2, Svv)  # (q̇∘q̇')ᵀ Σ (q̇∘q̇')
+    e5 = vWv - s1 * s2  # D D' k / k
+    # diagonal: 1/2 δ [Σ(a∘a') + Σ(a∘v') s2 - Σ(v∘a') s1 + Σ(v∘v') e5] + 1/4 c9 w
+    diag = 0.5 * (Saa + Sav * s2[..., None] - Sva * s1[..., None] + Svv * e5[..., None]) \
+        + 0.25 * c9[..., None] * w
+    V1 = jnp.broadcast_to(v1[:, None, :], u.shape)
+    A1 = jnp.broadcast_to(a1[:, None, :], u.shape)
+    V2 = jnp.broadcast_to(v2[None, :, :], u.shape)
+    A2 = jnp.broadcast_to(a2[None, :, :], u.shape)
+    # Σ-weighted rank-two part: 1/2 Σ_aa' [y_a x_a'] with x ∈ {a, v} (pair i), y from pair j
+    y_a = 0.5 * (A2 + V2 * s2[..., None])
+    y_v = 0.5 * (-A2 * s1[..., None] + V2 * e5[..., None])
+    sig_part = Sigma * (y_a[..., :, None] * A1[..., None, :] + y_v[..., :, None] * V1[..., None, :])
+    # plain rank-one terms (T3 + T6, T7, T8, T9)
+    hA = -0.5 * V2 * Svv  # -1/2 q̇'_a (Σ(q̇∘q̇'))_a
+    l1 = -0.5 * V2 * Sav - s1[..., None] * hA
+    r1 = u
+    l2 = hA
+    r2 = V1 * w
+    l3 = u
+    r3 = 0.5 * V1 * Sva
+    l4 = V2 * w - u * s2[..., None]
+    r4 = -0.5 * V1 * Svv
+    l5 = -0.25 * c9[..., None] * u
+    r5 = u
+    left = jnp.stack([l1, l2, l3, l4, l5], axis=-1)  # (n1, n2, N, 5)
+    right = jnp.stack([r1, r2, r3, r4, r5], axis=-1)
+    rank_part = jnp.einsum("ijar,ijbr->ijab", left, right)
+    N = q1.shape[1]
+    K = sig_part + rank_part + diag[..., :, None] * jnp.eye(N)
+    return k[..., None, None] * K
+
+
+def potential_torque_gram(var, w, q1, q2):
+    """``Cov(∂_a G(q1_i), ∂_a' G(q2_j)) = σ² (W - u uᵀ) k`` (n1, n2, N, N)."""
+    k, u = se(q1, q2, w)
+    N = q1.shape[1]
+    return var * k[..., None, None] * (jnp.diag(w) - u[..., :, None] * u[..., None, :])
+
+
+def dissipation_torque_gram(kind, params, q1, v1, q2, v2):
+    """Dissipation part of the torque kernel (n1, n2, N, N); zeros for ``kind=None``."""
+    n1, N = v1.shape
+    n2 = v2.shape[0]
+    eye = jnp.eye(N)
+    if kind is None:
+        return jnp.zeros((n1, n2, N, N))
+    if kind in ("viscous", "viscous_coulomb"):
+        diag = params["var_viscous"] * v1[:, None, :] * v2[None, :, :]
+        if kind == "viscous_coulomb":
+            diag = diag + params["var_coulomb"] * jnp.sign(v1)[:, None, :] * jnp.sign(v2)[None, :, :]
+        return diag[..., :, None] * eye
+    if kind == "rayleigh":
+        S = params["Sigma_D"]
+        k, _ = se(q1, q2, params["w_D"])
+        Svv = _sigma_prod(S, v1, v2)
+        K = 0.5 * Svv[..., :, None] * eye + 0.5 * S * (v2[None, :, :, None] * v1[:, None, None, :])
+        return k[..., None, None] * K
+    if kind == "black_box":
+        k, _ = se(v1, v2, params["w_F"])
+        return k[..., None, None] * params["B"] * (v1[:, None, :, None] * v2[None, :, None, :])
+    raise ValueError(f"dissipation: expected one of {DISSIPATIONS}, found {kind!r}")
+
+
+def torque_gram(params, dissipation, X1, X2):
+    """Full torque kernel ``k_τ(X1, X2)`` as an (n1 N, n2 N) matrix (sample-major, joint-minor).
+
+    ``X = (q, v, vdot)``, each (n, N). ``params`` holds ``Sigma_T, w_T, var_G, w_G`` and the
+    dissipation's entries.
+    """
+    q1, v1, a1 = X1
+    q2, v2, a2 = X2
+    K = kinetic_torque_gram(params["Sigma_T"], params["w_T"], q1, v1, a1, q2, v2, a2)
+    K = K + potential_torque_gram(params["var_G"], params["w_G"], q1, q2)
+    K = K + dissipation_torque_gram(dissipation, params, q1, v1, q2, v2)
+    n1, n2, N, _ = K.shape
+    return jnp.transpose(K, (0, 2, 1, 3)).reshape(n1 * N, n2 * N)
+
+
+def anchor_cross(params, q1, anchor, with_gradient):
+    """``Cov(τ(x1_i), [G(q_e), ∇G(q_e)])`` (n1 N, 1 + N) — only the potential part correlates.
+
+    ``Cov(∂_a G(q), G(q_e)) = -σ² u_a k``, ``Cov(∂_a G(q), ∂_b G(q_e)) = σ² (W_ab - u_a u_b) k``,
+    ``u = W (q - q_e)``.
+    """
+    var, w = params["var_G"], params["w_G"]
+    k, u = se(q1, anchor[None, :], w)
+    k, u = k[:, 0], u[:, 0]
+    n1, N = q1.shape
+    col0 = (-var * k[:, None] * u).reshape(n1 * N, 1)
+    if not with_gradient:
+        return col0
+    grad = var * k[:, None, None] * (jnp.diag(w) - u[:, :, None] * u[:, None, :])
+    return jnp.concatenate([col0, grad.reshape(n1 * N, N)], axis=1)
+
+
+def anchor_gram(params, num_dof, with_gradient):
+    """Covariance of the virtual observations ``[G(q_e), ∇G(q_e)]``: ``σ² diag(1, w_G)``."""
+    var, w = params["var_G"], params["w_G"]
+    if not with_gradient:
+        return var * jnp.ones((1, 1))
+    return var * jnp.diag(jnp.concatenate([jnp.ones(1), w]))
+
+
+# ---------------------------------------------------------------------------------------------
+# Autodiff reference
+# ---------------------------------------------------------------------------------------------
+def energy_kernel(params, q, v, q2, v2):
+    """Scalar Lagrangian kernel ``k_L = k_T + k_V`` (seed: ``k_T = 1/4 (q̇∘q̇')ᵀ Θ (q̇∘q̇')``)."""
+    dq = q - q2
+    kT = jnp.exp(-0.5 * jnp.sum(params["w_T"] * dq * dq))
+    z = v * v2
+    kin = 0.25 * kT * z @ params["Sigma_T"] @ z
+    pot = params["var_G"] * jnp.exp(-0.5 * jnp.sum(params["w_G"] * dq * dq))
+    return kin + pot
+
+
+def _rayleigh_kernel(params, q, v, q2, v2):
+    """``k_R = 1/4 (q̇∘q̇')ᵀ Σ_D (q̇∘q̇') k_D(q, q')``: the Rayleigh potential's kernel."""
+    dq = q - q2
+    kD = jnp.exp(-0.5 * jnp.sum(params["w_D"] * dq * dq))
+    z = v * v2
+    return 0.25 * kD * z @ params["Sigma_D"] @ z
+
+
+def _lagrange_op(f, q, v, a):
+    """``𝓛 f = (∂/∂q̇ᵀ q̈ + ∂/∂qᵀ q̇) ∂f/∂q̇ - ∂f/∂q`` for scalar ``f(q, v)``: a JVP of the gradient."""
+    grad_v = jax.grad(f, argnums=1)
+    _, dgrad = jax.jvp(grad_v, (q, v), (v, a))
+    return dgrad - jax.grad(f, argnums=0)(q, v)
+
+
+def _autodiff_block(params, dissipation, x1, x2):
+    q1, v1, a1 = x1
+    q2, v2, a2 = x2
+    N = q1.shape[0]
+
+    def right(q, v):  # 𝓛' applied to the second argument: (N,) function of (q, v)
+        return _lagrange_op(lambda qq, vv: energy_kernel(params, q, v, qq, vv), q2, v2, a2)
+
+    def row(e):  # e · 𝓛 𝓛'ᵀ k_L, one row index a' at a time (vmap over unit vectors)
+        return _lagrange_op(lambda q, v: right(q, v) @ e, q1, v1, a1)
+
+    K = jax.vmap(row)(jnp.eye(N)).T  # [a, a']
+    if dissipation == "rayleigh":
+        # τ_f = ∂R/∂q̇: Cov = ∂_q̇ ∂_q̇'ᵀ k_R
+        g2 = lambda v: jax.grad(_rayleigh_kernel, argnums=4)(params, q1, v, q2, v2)
+        K = K + jax.jacfwd(g2)(v1).T
+    elif dissipation is not None:
+        K = K + dissipation_torque_gram(dissipation, params, q1[None], v1[None], q2[None], v2[None])[0, 0]
+    return K
+
+
+def autodiff_torque_gram(params, dissipation, X1, X2, chunk=256):
+    """Reference ``k_τ = 𝓛_q 𝓛_q'ᵀ k_L`` (+ dissipation) by JAX autodiff, (n1 N, n2 N).
+
+    Pairs are processed by ``lax.map`` over chunks of ``chunk`` pairs, each chunk ``vmap`` ped, so
+    memory stays bounded; each pair costs a few JVPs of gradients (no full Hessian).
+    """
+    q1, v1, a1 = (jnp.asarray(x) for x in X1)
+    q2, v2, a2 = (jnp.asarray(x) for x in X2)
+    n1, N = q1.shape
+    n2 = q2.shape[0]
+    I, J = jnp.meshgrid(jnp.arange(n1), jnp.arange(n2), indexing="ij")
+    I, J = I.ravel(), J.ravel()
+    P = I.shape[0]
+    pad = (-P) % chunk
+    I = jnp.concatenate([I, jnp.zeros(pad, I.dtype)]).reshape(-1, chunk)
+    J = jnp.concatenate([J, jnp.zeros(pad, J.dtype)]).reshape(-1, chunk)
+
+    block = jax.vmap(lambda i, j: _autodiff_block(params, dissipation, (q1[i], v1[i], a1[i]),
+                                                  (q2[j], v2[j], a2[j])))
+    blocks = jax.lax.map(lambda ij: block(*ij), (I, J)).reshape(-1, N, N)[:P]
+    K = blocks.reshape(n1, n2, N, N)
+    return jnp.transpose(K, (0, 2, 1, 3)).reshape(n1 * N, n2 * N)
