@@ -183,3 +183,24 @@ def test_bad_input_is_refused(two_link):
         make_two_link_plant(masses=(1.0, -1.0))
     with pytest.raises(ValueError, match="scale"):
         make_iiwa14_plant(scale=np.ones(3))
+
+
+@pytest.mark.parametrize("which", ["two_link", "iiwa"])
+def test_compiled_evaluator_matches(which, request):
+    model = request.getfixturevalue(which)
+    fast = model.compile()
+    rng = np.random.default_rng(5)
+    n = model.num_dof
+    for _ in range(3):
+        q, v, a = rng.uniform(-2, 2, (3, n))
+        np.testing.assert_allclose(fast.mass_matrix(q), model.mass_matrix(q), atol=1e-14)
+        np.testing.assert_allclose(fast.gravity(q), model.gravity(q), atol=1e-13)
+        np.testing.assert_allclose(fast.bias_term(q, v), model.bias_term(q, v), atol=1e-13)
+        np.testing.assert_allclose(fast.dissipation(q, v), model.dissipation(q, v), atol=1e-14)
+        # Polarized Christoffel matrix vs the AutoDiffXd one: round-off only.
+        np.testing.assert_allclose(fast.coriolis_matrix(q, v), model.coriolis_matrix(q, v),
+                                   atol=1e-12)
+        np.testing.assert_allclose(fast.forward_dynamics(q, v, a), model.forward_dynamics(q, v, a),
+                                   atol=1e-12)
+        np.testing.assert_allclose(fast.inverse_dynamics(q, v, a)[0],
+                                   model.inverse_dynamics(q, v, a)[0], atol=1e-12)

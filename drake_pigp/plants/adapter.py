@@ -193,5 +193,83 @@ class MultibodyModel:
         J = np.linalg.solve(M_val, d_rhs - np.einsum("ijk,j->ik", dM, vdot))
         return J[:, :n], J[:, n:2 * n], J[:, 2 * n:]
 
+    def compile(self):
+        """A fast evaluator with the same protocol for Drake callbacks.
+
+        Single 1-D float states only, no input validation, its own plant context. Its
+        ``coriolis_matrix`` uses polarization of the bias term,
+        ``C(q, v) e_j = [b(q, v + e_j) - b(q, v - e_j)] / 4`` (exact: ``b = C v`` is the
+        Christoffel quadratic form, symmetric in its two slots), 2N ``CalcBiasTerm`` calls that
+        are cheaper than the AutoDiffXd ``dM/dq``. ``forward_dynamics_jacobian`` and
+        ``mass_matrix_derivative`` delegate to this model.
+        """
+        return _CompiledMultibodyModel(self)
+
     def __repr__(self):
         return f"MultibodyModel(num_dof={self.num_dof})"
+
+
+class _CompiledMultibodyModel:
+    """``MultibodyModel.compile()``: the protocol without validation (trusted 1-D float inputs)."""
+
+    def __init__(self, model: MultibodyModel):
+        self._model = model
+        self.plant = plant = model.plant
+        self.num_dof = model.num_dof
+        self._context = plant.CreateDefaultContext()
+        self._forces = MultibodyForces_[float](plant)
+        self._zero = np.zeros(self.num_dof)
+        self._eye = np.eye(self.num_dof)
+        self.mass_matrix_derivative = model.mass_matrix_derivative
+        self.forward_dynamics_jacobian = model.forward_dynamics_jacobian
+
+    def _elements(self):
+        self.plant.CalcForceElementsContribution(self._context, self._forces)
+        return self._forces.generalized_forces()
+
+    def mass_matrix(self, q):
+        self.plant.SetPositions(self._context, q)
+        return self.plant.CalcMassMatrix(self._context)
+
+    def bias_term(self, q, v):
+        self.plant.SetPositions(self._context, q)
+        self.plant.SetVelocities(self._context, v)
+        return self.plant.CalcBiasTerm(self._context)
+
+    def coriolis_matrix(self, q, v):
+        p, c = self.plant, self._context
+        p.SetPositions(c, q)
+        C = np.empty((self.num_dof, self.num_dof))
+        for j, e in enumerate(self._eye):
+            p.SetVelocities(c, v + e)
+            plus = p.CalcBiasTerm(c)
+            p.SetVelocities(c, v - e)
+            C[:, j] = 0.25 * (plus - p.CalcBiasTerm(c))
+        return C
+
+    def gravity(self, q):
+        self.plant.SetPositions(self._context, q)
+        self.plant.SetVelocities(self._context, self._zero)
+        return -self.plant.CalcGravityGeneralizedForces(self._context) - self._elements()
+
+    def dissipation(self, q, v):
+        self.plant.SetPositions(self._context, q)
+        self.plant.SetVelocities(self._context, v)
+        f_v = self._elements().copy()
+        self.plant.SetVelocities(self._context, self._zero)
+        return self._elements() - f_v  # tau_f = -(f(v) - f(0))
+
+    def inverse_dynamics(self, q, v, vdot):
+        p, c = self.plant, self._context
+        p.SetPositions(c, q)
+        p.SetVelocities(c, v)
+        tau = (p.CalcMassMatrix(c) @ vdot + p.CalcBiasTerm(c)
+               - p.CalcGravityGeneralizedForces(c) - self._elements())
+        return tau, np.zeros((self.num_dof, self.num_dof))
+
+    def forward_dynamics(self, q, v, tau):
+        p, c = self.plant, self._context
+        p.SetPositions(c, q)
+        p.SetVelocities(c, v)
+        rhs = tau - p.CalcBiasTerm(c) + p.CalcGravityGeneralizedForces(c) + self._elements()
+        return np.linalg.solve(p.CalcMassMatrix(c), rhs)

@@ -1,0 +1,184 @@
+"""``LagrangianGPDynamics``: a learned Euler-Lagrange model as a continuous-time Drake system.
+
+State ``x = [q; v]`` (second-order structure, ``qdot = v``), input ``"tau"`` (and, with
+``external_torque=True``, ``"tau_ext"``), output ``"state"`` (a state output port: no direct
+feedthrough) and ``"status"``. The time derivatives are the model's forward dynamics::
+
+    qdot = v,    vdot = M^(q)^{-1} (tau + tau_ext - C^(q, v) v - g^(q) - tau^_f(q, v))
+
+evaluated by ``model.forward_dynamics`` (the compiled NumPy evaluator when the model has
+``compile()``).
+
+It is a ``TemplateSystem`` over ``float`` and ``AutoDiffXd`` so that Drake's ``Linearize``,
+``LinearQuadraticRegulator`` and ``DirectCollocation`` work on a learned model. For
+``AutoDiffXd`` the derivative of ``vdot`` is propagated by the chain rule with the Jacobians
+``(dvdot/dq, dvdot/dv, dvdot/dtau)`` taken, in this order of preference, from
+
+1. ``model.forward_dynamics_jacobian(q, v, tau)`` if the model has it (e.g. ``MultibodyModel``,
+   by Drake's own AutoDiffXd), or
+2. JAX: ``jax.jacfwd`` of ``model.forward_dynamics_jax`` (a JAX function ``(q, v, tau) -> vdot``)
+   if the model exposes one, else of ``model.forward_dynamics`` itself when it traces under JAX.
+
+A non-finite ``tau``/``tau_ext`` does not stop a simulation: the last finite input is held, a
+warning is logged once and ``"status"`` reads ``[1, count]`` (``[0, count]`` when finite).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.autodiffutils import AutoDiffXd, ExtractGradient, ExtractValue, InitializeAutoDiff
+from pydrake.systems.framework import ContinuousStateIndex, LeafSystem_
+from pydrake.systems.scalar_conversion import TemplateSystem
+
+from ._protocol import NonFiniteGuard, resolve_model
+
+__all__ = ["LagrangianGPDynamics", "LagrangianGPDynamics_", "forward_dynamics_jacobian_fn"]
+
+
+def forward_dynamics_jacobian_fn(model):
+    """A function ``(q, v, tau) -> (dvdot/dq, dvdot/dv, dvdot/dtau)`` for ``model``, or None.
+
+    See the module docstring for the order of preference (model method, then JAX).
+    """
+    if callable(getattr(model, "forward_dynamics_jacobian", None)):
+        return model.forward_dynamics_jacobian
+    import jax
+    import jax.numpy as jnp
+
+    jax.config.update("jax_enable_x64", True)
+    fn = getattr(model, "forward_dynamics_jax", None)
+    if not callable(fn):
+        fn = model.forward_dynamics
+    jac = jax.jit(jax.jacfwd(fn, argnums=(0, 1, 2)))
+    n = int(model.num_dof)
+    try:  # probe: does the function trace under JAX?
+        jac(jnp.zeros(n), jnp.zeros(n), jnp.zeros(n))
+    except Exception:  # noqa: BLE001 -- a NumPy-only model: no JAX Jacobian available
+        return None
+
+    def jacobian(q, v, tau):
+        Jq, Jv, Jt = jac(jnp.asarray(q), jnp.asarray(v), jnp.asarray(tau))
+        return np.asarray(Jq), np.asarray(Jv), np.asarray(Jt)
+
+    return jacobian
+
+
+def _value_and_gradient(x):
+    """Values (n,) and gradient (n, nd) of an AutoDiffXd vector."""
+    x = np.asarray(x, dtype=object).reshape(-1)
+    return ExtractValue(x).reshape(-1), ExtractGradient(x)
+
+
+def _pad(grad, nd):
+    if grad.shape[1] == nd:
+        return grad
+    if grad.shape[1] == 0:
+        return np.zeros((grad.shape[0], nd))
+    raise ValueError(f"inconsistent AutoDiffXd derivative sizes: {grad.shape[1]} and {nd}")
+
+
+@TemplateSystem.define("LagrangianGPDynamics_")
+def LagrangianGPDynamics_(T):
+    class Impl(LeafSystem_[T]):
+        """A learned Lagrangian model (``model`` protocol) as a Drake system; see the module docstring.
+
+        Args:
+          model: any object with ``forward_dynamics(q, v, tau)`` and ``num_dof`` (the
+            ``LagrangianGP``, a ``MultibodyModel``, ...); compiled with ``model.compile()`` if
+            it has one.
+          external_torque: declare the extra input ``"tau_ext"`` (added to ``"tau"``).
+        """
+
+        def _construct(self, model, external_torque=False, converter=None, _shared=None):
+            LeafSystem_[T].__init__(self, converter)
+            if _shared is None:
+                evaluator, n = resolve_model(model, required=("forward_dynamics",))
+                _shared = {"model": model, "evaluator": evaluator, "n": n, "jacobian": None,
+                           "external_torque": bool(external_torque)}
+            self._shared = _shared
+            self._model = _shared["model"]
+            self._evaluator = _shared["evaluator"]
+            n = self._n = _shared["n"]
+            self._guard = NonFiniteGuard("LagrangianGPDynamics")
+            self._last_tau = np.zeros(n)
+            self.DeclareContinuousState(n, n, 0)
+            self._tau_port = self.DeclareVectorInputPort("tau", n)
+            self._ext_port = (self.DeclareVectorInputPort("tau_ext", n)
+                              if _shared["external_torque"] else None)
+            self.DeclareStateOutputPort("state", ContinuousStateIndex(0))
+            inputs = [self.input_port_ticket(self._tau_port.get_index())]
+            if self._ext_port is not None:
+                inputs.append(self.input_port_ticket(self._ext_port.get_index()))
+            self.DeclareVectorOutputPort("status", 2, self._calc_status,
+                                         prerequisites_of_calc=set(inputs))
+
+        def _construct_copy(self, other, converter=None):
+            Impl._construct(self, None, converter=converter, _shared=other._shared)
+
+        @property
+        def model(self):
+            return self._model
+
+        @property
+        def num_dof(self):
+            return self._n
+
+        @property
+        def nonfinite_count(self):
+            return self._guard.count
+
+        def _total_torque(self, context):
+            tau = self._tau_port.Eval(context)
+            if self._ext_port is not None:
+                tau = tau + self._ext_port.Eval(context)
+            return tau
+
+        def _finite_torque(self, tau):
+            if self._guard.check(tau=tau):
+                self._last_tau = np.array(tau, dtype=float)
+            return self._last_tau
+
+        def _calc_status(self, context, output):
+            tau = self._total_torque(context)
+            values = tau if T == float else _value_and_gradient(tau)[0]
+            flag = 0.0 if np.all(np.isfinite(values)) else 1.0
+            output.SetFromVector(np.array([flag, float(self._guard.count)], dtype=float)
+                                 if T == float else
+                                 np.array([AutoDiffXd(flag), AutoDiffXd(float(self._guard.count))]))
+
+        def DoCalcTimeDerivatives(self, context, derivatives):
+            n = self._n
+            x = context.get_continuous_state_vector().CopyToVector()
+            tau = self._total_torque(context)
+            if T == float:
+                tau = self._finite_torque(tau)
+                vdot = self._evaluator.forward_dynamics(x[:n], x[n:], tau)
+                derivatives.get_mutable_vector().SetFromVector(np.concatenate([x[n:], vdot]))
+                return
+            # AutoDiffXd: chain rule through the model's Jacobians.
+            x_val, x_grad = _value_and_gradient(x)
+            tau_val, tau_grad = _value_and_gradient(tau)
+            tau_val = self._finite_torque(tau_val)
+            nd = max(x_grad.shape[1], tau_grad.shape[1])
+            x_grad, tau_grad = _pad(x_grad, nd), _pad(tau_grad, nd)
+            q, v = x_val[:n], x_val[n:]
+            vdot = np.asarray(self._evaluator.forward_dynamics(q, v, tau_val), dtype=float)
+            if self._shared["jacobian"] is None:
+                jac = forward_dynamics_jacobian_fn(self._model)
+                if jac is None:
+                    raise TypeError(
+                        "LagrangianGPDynamics: AutoDiffXd needs the Jacobian of the forward "
+                        f"dynamics; {type(self._model).__name__} has neither "
+                        "`forward_dynamics_jacobian` nor a JAX-traceable forward dynamics")
+                self._shared["jacobian"] = jac
+            Jq, Jv, Jt = self._shared["jacobian"](q, v, tau_val)
+            vdot_grad = Jq @ x_grad[:n] + Jv @ x_grad[n:] + Jt @ tau_grad
+            value = np.concatenate([v, vdot])
+            grad = np.vstack([x_grad[n:], vdot_grad])
+            derivatives.get_mutable_vector().SetFromVector(
+                InitializeAutoDiff(value, grad).reshape(-1))
+
+    return Impl
+
+
+LagrangianGPDynamics = LagrangianGPDynamics_[None]

@@ -1,0 +1,384 @@
+"""Drake systems: LagrangianGPDynamics, AugmentedPDController, MomentumObserver.
+
+Ground truth: Drake's MultibodyPlant (the unit two-link), closed forms of the error dynamics and
+of the observer's first-order lag, and finite differences for the AutoDiffXd Jacobians.
+"""
+
+import logging
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.controllers import LinearQuadraticRegulator
+from pydrake.systems.framework import DiagramBuilder, LeafSystem
+from pydrake.systems.primitives import ConstantVectorSource, Linearize, VectorLogSink
+
+from drake_pigp.plants import MultibodyModel, make_two_link_plant
+from drake_pigp.systems import AugmentedPDController, LagrangianGPDynamics, MomentumObserver
+
+
+@pytest.fixture(scope="module")
+def model():
+    return MultibodyModel(make_two_link_plant())
+
+
+class SineReference(LeafSystem):
+    """q_d = a sin t on both joints: outputs "desired_state" and "desired_acceleration"."""
+
+    def __init__(self, amplitude=np.pi / 2):
+        super().__init__()
+        self.a = amplitude
+        self.DeclareVectorOutputPort("desired_state", 4, self._state,
+                                     prerequisites_of_calc={self.time_ticket()})
+        self.DeclareVectorOutputPort("desired_acceleration", 2, self._accel,
+                                     prerequisites_of_calc={self.time_ticket()})
+
+    def _state(self, context, out):
+        t = context.get_time()
+        out.SetFromVector(np.r_[self.a * np.sin(t) * np.ones(2), self.a * np.cos(t) * np.ones(2)])
+
+    def _accel(self, context, out):
+        out.SetFromVector(-self.a * np.sin(context.get_time()) * np.ones(2))
+
+
+# --- AugmentedPDController ---------------------------------------------------------------------
+
+
+def _tracking_loop(controller_model, x0, duration, accuracy):
+    builder = DiagramBuilder()
+    plant = builder.AddSystem(make_two_link_plant())
+    ctrl = builder.AddSystem(AugmentedPDController(controller_model, 10.0, 10.0))
+    ref = builder.AddSystem(SineReference())
+    builder.Connect(plant.get_state_output_port(), ctrl.GetInputPort("state"))
+    builder.Connect(ref.GetOutputPort("desired_state"), ctrl.GetInputPort("desired_state"))
+    builder.Connect(ref.GetOutputPort("desired_acceleration"),
+                    ctrl.GetInputPort("desired_acceleration"))
+    builder.Connect(ctrl.GetOutputPort("tau"), plant.get_actuation_input_port())
+    log = builder.AddSystem(VectorLogSink(4))
+    builder.Connect(plant.get_state_output_port(), log.get_input_port())
+    diagram = builder.Build()
+    sim = Simulator(diagram)
+    ctx = sim.get_mutable_context()
+    plant.SetPositionsAndVelocities(plant.GetMyMutableContextFromRoot(ctx), x0)
+    sim.get_mutable_integrator().set_target_accuracy(accuracy)
+    sim.AdvanceTo(duration)
+    data = log.FindLog(ctx)
+    t, x = data.sample_times(), data.data()
+    err = x[:2] - np.pi / 2 * np.sin(t)
+    return t, err
+
+
+def test_exact_model_tracks_to_1e6(model):
+    # Exact model: M edd + (C + Kd + D) edot + Kp e = 0, so started on the reference the arm
+    # stays on it; what remains is integration error (target accuracy 1e-8 -> measured ~3e-10).
+    t, err = _tracking_loop(model, np.r_[0.0, 0.0, np.pi / 2, np.pi / 2], 4.0, 1e-8)
+    assert t[-1] == pytest.approx(4.0)
+    assert np.abs(err).max() < 1e-6
+
+
+def test_exact_model_converges_from_offset(model):
+    # From x0 = [pi/4, pi/4, 0, 0] the error decays (Kp = Kd = 10: time constant ~ 1 s).
+    t, err = _tracking_loop(model, np.r_[np.pi / 4, np.pi / 4, 0, 0], 8.0, 1e-6)
+    e0 = np.abs(err[:, 0]).max()
+    late = np.abs(err[:, t > 7.0]).max()
+    assert late < 1e-2 * e0
+
+
+def test_control_law_closed_form(model):
+    ctrl = AugmentedPDController(model, kp=np.diag([3.0, 4.0]), kd=[5.0, 6.0])
+    ctx = ctrl.CreateDefaultContext()
+    x, x_d, a = np.r_[0.3, -0.2, 0.5, 1.1], np.r_[0.1, 0.4, -0.3, 0.2], np.r_[0.7, -1.2]
+    ctrl.GetInputPort("state").FixValue(ctx, x)
+    ctrl.GetInputPort("desired_state").FixValue(ctx, x_d)
+    ctrl.GetInputPort("desired_acceleration").FixValue(ctx, a)
+    q, qd = x[:2], x[2:]
+    expected = (model.mass_matrix(q) @ a + model.coriolis_matrix(q, qd) @ x_d[2:]
+                + model.gravity(q) + model.dissipation(q, x_d[2:])
+                - np.diag([3.0, 4.0]) @ (q - x_d[:2]) - np.diag([5.0, 6.0]) @ (qd - x_d[2:]))
+    tau = ctrl.GetOutputPort("tau").Eval(ctx)
+    # Polarization of the bias term equals the Christoffel matrix product (round-off only).
+    np.testing.assert_allclose(tau, expected, atol=1e-12)
+    matrix = AugmentedPDController(model, np.diag([3.0, 4.0]), [5.0, 6.0], coriolis="matrix")
+    np.testing.assert_allclose(matrix.control_law(x, x_d, a), expected, atol=1e-12)
+    np.testing.assert_allclose(ctrl.GetOutputPort("status").Eval(ctx), [0.0, 0.0])
+
+
+def test_controller_feedthrough_sizes_and_nonfinite(model, caplog):
+    ctrl = AugmentedPDController(model, 10.0, 10.0)
+    for i in range(3):
+        assert ctrl.HasDirectFeedthrough(i, ctrl.GetOutputPort("tau").get_index())
+    ctx = ctrl.CreateDefaultContext()
+    with pytest.raises(RuntimeError, match="size=4.*'state'"):
+        ctrl.GetInputPort("state").FixValue(ctx, np.zeros(3))
+    x, x_d, a = np.r_[0.3, -0.2, 0.5, 1.1], np.zeros(4), np.zeros(2)
+    ctrl.GetInputPort("state").FixValue(ctx, x)
+    ctrl.GetInputPort("desired_state").FixValue(ctx, x_d)
+    ctrl.GetInputPort("desired_acceleration").FixValue(ctx, a)
+    good = ctrl.GetOutputPort("tau").Eval(ctx).copy()
+    with caplog.at_level(logging.WARNING, logger="drake_pigp.systems"):
+        ctrl.GetInputPort("state").FixValue(ctx, np.r_[np.nan, 0, 0, 0])
+        held = ctrl.GetOutputPort("tau").Eval(ctx)
+    np.testing.assert_array_equal(held, good)
+    np.testing.assert_array_equal(ctrl.GetOutputPort("status").Eval(ctx), [1.0, 1.0])
+    assert "non-finite" in caplog.text
+    with pytest.raises(ValueError, match="kp"):
+        AugmentedPDController(model, np.ones(3), 1.0)
+    with pytest.raises(TypeError, match="model"):
+        AugmentedPDController(object(), 1.0, 1.0)
+
+
+# --- LagrangianGPDynamics ----------------------------------------------------------------------
+
+states = st.lists(st.floats(-3.0, 3.0), min_size=6, max_size=6).map(np.array)
+
+
+@settings(max_examples=20, deadline=None)
+@given(z=states)
+def test_dynamics_derivatives_equal_forward_dynamics(model, z):
+    sys = LagrangianGPDynamics(model, external_torque=True)
+    ctx = sys.CreateDefaultContext()
+    x, tau = z[:4], z[4:]
+    ctx.SetContinuousState(x)
+    sys.GetInputPort("tau").FixValue(ctx, tau)
+    sys.GetInputPort("tau_ext").FixValue(ctx, np.r_[0.5, -0.25])
+    xdot = sys.EvalTimeDerivatives(ctx).CopyToVector()
+    np.testing.assert_allclose(xdot[:2], x[2:], atol=0)
+    np.testing.assert_allclose(xdot[2:], model.forward_dynamics(x[:2], x[2:], tau + [0.5, -0.25]),
+                               rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(sys.GetOutputPort("state").Eval(ctx), x)
+
+
+def test_dynamics_matches_plant_simulation(model):
+    # Simulating the learned-model system with the exact model reproduces the plant itself.
+    def run(system, tau_port, state_port, set_x0):
+        builder = DiagramBuilder()
+        s = builder.AddSystem(system)
+        u = builder.AddSystem(ConstantVectorSource(np.r_[0.3, -0.2]))
+        builder.Connect(u.get_output_port(), tau_port(s))
+        diagram = builder.Build()
+        sim = Simulator(diagram)
+        set_x0(s, diagram, sim.get_mutable_context())
+        sim.get_mutable_integrator().set_target_accuracy(1e-10)
+        sim.AdvanceTo(2.0)
+        return state_port(s).Eval(s.GetMyContextFromRoot(sim.get_context()))
+
+    x0 = np.r_[0.5, -0.3, 0.0, 1.0]
+    x_model = run(LagrangianGPDynamics(model), lambda s: s.GetInputPort("tau"),
+                  lambda s: s.GetOutputPort("state"),
+                  lambda s, d, c: s.GetMyMutableContextFromRoot(c).SetContinuousState(x0))
+    x_plant = run(make_two_link_plant(), lambda s: s.get_actuation_input_port(),
+                  lambda s: s.get_state_output_port(),
+                  lambda s, d, c: s.SetPositionsAndVelocities(s.GetMyMutableContextFromRoot(c), x0))
+    # Same ODE, two error-controlled integrations at 1e-10: agreement to ~1e-7.
+    np.testing.assert_allclose(x_model, x_plant, atol=1e-6)
+
+
+def test_dynamics_feedthrough_size_and_nonfinite(model):
+    sys = LagrangianGPDynamics(model, external_torque=True)
+    state = sys.GetOutputPort("state").get_index()
+    assert not sys.HasDirectFeedthrough(sys.GetInputPort("tau").get_index(), state)
+    assert not sys.HasDirectFeedthrough(sys.GetInputPort("tau_ext").get_index(), state)
+    ctx = sys.CreateDefaultContext()
+    with pytest.raises(RuntimeError, match="size=2.*'tau'"):
+        sys.GetInputPort("tau").FixValue(ctx, np.zeros(3))
+    ctx.SetContinuousState(np.r_[0.1, 0.2, 0.3, 0.4])
+    sys.GetInputPort("tau").FixValue(ctx, np.r_[1.0, 2.0])
+    sys.GetInputPort("tau_ext").FixValue(ctx, np.zeros(2))
+    good = sys.EvalTimeDerivatives(ctx).CopyToVector().copy()
+    sys.GetInputPort("tau").FixValue(ctx, np.r_[np.inf, 2.0])
+    np.testing.assert_array_equal(sys.EvalTimeDerivatives(ctx).CopyToVector(), good)
+    np.testing.assert_array_equal(sys.GetOutputPort("status").Eval(ctx), [1.0, 1.0])
+
+
+def _fd_jacobians(model, x, u, h=1e-6):
+    def f(x, u):
+        return np.r_[x[2:], model.forward_dynamics(x[:2], x[2:], u)]
+
+    A = np.column_stack([(f(x + h * e, u) - f(x - h * e, u)) / (2 * h) for e in np.eye(4)])
+    B = np.column_stack([(f(x, u + h * e) - f(x, u - h * e)) / (2 * h) for e in np.eye(2)])
+    return A, B
+
+
+@pytest.mark.parametrize("x0", [np.r_[np.pi, 0.0, 0.0, 0.0], np.r_[0.4, -0.7, 0.3, 0.2]])
+def test_autodiff_linearize_matches_finite_differences(model, x0):
+    sys = LagrangianGPDynamics(model)
+    ctx = sys.CreateDefaultContext()
+    ctx.SetContinuousState(x0)
+    u0 = np.r_[0.2, -0.1]
+    sys.GetInputPort("tau").FixValue(ctx, u0)
+    lin = Linearize(sys, ctx, input_port_index=sys.GetInputPort("tau").get_index(),
+                    output_port_index=sys.GetOutputPort("state").get_index(),
+                    equilibrium_check_tolerance=np.inf)
+    A, B = _fd_jacobians(model, x0, u0)
+    # Central differences with h = 1e-6: error ~1e-9 on entries of size ~10-50.
+    np.testing.assert_allclose(lin.A(), A, atol=1e-6)
+    np.testing.assert_allclose(lin.B(), B, atol=1e-6)
+
+
+def test_lqr_on_learned_dynamics_stabilises_upright(model):
+    sys = LagrangianGPDynamics(model)
+    ctx = sys.CreateDefaultContext()
+    ctx.SetContinuousState(np.r_[np.pi, 0.0, 0.0, 0.0])  # upright: g(pi, 0) = 0, an equilibrium
+    sys.GetInputPort("tau").FixValue(ctx, np.zeros(2))
+    lqr = LinearQuadraticRegulator(sys, ctx, np.eye(4), np.eye(2),
+                                   input_port_index=sys.GetInputPort("tau").get_index())
+    lin = Linearize(sys, ctx, input_port_index=sys.GetInputPort("tau").get_index(),
+                    output_port_index=sys.GetOutputPort("state").get_index())
+    K = -lqr.D()
+    closed = lin.A() + lin.B() @ (-K)
+    assert np.all(np.linalg.eigvals(lin.A()).real.max() > 0)  # upright is unstable open loop
+    assert np.linalg.eigvals(closed).real.max() < 0
+
+
+class JaxPendulum:
+    """A one-link pendulum written in JAX: exercises the JAX Jacobian branch."""
+
+    num_dof = 1
+
+    def forward_dynamics_jax(self, q, v, tau):
+        return (tau - 0.3 * v - 9.81 * jnp.sin(q)) / 2.0
+
+    def forward_dynamics(self, q, v, tau):
+        return np.asarray(self.forward_dynamics_jax(jnp.asarray(q), jnp.asarray(v),
+                                                    jnp.asarray(tau)))
+
+
+def test_autodiff_uses_jax_jacobian():
+    jax.config.update("jax_enable_x64", True)
+    sys = LagrangianGPDynamics(JaxPendulum())
+    ctx = sys.CreateDefaultContext()
+    ctx.SetContinuousState(np.r_[0.4, 0.0])
+    sys.GetInputPort("tau").FixValue(ctx, np.r_[9.81 * np.sin(0.4)])
+    lin = Linearize(sys, ctx)
+    np.testing.assert_allclose(lin.A(), [[0, 1], [-9.81 * np.cos(0.4) / 2, -0.15]], atol=1e-12)
+    np.testing.assert_allclose(lin.B(), [[0], [0.5]], atol=1e-12)
+
+
+# --- MomentumObserver --------------------------------------------------------------------------
+
+
+def _observer_loop(observer, tau_ext, duration, sample_times):
+    builder = DiagramBuilder()
+    plant = builder.AddSystem(make_two_link_plant())
+    obs = builder.AddSystem(observer)
+    motor = builder.AddSystem(ConstantVectorSource(np.r_[0.5, -0.3]))
+    ext = builder.AddSystem(ConstantVectorSource(tau_ext))
+    builder.Connect(motor.get_output_port(), plant.get_actuation_input_port())
+    builder.Connect(motor.get_output_port(), obs.GetInputPort("tau"))
+    builder.Connect(ext.get_output_port(), plant.get_applied_generalized_force_input_port())
+    builder.Connect(plant.get_state_output_port(), obs.GetInputPort("state"))
+    diagram = builder.Build()
+    sim = Simulator(diagram)
+    ctx = sim.get_mutable_context()
+    x0 = np.r_[0.3, -0.4, 0.5, 0.0]
+    plant.SetPositionsAndVelocities(plant.GetMyMutableContextFromRoot(ctx), x0)
+    obs.set_initial_state(obs.GetMyMutableContextFromRoot(ctx), x0)
+    sim.get_mutable_integrator().set_target_accuracy(1e-9)
+    out = []
+    for t in sample_times:
+        sim.AdvanceTo(t)
+        out.append(obs.GetOutputPort("tau_ext_estimate").Eval(obs.GetMyContextFromRoot(ctx)).copy())
+    return np.array(out)
+
+
+def test_observer_step_response_is_first_order_lag(model):
+    tau_ext = np.r_[1.5, -0.8]
+    k = 6.0
+    times = np.array([0.1, 0.25, 0.5, 1.0, 2.5])
+    r = _observer_loop(MomentumObserver(model, k), tau_ext, times[-1], times)
+    expected = (1 - np.exp(-k * times))[:, None] * tau_ext
+    # Exact model: dr/dt = K (tau_ext - r) exactly; the residual is integration error (~1e-8).
+    np.testing.assert_allclose(r, expected, atol=1e-6)
+    # Steady state: the constant external torque is recovered (e^{-15} ~ 3e-7 lag left).
+    np.testing.assert_allclose(r[-1], tau_ext, atol=1e-6)
+
+
+def test_observer_feedthrough_and_nonfinite(model):
+    obs = MomentumObserver(model, [2.0, 3.0])
+    est = obs.GetOutputPort("tau_ext_estimate").get_index()
+    assert obs.HasDirectFeedthrough(obs.GetInputPort("state").get_index(), est)
+    assert not obs.HasDirectFeedthrough(obs.GetInputPort("tau").get_index(), est)
+    ctx = obs.CreateDefaultContext()
+    with pytest.raises(RuntimeError, match="size=2.*'tau'"):
+        obs.GetInputPort("tau").FixValue(ctx, np.zeros(5))
+    x = np.r_[0.1, 0.2, 0.3, 0.4]
+    obs.GetInputPort("state").FixValue(ctx, x)
+    obs.GetInputPort("tau").FixValue(ctx, np.zeros(2))
+    ctx.SetContinuousState(np.r_[0.05, -0.02])
+    p = model.mass_matrix(x[:2]) @ x[2:]
+    r = obs.GetOutputPort("tau_ext_estimate").Eval(ctx)
+    np.testing.assert_allclose(r, np.diag([2.0, 3.0]) @ (p - [0.05, -0.02]), atol=1e-14)
+    good = obs.EvalTimeDerivatives(ctx).CopyToVector().copy()
+    obs.GetInputPort("tau").FixValue(ctx, np.r_[np.nan, 0.0])
+    np.testing.assert_array_equal(obs.EvalTimeDerivatives(ctx).CopyToVector(), good)
+    np.testing.assert_array_equal(obs.GetOutputPort("status").Eval(ctx), [1.0, 1.0])
+    with pytest.raises(ValueError, match="gain"):
+        MomentumObserver(model, -1.0)
+
+
+class VarianceModel:
+    """The exact two-link plus a made-up posterior covariance Σ_τ = s(q) I (adaptive-gain test)."""
+
+    def __init__(self, model):
+        self._m = model
+        self.num_dof = 2
+        for name in ("mass_matrix", "bias_term", "gravity", "dissipation", "coriolis_matrix",
+                     "forward_dynamics"):
+            setattr(self, name, getattr(model, name))
+
+    def torque_variance(self, q, v, vdot):
+        return (0.1 + q[0] ** 2) * np.eye(2)
+
+
+def test_adaptive_gain_formula_and_fallback(model):
+    obs = MomentumObserver(VarianceModel(model), 5.0, adaptive=True, reference_std=0.5)
+    assert obs.adaptive
+    est = obs.GetOutputPort("tau_ext_estimate").get_index()
+    assert obs.HasDirectFeedthrough(obs.GetInputPort("tau").get_index(), est)
+    ctx = obs.CreateDefaultContext()
+    x = np.r_[0.7, 0.2, 0.3, 0.4]
+    obs.GetInputPort("state").FixValue(ctx, x)
+    obs.GetInputPort("tau").FixValue(ctx, np.zeros(2))
+    # K_O = K_0 (I + Σ/σ_ref²)^{-1} = 5 / (1 + (0.1 + 0.49) / 0.25) per joint.
+    np.testing.assert_allclose(obs.GetOutputPort("gain").Eval(ctx),
+                               5.0 / (1 + 0.59 / 0.25) * np.ones(2), rtol=1e-12)
+    with pytest.warns(UserWarning, match="falls back"):
+        static = MomentumObserver(model, 5.0, adaptive=True)
+    assert not static.adaptive
+    # With σ_ref = 1e3 N m, Σ/σ_ref² < 1e-5 along the run: the adaptive observer reproduces
+    # the static first-order lag to ~1e-5 relative.
+    times = np.array([0.2, 0.6])
+    r = _observer_loop(MomentumObserver(VarianceModel(model), 5.0, adaptive=True,
+                                        reference_std=1e3), np.r_[1.0, 0.5], 0.6, times)
+    np.testing.assert_allclose(r, (1 - np.exp(-5.0 * times))[:, None] * np.r_[1.0, 0.5],
+                               atol=1e-5)
+
+
+def test_direct_collocation_on_learned_dynamics(model):
+    from pydrake.planning import DirectCollocation
+    from pydrake.solvers import Solve
+
+    sys = LagrangianGPDynamics(model)
+    dc = DirectCollocation(sys, sys.CreateDefaultContext(), num_time_samples=11,
+                           minimum_time_step=0.05, maximum_time_step=0.05,
+                           input_port_index=sys.GetInputPort("tau").get_index())
+    prog = dc.prog()
+    xf = np.r_[0.3, -0.2, 0.0, 0.0]
+    prog.AddBoundingBoxConstraint(np.zeros(4), np.zeros(4), dc.initial_state())
+    prog.AddBoundingBoxConstraint(xf, xf, dc.final_state())
+    u = dc.input()
+    dc.AddRunningCost(u[0] * u[0] + u[1] * u[1])
+    result = Solve(prog)
+    assert result.is_success()
+    x_traj = dc.ReconstructStateTrajectory(result)
+    u_traj = dc.ReconstructInputTrajectory(result)
+    np.testing.assert_allclose(x_traj.value(0.5).ravel(), xf, atol=1e-8)
+    # The Hermite state spline takes the dynamics' derivative at the knots: residual at solver
+    # feasibility tolerance (~1e-6) against the model's forward dynamics.
+    for t in dc.GetSampleTimes(result):
+        x, u = x_traj.value(t).ravel(), u_traj.value(t).ravel()
+        f = np.r_[x[2:], model.forward_dynamics(x[:2], x[2:], u)]
+        np.testing.assert_allclose(x_traj.EvalDerivative(t, 1).ravel(), f, atol=1e-5)
