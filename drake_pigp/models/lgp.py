@@ -60,7 +60,7 @@ from drake_pigp.models.lgp_kernels import (
 
 jax.config.update("jax_enable_x64", True)
 
-__all__ = ["LagrangianGP", "CompiledLagrangianGP", "FORMAT", "FORMAT_VERSION"]
+__all__ = ["LagrangianGP", "FORMAT", "FORMAT_VERSION"]
 
 FORMAT = "drake_pigp.LagrangianGP"
 FORMAT_VERSION = 1
@@ -773,9 +773,3 @@ class LagrangianGP:
     def __repr__(self):
         return (f"LagrangianGP(num_dof={self.num_dof}, num_samples={self.num_samples}, "
                 f"dissipation={self.dissipation_kind!r}, prior={type(self.prior).__name__ if self.prior else None})")
-
-
-def CompiledLagrangianGP(model):  # re-exported name; the class lives in lgp_compiled
-    from drake_pigp.models.lgp_compiled import CompiledLagrangianGP as _C
-
-    return _C(model)

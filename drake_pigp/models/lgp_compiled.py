@@ -1,0 +1,261 @@
+"""NumPy evaluator of a trained :class:`~drake_pigp.models.LagrangianGP` for Drake callbacks.
+
+A Drake callback runs at every integrator step and a jitted JAX dispatch costs ~30 µs, so the
+hot path (``mass_matrix``, ``bias_term``, ``gravity``, ``dissipation`` and their combinations) is plain
+NumPy over precomputed weights, vectorised over the training set (a handful of ``(n, N)``
+elementwise products and ``(N, n) @ (n, N)`` matmuls per call). The formulas are those of
+:mod:`.lgp`, with ``u_i = W (q - q_i)``, ``k_i = exp(-1/2 (q - q_i)ᵀ W (q - q_i))``:
+
+* ``M̃ = Σ_T ∘ (sym(A) - 1/2 B)``, ``A = Σ_i k_i α_i q̈_iᵀ + Σ_i k_i s_i α_i q̇_iᵀ``,
+  ``B = Σ_i k_i t_i q̇_i q̇_iᵀ``, ``s_i = q̇_i·u_i``, ``t_i = α_i·u_i``;
+* ``C̃ q̇ = (d/dt M̃) q̇ - 1/2 ∇_q(q̇ᵀ M̃ q̇)`` (the Christoffel form, contracted with ``q̇``): the
+  directional derivative of ``M̃`` along ``q̇`` and the gradient of the scalar quadratic form, both in
+  closed form — no ``∂M̃`` tensor;
+* ``g̃ = σ_G² [w_G ∘ Σ_i k_i α_i - Σ_i k_i t_i u_i]`` plus the anchor's virtual observations.
+
+Everything is tested against the JAX model (which uses ``jax.jacfwd`` for ``∂M̃``).
+Single states ``(N,)`` are the fast path; a leading batch axis is accepted and looped over.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["CompiledLagrangianGP"]
+
+
+class CompiledLagrangianGP:
+    """Same protocol as :class:`LagrangianGP` (``mass_matrix``, ``bias_term``, ``gravity``, ...), NumPy."""
+
+    def __init__(self, model):
+        p = model.hyperparameters
+        tr = model._train_np
+        self.model = model
+        self.num_dof = model.num_dof
+        self.prior = model.prior
+        self.dissipation_kind = model.dissipation_kind
+        self._Q = np.ascontiguousarray(tr["q"])
+        self._V = np.ascontiguousarray(tr["v"])
+        self._A = np.ascontiguousarray(tr["a"])
+        self._Al = np.ascontiguousarray(model._alpha)
+        self._Sigma = p["Sigma_T"]
+        self._wT = p["w_T"]
+        self._wG = p["w_G"]
+        self._varG = float(p["var_G"])
+        self._m0I = float(p["m0"]) * np.eye(self.num_dof)
+        self._anchor = model._anchor.copy()
+        self._ae = model._alpha_anchor.copy()
+        self._eq = model.equilibrium
+        self._p = p
+        # precomputed for squared distances: |q - q_i|²_w = qᵀWq - 2 (Wq)·q_i + q_iᵀWq_i
+        self._QwQ_T = np.sum(self._Q * self._Q * self._wT, axis=1)
+        self._QwQ_G = np.sum(self._Q * self._Q * self._wG, axis=1)
+        self._sumVAl = np.sum(self._V * self._Al, axis=0)
+        self._sumSignAl = np.sum(np.sign(self._V) * self._Al, axis=0)
+        self._VAl = self._V * self._Al
+
+    # --- helpers --------------------------------------------------------------------------------
+    def _check(self, name, x):
+        x = np.asarray(x, dtype=float)
+        if x.shape[-1:] != (self.num_dof,) or x.ndim > 2:
+            raise ValueError(f"{name}: expected shape ({self.num_dof},) or (batch, {self.num_dof}), found {x.shape}")
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"{name}: expected finite values, found NaN or inf")
+        return x
+
+    def _batch(self, fn, names, *args):
+        args = [self._check(n, a) for n, a in zip(names, args)]
+        if all(a.ndim == 1 for a in args):
+            return fn(*args)
+        b = args[0].shape[0]
+        if any(a.shape != (b, self.num_dof) for a in args):
+            raise ValueError(f"{', '.join(names)}: expected matching shapes, found {[a.shape for a in args]}")
+        outs = [fn(*row) for row in zip(*args)]
+        if isinstance(outs[0], tuple):
+            return tuple(np.stack(o) for o in zip(*outs))
+        return np.stack(outs)
+
+    def _kin(self, q):
+        """``k_i, u_i, s_i, t_i`` of the kinetic kernel at ``q``."""
+        wq = self._wT * q
+        d2 = q @ wq - 2.0 * (self._Q @ wq) + self._QwQ_T
+        k = np.exp(-0.5 * d2)
+        U = wq - self._Q * self._wT
+        s = np.einsum("ij,ij->i", self._V, U)
+        t = np.einsum("ij,ij->i", self._Al, U)
+        return k, U, s, t
+
+    def _mass_gp(self, k, s, t):
+        Alk = self._Al * k[:, None]
+        A = Alk.T @ (self._A + self._V * s[:, None])
+        B = (self._V * (k * t)[:, None]).T @ self._V
+        return self._Sigma * (0.5 * (A + A.T) - 0.5 * B)
+
+    def _bias_gp(self, v, k, U, s, t):
+        """``C̃(q, v) v`` = ``Ṁ̃ v - 1/2 ∇_q (vᵀ M̃ v)``."""
+        w = self._wT
+        wv = w * v
+        dk = -k * (U @ v)
+        ds = self._V @ wv
+        dt = self._Al @ wv
+        dA = (self._Al * dk[:, None]).T @ self._A + (self._Al * (dk * s + k * ds)[:, None]).T @ self._V
+        dB = (self._V * (dk * t + k * dt)[:, None]).T @ self._V
+        Mdot = self._Sigma * (0.5 * (dA + dA.T) - 0.5 * dB)
+        Vv = self._V * v
+        P = (self._Al * v) @ self._Sigma
+        e1 = np.einsum("ij,ij->i", P, self._A * v)
+        e2 = np.einsum("ij,ij->i", P, Vv)
+        e3 = np.einsum("ij,ij->i", Vv @ self._Sigma, Vv)
+        c = k * (e1 + s * e2 - 0.5 * t * e3)
+        grad = -(U.T @ c) + w * (self._V.T @ (k * e2) - 0.5 * (self._Al.T @ (k * e3)))
+        return Mdot @ v - 0.5 * grad
+
+    def _gravity_gp(self, q):
+        w = self._wG
+        wq = w * q
+        d2 = q @ wq - 2.0 * (self._Q @ wq) + self._QwQ_G
+        k = np.exp(-0.5 * d2)
+        U = wq - self._Q * w
+        t = np.einsum("ij,ij->i", self._Al, U)
+        g = w * (self._Al.T @ k) - U.T @ (k * t)
+        ue = w * (q - self._anchor)
+        ke = np.exp(-0.5 * ue @ (q - self._anchor))
+        ge = -ue * self._ae[0]
+        if self._eq:
+            ge = ge + w * self._ae[1:] - ue * (ue @ self._ae[1:])
+        return self._varG * (g + ke * ge)
+
+    def _potential_gp(self, q):
+        w = self._wG
+        wq = w * q
+        d2 = q @ wq - 2.0 * (self._Q @ wq) + self._QwQ_G
+        k = np.exp(-0.5 * d2)
+        U = wq - self._Q * w
+        t = np.einsum("ij,ij->i", self._Al, U)
+        ue = w * (q - self._anchor)
+        ke = np.exp(-0.5 * ue @ (q - self._anchor))
+        val = k @ t + ke * self._ae[0]
+        if self._eq:
+            val = val + ke * (ue @ self._ae[1:])
+        return self._varG * val
+
+    def _dissipation_gp(self, q, v):
+        kind, p = self.dissipation_kind, self._p
+        if kind is None:
+            return np.zeros(self.num_dof)
+        if kind in ("viscous", "viscous_coulomb"):
+            out = p["var_viscous"] * v * self._sumVAl
+            if kind == "viscous_coulomb":
+                out = out + p["var_coulomb"] * np.sign(v) * self._sumSignAl
+            return out
+        if kind == "rayleigh":
+            d = q - self._Q
+            k = np.exp(-0.5 * np.sum(d * d * p["w_D"], axis=1))
+            A = (self._Al * k[:, None]).T @ self._V
+            return (p["Sigma_D"] * 0.5 * (A + A.T)) @ v
+        d = v - self._V  # black_box
+        k = np.exp(-0.5 * np.sum(d * d * p["w_F"], axis=1))
+        return v * (p["B"] @ (k @ self._VAl))
+
+    # --- prior pieces ---------------------------------------------------------------------------
+    def _M0(self, q):
+        return self._m0I if self.prior is None else np.asarray(self.prior.mass_matrix(q), dtype=float)
+
+    def _Cv0(self, q, v):
+        return 0.0 if self.prior is None else np.asarray(self.prior.bias_term(q, v), dtype=float)
+
+    def _g0(self, q):
+        return 0.0 if self.prior is None else np.asarray(self.prior.gravity(q), dtype=float)
+
+    def _f0(self, q, v):
+        if self.prior is None or self.dissipation_kind is None or not callable(getattr(self.prior, "dissipation", None)):
+            return 0.0
+        return np.asarray(self.prior.dissipation(q, v), dtype=float)
+
+    # --- single-state kernels ---------------------------------------------------------------------
+    def _one_dynamics_terms(self, q, v):
+        k, U, s, t = self._kin(q)
+        M = self._M0(q) + self._mass_gp(k, s, t)
+        Cv = self._Cv0(q, v) + self._bias_gp(v, k, U, s, t)
+        g = self._g0(q) + self._gravity_gp(q)
+        return M, Cv, g
+
+    # --- the protocol -----------------------------------------------------------------------------
+    def mass_matrix(self, q):
+        def one(q):
+            k, _, s, t = self._kin(q)
+            return self._M0(q) + self._mass_gp(k, s, t)
+        return self._batch(one, ("q",), q)
+
+    def bias_term(self, q, v):
+        def one(q, v):
+            k, U, s, t = self._kin(q)
+            return self._Cv0(q, v) + self._bias_gp(v, k, U, s, t)
+        return self._batch(one, ("q", "v"), q, v)
+
+    def gravity(self, q):
+        return self._batch(lambda q: self._g0(q) + self._gravity_gp(q), ("q",), q)
+
+    def dissipation(self, q, v):
+        return self._batch(lambda q, v: self._f0(q, v) + self._dissipation_gp(q, v), ("q", "v"), q, v)
+
+    def dynamics_terms(self, q, v):
+        """``(M̂, Ĉ q̇, ĝ)`` in one pass (shares the kernel evaluation) — the Drake hot path."""
+        return self._batch(self._one_dynamics_terms, ("q", "v"), q, v)
+
+    def coriolis_matrix(self, q, v):
+        """``Ĉ(q, q̇)`` (N, N): Christoffel form from directional derivatives of ``M̃`` along each axis."""
+        def one(q, v):
+            N = self.num_dof
+            k, U, s, t = self._kin(q)
+            w = self._wT
+            dM = np.empty((N, N, N))
+            for j in range(N):
+                e = np.zeros(N)
+                e[j] = 1.0
+                we = w * e
+                dk = -k * U[:, j]
+                ds = self._V @ we
+                dt = self._Al @ we
+                dA = (self._Al * dk[:, None]).T @ self._A + (self._Al * (dk * s + k * ds)[:, None]).T @ self._V
+                dB = (self._V * (dk * t + k * dt)[:, None]).T @ self._V
+                dM[:, :, j] = self._Sigma * (0.5 * (dA + dA.T) - 0.5 * dB)
+            C = 0.5 * (dM @ v + np.einsum("ikj,k->ij", dM, v) - np.einsum("jki,k->ij", dM, v))
+            if self.prior is not None:
+                C = C + np.asarray(self.prior.coriolis_matrix(q, v), dtype=float)
+            return C
+        return self._batch(one, ("q", "v"), q, v)
+
+    def potential_energy(self, q):
+        q = self._check("q", q)
+        return self.model._prior_potential(np.atleast_2d(q)).reshape(q.shape[:-1]) + (
+            self._batch(lambda x: np.float64(self._potential_gp(x)), ("q",), q))
+
+    def kinetic_energy(self, q, v):
+        return self._batch(lambda q, v: 0.5 * v @ self.mass_matrix(q) @ v, ("q", "v"), q, v)
+
+    def inverse_dynamics(self, q, v, vdot):
+        """``(τ̂, Cov τ)``; the mean is NumPy, the covariance goes through the JAX model (not hot path)."""
+        tau = self._batch(lambda q, v, a: (lambda M, Cv, g: M @ a + Cv + g + self._f0(q, v)
+                                           + self._dissipation_gp(q, v))(*self._one_dynamics_terms(q, v)),
+                          ("q", "v", "vdot"), q, v, vdot)
+        return tau, self.model.torque_variance(q, v, vdot)
+
+    def torque_mean(self, q, v, vdot):
+        """``τ̂ = M̂ q̈ + Ĉ q̇ + ĝ + τ̂_f`` only (NumPy)."""
+        def one(q, v, a):
+            M, Cv, g = self._one_dynamics_terms(q, v)
+            return M @ a + Cv + g + self._f0(q, v) + self._dissipation_gp(q, v)
+        return self._batch(one, ("q", "v", "vdot"), q, v, vdot)
+
+    def torque_variance(self, q, v, vdot):
+        return self.model.torque_variance(q, v, vdot)
+
+    def forward_dynamics(self, q, v, tau):
+        def one(q, v, tau):
+            M, Cv, g = self._one_dynamics_terms(q, v)
+            return np.linalg.solve(M, tau - Cv - g - self._f0(q, v) - self._dissipation_gp(q, v))
+        return self._batch(one, ("q", "v", "tau"), q, v, tau)
+
+    def __repr__(self):
+        return f"CompiledLagrangianGP({self.model!r})"
