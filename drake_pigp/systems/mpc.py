@@ -208,7 +208,11 @@ class ModelPredictiveController(LeafSystem):
 
         # ---- prediction model x+ = f_d(x, u) ------------------------------------------------
         x_probe, u_probe = jnp.zeros(nx), jnp.zeros(nu)
-        out = np.asarray(dynamics(x_probe, u_probe))
+        try:
+            out = np.asarray(dynamics(x_probe, u_probe))
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"dynamics(x, u) failed for x of shape ({nx},) and u of shape "
+                             f"({nu},) (check num_states/num_inputs): {err}") from err
         if out.shape != (nx,):
             raise ValueError(f"dynamics(x, u) must return shape ({nx},) for x ({nx},) and u "
                              f"({nu},), found {out.shape}")

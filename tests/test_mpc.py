@@ -1,0 +1,270 @@
+"""ModelPredictiveController: LQR equivalence, closed-loop constraints, fallback, RTI, ports."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import ConstantVectorSource, LinearSystem, LogVectorOutput
+
+from drake_pigp.systems.mpc import ModelPredictiveController, MpcStatus
+
+H = 0.1
+A_DI = np.array([[1.0, H], [0.0, 1.0]])
+B_DI = np.array([[0.5 * H * H], [H]])
+
+
+def double_integrator(x, u):
+    return jnp.asarray(A_DI) @ x + jnp.asarray(B_DI) @ u
+
+
+def unicycle(x, u):
+    """Seed "Physics-Informed MPC for Mobile Robots": x1' = u1 sin x3, x2' = u1 cos x3, x3' = u2."""
+    return jnp.array([u[0] * jnp.sin(x[2]), u[0] * jnp.cos(x[2]), u[1]])
+
+
+def first_update(mpc, x, ref=None, uref=None, context=None):
+    """Run the periodic update once from a context with fixed inputs; return the new state."""
+    ctx = mpc.CreateDefaultContext() if context is None else context
+    mpc.get_input_port(0).FixValue(ctx, x)
+    if ref is None:
+        ref = np.zeros((mpc.N + 1) * mpc.ny)
+    mpc.GetInputPort("reference").FixValue(ctx, np.ravel(ref))
+    if uref is not None:
+        mpc.GetInputPort("input_reference").FixValue(ctx, np.ravel(uref))
+    values = mpc.EvalUniquePeriodicDiscreteUpdate(ctx)
+    return ctx, values
+
+
+def dlqr_gain(A, B, Q, R):
+    P = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    return np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+
+
+# OSQP stops at eps 1e-6 and polishes: the polished solution solves the KKT system exactly, so
+# the first input agrees with the LQR law to ~1e-9 relative; 1e-6 relative leaves room for an
+# unpolished (ADMM-only) answer at eps 1e-6.
+@settings(max_examples=8, deadline=None)
+@given(p0=st.floats(-5, 5), v0=st.floats(-5, 5), r=st.floats(1e-3, 1.0),
+       solver=st.sampled_from(["osqp", "clarabel"]))
+def test_unconstrained_first_input_is_the_lqr_law(p0, v0, r, solver):
+    Q, R = np.diag([1.0, 0.1]), np.array([[r]])
+    mpc = ModelPredictiveController(double_integrator, 2, 1, 15, H, Q, R, solver=solver)
+    assert mpc.method == "qp"
+    x = np.array([p0, v0])
+    _, values = first_update(mpc, x)
+    u = values.get_vector(0).value()
+    u_lqr = -dlqr_gain(A_DI, B_DI, Q, R) @ x
+    np.testing.assert_allclose(u, u_lqr, rtol=1e-6, atol=1e-6 * (1 + abs(u_lqr[0])))
+
+
+def test_output_tracking_terminal_weight_is_state_dare():
+    """Tracking y = p only: P = DARE(A, B, C'QC, R) on the state; still the LQR law about r."""
+    C = np.array([[1.0, 0.0]])
+    Q, R = np.array([[2.0]]), np.array([[0.05]])
+    mpc = ModelPredictiveController(double_integrator, 2, 1, 10, H, Q, R, output_map=C)
+    assert mpc.P_on_state and mpc.P.shape == (2, 2)
+    r = 0.7
+    x = np.array([0.2, -0.3])
+    _, values = first_update(mpc, x, ref=np.full(11, r))
+    K = dlqr_gain(A_DI, B_DI, C.T @ Q @ C, R)
+    u_lqr = -K @ (x - np.array([r, 0.0]))
+    np.testing.assert_allclose(values.get_vector(0).value(), u_lqr, rtol=1e-6, atol=1e-7)
+
+
+def build_closed_loop(x0, vmax=0.5, umax=1.0, N=20, duration=6.0, **kw):
+    builder = DiagramBuilder()
+    plant = builder.AddSystem(LinearSystem(A_DI, B_DI, np.eye(2), np.zeros((2, 1)), H))
+    mpc = builder.AddSystem(ModelPredictiveController(
+        double_integrator, 2, 1, N, H, np.diag([1.0, 0.1]), [[0.01]],
+        x_bounds=([-np.inf, -vmax], [np.inf, vmax]), u_bounds=(-umax, umax),
+        delay_compensation=True, **kw))
+    ref = builder.AddSystem(ConstantVectorSource(np.zeros((N + 1) * 2)))
+    builder.Connect(plant.get_output_port(), mpc.GetInputPort("state"))
+    builder.Connect(ref.get_output_port(), mpc.GetInputPort("reference"))
+    builder.Connect(mpc.GetOutputPort("u"), plant.get_input_port())
+    logs = {name: LogVectorOutput(port, builder, H) for name, port in
+            [("x", plant.get_output_port()), ("u", mpc.GetOutputPort("u")),
+             ("status", mpc.GetOutputPort("status")),
+             ("plan", mpc.GetOutputPort("predicted_trajectory"))]}
+    diagram = builder.Build()
+    sim = Simulator(diagram)
+    ctx = sim.get_mutable_context()
+    plant.GetMyMutableContextFromRoot(ctx).SetDiscreteState(np.asarray(x0, float))
+    sim.AdvanceTo(duration)
+    return mpc, {k: v.FindLog(ctx).data() for k, v in logs.items()}
+
+
+@pytest.mark.parametrize("solver", ["osqp", "clarabel"])
+def test_constraints_hold_on_every_closed_loop_step(solver):
+    vmax, umax = 0.5, 1.0
+    mpc, log = build_closed_loop([3.0, 0.0], vmax, umax, duration=12.0, solver=solver)
+    v, u, status = log["x"][1], log["u"][0], log["status"]
+    # Done-means bound: violations <= 1e-6 (states), inputs exactly inside (projected).
+    assert np.max(np.abs(v)) - vmax <= 1e-6
+    assert np.max(np.abs(u)) <= umax
+    # the test is not vacuous: both boxes are active during the transient
+    assert np.max(np.abs(v)) > vmax - 1e-6 and np.max(np.abs(u)) > umax - 1e-6
+    assert np.all(status[MpcStatus.CODE, 1:] == 0) and np.all(status[MpcStatus.FALLBACK] == 0)
+    # converges to the origin
+    assert np.abs(log["x"][:, -1]).max() < 1e-2
+
+
+def test_delay_compensation_makes_the_plant_follow_the_plan():
+    """With a discrete plant the input computed at t_k acts from t_{k+1}; the controller plans
+    from f(x_k, u_applied), so plan stage 0 is exactly the plant's next state."""
+    mpc, log = build_closed_loop([1.0, 0.2], duration=2.0)
+    plans = log["plan"].reshape(mpc.N + 1, 2, -1)  # (stage, nx, time)
+    x = log["x"]
+    # loggers publish after the discrete updates of an instant, so the log at t_k holds the plant
+    # state x_{k+1} and the plan made at t_k, which starts from f(x_k, u_applied) = x_{k+1}
+    np.testing.assert_allclose(plans[0, :, 1:], x[:, 1:], atol=1e-8)  # x0 fixed by lo = hi bounds
+    # and the plant then follows the plan's second stage with the plan's first input
+    np.testing.assert_allclose(plans[1, :, 1:-1], x[:, 2:], atol=1e-6)
+
+
+def test_first_input_matches_a_tight_solve_in_a_constrained_transient():
+    kw = dict(x_bounds=([-np.inf, -0.5], [np.inf, 0.5]), u_bounds=(-1.0, 1.0))
+    fast = ModelPredictiveController(double_integrator, 2, 1, 20, H, np.diag([1, 0.1]), [[0.01]],
+                                     **kw)
+    tight = ModelPredictiveController(double_integrator, 2, 1, 20, H, np.diag([1, 0.1]),
+                                      [[0.01]], solver="clarabel",
+                                      solver_options={"tol_gap_abs": 1e-11, "tol_gap_rel": 1e-11,
+                                                      "tol_feas": 1e-11}, **kw)
+    worst = 0.0
+    for x in ([3.0, 0.0], [1.0, 0.45], [-2.0, 0.5], [0.5, -0.49]):
+        u_fast = first_update(fast, np.array(x))[1].get_vector(0).value()
+        u_tight = first_update(tight, np.array(x))[1].get_vector(0).value()
+        worst = max(worst, abs(u_fast[0] - u_tight[0]))
+    assert worst <= 1e-4  # the issue's Done-means figure
+
+
+def test_infeasible_start_gives_fallback_and_status_not_an_exception():
+    kw = dict(x_bounds=([-np.inf, -1.0], [np.inf, 1.0]), u_bounds=(-1.0, 1.0),
+              safe_input=[5.0])
+    mpc = ModelPredictiveController(double_integrator, 2, 1, 10, H, np.diag([1, 0.1]), [[0.01]],
+                                    **kw)
+    np.testing.assert_allclose(mpc.safe_input, [1.0])  # saturated to the input box
+    # v0 = 10 with |v| <= 1 and |u| <= 1: no input sequence reaches the box in 10 steps
+    _, values = first_update(mpc, np.array([0.0, 10.0]))
+    status = values.get_vector(1).value()
+    assert status[MpcStatus.CODE] != 0
+    assert status[MpcStatus.FALLBACK] == MpcStatus.SAFE_INPUT
+    np.testing.assert_allclose(values.get_vector(0).value(), mpc.safe_input)
+
+    # with a plan from a feasible step, the next failure replays the shifted plan
+    ctx, values = first_update(mpc, np.array([0.0, 0.5]))
+    plan = values.get_vector(3).value()[:mpc.N]
+    ctx.SetDiscreteState(values)
+    mpc.get_input_port(0).FixValue(ctx, np.array([0.0, 10.0]))
+    values2 = mpc.EvalUniquePeriodicDiscreteUpdate(ctx)
+    status2 = values2.get_vector(1).value()
+    assert status2[MpcStatus.CODE] != 0 and status2[MpcStatus.FALLBACK] == MpcStatus.SHIFTED_PLAN
+    np.testing.assert_allclose(values2.get_vector(0).value(), plan[1])
+
+
+def test_infeasible_steps_keep_a_simulation_running():
+    """A closed loop that starts infeasible keeps going and recovers once feasible again."""
+    # the safe input brakes (a user choice: -5 saturated to the box, -1)
+    mpc, log = build_closed_loop([0.0, 3.0], vmax=0.5, umax=1.0, N=5, duration=5.0,
+                                 safe_input=[-5.0])
+    status = log["status"]
+    assert np.any(status[MpcStatus.FALLBACK] > 0)  # it did fall back ...
+    assert status[MpcStatus.FALLBACK, -1] == 0      # ... and is solving again at the end
+    assert np.abs(log["x"][1, -1]) <= 0.5 + 1e-6
+
+
+def test_rti_converges_to_the_nlp_solution_and_tracks():
+    kw = dict(output_map=lambda x: x[:2], u_bounds=([0.0, -2.0], [2.0, 2.0]), continuous=True,
+              rk4_substeps=2)
+    N, h = 10, 0.1
+    rti = ModelPredictiveController(unicycle, 3, 2, N, h, np.eye(2) * 10, np.eye(2) * 0.01, **kw)
+    assert rti.method == "rti"
+    x0 = np.array([0.0, 0.0, 0.3])
+    t = np.arange(N + 1) * h
+    ref = np.stack([np.sin(t), 1 - np.cos(t)], 1) + np.array([0.2, 0.0])
+    guess = None
+    for _ in range(15):
+        ok, _, X, U, _ = rti.solve(x0, ref, None, guess)
+        assert ok
+        guess = (X, U)
+    nlp = ModelPredictiveController(unicycle, 3, 2, N, h, np.eye(2) * 10, np.eye(2) * 0.01,
+                                    method="nlp", **kw)
+    ok, _, Xn, Un, _ = nlp.solve(x0, ref, None, (X + 0.01, U))
+    assert ok
+    # both solve the same NLP to ~1e-8 (IPOPT tol 1e-8, OSQP polished): first inputs agree
+    np.testing.assert_allclose(U[0], Un[0], atol=1e-5)
+
+    # closed loop: true unicycle integrated finely, RTI one QP per step tracks a circle
+    ctx = rti.CreateDefaultContext()
+    x = np.array([0.3, -0.2, 0.0])
+    errs = []
+    for k in range(60):
+        tk = k * h + np.arange(N + 1) * h
+        ref = np.stack([np.sin(0.5 * tk), 1 - np.cos(0.5 * tk)], 1)
+        rti.get_input_port(0).FixValue(ctx, x)
+        rti.GetInputPort("reference").FixValue(ctx, ref.ravel())
+        values = rti.EvalUniquePeriodicDiscreteUpdate(ctx)
+        ctx.SetDiscreteState(values)
+        assert values.get_vector(1).value()[MpcStatus.FALLBACK] == 0
+        u = values.get_vector(0).value()
+        for _ in range(20):  # explicit Euler at h/20 as the "true" plant
+            x = x + h / 20 * np.asarray(unicycle(x, u))
+        errs.append(np.linalg.norm(x[:2] - ref[1]))
+    assert np.mean(errs[-20:]) < 0.02
+
+
+def test_terminal_sets_hold():
+    x0 = np.array([2.0, 0.0])
+    box = ModelPredictiveController(double_integrator, 2, 1, 20, H, np.diag([1, 0.1]), [[1.0]],
+                                    terminal_set=("box", [-0.1, -0.1], [0.1, 0.1]))
+    _, values = first_update(box, x0)
+    xN = values.get_vector(2).value().reshape(21, 2)[-1]
+    assert np.all(np.abs(xN) <= 0.1 + 1e-6) and np.abs(xN).max() > 0.1 - 1e-4  # active
+    ell = ModelPredictiveController(double_integrator, 2, 1, 20, H, np.diag([1, 0.1]), [[1.0]],
+                                    terminal_set=("ellipsoid", np.eye(2), np.zeros(2), 0.1),
+                                    solver="clarabel")
+    _, values = first_update(ell, x0)
+    xN = values.get_vector(2).value().reshape(21, 2)[-1]
+    assert xN @ xN <= 0.1 ** 2 + 1e-6 and xN @ xN > 0.09 ** 2
+    with pytest.raises(ValueError, match="clarabel"):
+        ModelPredictiveController(double_integrator, 2, 1, 5, H, np.eye(2), [[1.0]],
+                                  terminal_set=("ellipsoid", np.eye(2), np.zeros(2), 0.1))
+
+
+def test_ports_and_no_direct_feedthrough():
+    mpc = ModelPredictiveController(double_integrator, 2, 1, 7, H, np.eye(2), [[1.0]],
+                                    input_reference=True)
+    assert mpc.GetInputPort("state").size() == 2
+    assert mpc.GetInputPort("reference").size() == 8 * 2
+    assert mpc.GetInputPort("input_reference").size() == 7
+    assert mpc.GetOutputPort("u").size() == 1
+    assert mpc.GetOutputPort("status").size() == MpcStatus.SIZE
+    assert mpc.GetOutputPort("predicted_trajectory").size() == 8 * 2
+    assert not mpc.HasAnyDirectFeedthrough()
+    # the input reference enters the cost: tracking u_ref = 0.3 with R only moves u toward it
+    ctx, values = first_update(mpc, np.zeros(2), uref=np.full(7, 0.3))
+    assert values.get_vector(0).value()[0] > 0.0
+
+
+def test_bad_arguments_give_clear_errors():
+    with pytest.raises(ValueError, match=r"Q: expected shape \(2, 2\)"):
+        ModelPredictiveController(double_integrator, 2, 1, 5, H, np.eye(3), [[1.0]])
+    with pytest.raises(ValueError, match=r"dynamics\(x, u\) failed for x of shape \(3,\)"):
+        ModelPredictiveController(double_integrator, 3, 1, 5, H, np.eye(3), [[1.0]])
+    with pytest.raises(ValueError, match=r"dynamics\(x, u\) must return shape \(2,\)"):
+        ModelPredictiveController(lambda x, u: x[:1], 2, 1, 5, H, np.eye(2), [[1.0]])
+    with pytest.raises(ValueError, match="u_bounds"):
+        ModelPredictiveController(double_integrator, 2, 1, 5, H, np.eye(2), [[1.0]],
+                                  u_bounds=([1.0], [-1.0]))
+    with pytest.raises(ValueError, match="method='qp' needs affine"):
+        ModelPredictiveController(unicycle, 3, 2, 5, H, np.eye(3), np.eye(2), method="qp")
+    mpc = ModelPredictiveController(double_integrator, 2, 1, 5, H, np.eye(2), [[1.0]])
+    ctx = mpc.CreateDefaultContext()
+    with pytest.raises(Exception, match="size"):  # Drake names the port's size mismatch
+        mpc.GetInputPort("reference").FixValue(ctx, np.zeros(5))
+    with pytest.raises(ValueError, match="'state' holds non-finite"):
+        first_update(mpc, np.array([np.nan, 0.0]))
