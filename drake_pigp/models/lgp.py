@@ -116,7 +116,8 @@ def _constrain(raw, N, fixed):
     p = {}
     Lt = _tril_from_vec(raw["chol_T"], N)
     Lsq = Lt * Lt
-    p["Sigma_T"] = Lsq @ Lsq.T  # Σ = (L∘L)(L∘L)ᵀ: PSD with non-negative entries
+    St = Lsq @ Lsq.T  # Σ = (L∘L)(L∘L)ᵀ: PSD with non-negative entries
+    p["Sigma_T"] = 0.5 * (St + St.T)
     p["w_T"] = jnp.exp(-2.0 * raw["log_len_T"])
     p["var_G"] = jnp.exp(raw["log_var_G"])
     p["w_G"] = jnp.exp(-2.0 * raw["log_len_G"])
@@ -129,11 +130,13 @@ def _constrain(raw, N, fixed):
     if "chol_D" in raw:
         Ld = _tril_from_vec(raw["chol_D"], N)
         Ldsq = Ld * Ld
-        p["Sigma_D"] = Ldsq @ Ldsq.T
+        Sd = Ldsq @ Ldsq.T
+        p["Sigma_D"] = 0.5 * (Sd + Sd.T)
         p["w_D"] = jnp.exp(-2.0 * raw["log_len_D"])
     if "chol_B" in raw:
         Lb = _tril_from_vec(raw["chol_B"], N)
-        p["B"] = Lb @ Lb.T
+        Bb = Lb @ Lb.T
+        p["B"] = 0.5 * (Bb + Bb.T)
         p["w_F"] = jnp.exp(-2.0 * raw["log_len_F"])
     return p
 
@@ -214,7 +217,8 @@ def _mass_gp(p, tr, q):
     t = jnp.sum(al * u, axis=1)
     A = (k[:, None] * al).T @ aa + ((k * s)[:, None] * al).T @ vv
     B = ((k * t)[:, None] * vv).T @ vv
-    return p["Sigma_T"] * (0.5 * (A + A.T) - 0.5 * B)
+    Mt = p["Sigma_T"] * (0.5 * (A + A.T) - 0.5 * B)
+    return 0.5 * (Mt + Mt.T)  # bitwise symmetric (a matmul VᵀDV need not be)
 
 
 def _potential_gp(p, tr, q, with_gradient):
@@ -592,7 +596,11 @@ class LagrangianGP:
         vv = np.zeros_like(q) if v is None else v
         out = _gp_parts(self._p, self._tr, jnp.asarray(q), jnp.asarray(vv), with_gradient=self.equilibrium,
                         dissipation=self.dissipation_kind)
-        return [np.asarray(o) for o in out]
+        out = [np.asarray(o) for o in out]
+        # XLA may contract to FMAs, which breaks bitwise symmetry; mirror the upper triangle (exact)
+        M = out[0]
+        out[0] = np.triu(M) + np.swapaxes(np.triu(M, 1), -1, -2)
+        return out
 
     def mass_matrix(self, q):
         """``M̂(q)`` (N, N): symmetric (by construction), positive definite with high probability."""

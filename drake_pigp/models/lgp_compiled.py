@@ -89,7 +89,8 @@ class CompiledLagrangianGP:
         Alk = self._Al * k[:, None]
         A = Alk.T @ (self._A + self._V * s[:, None])
         B = (self._V * (k * t)[:, None]).T @ self._V
-        return self._Sigma * (0.5 * (A + A.T) - 0.5 * B)
+        M = self._Sigma * (0.5 * (A + A.T) - 0.5 * B)
+        return 0.5 * (M + M.T)
 
     def _bias_gp(self, v, k, U, s, t):
         """``C̃(q, v) v`` = ``Ṁ̃ v - 1/2 ∇_q (vᵀ M̃ v)``."""

@@ -1,0 +1,310 @@
+"""Lagrangian GP: the seed's guarantees, each a measured figure, plus I/O and input checks.
+
+Ground truth: Drake's MultibodyPlant two-link (helper C's ``make_two_link_plant`` through
+``MultibodyModel``). Two small fitted models are shared by the tests (module fixtures):
+
+* ``conservative``: prior=None, dissipation=None, undamped two-link data;
+* ``dissipative``: a MultibodyModel prior whose parameters are off by ±50 %, viscous dissipation.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.integrate import solve_ivp
+
+from drake_pigp.models import LagrangianGP
+from drake_pigp.models import lgp as lgp_mod
+from drake_pigp.models.error_bound import beta, uniform_error_bound
+from drake_pigp.models.lgp_kernels import autodiff_torque_gram, torque_gram
+
+jax.config.update("jax_enable_x64", True)
+
+plants = pytest.importorskip("drake_pigp.plants")
+
+
+def _samples(model, n, rng, box=1.0, noise=0.0):
+    q, v, a = (rng.uniform(-box, box, (n, model.num_dof)) for _ in range(3))
+    tau = np.stack([model.inverse_dynamics(*x)[0] for x in zip(q, v, a)])
+    return q, v, a, tau + noise * rng.standard_normal(tau.shape)
+
+
+@pytest.fixture(scope="module")
+def truth():
+    return plants.MultibodyModel(plants.make_two_link_plant(damping=(0.0, 0.0)))
+
+
+@pytest.fixture(scope="module")
+def conservative(truth):
+    rng = np.random.default_rng(0)
+    data = _samples(truth, 30, rng, noise=0.01)
+    return LagrangianGP.fit(*data, seed=0, restarts=1, maxiter=80), data
+
+
+@pytest.fixture(scope="module")
+def dissipative():
+    true = plants.MultibodyModel(plants.make_two_link_plant(damping=(1.0, 1.0)))
+    prior = plants.MultibodyModel(plants.make_two_link_plant(masses=(1.5, 0.5), lengths=(0.5, 1.5),
+                                                             damping=(1.5, 0.5)))
+    rng = np.random.default_rng(1)
+    data = _samples(true, 30, rng, noise=0.05)
+    return LagrangianGP.fit(*data, prior=prior, dissipation="viscous", seed=0, restarts=1, maxiter=80), true
+
+
+# --- kernel: closed form = autodiff ---------------------------------------------------------------
+@pytest.mark.parametrize("dissipation", [None, "viscous_coulomb", "rayleigh", "black_box"])
+def test_closed_form_gram_equals_autodiff(dissipation):
+    rng = np.random.default_rng(3)
+    N = 3
+    X1 = [rng.standard_normal((4, N)) for _ in range(3)]
+    X2 = [rng.standard_normal((5, N)) for _ in range(3)]
+    L = np.tril(rng.uniform(0.2, 1.0, (N, N)))
+    S = (L * L) @ (L * L).T
+    p = dict(Sigma_T=S, w_T=rng.uniform(0.3, 2, N), var_G=1.7, w_G=rng.uniform(0.3, 2, N),
+             Sigma_D=0.3 * S, w_D=rng.uniform(0.3, 2, N), var_viscous=rng.uniform(0.5, 1, N),
+             var_coulomb=rng.uniform(0.5, 1, N), B=S, w_F=rng.uniform(0.3, 2, N))
+    K = np.asarray(torque_gram(p, dissipation, X1, X2))
+    Ka = np.asarray(autodiff_torque_gram(p, dissipation, X1, X2, chunk=8))
+    # entries are O(1-10); both are exact formulas evaluated in float64
+    assert np.max(np.abs(K - Ka)) < 1e-10
+    Kself = np.asarray(torque_gram(p, dissipation, X1, X1))
+    assert np.max(np.abs(Kself - Kself.T)) < 1e-12
+    assert np.linalg.eigvalsh(Kself).min() > -1e-10
+
+
+# --- the seed's guarantees -----------------------------------------------------------------------
+@settings(max_examples=20, deadline=None)
+@given(alpha=st.floats(-5, 5), seed=st.integers(0, 10_000))
+def test_kinetic_energy_is_quadratic_in_velocity(conservative, alpha, seed):
+    model, _ = conservative
+    rng = np.random.default_rng(seed)
+    q, v = rng.uniform(-2, 2, (2, 2))
+    T1 = model.kinetic_energy(q, v)
+    T2 = model.kinetic_energy(q, alpha * v)
+    assert abs(T2 - alpha ** 2 * T1) <= 1e-12 * max(1.0, abs(T2))
+
+
+@pytest.mark.parametrize("which", ["conservative", "dissipative"])
+def test_equilibrium_at_origin(which, request):
+    model = request.getfixturevalue(which)[0]
+    assert abs(model.potential_energy(np.zeros(2))) < 1e-10
+    assert np.max(np.abs(model.gravity(np.zeros(2)))) < 1e-10
+    assert np.max(np.abs(model.compile().gravity(np.zeros(2)))) < 1e-10
+
+
+@pytest.mark.parametrize("which", ["conservative", "dissipative"])
+def test_mass_matrix_symmetric_and_christoffel_skew(which, request):
+    model = request.getfixturevalue(which)[0]
+    rng = np.random.default_rng(5)
+    worst = 0.0
+    for q, v in rng.uniform(-1.5, 1.5, (20, 2, 2)):
+        M = model.mass_matrix(q)
+        assert np.array_equal(M, M.T)
+        # dM̂/dt: the GP part by a JVP of the closed-form posterior mean; the prior part by C0 + C0ᵀ
+        _, Mdot = jax.jvp(lambda x: lgp_mod._mass_gp(model._p, model._tr, x), (jnp.asarray(q),), (jnp.asarray(v),))
+        Mdot = np.asarray(Mdot)
+        if model.prior is not None:
+            Mdot = Mdot + model.prior.mass_matrix_derivative(q, v)
+        C = model.coriolis_matrix(q, v)
+        S = Mdot - 2 * C
+        worst = max(worst, np.max(np.abs(S + S.T)))
+        np.testing.assert_allclose(C @ v, model.bias_term(q, v), atol=1e-12)
+    assert worst < 1e-9
+
+
+def test_energy_conservation_and_passivity(conservative):
+    model, _ = conservative
+    fast = model.compile()
+
+    def rhs(t, x):
+        q, v = x[:2], x[2:]
+        return np.concatenate([v, fast.forward_dynamics(q, v, np.zeros(2))])
+
+    def energy(x):
+        return fast.kinetic_energy(x[:2], x[2:]) + fast.potential_energy(x[:2])
+
+    x0 = np.array([0.6, -0.4, 0.5, 0.3])
+    E0 = energy(x0)
+    drifts = []
+    for rtol in (1e-5, 1e-9):
+        sol = solve_ivp(rhs, (0.0, 3.0), x0, rtol=rtol, atol=rtol * 1e-2, method="RK45")
+        drifts.append(max(abs(energy(x) - E0) for x in sol.y.T) / abs(E0))
+    # conservative learned dynamics: the drift is integrator error, so it falls with the tolerance
+    assert drifts[1] < 1e-6 and drifts[1] < 1e-2 * drifts[0], drifts
+
+    # dÊ/dt = q̇ᵀτ along the learned dynamics driven by τ, Ê from the JAX posterior means
+    p, tr = model._p, model._tr
+    m0 = float(model.hyperparameters["m0"])
+
+    def E(q, v):
+        M = m0 * jnp.eye(2) + lgp_mod._mass_gp(p, tr, q)
+        return 0.5 * v @ M @ v + lgp_mod._potential_gp(p, tr, q, True)
+
+    rng = np.random.default_rng(7)
+    for q, v, tau in rng.uniform(-1, 1, (10, 3, 2)):
+        qdd = model.forward_dynamics(q, v, tau)
+        _, dE = jax.jvp(E, (jnp.asarray(q), jnp.asarray(v)), (jnp.asarray(v), jnp.asarray(qdd)))
+        assert abs(float(dE) - v @ tau) < 1e-9 * max(1.0, abs(v @ tau))
+
+
+def test_mass_matrix_positive_definite_on_dense_grid(conservative, dissipative):
+    """Fraction of grid points with M̂ ≻ 0 (seed: PD with high probability, not by construction)."""
+    g = np.linspace(-np.pi, np.pi, 41)
+    Q = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2)
+    inside = np.all(np.abs(Q) <= 1.0, axis=1)
+    for model in (conservative[0], dissipative[0]):
+        eig = np.linalg.eigvalsh(model.mass_matrix(Q))[:, 0]
+        frac_all = np.mean(eig > 0)
+        frac_in = np.mean(eig[inside] > 0)
+        print(f"M̂ ≻ 0 on {frac_all:.4f} of [-π, π]², {frac_in:.4f} of the training box")
+        # Inside the training box the posterior is data-driven and M is well identified: all PD.
+        # Outside, the posterior reverts to the prior M0 (m0 I or the nominal plant): also PD, so a
+        # defended level is 1.0 too; we allow 1 % for the transition region.
+        assert frac_in == 1.0
+        assert frac_all >= 0.99
+
+
+def test_compiled_matches_model(dissipative):
+    model, _ = dissipative
+    fast = model.compile()
+    rng = np.random.default_rng(11)
+    q, v, a = rng.uniform(-1, 1, (3, 6, 2))
+    for name, args in [("mass_matrix", (q,)), ("bias_term", (q, v)), ("gravity", (q,)),
+                       ("dissipation", (q, v)), ("coriolis_matrix", (q, v)),
+                       ("forward_dynamics", (q, v, a)), ("potential_energy", (q,))]:
+        A, B = getattr(model, name)(*args), getattr(fast, name)(*args)
+        np.testing.assert_allclose(B, A, rtol=1e-9, atol=1e-9, err_msg=name)
+    M, Cv, g = fast.dynamics_terms(q[0], v[0])
+    np.testing.assert_allclose(M, model.mass_matrix(q[0]), atol=1e-10)
+    # the torque mean of the parts equals m_τ + k_τ(x*, X) α straight from the kernel
+    np.testing.assert_allclose(model.inverse_dynamics(q, v, a)[0], model.torque_mean_direct(q, v, a), atol=1e-8)
+    # batched = looped single states
+    np.testing.assert_allclose(model.mass_matrix(q)[2], model.mass_matrix(q[2]), atol=1e-14)
+
+
+def test_accuracy_against_drake_ground_truth(dissipative):
+    model, true = dissipative
+    rng = np.random.default_rng(12)
+    q, v, a, tau = _samples(true, 40, rng)
+    mean, cov = model.inverse_dynamics(q, v, a)
+    rms = np.sqrt(np.mean((mean - tau) ** 2))
+    prior_rms = np.sqrt(np.mean((np.stack([model.prior.inverse_dynamics(*x)[0] for x in zip(q, v, a)]) - tau) ** 2))
+    print(f"two-link 30 samples: L-GP torque RMS {rms:.4f} vs ±50 % prior {prior_rms:.4f} N·m")
+    assert rms < 0.1 * prior_rms
+    # uncertainty is calibrated to the order of magnitude: RMS within a factor 3 of the predicted std
+    std = np.sqrt(np.mean(np.diagonal(cov, axis1=1, axis2=2)))
+    assert std / 3 < rms < 3 * std, (rms, std)
+    assert np.all(np.linalg.eigvalsh(cov) > -1e-10)
+
+
+# --- error bound -------------------------------------------------------------------------------
+def test_beta_matches_its_definition():
+    import scipy.stats
+
+    for N, M, delta in [(1, 1, 0.05), (2, 100, 0.05), (7, 1000, 0.01)]:
+        b = beta(delta, N, M)
+        # union bound: M Pr{χ²_N > β²} = δ
+        assert abs(M * scipy.stats.chi2.sf(b ** 2, N) - delta) < 1e-10
+    with pytest.raises(ValueError, match="delta"):
+        beta(1.5, 2, 10)
+
+
+def test_error_bound_coverage_on_prior_samples():
+    """Draw torque functions from the L-GP prior, condition on noisy samples, check the bound."""
+    rng = np.random.default_rng(21)
+    N, n, m, draws, delta = 2, 12, 40, 200, 0.05
+    L = np.array([[1.0, 0.0], [0.7, 0.6]])
+    p = {"Sigma_T": (L * L) @ (L * L).T, "w_T": np.array([1.0, 1.0]), "var_G": 4.0, "w_G": np.array([0.8, 0.8]),
+         "noise_tau": 0.05, "noise_acc": 0.0, "m0": 1.0}
+    Xtr = [rng.uniform(-1, 1, (n, N)) for _ in range(3)]
+    Xte = [rng.uniform(-1, 1, (m, N)) for _ in range(3)]
+    X = [np.vstack([a, b]) for a, b in zip(Xtr, Xte)]
+    K = np.asarray(torque_gram(p, None, X, X))
+    # the prior conditioned on the virtual observations is the prior here (they are in the joint
+    # Gram of the model too); draw jointly with them: append the anchor functionals
+    from drake_pigp.models.lgp_kernels import anchor_cross, anchor_gram
+
+    Kx = np.asarray(anchor_cross(p, X[0], np.zeros(N), True))
+    Ke = np.asarray(anchor_gram(p, N, True))
+    J = np.block([[K, Kx], [Kx.T, Ke]])
+    # condition the function draw on V(0)=0, ∇V(0)=0 (the model's assumption)
+    Kc = K - Kx @ np.linalg.solve(Ke, Kx.T)
+    Lc = np.linalg.cholesky(Kc + 1e-10 * np.eye(len(Kc)))
+    covered, pointwise = 0, []
+    for d in range(draws):
+        f = (Lc @ rng.standard_normal(len(Kc))).reshape(n + m, N) + X[2]  # + m0 q̈ prior mean
+        y = f[:n] + p["noise_tau"] * rng.standard_normal((n, N))
+        model = LagrangianGP._condition(
+            dict(p), Xtr[0], Xtr[1], Xtr[2], y, np.zeros((n, N)), np.broadcast_to(np.eye(N), (n, N, N)),
+            np.zeros(N), np.zeros(N + 1), True, None, None, {})
+        if d == 0:
+            bound = model.torque_error_bound(*Xte, delta=delta)  # covariance does not depend on y
+        err = np.linalg.norm(model.inverse_dynamics(*Xte)[0] - f[n:], axis=1)
+        covered += bool(np.all(err <= bound))
+        pointwise.append(np.mean(err <= bound))
+    coverage = covered / draws
+    print(f"uniform coverage at δ = {delta}: {coverage:.3f} (pointwise {np.mean(pointwise):.4f})")
+    assert coverage >= 1 - delta
+    del J
+
+
+# --- persistence ---------------------------------------------------------------------------------
+def test_save_load_round_trip(tmp_path, conservative, dissipative):
+    model, _ = conservative
+    model.save(tmp_path / "m.npz")
+    back = LagrangianGP.load(tmp_path / "m.npz")
+    rng = np.random.default_rng(2)
+    q, v, a = rng.uniform(-1, 1, (3, 5, 2))
+    assert np.array_equal(back.inverse_dynamics(q, v, a)[0], model.inverse_dynamics(q, v, a)[0])
+    assert np.array_equal(back.mass_matrix(q), model.mass_matrix(q))
+    np.testing.assert_allclose(back.torque_variance(q, v, a), model.torque_variance(q, v, a), atol=1e-14)
+    for k, val in model.hyperparameters.items():
+        assert np.array_equal(back.hyperparameters[k], val)
+
+    dmodel, _ = dissipative
+    dmodel.save(tmp_path / "d.npz")
+    with pytest.raises(ValueError, match="prior"):
+        LagrangianGP.load(tmp_path / "d.npz")
+    back = LagrangianGP.load(tmp_path / "d.npz", prior=dmodel.prior)
+    assert np.array_equal(back.gravity(q), dmodel.gravity(q))
+
+    (tmp_path / "junk.npz").write_bytes(b"\x00garbage")
+    with pytest.raises(ValueError, match="corrupt"):
+        LagrangianGP.load(tmp_path / "junk.npz")
+    np.savez(tmp_path / "foreign.npz", header=np.array('{"format": "other"}'))
+    with pytest.raises(ValueError, match="not a LagrangianGP"):
+        LagrangianGP.load(tmp_path / "foreign.npz")
+    raw = dict(np.load(tmp_path / "m.npz"))
+    del raw["alpha"]
+    np.savez(tmp_path / "trunc.npz", **raw)
+    with pytest.raises(ValueError, match="alpha"):
+        LagrangianGP.load(tmp_path / "trunc.npz")
+
+
+# --- bad input -------------------------------------------------------------------------------------
+def test_bad_input_names_the_argument(conservative):
+    model, (q, v, a, tau) = conservative
+    bad = q.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(ValueError, match="q: expected finite"):
+        LagrangianGP.fit(bad, v, a, tau)
+    with pytest.raises(ValueError, match="tau"):
+        LagrangianGP.fit(q, v, a, tau[:, :1])
+    with pytest.raises(ValueError, match="vdot"):
+        LagrangianGP.fit(q, v, a[:-1], tau)
+    with pytest.raises(ValueError, match="at least 2 samples"):
+        LagrangianGP.fit(q[:1], v[:1], a[:1], tau[:1])
+    with pytest.raises(ValueError, match="dissipation"):
+        LagrangianGP.fit(q, v, a, tau, dissipation="sticky")
+    with pytest.raises(TypeError, match="prior"):
+        LagrangianGP.fit(q, v, a, tau, prior=object())
+    with pytest.raises(ValueError, match=r"q: expected shape \(2,\)"):
+        model.mass_matrix(np.zeros(3))
+    with pytest.raises(ValueError, match="v: expected finite"):
+        model.bias_term(np.zeros(2), np.array([np.inf, 0.0]))
+    with pytest.raises(ValueError, match="vdot"):
+        model.inverse_dynamics(np.zeros((4, 2)), np.zeros((4, 2)), np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="q"):
+        model.compile().mass_matrix(np.zeros(7))
