@@ -26,16 +26,17 @@ from __future__ import annotations
 import numpy as np
 from pydrake.autodiffutils import AutoDiffXd, ExtractGradient, ExtractValue, InitializeAutoDiff
 from pydrake.multibody.plant import MultibodyPlant
-from pydrake.multibody.tree import MultibodyForces_
+from pydrake.multibody.tree import JointIndex, MultibodyForces_
 
 __all__ = ["MultibodyModel"]
 
 
 def _check(name, x, n):
-    x = np.asarray(x, dtype=float)
-    if x.shape[-1:] != (n,) or x.ndim > 2:
+    if type(x) is not np.ndarray or x.dtype != np.float64:
+        x = np.asarray(x, dtype=float)
+    if x.shape != (n,) and (x.ndim != 2 or x.shape[1] != n):
         raise ValueError(f"{name}: expected shape ({n},) or (batch, {n}), found {x.shape}")
-    if not np.all(np.isfinite(x)):
+    if not np.isfinite(x).all():
         raise ValueError(f"{name}: expected finite values, found non-finite entries")
     return x
 
@@ -47,13 +48,15 @@ def _batched(*names):
         def method(self, *args):
             if len(args) != len(names):
                 raise TypeError(f"{fn.__name__}: expected arguments {names}, found {len(args)}")
-            arrs = [_check(name, a, self.num_dof) for name, a in zip(names, args)]
-            if all(a.ndim == 1 for a in arrs):
+            n = self.num_dof
+            arrs = [_check(name, a, n) for name, a in zip(names, args)]
+            ndims = {a.ndim for a in arrs}
+            if ndims == {1}:
                 return fn(self, *arrs)
             batch = arrs[0].shape[0]
-            if any(a.shape != (batch, self.num_dof) for a in arrs):
-                raise ValueError(f"{', '.join(names)}: expected all ({self.num_dof},) or all "
-                                 f"(batch, {self.num_dof}), found {[a.shape for a in arrs]}")
+            if ndims != {2} or any(a.shape[0] != batch for a in arrs):
+                raise ValueError(f"{', '.join(names)}: expected all ({n},) or all "
+                                 f"(batch, {n}), found {[a.shape for a in arrs]}")
             outs = [fn(self, *row) for row in zip(*arrs)]
             if isinstance(outs[0], tuple):
                 return tuple(np.stack(o) for o in zip(*outs))
@@ -90,11 +93,21 @@ class MultibodyModel:
         self._ad_plant = plant.ToAutoDiffXd()
         self._ad_context = self._ad_plant.CreateDefaultContext()
         self._n = self.num_dof
+        self._zero = np.zeros(self._n)
+        # Joint damping coefficients per velocity, and whether the plant has no force element
+        # besides gravity (then tau_f = D v exactly; the compiled evaluator uses this shortcut).
+        self.joint_damping = np.zeros(self._n)
+        for i in range(plant.num_joints()):
+            joint = plant.get_joint(JointIndex(i))
+            if joint.num_velocities():
+                start = joint.velocity_start()
+                self.joint_damping[start:start + joint.num_velocities()] = joint.default_damping_vector()
+        self.only_joint_damping = plant.num_force_elements() == 1
 
     # --- internals -------------------------------------------------------------------------
     def _set(self, q, v=None):
         self.plant.SetPositions(self._context, q)
-        self.plant.SetVelocities(self._context, np.zeros(self._n) if v is None else v)
+        self.plant.SetVelocities(self._context, self._zero if v is None else v)
 
     def _force_elements(self):
         self.plant.CalcForceElementsContribution(self._context, self._forces)
@@ -133,7 +146,7 @@ class MultibodyModel:
         """``tau_f(q, v)`` (N,): torque spent on joint damping, ``tau_f = D v`` (adds to tau)."""
         self._set(q, v)
         f_v = self._force_elements()
-        self.plant.SetVelocities(self._context, np.zeros(self._n))
+        self.plant.SetVelocities(self._context, self._zero)
         f_0 = self._force_elements()
         return -(f_v - f_0)
 
@@ -220,10 +233,15 @@ class _CompiledMultibodyModel:
         self._forces = MultibodyForces_[float](plant)
         self._zero = np.zeros(self.num_dof)
         self._eye = np.eye(self.num_dof)
+        self._damping = model.joint_damping.copy()
+        self._simple = model.only_joint_damping
         self.mass_matrix_derivative = model.mass_matrix_derivative
         self.forward_dynamics_jacobian = model.forward_dynamics_jacobian
 
     def _elements(self):
+        """Generalized force of the force elements (joint damping, springs) at the context's state."""
+        if self._simple:
+            return -self._damping * self.plant.GetVelocities(self._context)
         self.plant.CalcForceElementsContribution(self._context, self._forces)
         return self._forces.generalized_forces()
 
@@ -249,10 +267,14 @@ class _CompiledMultibodyModel:
 
     def gravity(self, q):
         self.plant.SetPositions(self._context, q)
+        if self._simple:
+            return -self.plant.CalcGravityGeneralizedForces(self._context)
         self.plant.SetVelocities(self._context, self._zero)
         return -self.plant.CalcGravityGeneralizedForces(self._context) - self._elements()
 
     def dissipation(self, q, v):
+        if self._simple:
+            return self._damping * v
         self.plant.SetPositions(self._context, q)
         self.plant.SetVelocities(self._context, v)
         f_v = self._elements().copy()

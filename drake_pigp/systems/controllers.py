@@ -14,7 +14,9 @@ stable solution and, started on the reference, the arm stays on it).
 ``C^(q, qd) qd_d`` is computed without forming ``C``: for a bias term that is the Christoffel
 quadratic form ``b(q, v) = C(q, v) v = Gamma_q(v, v)`` (symmetric in its two slots),
 polarization gives ``C(q, a) b = Gamma_q(a, b) = [b(q, a + b) - b(q, a - b)] / 4`` exactly —
-two bias-term calls instead of the ``dM/dq`` tensor (``coriolis="polarization"``, default).
+two bias-term calls instead of the ``dM/dq`` tensor (``coriolis="polarization"``, default;
+with a compiled model's ``dynamics_terms(q, v) -> (M, C v, g)`` the first call also yields ``M``
+and ``g`` from one shared kernel evaluation).
 ``coriolis="matrix"`` uses ``model.coriolis_matrix(q, qd) @ qd_d`` instead.
 
 Ports: inputs ``"state"`` ``[q; qd]`` (2N), ``"desired_state"`` ``[q_d; qd_d]`` (2N),
@@ -64,6 +66,8 @@ class AugmentedPDController(LeafSystem):
                              if use_dissipation else None)
         self._dissipation_at_desired = dissipation_at == "desired"
         self._polarization = coriolis == "polarization"
+        # Optional fast path of compiled models: dynamics_terms(q, v) -> (M, C(q, v) v, g).
+        self._terms = getattr(self._evaluator, "dynamics_terms", None)
         self._guard = NonFiniteGuard("AugmentedPDController")
         self._last_tau = np.zeros(n)
 
@@ -88,11 +92,16 @@ class AugmentedPDController(LeafSystem):
         n, ev = self._n, self._evaluator
         q, qd = x[:n], x[n:]
         q_d, qd_d = x_d[:n], x_d[n:]
-        if self._polarization:
-            c_qd_d = 0.25 * (ev.bias_term(q, qd + qd_d) - ev.bias_term(q, qd - qd_d))
+        if self._polarization and self._terms is not None:
+            # One shared kernel pass for (M, b(q, qd + qd_d), g), one more for b(q, qd - qd_d).
+            M, b_plus, g = self._terms(q, qd + qd_d)
+            tau = M @ qdd_d + 0.25 * (b_plus - ev.bias_term(q, qd - qd_d)) + g
         else:
-            c_qd_d = ev.coriolis_matrix(q, qd) @ qd_d
-        tau = ev.mass_matrix(q) @ qdd_d + c_qd_d + ev.gravity(q)
+            if self._polarization:
+                c_qd_d = 0.25 * (ev.bias_term(q, qd + qd_d) - ev.bias_term(q, qd - qd_d))
+            else:
+                c_qd_d = ev.coriolis_matrix(q, qd) @ qd_d
+            tau = ev.mass_matrix(q) @ qdd_d + c_qd_d + ev.gravity(q)
         if self._dissipation is not None:
             tau = tau + self._dissipation(q, qd_d if self._dissipation_at_desired else qd)
         return tau - self._kp @ (q - q_d) - self._kd @ (qd - qd_d)

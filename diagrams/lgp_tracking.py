@@ -1,0 +1,312 @@
+"""L-GP-based tracking control of the unit two-link (seed 001, "L-GP-based Tracking Control").
+
+Seed ``001_4e261a0bf7300cac.txt``: the augmented PD law
+
+    tau = M^(q) qdd_d + C^(q, qd) qd_d + g^(q) [+ tau^_f(q, qd_d)] - K_p e - K_d edot
+
+with ``K_p = K_d = 10 I`` tracks ``q_d(t) = pi/2 sin t`` on both joints from
+``x0 = [pi/4, pi/4, 0, 0]`` for 20 s, once with each model:
+
+* **parametric** -- a ``MultibodyModel`` of the two-link whose parameters are off by ±50 %
+  (masses ``(1.5, 0.5)`` kg, lengths ``(1.5, 0.5)`` m, dampings ``(0.5, 1.5)`` N m s/rad);
+* **L-GP** -- ``LagrangianGP.fit(..., prior=<the parametric model>, dissipation="viscous")`` on
+  ``D = 34`` noisy samples (``sigma_tau = 0.1 N m``, ``sigma_alpha = pi/180 rad/s^2``);
+* **exact** -- a ``MultibodyModel`` of the ground truth (the best any model can do).
+
+Ground truth: the unit two-link ``MultibodyPlant`` (m = 1 kg, l = 1 m uniform rods, g = 10,
+joint damping 1 N m s/rad), continuous, simulated by Drake's error-controlled RK3.
+
+Training data (what a robot logs on its first run): the same task executed once with the
+parametric controller on the true plant; 34 samples equidistant over its first ``4 pi`` s, the
+applied torque ``tau`` with noise ``N(0, 0.1^2)`` and the true acceleration ``qdd`` (from the
+plant) with noise ``N(0, (pi/180)^2)``; ``q`` and ``qd`` exact. The parametric controller leaves the
+reference by ~0.3 rad, so the samples cover a neighbourhood of the task, not the task itself.
+
+Figures (``--out DIR`` writes ``DIR/lgp_tracking.json``): ``err_l2_*`` = RMS over time of
+``||[e, edot]||`` for ``t >= 10 s`` (trapezoid over the per-step log), ``err_max_*`` its maximum, ``tau_rms_*``
+the RMS torque norm, ``realtime_factor`` = simulated time / wall time of the L-GP closed loop
+(timed without visualisation; ``--meshcat`` replays the L-GP loop afterwards as a recording),
+the fit time and the models' errors against the ground truth along the reference
+(``model_tau_rms_*`` N m, ``mass_rel_err_*`` relative Frobenius, ``gravity_rms_*`` N m).
+
+    python -m diagrams.lgp_tracking --out out/lgp_tracking
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from diagrams._common import Timer, make_parser, new_figure, progress, start_meshcat, write_report
+
+NAME = "lgp_tracking"
+AMPLITUDE = np.pi / 2
+X0 = np.array([np.pi / 4, np.pi / 4, 0.0, 0.0])
+KP = KD = 10.0
+NUM_SAMPLES = 34
+SIGMA_TAU = 0.1
+SIGMA_ALPHA = np.pi / 180
+DATA_HORIZON = 4 * np.pi
+PRIOR = dict(masses=(1.5, 0.5), lengths=(1.5, 0.5), damping=(0.5, 1.5))
+METRIC_START = 10.0
+
+
+def reference(t):
+    """``(q_d, qd_d, qdd_d)`` of ``q_d = pi/2 sin t`` on both joints; ``t`` scalar or (m,)."""
+    t = np.asarray(t, dtype=float)
+    s, c = np.sin(t)[..., None] * np.ones(2), np.cos(t)[..., None] * np.ones(2)
+    return AMPLITUDE * s, AMPLITUDE * c, -AMPLITUDE * s
+
+
+def _sine_reference_system():
+    from pydrake.systems.framework import LeafSystem
+
+    class SineReference(LeafSystem):
+        """Outputs "desired_state" [q_d; qd_d] (4) and "desired_acceleration" qdd_d (2)."""
+
+        def __init__(self):
+            super().__init__()
+            self.DeclareVectorOutputPort("desired_state", 4, self._state,
+                                         prerequisites_of_calc={self.time_ticket()})
+            self.DeclareVectorOutputPort("desired_acceleration", 2, self._accel,
+                                         prerequisites_of_calc={self.time_ticket()})
+
+        def _state(self, context, out):
+            t = context.get_time()
+            a, b = AMPLITUDE * np.sin(t), AMPLITUDE * np.cos(t)
+            out.SetFromVector(np.array([a, a, b, b]))
+
+        def _accel(self, context, out):
+            a = -AMPLITUDE * np.sin(context.get_time())
+            out.SetFromVector(np.array([a, a]))
+
+    return SineReference()
+
+
+def closed_loop(model, duration, *, meshcat=None, accuracy=1e-4):
+    """Simulate the augmented-PD loop with ``model`` on the true plant.
+
+    The state is logged at every integrator step (so logging forces no extra step boundaries);
+    the torque is recomputed from the logged states with the controller's own ``control_law``
+    after the run, so the timed ``AdvanceTo`` contains only the closed loop itself.
+
+    Returns a dict with ``t`` (m,), ``x`` (4, m), ``tau`` (2, m), ``wall`` (s of ``AdvanceTo``),
+    ``steps``, ``derivative_evaluations`` and the controller's non-finite input count.
+    """
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import VectorLogSink
+
+    from drake_pigp.plants import make_two_link_plant
+    from drake_pigp.systems import AugmentedPDController
+
+    builder = DiagramBuilder()
+    plant = make_two_link_plant(builder=builder) if meshcat is not None else \
+        builder.AddSystem(make_two_link_plant())
+    ctrl = builder.AddSystem(AugmentedPDController(model, KP, KD))
+    ref = builder.AddSystem(_sine_reference_system())
+    builder.Connect(plant.get_state_output_port(), ctrl.GetInputPort("state"))
+    builder.Connect(ref.GetOutputPort("desired_state"), ctrl.GetInputPort("desired_state"))
+    builder.Connect(ref.GetOutputPort("desired_acceleration"), ctrl.GetInputPort("desired_acceleration"))
+    builder.Connect(ctrl.GetOutputPort("tau"), plant.get_actuation_input_port())
+    x_log = builder.AddSystem(VectorLogSink(4))  # publish_period 0: every integrator step
+    builder.Connect(plant.get_state_output_port(), x_log.get_input_port())
+    if meshcat is not None:
+        from pydrake.geometry import MeshcatVisualizer
+
+        MeshcatVisualizer.AddToBuilder(builder, builder.GetSubsystemByName("scene_graph"), meshcat)
+    diagram = builder.Build()
+
+    simulator = Simulator(diagram)
+    context = simulator.get_mutable_context()
+    plant.SetPositionsAndVelocities(plant.GetMyMutableContextFromRoot(context), X0)
+    integrator = simulator.get_mutable_integrator()
+    integrator.set_target_accuracy(accuracy)
+    simulator.Initialize()
+    if meshcat is not None:
+        meshcat.StartRecording()
+    start = time.perf_counter()
+    simulator.AdvanceTo(duration)
+    wall = time.perf_counter() - start
+    if meshcat is not None:
+        meshcat.StopRecording()
+        meshcat.PublishRecording()
+    log = x_log.FindLog(context)
+    t, x = log.sample_times().copy(), log.data().copy()
+    q_d, qd_d, qdd_d = reference(t)
+    tau = np.stack([ctrl.control_law(x[:, k], np.r_[q_d[k], qd_d[k]], qdd_d[k])
+                    for k in range(t.size)], axis=1)
+    return {"t": t, "x": x, "tau": tau, "wall": wall,
+            "steps": integrator.get_num_steps_taken(),
+            "derivative_evaluations": integrator.get_num_derivative_evaluations(),
+            "nonfinite": ctrl.nonfinite_count}
+
+
+def collect_data(true_model, prior_model, rng):
+    """34 noisy samples of the parametric controller's run on the true plant (module docstring)."""
+    run = closed_loop(prior_model, DATA_HORIZON, accuracy=1e-6)
+    t_s = np.linspace(0.0, DATA_HORIZON, NUM_SAMPLES, endpoint=False)
+    # Per-step log (steps of a few ms): interpolate the state at the sample times (error
+    # ~1e-5 rad, far below the noise); the applied torque is the controller's law at that state
+    # and qdd the true plant's response to it, so each (q, qd, qdd, tau) is exact physics.
+    x = np.stack([np.interp(t_s, run["t"], row) for row in run["x"]], axis=1)
+    q, v = x[:, :2], x[:, 2:]
+    ctrl_model = prior_model
+    q_d, qd_d, qdd_d = reference(t_s)
+    from drake_pigp.systems import AugmentedPDController
+
+    law = AugmentedPDController(ctrl_model, KP, KD).control_law
+    tau = np.stack([law(x[k], np.r_[q_d[k], qd_d[k]], qdd_d[k]) for k in range(NUM_SAMPLES)])
+    vdot = true_model.forward_dynamics(q, v, tau)
+    return (q, v, vdot + SIGMA_ALPHA * rng.standard_normal(vdot.shape),
+            tau + SIGMA_TAU * rng.standard_normal(tau.shape))
+
+
+def model_errors(model, true_model, num=200):
+    """Torque RMS (N m), relative mass-matrix error and gravity RMS along the reference.
+
+    The model torque is ``M q̈ + C q̇ + g + tau_f`` from the protocol pieces (no covariance).
+    """
+    t = np.linspace(0.0, 2 * np.pi, num, endpoint=False)
+    q, v, a = reference(t)
+    tau_true = true_model.inverse_dynamics(q, v, a)[0]
+    ev = model.compile() if callable(getattr(model, "compile", None)) else model
+    M_hat = np.stack([ev.mass_matrix(x) for x in q])
+    g_hat = np.stack([ev.gravity(x) for x in q])
+    tau_hat = np.stack([M_hat[k] @ a[k] + ev.bias_term(q[k], v[k]) + g_hat[k]
+                        + ev.dissipation(q[k], v[k]) for k in range(num)])
+    M_true = true_model.mass_matrix(q)
+    return {
+        "tau_rms": float(np.sqrt(np.mean(np.sum((tau_hat - tau_true) ** 2, axis=1)))),
+        "mass_rel_err": float(np.linalg.norm(M_hat - M_true) / np.linalg.norm(M_true)),
+        "gravity_rms": float(np.sqrt(np.mean(np.sum((g_hat - true_model.gravity(q)) ** 2, axis=1)))),
+    }
+
+
+def _time_rms(t, y):
+    """RMS over time of samples ``y`` at (non-uniform) times ``t`` (trapezoid rule)."""
+    if t.size < 2:
+        return float(np.sqrt(np.mean(y**2)))
+    return float(np.sqrt(np.trapezoid(y**2, t) / (t[-1] - t[0])))
+
+
+def tracking_metrics(run):
+    """``||[e, edot]||`` over time; L2 (time RMS) and max for ``t >= 10 s`` (or the second half)."""
+    t, x = run["t"], run["x"]
+    q_d, qd_d, _ = reference(t)
+    err = np.vstack([x[:2] - q_d.T, x[2:] - qd_d.T])
+    norm = np.linalg.norm(err, axis=0)
+    late = t >= min(METRIC_START, 0.5 * t[-1])
+    tau_norm = np.linalg.norm(run["tau"], axis=0)
+    return {"err_norm": norm, "err_l2": _time_rms(t[late], norm[late]),
+            "err_max": float(norm[late].max()), "tau_rms": _time_rms(t[late], tau_norm[late]),
+            "tau_max": float(tau_norm.max()), "metric_start": float(t[late][0])}
+
+
+def plots(runs, metrics):
+    colors = {"parametric": "tab:red", "lgp": "tab:blue", "exact": "tab:green"}
+    styles = {"parametric": dict(lw=1.2), "lgp": dict(lw=2.2, alpha=0.8),
+              "exact": dict(lw=1.0, ls="--")}
+    labels = {"parametric": "parametric PD (±50 %)", "lgp": "L-GP PD", "exact": "exact-model PD"}
+    t = runs["exact"]["t"]
+    q_d = reference(t)[0]
+    fig_q, ax = new_figure(2, 1, figsize=(8, 5), sharex=True)
+    for j in range(2):
+        ax[j, 0].plot(t, q_d[:, j], color="k", ls=":", lw=1.5, label="reference $q_d$")
+        for key, run in runs.items():
+            ax[j, 0].plot(run["t"], run["x"][j], color=colors[key], label=labels[key], **styles[key])
+        ax[j, 0].set_ylabel(f"$q_{j + 1}$ [rad]")
+    ax[0, 0].legend(loc="lower center", bbox_to_anchor=(0.5, 1.12), ncol=4, fontsize=8)
+    ax[1, 0].set_xlabel("t [s]")
+    ax[0, 0].set_title("Joint angles: augmented PD, $K_p = K_d = 10 I$", pad=28)
+
+    fig_e, ax = new_figure(1, 1, figsize=(8, 3.5))
+    for key, run in runs.items():
+        ax[0, 0].semilogy(run["t"], np.maximum(metrics[key]["err_norm"], 1e-12), color=colors[key],
+                          label=f"{labels[key]}: L2(t≥10) = {metrics[key]['err_l2']:.3g}")
+    ax[0, 0].axvline(metrics["exact"]["metric_start"], color="gray", ls=":", lw=1)
+    ax[0, 0].set_xlabel("t [s]")
+    ax[0, 0].set_ylabel(r"$\|[e, \dot e]\|$")
+    ax[0, 0].legend(fontsize=8)
+    ax[0, 0].set_title("Tracking error norm")
+
+    fig_u, ax = new_figure(2, 1, figsize=(8, 5), sharex=True)
+    for j in range(2):
+        for key, run in runs.items():
+            ax[j, 0].plot(run["t"], run["tau"][j], color=colors[key], label=labels[key], **styles[key])
+        ax[j, 0].set_ylabel(rf"$\tau_{j + 1}$ [N m]")
+    ax[0, 0].legend(loc="lower center", bbox_to_anchor=(0.5, 1.12), ncol=3, fontsize=8)
+    ax[1, 0].set_xlabel("t [s]")
+    ax[0, 0].set_title("Joint torques", pad=28)
+    return {"lgp_tracking_angles": fig_q, "lgp_tracking_error": fig_e, "lgp_tracking_torque": fig_u}
+
+
+def main(argv=None):
+    parser = make_parser(NAME, default_duration=20.0, description=__doc__)
+    parser.add_argument("--accuracy", type=float, default=1e-4,
+                        help="RK3 target accuracy of the closed loops (default 1e-4: the tracking "
+                             "figures agree with 1e-6 to ~1e-5 relative)")
+    parser.add_argument("--restarts", type=int, default=3,
+                        help="L-GP marginal-likelihood restarts (default 3)")
+    parser.add_argument("--maxiter", type=int, default=200,
+                        help="L-BFGS-B iterations per restart (default 200)")
+    args = parser.parse_args(argv)
+    if not args.duration > 0:
+        parser.error(f"--duration: expected > 0, found {args.duration}")
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from drake_pigp.models import LagrangianGP
+    from drake_pigp.plants import MultibodyModel, make_two_link_plant
+
+    rng = np.random.default_rng(args.seed)
+    true_model = MultibodyModel(make_two_link_plant())
+    prior_model = MultibodyModel(make_two_link_plant(**PRIOR))
+
+    progress(f"collecting {NUM_SAMPLES} noisy samples from the parametric controller's run")
+    q, v, vdot, tau = collect_data(true_model, prior_model, rng)
+    progress("fitting the L-GP (marginal likelihood, restarts) ...")
+    with Timer() as fit_timer:
+        lgp = LagrangianGP.fit(q, v, vdot, tau, prior=prior_model, dissipation="viscous",
+                               seed=args.seed, restarts=args.restarts, maxiter=args.maxiter)
+    progress(f"fitted in {fit_timer.seconds:.1f} s: {lgp}")
+    compiled = lgp.compile()
+
+    figures = {"duration_s": args.duration, "seed": args.seed, "num_samples": NUM_SAMPLES,
+               "fit_time_s": fit_timer.seconds}
+    for key, model in (("parametric", prior_model), ("lgp", compiled), ("exact", true_model)):
+        for name, value in model_errors(model, true_model).items():
+            figures[f"model_{name}_{key}"] = value
+
+    meshcat = start_meshcat() if args.meshcat else None
+    runs, metrics = {}, {}
+    for key, model in (("parametric", prior_model), ("lgp", compiled), ("exact", true_model)):
+        progress(f"closed loop with the {key} model for {args.duration:g} s ...")
+        runs[key] = closed_loop(model, args.duration, accuracy=args.accuracy)
+        metrics[key] = tracking_metrics(runs[key])
+        progress(f"  {key}: wall {runs[key]['wall']:.2f} s, "
+                 f"{runs[key]['derivative_evaluations']} derivative evaluations")
+    if meshcat is not None:
+        progress("replaying the L-GP loop in meshcat (recording) ...")
+        closed_loop(compiled, args.duration, accuracy=args.accuracy, meshcat=meshcat)
+    for key in runs:
+        for name in ("err_l2", "err_max", "tau_rms", "tau_max"):
+            figures[f"{name}_{key}"] = metrics[key][name]
+    figures["metric_start_s"] = metrics["exact"]["metric_start"]
+    lgp_run = runs["lgp"]
+    figures["realtime_factor"] = args.duration / lgp_run["wall"]
+    figures["realtime_factor_parametric"] = args.duration / runs["parametric"]["wall"]
+    figures["realtime_factor_exact"] = args.duration / runs["exact"]["wall"]
+    figures["lgp_loop_us_per_derivative"] = 1e6 * lgp_run["wall"] / lgp_run["derivative_evaluations"]
+    figures["err_ratio_lgp_over_parametric"] = metrics["lgp"]["err_l2"] / metrics["parametric"]["err_l2"]
+    figures["meshcat"] = bool(meshcat is not None)
+    figures["nonfinite_inputs"] = sum(run["nonfinite"] for run in runs.values())
+    write_report(args.out, NAME, figures, plots=plots(runs, metrics),
+                 title="L-GP tracking control (seed 001): augmented PD, two-link")
+    return figures
+
+
+if __name__ == "__main__":
+    main()
