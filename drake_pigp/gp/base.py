@@ -91,7 +91,7 @@ def as_inputs(X, name: str = "X", *, dim: int | None = None):
         )
     if not is_tracer(X) and not bool(jnp.all(jnp.isfinite(X))):
         bad = np.argwhere(~np.isfinite(np.asarray(X)))
-        raise ValueError(f"{name}: expected finite values, found NaN or inf at index {tuple(bad[0])}")
+        raise ValueError(f"{name}: expected finite values, found NaN or inf at index {tuple(int(i) for i in bad[0])}")
     return X
 
 

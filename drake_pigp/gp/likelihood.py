@@ -38,6 +38,12 @@ __all__ = ["gaussian_log_likelihood", "naive_gaussian_log_likelihood", "cho_inve
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
 
+#: From this size on, ``K⁻¹`` in the likelihood's derivative comes from LAPACK ``dpotri``
+#: through a host callback; below it from two JAX triangular solves. The callback's fixed
+#: cost (a host round trip, waking BLAS threads outside XLA's pool) dominates small
+#: problems, its 3x fewer flops dominate large ones (``benchmarks/gp_core.py``).
+LAPACK_INVERSE_MIN_SIZE = 1000
+
 
 def _potri_host(L):
     """Host side of :func:`cho_inverse`: LAPACK dpotri on the lower factor ``L`` (C order)."""
@@ -51,6 +57,13 @@ def _potri_host(L):
     return np.asarray(inv)  # upper triangle (Fortran view) valid = lower triangle in C view
 
 
+def _cho_inverse_upper(L):
+    """Upper triangle of ``K⁻¹`` (the lower one is unspecified), from dpotri via a callback."""
+    n = L.shape[0]
+    shape = jax.ShapeDtypeStruct((n, n), jnp.float64)
+    return jax.pure_callback(_potri_host, shape, L, vmap_method="sequential")
+
+
 def cho_inverse(L, method: str = "lapack"):
     """``K⁻¹ = (L Lᵀ)⁻¹`` from the lower Cholesky factor ``L``, symmetric (n, n).
 
@@ -62,8 +75,7 @@ def cho_inverse(L, method: str = "lapack"):
         return cho_solve(L, jnp.eye(n, dtype=L.dtype))
     if method != "lapack":
         raise ValueError(f"method: expected 'lapack' or 'jax', found {method!r}")
-    shape = jax.ShapeDtypeStruct((n, n), jnp.float64)
-    A = jax.pure_callback(_potri_host, shape, L, vmap_method="sequential")
+    A = _cho_inverse_upper(L)
     # dpotri filled the upper triangle of its (Fortran) output: A[i, j] = K⁻¹[i, j] for i <= j.
     return jnp.triu(A) + jnp.triu(A, 1).T
 
@@ -79,22 +91,38 @@ def _lml_from_factor(L, r):
 def gaussian_log_likelihood(K, r):
     """``log N(r | 0, K)`` for a symmetric positive-definite ``K`` (n, n) and residual ``r`` (n,).
 
+    The derivative assumes SYMMETRIC perturbations ``dK`` (true whenever ``K = K(θ)`` is a
+    symmetric matrix function, as every Gram matrix is): the cotangent it returns for ``K``
+    is ``½(ααᵀ - K⁻¹)`` folded onto the upper triangle, which pairs with any symmetric
+    ``dK`` exactly as the symmetric gradient does.
+
     NaN (not an exception) if ``K`` is not positive definite — JAX's Cholesky returns NaN;
     callers that need a clear error factorise concrete matrices with
     :func:`drake_pigp.gp.linalg.cholesky` first.
     """
-    L = jnp.linalg.cholesky(K)
+    L = _cholesky(K)
     return _lml_from_factor(L, r)[0]
+
+
+def _cholesky(K):
+    # K is symmetric by construction: skip JAX's (K + Kᵀ)/2, an extra O(n²) transpose pass.
+    return jax.lax.linalg.cholesky(K, symmetrize_input=False)
 
 
 @gaussian_log_likelihood.defjvp
 def _gaussian_log_likelihood_jvp(primals, tangents):
     K, r = primals
     dK, dr = tangents
-    L = jnp.linalg.cholesky(K)
+    L = _cholesky(K)
     value, alpha = _lml_from_factor(L, r)
-    K_inv = cho_inverse(L)
-    dvalue = 0.5 * jnp.dot(alpha, dK @ alpha) - 0.5 * jnp.sum(K_inv * dK) - jnp.dot(alpha, dr)
+    # tr(K⁻¹ dK) = Σ_ij W_ij dK_ij for SYMMETRIC dK, with W = K⁻¹ on the diagonal, 2 K⁻¹
+    # above it, 0 below: only dpotri's upper triangle is read and no transpose is needed.
+    n = K.shape[0]
+    A = _cho_inverse_upper(L) if n >= LAPACK_INVERSE_MIN_SIZE else cho_solve(L, jnp.eye(n, dtype=L.dtype))
+    row = jax.lax.broadcasted_iota(jnp.int32, (n, n), 0)
+    col = jax.lax.broadcasted_iota(jnp.int32, (n, n), 1)
+    W = jnp.where(col > row, 2.0 * A, jnp.where(col == row, A, 0.0))
+    dvalue = 0.5 * jnp.dot(alpha, dK @ alpha) - 0.5 * jnp.sum(W * dK) - jnp.dot(alpha, dr)
     return value, dvalue
 
 
