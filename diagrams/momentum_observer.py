@@ -1,0 +1,532 @@
+"""L-GP-based momentum observers on a simulated 7-DoF KUKA iiwa 14 (seed 001, "L-GP-MOs").
+
+Seed ``001_4e261a0bf7300cac.txt`` ("L-GP-based Momentum Observers", Evangelisti & Hirche, IEEE
+T-RO 40, 2024): four generalized-momentum observers, all fed the same measured signals, estimate
+the external joint torque; the table reports the standard deviation of the estimation error
+``r - tau_ext`` without and with an external torque (seed: 0.7785 / 0.6330 / 0.5699 / 0.4672 N m
+and 0.8986 / 0.7151 / 0.6475 / 0.5697 N m).
+
+The simulated "real robot" (ground truth, a continuous ``MultibodyPlant``):
+
+* link inertials of the published iiwa 14 model (``make_iiwa14_plant``, scale 1);
+* drive effects that no link-parameter model contains: reflected rotor inertia (armature
+  ``I_a``, added to the diagonal of ``M`` by Drake's actuator ``rotor_inertia``) and a
+  Stribeck-Coulomb friction ``tau_fc = -(F_c + (F_s - F_c) exp(-(v/v_s)^2)) tanh(v/eps)``
+  (a ``SymbolicVectorSystem`` into the plant's ``applied_generalized_force`` port), beside the
+  plant's own viscous joint damping ``D_v``;
+* the external torque ``tau_ext(t)``: contact-like pulses (smooth 60 ms ramps, 0.3-0.9 s holds,
+  random per-joint amplitudes) added into the same ``applied_generalized_force`` port.
+
+The arm is driven along a Fourier excitation (:mod:`drake_pigp.models.excitation`) by Drake's
+``InverseDynamicsController`` on the manufacturer model (computed torque plus PD). Measurements
+at 1 kHz: ``q`` (+ N(0, 1e-4 rad)), ``qd`` (+ N(0, 2e-3 rad/s)), ``qdd`` (+ N(0, 0.05 rad/s^2), for
+learning only) and the motor torque ``tau_m`` (+ N(0, 0.05 N m)).
+
+Observers (``MomentumObserver`` with gain ``K_O``, all replaying the same measured ``[q; qd]`` and
+``tau_m`` through zero-order holds, fixed-step RK2 at 1 ms):
+
+1. **nominal** -- the manufacturer model: link masses and inertias off by a random factor in
+   [0.75, 1.25] per link (seeded), no friction, no armature;
+2. **parametric** -- the manufacturer model with identified parameters: one scale factor per link
+   (mass and rotational inertia together) and per-joint viscous ``D_v`` and Coulomb ``F_c`` (tanh,
+   the same ``eps``), by linear least squares against ``tau_m`` on the training excitation
+   (:mod:`drake_pigp.models.identification`);
+3. **static L-GP** -- ``LagrangianGP`` with the manufacturer model as prior and viscous-Coulomb
+   dissipation, fitted on ``n`` samples of the same training excitation (``--samples``, default 400,
+   equidistant in time; the marginal-likelihood optimisation is the L-GP's own);
+4. **Σ-adaptive L-GP** -- the same model with ``adaptive=True`` (gain lowered where the L-GP's
+   torque posterior variance is large; see ``MomentumObserver``).
+
+Metric, on a validation excitation different from the training one (another random Fourier
+series), after a 1 s start-up: ``std = sqrt(mean_j std_t(r_j - tau_ext,j)^2)`` -- the RMS over
+the 7 joints of the per-joint standard deviation over time (N m). The RMS error (bias included)
+is reported too (``rms_*``).
+
+    python -m diagrams.momentum_observer --out out/momentum_observer
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+def _DriveFriction(friction, n):
+    """A LeafSystem: input "state" [q; v] (2n), output "tau" = -friction.torque(v) (n)."""
+    from pydrake.systems.framework import LeafSystem
+
+    class DriveFriction(LeafSystem):
+        def __init__(self):
+            super().__init__()
+            self._in = self.DeclareVectorInputPort("state", 2 * n)
+            self.DeclareVectorOutputPort("tau", n, self._calc)
+
+        def _calc(self, context, output):
+            v = self._in.Eval(context)[n:]
+            output.SetFromVector(-friction.torque(v))
+
+    return DriveFriction()
+
+
+from diagrams._common import Timer, make_parser, new_figure, progress, start_meshcat, write_report
+
+NUM_DOF = 7
+#: Home pose of the excitation (rad): elbow bent, wrist up, away from singularities.
+HOME = np.array([0.0, 0.6, 0.0, -1.2, 0.0, 0.8, 0.0])
+
+
+@dataclass
+class RobotTruth:
+    """Drive effects of the simulated "real" arm beyond the published link inertials."""
+
+    viscous: np.ndarray = field(default_factory=lambda: np.array([0.8, 0.8, 0.5, 0.5, 0.3, 0.2, 0.2]))
+    coulomb: np.ndarray = field(default_factory=lambda: np.array([1.5, 1.5, 1.0, 1.0, 0.6, 0.4, 0.3]))
+    stribeck: np.ndarray = field(default_factory=lambda: np.array([2.2, 2.2, 1.5, 1.5, 0.9, 0.6, 0.45]))
+    stribeck_velocity: float = 0.1
+    coulomb_width: float = 0.02
+    armature: np.ndarray = field(default_factory=lambda: np.array([0.4, 0.4, 0.2, 0.2, 0.1, 0.05, 0.05]))
+
+    def exact_friction(self):
+        """An :class:`ExtraFriction` with this truth's Stribeck-Coulomb law (for exact models)."""
+        return ExtraFriction(self.coulomb, self.coulomb_width, self.stribeck, self.stribeck_velocity)
+
+
+@dataclass
+class Noise:
+    """Measurement noise standard deviations."""
+
+    q: float = 1e-4
+    v: float = 2e-3
+    vdot: float = 0.05
+    tau: float = 0.05
+
+
+class ExtraFriction:
+    """Adds a per-joint Coulomb (optionally Stribeck) friction to a model's ``dissipation``.
+
+    ``tau_f = base.dissipation(q, v) + (F_c + (F_s - F_c) exp(-(v/v_s)^2)) tanh(v / eps)``
+    (sign: adds to tau, as in the model protocol); every other attribute is the base model's.
+    """
+
+    def __init__(self, coulomb, width, stribeck=None, stribeck_velocity=0.1):
+        self.coulomb = np.asarray(coulomb, dtype=float)
+        self.stribeck = self.coulomb if stribeck is None else np.asarray(stribeck, dtype=float)
+        self.width = float(width)
+        self.stribeck_velocity = float(stribeck_velocity)
+
+    def torque(self, v):
+        v = np.asarray(v, dtype=float)
+        level = self.coulomb + (self.stribeck - self.coulomb) * np.exp(-(v / self.stribeck_velocity) ** 2)
+        return level * np.tanh(v / self.width)
+
+    def wrap(self, model):
+        return _FrictionModel(model, self)
+
+
+class _FrictionModel:
+    def __init__(self, base, friction):
+        self._base = base
+        self._friction = friction
+        self.num_dof = base.num_dof
+
+    def __getattr__(self, name):
+        if name == "compile":  # a compiled base keeps the extra friction
+            base_compile = getattr(self._base, "compile")
+            return lambda: _FrictionModel(base_compile(), self._friction)
+        return getattr(self._base, name)
+
+    def dissipation(self, q, v):
+        return self._base.dissipation(q, v) + self._friction.torque(v)
+
+    def inverse_dynamics(self, q, v, vdot):
+        tau, cov = self._base.inverse_dynamics(q, v, vdot)
+        return tau + self._friction.torque(v), cov
+
+    def forward_dynamics(self, q, v, tau):
+        return self._base.forward_dynamics(q, v, np.asarray(tau) - self._friction.torque(v))
+
+
+# ------------------------------------------------------------------------------------------
+# Scenario: excitation trajectories and external torque pulses
+# ------------------------------------------------------------------------------------------
+def excitation(seed, *, amplitude=(0.9, 0.5, 0.9, 0.6, 0.9, 0.7, 1.0), velocity_limit=1.2,
+               base_frequency=2 * np.pi / 10.0, num_harmonics=5):
+    """A random Fourier excitation about :data:`HOME` (period 10 s by default)."""
+    from drake_pigp.models.excitation import random_fourier_trajectory
+
+    return random_fourier_trajectory(NUM_DOF, num_harmonics=num_harmonics,
+                                     base_frequency=base_frequency, q0=HOME,
+                                     position_amplitude=np.asarray(amplitude),
+                                     velocity_limit=velocity_limit, rng=seed)
+
+
+def contact_pulses(t, seed, *, peak=(12.0, 12.0, 8.0, 8.0, 4.0, 2.5, 1.5), first=1.5, spacing=2.0,
+                   ramp=0.06):
+    """``tau_ext(t)`` (n, 7): contact-like pulses, one every ``spacing`` s from ``first`` s.
+
+    Each pulse has a smooth (raised-cosine) onset and release of ``ramp`` s, a hold of 0.3-0.9 s and
+    a random direction: amplitude_j = U(-1, 1) * ``peak``_j N m (the same seed gives the same pulses).
+    """
+    rng = np.random.default_rng(seed)
+    t = np.asarray(t, dtype=float)
+    tau = np.zeros((t.size, NUM_DOF))
+    start = first
+    peak = np.asarray(peak, dtype=float)
+    while start < t[-1]:
+        hold = rng.uniform(0.3, 0.9)
+        amp = rng.uniform(-1.0, 1.0, NUM_DOF) * peak
+        s = np.clip((t - start) / ramp, 0.0, 1.0)
+        e = np.clip((start + ramp + hold + ramp - t) / ramp, 0.0, 1.0)
+        shape = 0.5 * (1 - np.cos(np.pi * np.minimum(s, e)))
+        tau += shape[:, None] * amp
+        start += spacing + rng.uniform(-0.3, 0.3)
+    return tau
+
+
+# ------------------------------------------------------------------------------------------
+# Ground truth simulation
+# ------------------------------------------------------------------------------------------
+def manufacturer_scale(seed):
+    """Per-link factors in [0.75, 1.25] of the manufacturer model's masses and inertias."""
+    return np.random.default_rng(10_000 + seed).uniform(0.75, 1.25, NUM_DOF)
+
+
+def simulate_truth(traj, duration, *, truth: RobotTruth, controller_scale, tau_ext=None,
+                   dt=1e-3, meshcat=None, label=""):
+    """Simulate the "real" arm tracking ``traj`` for ``duration`` s; log at ``dt``.
+
+    Returns a dict of arrays: ``t`` (K,), ``q``, ``v``, ``vdot``, ``tau_m``, ``tau_ext`` (K, 7).
+    ``tau_ext``: None or a callable ``t (K,) -> (K, 7)``.
+    """
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.controllers import InverseDynamicsController
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import Adder, Demultiplexer, TrajectorySource, VectorLogSink
+    from pydrake.trajectories import PiecewisePolynomial
+    from pydrake.multibody.tree import JointActuatorIndex
+
+    from drake_pigp.plants import make_iiwa14_plant
+
+    n = NUM_DOF
+    builder = DiagramBuilder()
+    if meshcat is not None:
+        plant = make_iiwa14_plant(friction=True, damping=truth.viscous, builder=builder)
+        from pydrake.geometry import MeshcatVisualizer
+
+        scene_graph = builder.GetSubsystemByName("scene_graph")
+        MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat)
+    else:
+        plant = builder.AddSystem(make_iiwa14_plant(friction=True, damping=truth.viscous))
+    plant.set_name("truth")
+
+    # Stribeck-Coulomb friction of the drives, a function of the plant's velocities.
+    friction_sys = builder.AddSystem(_DriveFriction(truth.exact_friction(), n))
+    friction_sys.set_name("drive_friction")
+    builder.Connect(plant.get_state_output_port(), friction_sys.get_input_port())
+
+    # External torque (zero in the free-motion scenario) summed with the friction torque.
+    t_knots = np.arange(0.0, duration + 2 * dt, dt)
+    ext = np.zeros((t_knots.size, n)) if tau_ext is None else np.asarray(tau_ext(t_knots))
+    ext_source = builder.AddSystem(TrajectorySource(PiecewisePolynomial.FirstOrderHold(t_knots, ext.T)))
+    adder = builder.AddSystem(Adder(2, n))
+    builder.Connect(friction_sys.get_output_port(), adder.get_input_port(0))
+    builder.Connect(ext_source.get_output_port(), adder.get_input_port(1))
+    builder.Connect(adder.get_output_port(), plant.get_applied_generalized_force_input_port())
+
+    # Tracking controller: computed torque on the manufacturer model (no friction) plus PD.
+    ref_knots = np.arange(0.0, duration + 0.02, 0.002)
+    q_d, qd_d, qdd_d = traj(ref_knots)
+    reference = builder.AddSystem(TrajectorySource(
+        PiecewisePolynomial.FirstOrderHold(ref_knots, np.hstack([q_d, qd_d, qdd_d]).T)))
+    demux = builder.AddSystem(Demultiplexer([2 * n, n]))
+    builder.Connect(reference.get_output_port(), demux.get_input_port())
+    model_plant = make_iiwa14_plant(friction=False, scale=controller_scale)
+    controller = builder.AddSystem(InverseDynamicsController(
+        model_plant, kp=np.full(n, 100.0), ki=np.zeros(n), kd=np.full(n, 20.0),
+        has_reference_acceleration=True))
+    builder.Connect(plant.get_state_output_port(), controller.get_input_port_estimated_state())
+    builder.Connect(demux.get_output_port(0), controller.get_input_port_desired_state())
+    builder.Connect(demux.get_output_port(1), controller.get_input_port_desired_acceleration())
+    builder.Connect(controller.get_output_port_control(), plant.get_actuation_input_port())
+
+    logs = {}
+    for key, port in (("state", plant.get_state_output_port()),
+                      ("vdot", plant.get_generalized_acceleration_output_port()),
+                      ("tau_m", controller.get_output_port_control())):
+        logs[key] = builder.AddSystem(VectorLogSink(port.size(), publish_period=dt))
+        builder.Connect(port, logs[key].get_input_port())
+    diagram = builder.Build()
+
+    simulator = Simulator(diagram)
+    context = simulator.get_mutable_context()
+    plant_context = plant.GetMyMutableContextFromRoot(context)
+    for i in range(n):
+        plant.get_joint_actuator(JointActuatorIndex(i)).SetRotorInertia(plant_context, truth.armature[i])
+        plant.get_joint_actuator(JointActuatorIndex(i)).SetGearRatio(plant_context, 1.0)
+    q0, v0, _ = traj(0.0)
+    plant.SetPositions(plant_context, q0)
+    plant.SetVelocities(plant_context, v0)
+    integrator = simulator.get_mutable_integrator()
+    integrator.set_target_accuracy(1e-6)
+    integrator.set_maximum_step_size(dt)
+    simulator.Initialize()
+    if meshcat is not None:
+        simulator.set_target_realtime_rate(1.0)
+    chunk = max(duration / 5, dt)
+    t_now = 0.0
+    while t_now < duration - 1e-12:
+        t_now = min(duration, t_now + chunk)
+        simulator.AdvanceTo(t_now)
+        progress(f"  truth {label}: simulated {t_now:5.1f} / {duration:g} s")
+
+    out = {}
+    for key, sink in logs.items():
+        log = sink.FindLog(context)
+        out[key] = (log.sample_times(), log.data().T)
+    t = out["state"][0]
+    K = min(len(out[k][0]) for k in out)
+    data = {"t": t[:K], "q": out["state"][1][:K, :n], "v": out["state"][1][:K, n:],
+            "vdot": out["vdot"][1][:K], "tau_m": out["tau_m"][1][:K]}
+    data["tau_ext"] = np.zeros((K, n)) if tau_ext is None else np.asarray(tau_ext(data["t"]))
+    for key, value in data.items():
+        if not np.all(np.isfinite(value)):
+            raise RuntimeError(f"simulate_truth: non-finite {key} in the ground-truth log")
+    return data
+
+
+def measure(data, noise: Noise, seed):
+    """Noisy copies of the logged signals (what the observers and the learners see)."""
+    rng = np.random.default_rng(seed)
+    shape = data["q"].shape
+    return {"t": data["t"],
+            "q": data["q"] + noise.q * rng.standard_normal(shape),
+            "v": data["v"] + noise.v * rng.standard_normal(shape),
+            "vdot": data["vdot"] + noise.vdot * rng.standard_normal(shape),
+            "tau_m": data["tau_m"] + noise.tau * rng.standard_normal(shape),
+            "tau_ext": data["tau_ext"]}
+
+
+# ------------------------------------------------------------------------------------------
+# Models: nominal, identified, learned
+# ------------------------------------------------------------------------------------------
+def identify_parametric(meas, nominal_scale, *, coulomb_width, stride=10):
+    """Least-squares identification of per-link scales and per-joint viscous/Coulomb friction.
+
+    ``tau_m = tau_nominal + sum_i (theta_i - 1) dY_i + D_v qd + F_c tanh(qd / eps)`` where ``dY_i`` is
+    the change of the manufacturer model's inverse dynamics when link i's mass and inertia double
+    (exact: rigid-body dynamics are linear in them). Returns ``(model, fit)``: the identified model
+    (``MultibodyModel`` of ``make_iiwa14_plant(scale=nominal_scale * theta, damping=D_v)`` with the
+    Coulomb term added) and the :class:`~drake_pigp.models.identification.LinearFit`.
+    """
+    from drake_pigp.models.identification import fit_linear_parameters, friction_regressor
+    from drake_pigp.plants import MultibodyModel, make_iiwa14_plant
+
+    q, v, a, tau = (meas[k][::stride] for k in ("q", "v", "vdot", "tau_m"))
+    n = NUM_DOF
+    base = MultibodyModel(make_iiwa14_plant(friction=False, scale=nominal_scale)).inverse_dynamics(q, v, a)[0]
+    columns = []
+    for i in range(n):
+        doubled = nominal_scale.copy()
+        doubled[i] *= 2.0
+        tau_i = MultibodyModel(make_iiwa14_plant(friction=False, scale=doubled)).inverse_dynamics(q, v, a)[0]
+        columns.append(tau_i - base)
+    Y = np.concatenate([np.stack(columns, axis=2), friction_regressor(v, coulomb_width)], axis=2)
+    # parameter vector: theta - 1 (7), D_v (7), F_c (7)
+    names = [f"scale_link{i + 1}" for i in range(n)] + [f"viscous{i + 1}" for i in range(n)] + \
+            [f"coulomb{i + 1}" for i in range(n)]
+    lower = np.r_[np.full(n, 0.2 - 1.0), np.zeros(2 * n)]
+    upper = np.r_[np.full(n, 5.0 - 1.0), np.full(2 * n, np.inf)]
+    fit = fit_linear_parameters(Y, tau - base, names=names, lower=lower, upper=upper)
+    theta = 1.0 + fit.params[:n]
+    d_v, f_c = fit.params[n:2 * n], fit.params[2 * n:]
+    plant = make_iiwa14_plant(friction=True, scale=nominal_scale * theta, damping=d_v)
+    model = ExtraFriction(f_c, coulomb_width).wrap(MultibodyModel(plant))
+    return model, fit, theta
+
+
+def fit_lgp(meas, prior, *, num_samples, seed):
+    """Fit the L-GP on ``num_samples`` equidistant samples of the training excitation."""
+    from drake_pigp.models import LagrangianGP
+
+    idx = np.linspace(0, len(meas["t"]) - 1, num_samples).round().astype(int)
+    q, v, a, tau = (meas[k][idx] for k in ("q", "v", "vdot", "tau_m"))
+    return LagrangianGP.fit(q, v, a, tau, prior=prior, dissipation="viscous_coulomb", seed=seed,
+                            equilibrium=False)
+
+
+# ------------------------------------------------------------------------------------------
+# Observers replaying the measurements
+# ------------------------------------------------------------------------------------------
+def run_observers(models: dict, meas, gain, *, adaptive=(), dt=1e-3, label=""):
+    """Run one ``MomentumObserver`` per model on the measured ``[q; qd]`` and ``tau_m``.
+
+    Returns ``{name: r (K, 7)}`` on the measurement times. The measurements enter through
+    zero-order holds; the observers are integrated with fixed-step RK2 at ``dt`` (the sample time).
+    """
+    from pydrake.systems.analysis import ResetIntegratorFromFlags, Simulator
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import TrajectorySource, VectorLogSink
+    from pydrake.trajectories import PiecewisePolynomial
+
+    from drake_pigp.systems import MomentumObserver
+
+    t = meas["t"]
+    x = np.hstack([meas["q"], meas["v"]])
+    builder = DiagramBuilder()
+    state_src = builder.AddSystem(TrajectorySource(PiecewisePolynomial.ZeroOrderHold(t, x.T)))
+    tau_src = builder.AddSystem(TrajectorySource(PiecewisePolynomial.ZeroOrderHold(t, meas["tau_m"].T)))
+    observers, sinks = {}, {}
+    for name, model in models.items():
+        obs = builder.AddSystem(MomentumObserver(model, gain, adaptive=name in adaptive))
+        obs.set_name(f"observer_{name}")
+        builder.Connect(state_src.get_output_port(), obs.GetInputPort("state"))
+        builder.Connect(tau_src.get_output_port(), obs.GetInputPort("tau"))
+        sinks[name] = builder.AddSystem(VectorLogSink(NUM_DOF, publish_period=dt))
+        builder.Connect(obs.GetOutputPort("tau_ext_estimate"), sinks[name].get_input_port())
+        observers[name] = obs
+    diagram = builder.Build()
+    simulator = Simulator(diagram)
+    context = simulator.get_mutable_context()
+    ResetIntegratorFromFlags(simulator, "runge_kutta2", dt)
+    for name, obs in observers.items():
+        obs.set_initial_state(obs.GetMyMutableContextFromRoot(context), x[0])
+    simulator.Initialize()
+    duration = float(t[-1])
+    chunk = max(duration / 4, dt)
+    t_now = 0.0
+    while t_now < duration - 1e-12:
+        t_now = min(duration, t_now + chunk)
+        simulator.AdvanceTo(t_now)
+        progress(f"  observers {label}: {t_now:5.1f} / {duration:.1f} s")
+    out = {}
+    for name, sink in sinks.items():
+        log = sink.FindLog(context)
+        r = log.data().T
+        K = min(len(t), r.shape[0])
+        out[name] = r[:K]
+    return out
+
+
+def error_std(r, tau_ext, t, skip):
+    """``sqrt(mean_j std_t(r_j - tau_ext,j)^2)`` and the RMS error, for ``t >= skip``."""
+    K = min(len(r), len(tau_ext))
+    keep = t[:K] >= skip
+    err = r[:K][keep] - tau_ext[:K][keep]
+    return float(np.sqrt(np.mean(np.std(err, axis=0) ** 2))), float(np.sqrt(np.mean(err**2)))
+
+
+# ------------------------------------------------------------------------------------------
+# The study
+# ------------------------------------------------------------------------------------------
+OBSERVERS = ("nominal", "parametric", "lgp_static", "lgp_adaptive")
+LABELS = {"nominal": "nominal (manufacturer)", "parametric": "parametric MO (identified)",
+          "lgp_static": "static L-GP-MO", "lgp_adaptive": "Σ-adaptive L-GP-MO", "exact": "exact model"}
+
+
+def run(duration=10.0, seed=0, *, train_duration=20.0, num_samples=400, gain=20.0,
+        truth=None, noise=None, include_lgp=True, include_exact=False, meshcat=None,
+        reference_std=None):
+    """The whole study; returns ``(figures, series)``: flat figures and the plotted time series."""
+    truth = truth or RobotTruth()
+    noise = noise or Noise()
+    nominal_scale = manufacturer_scale(seed)
+    from drake_pigp.plants import MultibodyModel, make_iiwa14_plant
+
+    nominal = MultibodyModel(make_iiwa14_plant(friction=False, scale=nominal_scale))
+    figures = {"duration_s": duration, "train_duration_s": train_duration, "seed": seed,
+               "observer_gain": gain, "num_samples": num_samples}
+
+    progress("simulating the training excitation ...")
+    train_traj, val_traj = excitation(seed), excitation(seed + 1000)
+    train = measure(simulate_truth(train_traj, train_duration, truth=truth, controller_scale=nominal_scale,
+                                   label="training"), noise, seed + 1)
+    progress("identifying the parametric model ...")
+    with Timer() as t_id:
+        parametric, fit, theta = identify_parametric(train, nominal_scale, coulomb_width=truth.coulomb_width)
+    figures["identification_time_s"] = t_id.seconds
+    figures["identification_residual_rms"] = fit.rms
+    for i in range(NUM_DOF):
+        figures[f"identified_scale_error_link{i + 1}"] = float(nominal_scale[i] * theta[i] - 1.0)
+    models = {"nominal": nominal, "parametric": parametric}
+    if include_exact:
+        from drake_pigp.plants import make_iiwa14_plant as mk
+
+        models["exact"] = truth.exact_friction().wrap(
+            MultibodyModel(mk(friction=True, damping=truth.viscous)))
+    adaptive = ()
+    if include_lgp:
+        progress(f"fitting the L-GP on {num_samples} samples ...")
+        with Timer() as t_fit:
+            lgp = fit_lgp(train, nominal, num_samples=num_samples, seed=seed)
+        figures["fit_time_s"] = t_fit.seconds
+        progress(f"  L-GP fitted in {t_fit.seconds:.1f} s")
+        models["lgp_static"] = lgp
+        models["lgp_adaptive"] = lgp
+        adaptive = ("lgp_adaptive",)
+
+    series = {}
+    for suffix, ext in (("", None), ("_ext", lambda t: contact_pulses(t, seed + 2000))):
+        label = "free motion" if ext is None else "with contacts"
+        progress(f"validation ({label}): simulating the arm ...")
+        val = measure(simulate_truth(val_traj, duration, truth=truth, controller_scale=nominal_scale,
+                                     tau_ext=ext, label=label, meshcat=meshcat), noise, seed + 3 + len(suffix))
+        progress(f"validation ({label}): running {len(models)} observers ...")
+        with Timer() as t_obs:
+            r = run_observers(models, val, gain, adaptive=adaptive, label=label)
+        figures[f"observer_sim_time_s{suffix}"] = t_obs.seconds
+        for name, est in r.items():
+            std, rms = error_std(est, val["tau_ext"], val["t"], skip=min(1.0, 0.2 * duration))
+            figures[f"std_{name}{suffix}"] = std
+            figures[f"rms_{name}{suffix}"] = rms
+        series[suffix] = (val, r)
+    return figures, series
+
+
+def plot_estimates(val, r, title):
+    fig, axes = new_figure(NUM_DOF, 1, figsize=(10, 1.7 * NUM_DOF), sharex=True)
+    t = val["t"]
+    for j in range(NUM_DOF):
+        ax = axes[j, 0]
+        ax.plot(t, val["tau_ext"][:, j], "k", lw=2.0, label="true τ_ext")
+        for name, est in r.items():
+            ax.plot(t[:len(est)], est[:, j], lw=0.8, label=LABELS.get(name, name))
+        ax.set_ylabel(f"joint {j + 1}\n(N m)")
+    axes[0, 0].set_title(title)
+    axes[0, 0].legend(loc="upper right", fontsize=7, ncol=3)
+    axes[-1, 0].set_xlabel("t (s)")
+    return fig
+
+
+def main(argv=None):
+    parser = make_parser("momentum_observer", default_duration=10.0, description=__doc__)
+    parser.add_argument("--train-duration", type=float, default=20.0,
+                        help="length of the training excitation in s (default 20)")
+    parser.add_argument("--samples", type=int, default=400, help="L-GP training samples (default 400)")
+    parser.add_argument("--gain", type=float, default=20.0, help="observer gain K_O in 1/s (default 20)")
+    args = parser.parse_args(argv)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    meshcat = start_meshcat() if args.meshcat else None
+    t0 = time.perf_counter()
+    figures, series = run(args.duration, args.seed, train_duration=args.train_duration,
+                          num_samples=args.samples, gain=args.gain, meshcat=meshcat)
+    figures["wall_time_s"] = time.perf_counter() - t0
+    plots = {}
+    for suffix, (val, r) in series.items():
+        name = "free motion (τ_ext = 0)" if not suffix else "contact pulses τ_ext(t)"
+        plots[f"momentum_observer{suffix or '_free'}"] = plot_estimates(val, r, f"estimated vs true τ_ext: {name}")
+    write_report(args.out, "momentum_observer", figures, plots=plots,
+                 title="momentum observers: STD of r - τ_ext (N m), RMS over joints of per-joint std")
+    print("\nobserver                      τ_ext = 0   τ_ext(t)")
+    for name in OBSERVERS:
+        a, b = figures.get(f"std_{name}"), figures.get(f"std_{name}_ext")
+        if a is not None:
+            print(f"{LABELS[name]:<28}  {a:9.4f}  {b:9.4f}")
+    return figures
+
+
+if __name__ == "__main__":
+    sys.exit(0 if main() else 1)
