@@ -166,7 +166,7 @@ def test_mass_matrix_positive_definite_on_dense_grid(conservative, dissipative):
         assert frac_all >= 0.99
 
 
-def test_compiled_matches_model(dissipative):
+def test_compiled_matches_model(dissipative, request):
     model, _ = dissipative
     fast = model.compile()
     rng = np.random.default_rng(11)
@@ -176,8 +176,11 @@ def test_compiled_matches_model(dissipative):
                        ("forward_dynamics", (q, v, a)), ("potential_energy", (q,))]:
         A, B = getattr(model, name)(*args), getattr(fast, name)(*args)
         np.testing.assert_allclose(B, A, rtol=1e-9, atol=1e-9, err_msg=name)
-    M, Cv, g = fast.dynamics_terms(q[0], v[0])
-    np.testing.assert_allclose(M, model.mass_matrix(q[0]), atol=1e-10)
+    for m in (model, request.getfixturevalue("conservative")[0]):  # with and without a prior
+        M, Cv, g = m.compile().dynamics_terms(q[0], v[0])  # the fused Drake hot path
+        np.testing.assert_allclose(M, m.mass_matrix(q[0]), rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(Cv, m.bias_term(q[0], v[0]), rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(g, m.gravity(q[0]), rtol=1e-10, atol=1e-9)
     # the torque mean of the parts equals m_τ + k_τ(x*, X) α straight from the kernel
     np.testing.assert_allclose(model.inverse_dynamics(q, v, a)[0], model.torque_mean_direct(q, v, a), atol=1e-8)
     # batched = looped single states

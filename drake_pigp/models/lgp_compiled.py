@@ -53,6 +53,20 @@ class CompiledLagrangianGP:
         self._sumVAl = np.sum(self._V * self._Al, axis=0)
         self._sumSignAl = np.sum(np.sign(self._V) * self._Al, axis=0)
         self._VAl = self._V * self._Al
+        self._N = self.num_dof
+        self._QW = self._Q * self._wT
+        self._QWG = self._Q * self._wG
+        self._VAl_stack = np.ascontiguousarray(np.stack([self._V, self._Al]))
+        n, N = self._Q.shape
+        self._VAlw = np.ascontiguousarray(np.vstack([self._V * self._wT, self._Al * self._wT]))
+        self._cs = np.sum(self._V * self._QW, axis=1)
+        self._ct = np.sum(self._Al * self._QW, axis=1)
+        self._AlwG = np.ascontiguousarray(self._Al * self._wG)
+        self._ctG = np.sum(self._Al * self._QWG, axis=1)
+        T = np.concatenate([np.einsum("ib,ic->ibc", self._Al, self._A), np.einsum("ib,ic->ibc", self._Al, self._V),
+                            np.einsum("ib,ic->ibc", self._V, self._V)]).reshape(3 * n, N * N)
+        self._T = np.ascontiguousarray(T)
+        self._G = np.ascontiguousarray(T * self._Sigma.reshape(1, -1))  # rows · vec(q̇q̇ᵀ) = (q̇∘x)ᵀ Σ (q̇∘y)
 
     # --- helpers --------------------------------------------------------------------------------
     def _check(self, name, x):
@@ -116,7 +130,7 @@ class CompiledLagrangianGP:
         wq = w * q
         d2 = q @ wq - 2.0 * (self._Q @ wq) + self._QwQ_G
         k = np.exp(-0.5 * d2)
-        U = wq - self._Q * w
+        U = wq - self._QWG
         t = np.einsum("ij,ij->i", self._Al, U)
         g = w * (self._Al.T @ k) - U.T @ (k * t)
         ue = w * (q - self._anchor)
@@ -175,11 +189,53 @@ class CompiledLagrangianGP:
 
     # --- single-state kernels ---------------------------------------------------------------------
     def _one_dynamics_terms(self, q, v):
-        k, U, s, t = self._kin(q)
-        M = self._M0(q) + self._mass_gp(k, s, t)
-        Cv = self._Cv0(q, v) + self._bias_gp(v, k, U, s, t)
-        g = self._g0(q) + self._gravity_gp(q)
-        return M, Cv, g
+        """``(M̂, Ĉ q̇, ĝ)`` fused into a few BLAS calls over precomputed per-sample tensors.
+
+        With ``T = [α_i q̈_iᵀ; α_i q̇_iᵀ; q̇_i q̇_iᵀ]`` (3n, N²) precomputed, ``M̃ = Σ ∘ sym(c · T)`` and
+        ``dM̃/dt = Σ ∘ sym(ċ · T)`` for per-sample coefficient vectors ``c, ċ`` (one (2, 3n) @ (3n, N²)
+        product); the Christoffel gradient term uses ``(Σ ∘ T) vec(q̇q̇ᵀ)``. ``s_i, t_i`` and their
+        time derivatives are affine in ``q, q̇`` (one (2n, N) @ (N, 2) product).
+        """
+        N, w, wG = self._N, self._wT, self._wG
+        qv = np.stack([q, v], axis=1)  # (N, 2)
+        QWqv = self._QW @ qv  # [Q W q, Q W v]
+        wq = w * q
+        k = np.exp(-0.5 * (q @ wq - 2.0 * QWqv[:, 0] + self._QwQ_T))
+        st = self._VAlw @ qv  # (2n, 2): rows [V W; Al W], columns [q, v]
+        n = k.shape[0]
+        s, t = st[:n, 0] - self._cs, st[n:, 0] - self._ct
+        ds, dt = st[:n, 1], st[n:, 1]
+        dk = -k * (wq @ v - QWqv[:, 1])
+        coef = np.empty((2, 3 * n))
+        coef[0, :n] = k
+        coef[0, n:2 * n] = k * s
+        coef[0, 2 * n:] = -0.5 * k * t
+        coef[1, :n] = dk
+        coef[1, n:2 * n] = dk * s + k * ds
+        coef[1, 2 * n:] = -0.5 * (dk * t + k * dt)
+        R = (coef @ self._T).reshape(2, N, N)
+        Mt = 0.5 * (R[0] + R[0].T) * self._Sigma
+        Mt = 0.5 * (Mt + Mt.T)
+        Mdot = 0.5 * (R[1] + R[1].T) * self._Sigma
+        e = (self._G @ np.outer(v, v).reshape(-1)).reshape(3, n)  # e1, e2, e3
+        c = k * (e[0] + s * e[1] - 0.5 * t * e[2])
+        grad = -(wq * c.sum() - self._QW.T @ c) + w * (self._V.T @ (k * e[1]) - 0.5 * (self._Al.T @ (k * e[2])))
+        Cv = Mdot @ v - 0.5 * grad
+        # gravity
+        wGq = wG * q
+        kG = np.exp(-0.5 * (q @ wGq - 2.0 * (self._QWG @ q) + self._QwQ_G))
+        tG = self._AlwG @ q - self._ctG
+        ktG = kG * tG
+        g = wG * (self._Al.T @ kG) - (wGq * ktG.sum() - self._QWG.T @ ktG)
+        ue = wG * (q - self._anchor)
+        ke = np.exp(-0.5 * ue @ (q - self._anchor))
+        ge = -ue * self._ae[0]
+        if self._eq:
+            ge = ge + wG * self._ae[1:] - ue * (ue @ self._ae[1:])
+        g = self._varG * (g + ke * ge)
+        if self.prior is None:
+            return Mt + self._m0I, Cv, g
+        return Mt + self._M0(q), Cv + self._Cv0(q, v), self._g0(q) + g
 
     # --- the protocol -----------------------------------------------------------------------------
     def mass_matrix(self, q):

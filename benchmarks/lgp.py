@@ -1,0 +1,244 @@
+"""Lagrangian GP benchmark: speed of the closed-form kernel and the compiled evaluator, accuracy studies.
+
+    python -m benchmarks.lgp --out out/            # full default run (a few minutes on 2 cores)
+    python -m benchmarks.lgp --quick               # smaller studies (smoke test)
+
+Figures (one flat JSON object in ``DIR/lgp.json``):
+
+* ``gram_over_cholesky_n7_n500``: closed-form torque-Gram assembly time / Cholesky time of the same
+  (3500 × 3500) matrix at N = 7, n = 500 (target ≤ 1); ``gram_s_n7_n500``, ``cholesky_s_n7_n500``,
+  ``autodiff_gram_s_n7_n{n}`` (the generic ``𝓛 𝓛'ᵀ k_L`` reference by JAX autodiff);
+* ``fit_s_n7_n500`` (7-DoF arm, hyperparameters on a subsample, conditioned on 500 samples),
+  ``fit_s_two_link``, ``fit_s_delan``;
+* ``query_us_n7_n500``: compiled one-state ``(M̂, Ĉ q̇, ĝ)`` at N = 7, n = 500 in µs (target ≤ 200),
+  ``plant_query_us_n7`` and ``query_over_plant_n7`` (against ``CalcMassMatrix + CalcBiasTerm +
+  CalcGravityGeneralizedForces`` of the true 7-DoF plant from ``make_iiwa14_plant``);
+* the seed's two-link with dissipation: ``two_link_rms_lgp``, ``two_link_rms_prior``,
+  ``two_link_rms_blackbox`` (held-out grid torque RMS, N·m), ``two_link_mass_rms_*``,
+  ``two_link_gravity_rms_*``, ``two_link_dissipation_rms_lgp``;
+* DeLaN character set (test 'e', 'q', 'v'; train on the other 17): ``delan_test_rms``,
+  ``delan_test_rms_tenth`` (one tenth of the training samples), ``delan_reference_rms`` = 0.0033.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+
+from drake_pigp.data import load_delan_character  # noqa: E402
+from drake_pigp.models import LagrangianGP  # noqa: E402
+from drake_pigp.models.lgp_kernels import autodiff_torque_gram, torque_gram  # noqa: E402
+
+DELAN_PATH = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" / "delan_character.npz"
+DELAN_REFERENCE_RMS = 0.0033  # per-element test torque RMS of structured DeLaN (its stored 10-seed results)
+
+
+def _best_time(fn, repeats=3):
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def _rms(a, b):
+    return float(np.sqrt(np.mean((np.asarray(a) - np.asarray(b)) ** 2)))
+
+
+def _samples(model, n, rng, box=1.0):
+    q, v, a = (rng.uniform(-box, box, (n, model.num_dof)) for _ in range(3))
+    tau = np.stack([model.inverse_dynamics(*x)[0] for x in zip(q, v, a)])
+    return q, v, a, tau
+
+
+# --- speed: Gram vs Cholesky ----------------------------------------------------------------------
+def gram_speed(N=7, n=500, autodiff_n=500, seed=0):
+    rng = np.random.default_rng(seed)
+    X = tuple(jnp.asarray(rng.uniform(-1, 1, (n, N))) for _ in range(3))
+    L = np.tril(rng.uniform(0.2, 1.0, (N, N)))
+    p = {"Sigma_T": jnp.asarray((L * L) @ (L * L).T), "w_T": jnp.full(N, 0.5), "var_G": 2.0, "w_G": jnp.full(N, 0.5)}
+    gram = jax.jit(lambda p, X: torque_gram(p, None, X, X))
+    K = gram(p, X).block_until_ready()
+    t_gram = _best_time(lambda: gram(p, X).block_until_ready())
+    Kn = K + 1e-2 * jnp.eye(n * N)
+    chol = jax.jit(jnp.linalg.cholesky)
+    chol(Kn).block_until_ready()
+    t_chol_jax = _best_time(lambda: chol(Kn).block_until_ready())
+    Kn_np = np.asarray(Kn)
+    t_chol_np = _best_time(lambda: np.linalg.cholesky(Kn_np))
+    t_chol = min(t_chol_jax, t_chol_np)
+    Xa = tuple(x[:autodiff_n] for x in X)
+    ad = jax.jit(lambda p, X: autodiff_torque_gram(p, None, X, X, chunk=2048))
+    Ka = ad(p, Xa).block_until_ready()
+    t_ad = _best_time(lambda: ad(p, Xa).block_until_ready(), repeats=1)
+    err = float(jnp.max(jnp.abs(Ka - K[: autodiff_n * N, : autodiff_n * N])))
+    return {f"gram_s_n{N}_n{n}": t_gram, f"cholesky_s_n{N}_n{n}": t_chol, f"cholesky_jax_s_n{N}_n{n}": t_chol_jax,
+            f"cholesky_numpy_s_n{N}_n{n}": t_chol_np, f"gram_over_cholesky_n{N}_n{n}": t_gram / t_chol,
+            f"autodiff_gram_s_n{N}_n{autodiff_n}": t_ad, f"autodiff_over_closed_form_max_abs_diff_n{autodiff_n}": err}
+
+
+# --- speed: compiled query vs the plant ------------------------------------------------------------
+def query_speed(n=500, max_fit_samples=60, seed=0, calls=2000):
+    from drake_pigp.plants import MultibodyModel, make_iiwa14_plant
+
+    plant = make_iiwa14_plant(friction=False)
+    true = MultibodyModel(plant)
+    N = true.num_dof
+    rng = np.random.default_rng(seed)
+    data = _samples(true, n, rng)
+    t0 = time.perf_counter()
+    model = LagrangianGP.fit(*data, seed=seed, restarts=1, maxiter=40, max_fit_samples=max_fit_samples)
+    t_fit = time.perf_counter() - t0
+    test = _samples(true, 200, rng)
+    rms = _rms(model.inverse_dynamics(*test[:3])[0], test[3])
+    fast = model.compile()
+    states = rng.uniform(-1, 1, (calls, 2, N))
+    fast.dynamics_terms(*states[0])
+    t0 = time.perf_counter()
+    for q, v in states:
+        fast.dynamics_terms(q, v)
+    t_q = (time.perf_counter() - t0) / calls
+
+    ctx = plant.CreateDefaultContext()
+
+    def plant_call(q, v):
+        plant.SetPositions(ctx, q)
+        plant.SetVelocities(ctx, v)
+        return plant.CalcMassMatrix(ctx), plant.CalcBiasTerm(ctx), plant.CalcGravityGeneralizedForces(ctx)
+
+    plant_call(*states[0])
+    t0 = time.perf_counter()
+    for q, v in states:
+        plant_call(q, v)
+    t_p = (time.perf_counter() - t0) / calls
+    return {f"fit_s_n{N}_n{n}": t_fit, f"fit_subsample_n{N}": max_fit_samples, f"query_us_n{N}_n{n}": 1e6 * t_q,
+            f"plant_query_us_n{N}": 1e6 * t_p, f"query_over_plant_n{N}": t_q / t_p,
+            f"iiwa_test_rms_n{n}": rms, f"iiwa_test_tau_std": float(np.std(test[3]))}
+
+
+# --- accuracy: the seed's two-link with dissipation ------------------------------------------------
+def two_link_study(seed=0, num_samples=34, grid=4, blackbox_restarts=3, lgp_restarts=3):
+    """Seed 001 "Two-link: Additional Dissipation": D = 34, σ_τ = 0.1 N·m, σ_α = π/180 rad/s², prior ±50 %."""
+    from drake_pigp.gp import GaussianProcess, SquaredExponential
+    from drake_pigp.plants import MultibodyModel, make_two_link_plant
+
+    true = MultibodyModel(make_two_link_plant(masses=(1.0, 1.0), lengths=(1.0, 1.0), gravity=10.0, damping=(1.0, 1.0)))
+    # every parameter off by ±50 % (gravity known)
+    prior = MultibodyModel(make_two_link_plant(masses=(1.5, 0.5), lengths=(1.5, 0.5), gravity=10.0, damping=(1.5, 0.5)))
+    sig_tau, sig_acc = 0.1, np.pi / 180
+    rng = np.random.default_rng(seed)
+    q, v, a, tau = _samples(true, num_samples, rng)
+    tau_meas = tau + sig_tau * rng.standard_normal(tau.shape)
+    a_meas = a + sig_acc * rng.standard_normal(a.shape)
+
+    t0 = time.perf_counter()
+    lgp = LagrangianGP.fit(q, v, a_meas, tau_meas, prior=prior, dissipation="viscous", seed=seed,
+                           restarts=lgp_restarts, torque_noise=sig_tau, accel_noise=sig_acc)
+    t_fit = time.perf_counter() - t0
+
+    g1 = np.linspace(-1, 1, grid)
+    G = np.stack(np.meshgrid(*([g1] * 6), indexing="ij"), axis=-1).reshape(-1, 6)
+    qg, vg, ag = G[:, :2], G[:, 2:4], G[:, 4:]
+    tau_true = np.stack([true.inverse_dynamics(*x)[0] for x in zip(qg, vg, ag)])
+    tau_prior = np.stack([prior.inverse_dynamics(*x)[0] for x in zip(qg, vg, ag)])
+    tau_lgp = lgp.inverse_dynamics(qg, vg, ag)[0]
+
+    X = np.hstack([q, v, a_meas])
+    bb = []
+    t0 = time.perf_counter()
+    for j in range(2):
+        gp = GaussianProcess(SquaredExponential(lengthscale=np.ones(6), variance=float(np.var(tau_meas[:, j]))),
+                             noise=sig_tau)
+        bb.append(gp.fit(X, tau_meas[:, j], restarts=blackbox_restarts, seed=seed).condition(X, tau_meas[:, j]))
+    t_bb = time.perf_counter() - t0
+    tau_bb = np.stack([np.asarray(post.predict(G)[0]) for post in bb], axis=1)
+
+    qu = np.unique(qg, axis=0)
+    M_true = true.mass_matrix(qu)
+    g_true = true.gravity(qu)
+    vu = rng.uniform(-1, 1, qu.shape)
+    f_true = true.dissipation(qu, vu)
+    return {
+        "two_link_rms_lgp": _rms(tau_lgp, tau_true), "two_link_rms_prior": _rms(tau_prior, tau_true),
+        "two_link_rms_blackbox": _rms(tau_bb, tau_true), "two_link_tau_std": float(np.std(tau_true)),
+        "two_link_mass_rms_lgp": _rms(lgp.mass_matrix(qu), M_true), "two_link_mass_rms_prior": _rms(prior.mass_matrix(qu), M_true),
+        "two_link_gravity_rms_lgp": _rms(lgp.gravity(qu), g_true), "two_link_gravity_rms_prior": _rms(prior.gravity(qu), g_true),
+        "two_link_dissipation_rms_lgp": _rms(lgp.dissipation(qu, vu), f_true),
+        "two_link_dissipation_rms_prior": _rms(prior.dissipation(qu, vu), f_true),
+        "two_link_grid_points": int(G.shape[0]), "fit_s_two_link": t_fit, "fit_s_two_link_blackbox": t_bb,
+    }
+
+
+# --- accuracy: DeLaN character set ----------------------------------------------------------------------
+def delan_study(path=DELAN_PATH, every=1, seed=0, max_fit_samples=250, restarts=2):
+    """Train on the 17 characters (every ``every``-th sample), test on 'e', 'q', 'v'.
+
+    ``equilibrium=False``: ``q = 0`` is not an equilibrium of this arm (``g`` is ~3.6 N·m near it), so
+    only the gauge ``V(0) = 0`` is imposed; ``prior=None``; no dissipation (the data is ``m + c + g``).
+    """
+    split = load_delan_character(path)
+    train, test = split.train.subsample(every), split.test
+    t0 = time.perf_counter()
+    model = LagrangianGP.fit(*train.arrays(), seed=seed, restarts=restarts, maxiter=150, equilibrium=False,
+                             max_fit_samples=max_fit_samples)
+    t_fit = time.perf_counter() - t0
+    tau = model.compile().torque_mean(test.q, test.v, test.vdot)
+    x = test.extras
+    return {"rms": _rms(tau, test.tau), "mass_rms": _rms(model.mass_matrix(test.q), x["mass_matrix"]),
+            "gravity_rms": _rms(model.gravity(test.q), x["g"]), "fit_s": t_fit, "num_train": train.num_samples,
+            "num_test": test.num_samples}
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", type=pathlib.Path, default=None, help="write DIR/lgp.json")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--quick", action="store_true", help="smaller sizes (smoke test)")
+    parser.add_argument("--delan", type=pathlib.Path, default=DELAN_PATH)
+    args = parser.parse_args(argv)
+    figures = {}
+    stages = [
+        ("gram", lambda: gram_speed(n=100 if args.quick else 500, autodiff_n=50 if args.quick else 200, seed=args.seed)),
+        ("query", lambda: query_speed(n=100 if args.quick else 500, seed=args.seed, calls=300 if args.quick else 2000)),
+        ("two_link", lambda: two_link_study(seed=args.seed, grid=3 if args.quick else 4,
+                                            lgp_restarts=1 if args.quick else 3, blackbox_restarts=1 if args.quick else 3)),
+    ]
+    if args.delan.exists():
+        def delan():
+            full = delan_study(args.delan, every=10 if args.quick else 1, seed=args.seed)
+            tenth = delan_study(args.delan, every=10 if not args.quick else 40, seed=args.seed)
+            out = {"delan_test_rms": full["rms"], "delan_test_rms_tenth": tenth["rms"],
+                   "delan_reference_rms": DELAN_REFERENCE_RMS, "delan_mass_rms": full["mass_rms"],
+                   "delan_gravity_rms": full["gravity_rms"], "delan_mass_rms_tenth": tenth["mass_rms"],
+                   "delan_gravity_rms_tenth": tenth["gravity_rms"], "fit_s_delan": full["fit_s"],
+                   "fit_s_delan_tenth": tenth["fit_s"], "delan_num_train": full["num_train"],
+                   "delan_num_train_tenth": tenth["num_train"], "delan_num_test": full["num_test"]}
+            return out
+        stages.append(("delan", delan))
+    for name, fn in stages:
+        t0 = time.perf_counter()
+        print(f"[lgp benchmark] {name} ...", flush=True)
+        figures.update(fn())
+        print(f"[lgp benchmark] {name} done in {time.perf_counter() - t0:.1f} s", flush=True)
+    width = max(len(k) for k in figures)
+    print("\n" + "figure".ljust(width) + "  value")
+    for k, val in figures.items():
+        print(f"{k.ljust(width)}  {val:.6g}" if isinstance(val, float) else f"{k.ljust(width)}  {val}")
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "lgp.json").write_text(json.dumps(figures, indent=2, sort_keys=True))
+        print(f"wrote {args.out / 'lgp.json'}")
+    return figures
+
+
+if __name__ == "__main__":
+    main()
