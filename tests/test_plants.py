@@ -204,3 +204,21 @@ def test_compiled_evaluator_matches(which, request):
                                    atol=1e-12)
         np.testing.assert_allclose(fast.inverse_dynamics(q, v, a)[0],
                                    model.inverse_dynamics(q, v, a)[0], atol=1e-12)
+
+
+@pytest.mark.parametrize("include", [True, False])
+def test_inverse_dynamics_jacobian_vs_finite_differences(iiwa, include):
+    rng = np.random.default_rng(2)
+    q, v, a = rng.uniform(-1, 1, (3, 7))
+    Jq, Jv = iiwa.inverse_dynamics_jacobian(q, v, a, include_dissipation=include)
+
+    def tau(q, v):
+        out = iiwa.inverse_dynamics(q, v, a)[0]
+        return out if include else out - iiwa.dissipation(q, v)
+
+    h = 1e-6
+    fq = np.column_stack([(tau(q + h * e, v) - tau(q - h * e, v)) / (2 * h) for e in np.eye(7)])
+    fv = np.column_stack([(tau(q, v + h * e) - tau(q, v - h * e)) / (2 * h) for e in np.eye(7)])
+    # Central differences, h = 1e-6: ~1e-9 truncation + round-off on entries of size ~10.
+    np.testing.assert_allclose(Jq, fq, atol=1e-7)
+    np.testing.assert_allclose(Jv, fv, atol=1e-7)

@@ -382,3 +382,58 @@ def test_direct_collocation_on_learned_dynamics(model):
         x, u = x_traj.value(t).ravel(), u_traj.value(t).ravel()
         f = np.r_[x[2:], model.forward_dynamics(x[:2], x[2:], u)]
         np.testing.assert_allclose(x_traj.EvalDerivative(t, 1).ravel(), f, atol=1e-5)
+
+
+# --- with a (cheaply fitted) Lagrangian GP ------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def lgp(model):
+    from drake_pigp.models import LagrangianGP
+
+    jax.config.update("jax_enable_x64", True)
+    rng = np.random.default_rng(0)
+    q, v, a = rng.uniform(-2, 2, (3, 12, 2))
+    tau = model.inverse_dynamics(q, v, a)[0]
+    prior = MultibodyModel(make_two_link_plant(masses=(1.5, 0.5), lengths=(1.5, 0.5),
+                                               damping=(0.5, 1.5)))
+    # A few optimiser iterations suffice: these tests check the systems, not the fit.
+    return LagrangianGP.fit(q, v, a, tau, prior=prior, dissipation="viscous", seed=0,
+                            restarts=1, maxiter=3)
+
+
+def test_lgp_dynamics_autodiff_matches_finite_differences(lgp):
+    sys = LagrangianGPDynamics(lgp)
+    ctx = sys.CreateDefaultContext()
+    x0, u0 = np.r_[0.3, -0.4, 0.5, 0.2], np.r_[1.0, -0.5]
+    ctx.SetContinuousState(x0)
+    sys.GetInputPort("tau").FixValue(ctx, u0)
+    fast = lgp.compile()
+    np.testing.assert_allclose(sys.EvalTimeDerivatives(ctx).CopyToVector()[2:],
+                               lgp.forward_dynamics(x0[:2], x0[2:], u0), rtol=1e-10, atol=1e-10)
+    lin = Linearize(sys, ctx, equilibrium_check_tolerance=np.inf)
+    A, B = _fd_jacobians(fast, x0, u0)
+    # JAX (GP part) + Drake AutoDiffXd (prior) through the implicit function theorem vs
+    # central differences (h = 1e-6) of the compiled NumPy model: ~1e-8 on entries ~40.
+    np.testing.assert_allclose(lin.A(), A, atol=1e-6)
+    np.testing.assert_allclose(lin.B(), B, atol=1e-6)
+
+
+def test_lgp_controller_and_adaptive_observer(lgp):
+    x, x_d, a = np.r_[0.3, -0.2, 0.5, 1.1], np.r_[0.1, 0.4, -0.3, 0.2], np.r_[0.7, -1.2]
+    fast = AugmentedPDController(lgp, 10.0, 10.0)  # compiled dynamics_terms + polarization
+    matrix = AugmentedPDController(lgp, 10.0, 10.0, coriolis="matrix")
+    np.testing.assert_allclose(fast.control_law(x, x_d, a), matrix.control_law(x, x_d, a),
+                               atol=1e-10)
+    obs = MomentumObserver(lgp, 5.0, adaptive=True, reference_std=0.1)
+    assert obs.adaptive
+    ctx = obs.CreateDefaultContext()
+    obs.GetInputPort("state").FixValue(ctx, x)
+    obs.GetInputPort("tau").FixValue(ctx, np.r_[1.0, 0.5])
+    gain = obs.GetOutputPort("gain").Eval(ctx)
+    # K_O = K_0 (I + Σ/σ²)^{-1}: Σ ⪰ 0 so every gain lies in (0, K_0].
+    assert np.all(gain > 0) and np.all(gain <= 5.0 + 1e-12)
+    K = obs.gain_matrix(x, np.r_[1.0, 0.5])
+    qdd = lgp.forward_dynamics(x[:2], x[2:], np.r_[1.0, 0.5])
+    sigma = lgp.torque_variance(x[:2], x[2:], qdd)
+    np.testing.assert_allclose(K, 5.0 * np.linalg.inv(np.eye(2) + sigma / 0.01), rtol=1e-10)

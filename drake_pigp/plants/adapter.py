@@ -206,6 +206,28 @@ class MultibodyModel:
         J = np.linalg.solve(M_val, d_rhs - np.einsum("ijk,j->ik", dM, vdot))
         return J[:, :n], J[:, n:2 * n], J[:, 2 * n:]
 
+    def inverse_dynamics_jacobian(self, q, v, vdot, include_dissipation=True):
+        """``(d tau/dq, d tau/dv)`` of ``tau = M vdot + C v + g [+ tau_f]`` at fixed ``vdot``, each (N, N).
+
+        By Drake's AutoDiffXd. ``include_dissipation=False`` drops ``tau_f`` (as a conservative
+        model, or an L-GP prior without dissipation, would).
+        """
+        n = self._n
+        q, v, vdot = _check("q", q, n), _check("v", v, n), _check("vdot", vdot, n)
+        if q.ndim != 1 or v.ndim != 1 or vdot.ndim != 1:
+            raise ValueError("q, v, vdot: expected single states (N,) for the Jacobian")
+        x = InitializeAutoDiff(np.concatenate([q, v])).reshape(-1)
+        p, c = self._ad_plant, self._ad_context
+        p.SetPositions(c, x[:n])
+        p.SetVelocities(c, x[n:])
+        forces = MultibodyForces_[AutoDiffXd](p)
+        tau = p.CalcMassMatrix(c) @ vdot + p.CalcBiasTerm(c) - p.CalcGravityGeneralizedForces(c)
+        if not include_dissipation:
+            p.SetVelocities(c, np.array([AutoDiffXd(0.0)] * n))
+        p.CalcForceElementsContribution(c, forces)
+        J = ExtractGradient(tau - forces.generalized_forces())
+        return J[:, :n], J[:, n:]
+
     def compile(self):
         """A fast evaluator with the same protocol for Drake callbacks.
 
@@ -214,7 +236,7 @@ class MultibodyModel:
         ``C(q, v) e_j = [b(q, v + e_j) - b(q, v - e_j)] / 4`` (exact: ``b = C v`` is the
         Christoffel quadratic form, symmetric in its two slots), 2N ``CalcBiasTerm`` calls that
         are cheaper than the AutoDiffXd ``dM/dq``. ``forward_dynamics_jacobian`` and
-        ``mass_matrix_derivative`` delegate to this model.
+        ``mass_matrix_derivative``, ``inverse_dynamics_jacobian`` delegate to this model.
         """
         return _CompiledMultibodyModel(self)
 
@@ -237,6 +259,7 @@ class _CompiledMultibodyModel:
         self._simple = model.only_joint_damping
         self.mass_matrix_derivative = model.mass_matrix_derivative
         self.forward_dynamics_jacobian = model.forward_dynamics_jacobian
+        self.inverse_dynamics_jacobian = model.inverse_dynamics_jacobian
 
     def _elements(self):
         """Generalized force of the force elements (joint damping, springs) at the context's state."""
