@@ -32,7 +32,7 @@ class CompiledLagrangianGP:
         tr = model._train_np
         self.model = model
         self.num_dof = model.num_dof
-        self.prior = model.prior
+        self.prior = model.prior.compile() if callable(getattr(model.prior, "compile", None)) else model.prior
         self.dissipation_kind = model.dissipation_kind
         self._Q = np.ascontiguousarray(tr["q"])
         self._V = np.ascontiguousarray(tr["v"])
