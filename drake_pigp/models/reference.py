@@ -230,13 +230,20 @@ class ReferenceLearningProblem:
       margin: relative tightening of every two-sided bound during optimisation (see
         :meth:`Box.tightened`) so that the optimum also holds between grid points; violations
         are always measured against the original bounds.
+      theta_spread: half-width of the default box on ``θ`` around the initial guess: ``±spread``
+        in log space for positive hyperparameters (``spread = 6``: factors of ``e⁶ ≈ 400``) and
+        ``±spread·std(γ_j)`` for real ones (constant means). Interior-point solvers do badly with
+        unbounded variables, and the periodic kernel has a degenerate direction (``ℓ → ∞`` with
+        ``σ²/ℓ²`` fixed tends to a pure first harmonic) that the box stops. The period's box is
+        ``[T_p⁰ e^{−spread/6}, t̄]`` below the coverage bound.
 
     The unconstrained vector ``θ`` is the concatenation of the GPs' ``to_vector()`` entries; with
     ``shared_period`` the period appears once, first. :meth:`theta_names` names the entries.
     """
 
     def __init__(self, gps, times, outputs, flatness: FlatnessMap, grid, *, y_bounds=None, x_bounds=None,
-                 u_bounds=None, coverage=None, shared_period: bool = True, margin: float = 0.0):
+                 u_bounds=None, coverage=None, shared_period: bool = True, margin: float = 0.0,
+                 theta_spread: float = 6.0):
         if not isinstance(flatness, FlatnessMap):
             raise TypeError(f"flatness: expected a FlatnessMap, found {type(flatness).__name__}")
         self.flatness = flatness
@@ -303,6 +310,24 @@ class ReferenceLearningProblem:
             highs.append(np.full(len(lows[-1]), self.coverage))
         self.constraint_lower = np.concatenate(lows)
         self.constraint_upper = np.concatenate(highs)
+
+        # --- a box on θ around the initial guess -------------------------------------------------
+        if not (isinstance(theta_spread, (int, float)) and theta_spread > 0):
+            raise ValueError(f"theta_spread: expected a positive number, found {theta_spread!r}")
+        self.theta_spread = float(theta_spread)
+        widths = []
+        for j, gp in enumerate(gps):
+            w = []
+            for _, transform, shape in gp.parameter_specs():
+                scale = 1.0 if transform == "positive" else max(float(np.std(outputs[:, j])), 1e-3)
+                w += [theta_spread * scale] * int(np.prod(shape))
+            widths.append(np.asarray(w))
+        widths = self.pack(widths)
+        self.theta_lower = self.theta0 - widths
+        self.theta_upper = self.theta0 + widths
+        if self.shared_period:
+            self.theta_lower[0] = self.theta0[0] - theta_spread / 6.0
+            self.theta_upper[0] = max(np.log(self.coverage), self.theta0[0]) + 1e-12
 
         self._cost_and_grad = jax.jit(jax.value_and_grad(self.cost))
         self._cons_and_jac = jax.jit(lambda th: (self.constraints(th), jax.jacfwd(self.constraints)(th)))
@@ -407,9 +432,10 @@ class ReferenceLearningProblem:
 
     # --- the unconstrained (plain maximum-likelihood) fit --------------------------------------
     def fit_unconstrained(self, restarts: int = 3, seed: int = 0, spread: float = 0.5):
-        """Plain ML: minimise :meth:`cost` with L-BFGS-B from ``θ₀`` and ``restarts − 1`` perturbed
-        starts (the period entry is not perturbed: the LML is multimodal in the period; pick its
-        start with :meth:`scan_period`). Returns ``(θ, RestartResult)``."""
+        """Plain ML: minimise :meth:`cost` ``/ n`` with L-BFGS-B from ``θ₀`` and ``restarts − 1``
+        perturbed starts, inside the same box on ``θ`` as the constrained solve (without the
+        coverage bound). The period entry is not perturbed: the LML is multimodal in the period;
+        pick its start with :meth:`scan_period`. Returns ``(θ, RestartResult)`` (``fun`` is per sample)."""
         from drake_pigp.gp.optimize import minimize_restarts
 
         rng = np.random.default_rng(seed)
@@ -419,7 +445,17 @@ class ReferenceLearningProblem:
             if self.shared_period:
                 step[0] = 0.0
             starts.append(self.theta0 + step)
-        result = minimize_restarts(self.cost_and_gradient, starts)
+        lower, upper = self.theta_lower.copy(), self.theta_upper.copy()
+        if self.shared_period:  # no coverage constraint in the plain fit
+            upper[0] = self.theta0[0] + self.theta_spread / 6.0
+        n = self.times.size
+
+        def scaled(theta):
+            value, grad = self.cost_and_gradient(theta)
+            return value / n, grad / n
+
+        starts = [np.clip(s, lower, upper) for s in starts]
+        result = minimize_restarts(scaled, starts, bounds=list(zip(lower, upper)))
         return result.x, result
 
     def scan_period(self, candidates) -> tuple[float, np.ndarray]:
@@ -441,4 +477,4 @@ class ReferenceLearningProblem:
         return ReferenceLearningProblem(gps, self.times, self.outputs, self.flatness, self.grid,
                                         y_bounds=self.y_box, x_bounds=self.x_box, u_bounds=self.u_box,
                                         coverage=self.coverage, shared_period=self.shared_period,
-                                        margin=self.margin)
+                                        margin=self.margin, theta_spread=self.theta_spread)

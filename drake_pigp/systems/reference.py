@@ -1,0 +1,411 @@
+"""GP reference generator and the Drake solve of constrained hyperparameter learning (issue 5).
+
+Seed ``000_c2f4b77adebde257.txt``, "Example: Physics-Informed MPC" (Matschek, Bethge, Findeisen
+et al. 2021). The math (flatness maps, the cost and the stacked constraints as JAX functions of
+the unconstrained hyperparameters) is in :mod:`drake_pigp.models.reference`; this module
+
+* solves ``θ* = argmax log p(γ | χ, θ)`` s.t. ``m⁺ ∈ 𝒴, Φ(…) ∈ 𝒳, Ψ(…) ∈ 𝒰, T_p ≤ t̄`` with
+  Drake's ``MathematicalProgram`` and IPOPT or SNOPT (:func:`learn_constrained_hyperparameters`),
+  ONE cost and ONE constraint binding whose values and Jacobians come from JAX, and
+* wraps trained GPs in :class:`GPReferenceGenerator`, a ``LeafSystem`` that outputs the
+  reference and its time derivatives over an MPC horizon and accepts new data online with fixed
+  hyperparameters ("safe data updates").
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from pydrake.autodiffutils import AutoDiffXd, ExtractGradient, ExtractValue, InitializeAutoDiff
+from pydrake.solvers import IpoptSolver, MathematicalProgram, SnoptSolver, SolverOptions
+from pydrake.systems.framework import BasicVector, LeafSystem
+
+from drake_pigp.models.reference import FlatnessMap, ReferenceLearningProblem
+
+jax.config.update("jax_enable_x64", True)
+
+__all__ = ["ConstrainedFit", "learn_constrained_hyperparameters", "GPReferenceGenerator"]
+
+
+# --------------------------------------------------------------------------------------------
+# Constrained hyperparameter learning with MathematicalProgram
+# --------------------------------------------------------------------------------------------
+@dataclass
+class ConstrainedFit:
+    """Result of :func:`learn_constrained_hyperparameters`.
+
+    ``theta`` is the joint unconstrained vector of the problem, ``gps`` the per-output GPs
+    with those hyperparameters; ``status`` is Drake's ``SolutionResult`` name and
+    ``solver_status`` the solver's own code (IPOPT ``ApplicationReturnStatus``, SNOPT ``info``).
+    ``violations`` are measured on the optimisation grid with the original bounds.
+    """
+
+    theta: np.ndarray
+    gps: list
+    success: bool
+    status: str
+    solver: str
+    solver_status: int
+    solve_time: float
+    cost: float
+    cost_evaluations: int
+    constraint_evaluations: int
+    violations: dict = field(default_factory=dict)
+
+
+def _autodiff_function(value_and_jacobian, counter, key, scalar):
+    """A Drake callback from a NumPy ``θ -> (value, ∂value/∂θ)``: float arrays in -> floats out;
+    AutoDiffXd arrays in -> chain rule ``J · ∂θ/∂z`` out."""
+
+    def f(z):
+        counter[key] += 1
+        if z.dtype == object:
+            theta = ExtractValue(z).reshape(-1)
+            dtheta = ExtractGradient(z)
+            value, jac = value_and_jacobian(theta)
+            if scalar:
+                return AutoDiffXd(float(value), np.asarray(jac).reshape(1, -1).dot(dtheta).reshape(-1))
+            return InitializeAutoDiff(np.asarray(value), np.asarray(jac).dot(dtheta)).reshape(-1)
+        value, _ = value_and_jacobian(np.asarray(z, dtype=np.float64))
+        return float(value) if scalar else np.asarray(value)
+
+    return f
+
+
+def learn_constrained_hyperparameters(problem: ReferenceLearningProblem, *, theta0=None, solver: str = "snopt",
+                                      max_iterations: int = 300, tolerance: float = 1e-7,
+                                      print_level: int = 0) -> ConstrainedFit:
+    """Solve the constrained hyperparameter learning problem with Drake's ``MathematicalProgram``.
+
+    Args:
+      problem: the :class:`~drake_pigp.models.reference.ReferenceLearningProblem`.
+      theta0: initial unconstrained vector (default ``problem.theta0``; the plain ML optimum is a
+        good start even when it is infeasible).
+      solver: ``"snopt"`` (default) or ``"ipopt"``. Measured on the unicycle problem (9
+        hyperparameters, 121 grid points): SNOPT converged in ~5 s; IPOPT with Drake's
+        limited-memory Hessian hit 300 iterations (~100 s) at a feasible but worse point.
+      max_iterations, tolerance: solver limits (IPOPT ``max_iter``/``tol``/``constr_viol_tol``,
+        SNOPT ``Major iterations limit``/``Major optimality``/``Major feasibility tolerance``).
+      print_level: IPOPT print level (0 silent).
+
+    The cost ``−Σ_j log p(γ_j | χ, θ) / n`` (scaled by the number of samples so that the
+    tolerances do not depend on it) and the constraint vector are ONE binding each; their
+    gradients/Jacobians are JAX's (reverse mode for the cost, forward mode for the constraints,
+    ``θ`` having few entries), jitted once. Drake hands IPOPT no Hessian (limited-memory BFGS).
+    """
+    if not isinstance(problem, ReferenceLearningProblem):
+        raise TypeError(f"problem: expected a ReferenceLearningProblem, found {type(problem).__name__}")
+    theta0 = problem.theta0 if theta0 is None else np.asarray(theta0, dtype=np.float64)
+    if theta0.shape != problem.theta0.shape or not np.all(np.isfinite(theta0)):
+        raise ValueError(f"theta0: expected a finite array of shape {problem.theta0.shape}, found {theta0}")
+    n_data = problem.times.size
+
+    def cost(theta):
+        v, g = problem.cost_and_gradient(theta)
+        return v / n_data, g / n_data
+
+    counter = {"cost": 0, "constraints": 0}
+    prog = MathematicalProgram()
+    theta = prog.NewContinuousVariables(theta0.size, "theta")
+    prog.AddCost(_autodiff_function(cost, counter, "cost", scalar=True), vars=theta)
+    prog.AddConstraint(_autodiff_function(problem.constraints_and_jacobian, counter, "constraints", scalar=False),
+                       lb=problem.constraint_lower, ub=problem.constraint_upper, vars=theta,
+                       description="reference_trackability")
+    prog.AddBoundingBoxConstraint(problem.theta_lower, problem.theta_upper, theta)
+    prog.SetInitialGuess(theta, np.clip(theta0, problem.theta_lower, problem.theta_upper))
+
+    options = SolverOptions()
+    if solver == "ipopt":
+        drake_solver = IpoptSolver()
+        sid = IpoptSolver.id()
+        options.SetOption(sid, "print_level", int(print_level))
+        options.SetOption(sid, "max_iter", int(max_iterations))
+        options.SetOption(sid, "tol", float(tolerance))
+        options.SetOption(sid, "constr_viol_tol", float(tolerance))
+        options.SetOption(sid, "mu_strategy", "adaptive")
+    elif solver == "snopt":
+        drake_solver = SnoptSolver()
+        sid = SnoptSolver.id()
+        options.SetOption(sid, "Major iterations limit", int(max_iterations))
+        options.SetOption(sid, "Major optimality tolerance", float(tolerance))
+        options.SetOption(sid, "Major feasibility tolerance", float(tolerance))
+    else:
+        raise ValueError(f"solver: expected 'ipopt' or 'snopt', found {solver!r}")
+    if not drake_solver.available() or not drake_solver.enabled():
+        raise RuntimeError(f"solver: {solver} is not available/enabled in this Drake build")
+
+    start = time.perf_counter()
+    result = drake_solver.Solve(prog, np.clip(theta0, problem.theta_lower, problem.theta_upper), options)
+    solve_time = time.perf_counter() - start
+    theta_star = np.asarray(result.GetSolution(theta), dtype=np.float64)
+    details = result.get_solver_details()
+    solver_status = int(getattr(details, "status", getattr(details, "info", -1)))
+    return ConstrainedFit(
+        theta=theta_star,
+        gps=[jax.tree_util.tree_map(np.asarray, gp) for gp in problem.unpack(theta_star)],
+        success=bool(result.is_success()),
+        status=str(result.get_solution_result()).split(".")[-1],
+        solver=solver,
+        solver_status=solver_status,
+        solve_time=solve_time,
+        cost=float(problem.cost_and_gradient(theta_star)[0]),
+        cost_evaluations=counter["cost"],
+        constraint_evaluations=counter["constraints"],
+        violations=problem.violations(theta_star),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# The reference generator
+# --------------------------------------------------------------------------------------------
+class GPReferenceGenerator(LeafSystem):
+    """The posterior mean of one GP per output as an MPC reference over the horizon.
+
+    Seed: "Learning Task: Reference Generator for Trajectory Tracking" — ``y_r(τ) = g(τ; D)`` for
+    ``τ ∈ [t_k, t_k + T]`` with ``T = horizon · period``; the time derivatives of the posterior
+    mean are the flat-output derivatives, mapped to state and input references by ``Φ``, ``Ψ``.
+
+    Args:
+      gps: one trained :class:`drake_pigp.gp.GaussianProcess` per output (hyperparameters fixed
+        from here on; e.g. ``ConstrainedFit.gps``).
+      times, outputs: the data ``(n,)``, ``(n, n_y)``; the most recent ``window`` samples fill the
+        data window.
+      horizon, period: ``N`` and the MPC sampling period; samples at ``t + i·period``, ``i = 0..N``.
+      order: highest derivative ``β`` on ``"reference_derivatives"`` (default ``flatness.order``,
+        or 0 without flatness).
+      flatness: optional :class:`~drake_pigp.models.reference.FlatnessMap`; adds the
+        ``"state_reference"`` and ``"input_reference"`` ports.
+      angle_states: indices of state components that are angles (the unicycle heading: ``(2,)``);
+        they are unwrapped along the horizon so the reference has no ``2π`` jumps inside it.
+      window: size ``W`` of the fixed data window (default ``n``); shapes stay static.
+      update_period: if given, declare the ``"measurement"`` input port (``n_y``) and, every
+        ``update_period`` seconds (first at ``update_offset``), append the measurement taken at
+        that time to the window (the oldest sample drops out) — a *safe data update*: the
+        hyperparameters stay fixed, only ``α = (K + σ²I)⁻¹(γ − m)`` is recomputed.
+      safe_bounds: optional ``(y_box, x_box, u_box)`` (:class:`~drake_pigp.models.reference.Box`
+        or None each) with ``safe_grid`` (times relative to the update time, e.g. one period):
+        an update is accepted only if the updated reference satisfies them on that grid;
+        otherwise the window is left unchanged and the rejection is counted.
+
+    Ports (all outputs depend on time and the data window only):
+      ``"reference"``: ``((N+1) n_y,)`` stage-major ``y_r(t), y_r(t+h), …, y_r(t+Nh)`` — the MPC's
+        ``"reference"`` port layout.
+      ``"reference_derivatives"``: ``((β+1)(N+1) n_y,)``, order-major: entry
+        ``[k (N+1) n_y + i n_y + j] = d^k m⁺_j/dt^k (t + i h)``.
+      ``"state_reference"``: ``((N+1) n_x,)`` stage-major ``Φ`` (with ``flatness``).
+      ``"input_reference"``: ``(N n_u,)`` stage-major ``Ψ`` at ``i = 0..N−1`` (the MPC's
+        ``"input_reference"`` layout).
+      ``"data_status"``: ``[accepted_updates, rejected_updates]``.
+
+    Per evaluation: one jitted call (closed-form derivative cross-covariances of the kernel,
+    ``∂^k_t k(t, χ) α``), compiled once in the constructor; results are memoised per
+    (time, window) so the ports share one evaluation.
+    """
+
+    def __init__(self, gps, times, outputs, *, horizon: int, period: float, order: int | None = None,
+                 flatness: FlatnessMap | None = None, angle_states=(), window: int | None = None,
+                 update_period: float | None = None, update_offset: float = 0.0,
+                 safe_bounds=None, safe_grid=None):
+        super().__init__()
+        gps = list(gps) if isinstance(gps, (list, tuple)) else [gps]
+        for j, gp in enumerate(gps):
+            if not (hasattr(gp, "condition") and hasattr(gp, "kernel") and hasattr(gp, "mean")):
+                raise TypeError(f"gps[{j}]: expected a GaussianProcess, found {type(gp).__name__}")
+        ny = len(gps)
+        if flatness is not None:
+            if not isinstance(flatness, FlatnessMap):
+                raise TypeError(f"flatness: expected a FlatnessMap or None, found {type(flatness).__name__}")
+            if flatness.num_outputs != ny:
+                raise ValueError(f"flatness: expected {ny} outputs (one per GP), found {flatness.num_outputs}")
+        times = np.asarray(times, dtype=np.float64)
+        outputs = np.asarray(outputs, dtype=np.float64)
+        if outputs.ndim == 1 and ny == 1:
+            outputs = outputs[:, None]
+        if times.ndim != 1 or times.size < 1:
+            raise ValueError(f"times: expected shape (n,) with n >= 1, found shape {times.shape}")
+        if outputs.shape != (times.size, ny):
+            raise ValueError(f"outputs: expected shape ({times.size}, {ny}), found shape {outputs.shape}")
+        if not (np.all(np.isfinite(times)) and np.all(np.isfinite(outputs))):
+            raise ValueError("times/outputs: expected finite values, found NaN or inf")
+        if not isinstance(horizon, (int, np.integer)) or horizon < 1:
+            raise ValueError(f"horizon: expected a positive integer, found {horizon!r}")
+        if not (np.isscalar(period) and np.isfinite(period) and period > 0):
+            raise ValueError(f"period: expected a positive number of seconds, found {period!r}")
+        if order is None:
+            order = flatness.order if flatness is not None else 0
+        if not isinstance(order, (int, np.integer)) or order < 0:
+            raise ValueError(f"order: expected a non-negative integer, found {order!r}")
+        if flatness is not None and order < flatness.order:
+            raise ValueError(f"order: the flatness map needs β = {flatness.order} derivatives, found order={order}")
+        window = times.size if window is None else window
+        if not isinstance(window, (int, np.integer)) or not 1 <= window <= times.size:
+            raise ValueError(f"window: expected an integer in [1, {times.size}] (the data size), found {window!r}")
+        angle_states = tuple(int(i) for i in angle_states)
+        if flatness is not None and any(not 0 <= i < flatness.num_states for i in angle_states):
+            raise ValueError(f"angle_states: expected indices in [0, {flatness.num_states}), found {angle_states}")
+        if angle_states and flatness is None:
+            raise ValueError("angle_states: needs a flatness map (they index the state reference)")
+
+        self.gps, self.flatness, self.num_outputs = gps, flatness, ny
+        self.horizon, self.period, self.order, self.window = int(horizon), float(period), int(order), int(window)
+        self.angle_states = angle_states
+        N, W = self.horizon, self.window
+        self._offsets = self.period * np.arange(N + 1)
+
+        def evaluate(ts, X, alpha):
+            cols = []
+            for j, gp in enumerate(gps):
+                cols.append(jnp.stack([gp.mean.derivative(ts, k) + gp.kernel.derivative_gram(ts, X, k, 0) @ alpha[j]
+                                       for k in range(self.order + 1)]))
+            D = jnp.stack(cols, axis=-1)                                   # (β+1, m, n_y)
+            if flatness is None:
+                return D, None, None
+            Dm = jnp.moveaxis(D, 0, 1)
+            return D, flatness.state(Dm), flatness.input(Dm)
+
+        self._evaluate = jax.jit(evaluate)
+
+        # --- safe-update check ---------------------------------------------------------------
+        self._safe = None
+        if safe_bounds is not None:
+            from drake_pigp.models.reference import Box
+
+            if flatness is None:
+                raise ValueError("safe_bounds: needs a flatness map (𝒳 and 𝒰 are checked through Φ, Ψ)")
+            try:
+                yb, xb, ub = safe_bounds
+            except (TypeError, ValueError):
+                raise TypeError("safe_bounds: expected a (y_bounds, x_bounds, u_bounds) triple") from None
+            boxes = (Box.make(yb, ny, "safe_bounds[0]"), Box.make(xb, flatness.num_states, "safe_bounds[1]"),
+                     Box.make(ub, flatness.num_inputs, "safe_bounds[2]"))
+            grid = np.asarray(safe_grid if safe_grid is not None else self._offsets, dtype=np.float64)
+            if grid.ndim != 1 or grid.size < 1 or not np.all(np.isfinite(grid)):
+                raise ValueError(f"safe_grid: expected a finite (m,) array, found shape {grid.shape}")
+            self._safe = (boxes, grid)
+
+        # --- the data window as discrete state: [χ (W), γ (W n_y), α (W n_y), accepted, rejected]
+        X0, Y0 = times[-W:], outputs[-W:]
+        self._layout = (W, W + W * ny, W + 2 * W * ny)
+        x0 = np.concatenate([X0, Y0.T.reshape(-1), self._alphas(X0, Y0).reshape(-1), [0.0, 0.0]])
+        self._state_index = self.DeclareDiscreteState(BasicVector(x0))
+        self._memo = (None, None)
+
+        deps = {self.time_ticket(), self.xd_ticket()}
+        self.DeclareVectorOutputPort("reference", (N + 1) * ny, self._calc_reference, prerequisites_of_calc=deps)
+        self.DeclareVectorOutputPort("reference_derivatives", (self.order + 1) * (N + 1) * ny,
+                                     self._calc_derivatives, prerequisites_of_calc=deps)
+        if flatness is not None:
+            self.DeclareVectorOutputPort("state_reference", (N + 1) * flatness.num_states,
+                                         self._calc_state_reference, prerequisites_of_calc=deps)
+            self.DeclareVectorOutputPort("input_reference", N * flatness.num_inputs,
+                                         self._calc_input_reference, prerequisites_of_calc=deps)
+        self.DeclareVectorOutputPort("data_status", 2, self._calc_data_status,
+                                     prerequisites_of_calc={self.xd_ticket()})
+        self._measurement_port = None
+        if update_period is not None:
+            if not (np.isscalar(update_period) and np.isfinite(update_period) and update_period > 0):
+                raise ValueError(f"update_period: expected a positive number of seconds, found {update_period!r}")
+            self._measurement_port = self.DeclareVectorInputPort("measurement", ny)
+            self.DeclarePeriodicDiscreteUpdateEvent(float(update_period), float(update_offset), self._on_update)
+        # compile once here, not in the first simulation step
+        self._evaluate(jnp.asarray(self._offsets), jnp.asarray(X0), jnp.asarray(x0[self._layout[1]:self._layout[2]]
+                                                                                 .reshape(ny, W)))
+
+    # --- data window ---------------------------------------------------------------------------
+    def _alphas(self, X, Y):
+        """``α_j = (K_j + σ_j² I)⁻¹ (γ_j − m_j(χ))`` with the FIXED hyperparameters, (n_y, W)."""
+        return np.stack([np.asarray(gp.condition(X, Y[:, j]).alpha) for j, gp in enumerate(self.gps)])
+
+    def _unpack(self, xd):
+        W, a, b = self._layout
+        ny = self.num_outputs
+        return xd[:W], xd[W:a].reshape(ny, W).T, xd[a:b].reshape(ny, W), xd[b:]
+
+    def window_data(self, context):
+        """``(χ (W,), γ (W, n_y))`` in the context's data window."""
+        X, Y, _, _ = self._unpack(context.get_discrete_state(self._state_index).get_value())
+        return X.copy(), Y.copy()
+
+    def _candidate(self, xd, t, y):
+        """The state after appending ``(t, y)``, or None if the safety check rejects it."""
+        X, Y, alpha, counts = self._unpack(xd)
+        y = np.asarray(y, dtype=np.float64).reshape(-1)
+        if y.shape != (self.num_outputs,) or not np.all(np.isfinite(y)):
+            raise ValueError(f"y: expected {self.num_outputs} finite outputs, found {y}")
+        if not np.isfinite(t):
+            raise ValueError(f"t: expected a finite time, found {t}")
+        Xn = np.concatenate([X[1:], [float(t)]])
+        Yn = np.concatenate([Y[1:], y[None, :]])
+        alpha_n = self._alphas(Xn, Yn)
+        if self._safe is not None:
+            (yb, xb, ub), grid = self._safe
+            _, xs, us = self._evaluate(jnp.asarray(t + grid), jnp.asarray(Xn), jnp.asarray(alpha_n))
+            ys = np.asarray(_)[0]
+            if max(yb.violation(ys), xb.violation(np.asarray(xs)), ub.violation(np.asarray(us))) > 0.0:
+                return None
+        return np.concatenate([Xn, Yn.T.reshape(-1), alpha_n.reshape(-1), counts])
+
+    def add_data(self, context, t: float, y) -> bool:
+        """Safe data update on ``context``: append ``(t, y)`` to the window (the oldest drops out),
+        recompute ``α`` with the fixed hyperparameters. Returns False (window unchanged) when the
+        ``safe_bounds`` check rejects the update."""
+        state = context.get_mutable_discrete_state(self._state_index)
+        xd = state.get_value().copy()
+        new = self._candidate(xd, float(t), y)
+        if new is None:
+            xd[-1] += 1.0
+            state.set_value(xd)
+            return False
+        new[-2] += 1.0
+        state.set_value(new)
+        return True
+
+    def _on_update(self, context, discrete_state):
+        xd = context.get_discrete_state(self._state_index).get_value()
+        new = self._candidate(xd, context.get_time(), self._measurement_port.Eval(context))
+        if new is None:
+            new = xd.copy()
+            new[-1] += 1.0
+        else:
+            new[-2] += 1.0
+        discrete_state.get_mutable_vector(self._state_index).set_value(new)
+
+    # --- evaluation ------------------------------------------------------------------------------
+    def evaluate(self, t: float, X, alpha):
+        """``(D (β+1, N+1, n_y), x_ref (N+1, n_x) | None, u_ref (N, n_u) | None)`` at ``t + i·period``."""
+        D, xs, us = self._evaluate(jnp.asarray(t + self._offsets), jnp.asarray(X), jnp.asarray(alpha))
+        D = np.asarray(D)
+        if xs is None:
+            return D, None, None
+        xs = np.array(xs)
+        for i in self.angle_states:
+            xs[:, i] = np.unwrap(xs[:, i])
+        return D, xs, np.asarray(us)[: self.horizon]
+
+    def _evaluated(self, context):
+        t = context.get_time()
+        xd = context.get_discrete_state(self._state_index).get_value()
+        key = (t, xd.tobytes())
+        if self._memo[0] != key:
+            X, _, alpha, _ = self._unpack(xd)
+            self._memo = (key, self.evaluate(t, X, alpha))
+        return self._memo[1]
+
+    def _calc_reference(self, context, output):
+        output.SetFromVector(self._evaluated(context)[0][0].reshape(-1))
+
+    def _calc_derivatives(self, context, output):
+        output.SetFromVector(self._evaluated(context)[0].reshape(-1))
+
+    def _calc_state_reference(self, context, output):
+        output.SetFromVector(self._evaluated(context)[1].reshape(-1))
+
+    def _calc_input_reference(self, context, output):
+        output.SetFromVector(self._evaluated(context)[2].reshape(-1))
+
+    def _calc_data_status(self, context, output):
+        output.SetFromVector(self._unpack(context.get_discrete_state(self._state_index).get_value())[3])
