@@ -25,7 +25,8 @@ reference by ~0.3 rad, so the samples cover a neighbourhood of the task, not the
 Figures (``--out DIR`` writes ``DIR/lgp_tracking.json``): ``err_l2_*`` = RMS over time of
 ``||[e, edot]||`` for ``t >= 10 s`` (trapezoid over the per-step log), ``err_max_*`` its maximum, ``tau_rms_*``
 the RMS torque norm, ``realtime_factor`` = simulated time / wall time of the L-GP closed loop
-(timed without visualisation; ``--meshcat`` replays the L-GP loop afterwards as a recording),
+(timed without visualisation; ``--meshcat`` replays the L-GP loop afterwards as a recording;
+``realtime_factor_cpu`` uses the process CPU time instead, robust to a shared machine),
 the fit time and the models' errors against the ground truth along the reference
 (``model_tau_rms_*`` N m, ``mass_rel_err_*`` relative Frobenius, ``gravity_rms_*`` N m).
 
@@ -126,9 +127,9 @@ def closed_loop(model, duration, *, meshcat=None, accuracy=1e-4):
     simulator.Initialize()
     if meshcat is not None:
         meshcat.StartRecording()
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     simulator.AdvanceTo(duration)
-    wall = time.perf_counter() - start
+    wall, cpu = time.perf_counter() - start, time.process_time() - cpu_start
     if meshcat is not None:
         meshcat.StopRecording()
         meshcat.PublishRecording()
@@ -137,7 +138,7 @@ def closed_loop(model, duration, *, meshcat=None, accuracy=1e-4):
     q_d, qd_d, qdd_d = reference(t)
     tau = np.stack([ctrl.control_law(x[:, k], np.r_[q_d[k], qd_d[k]], qdd_d[k])
                     for k in range(t.size)], axis=1)
-    return {"t": t, "x": x, "tau": tau, "wall": wall,
+    return {"t": t, "x": x, "tau": tau, "wall": wall, "cpu": cpu,
             "steps": integrator.get_num_steps_taken(),
             "derivative_evaluations": integrator.get_num_derivative_evaluations(),
             "nonfinite": ctrl.nonfinite_count}
@@ -291,12 +292,18 @@ def main(argv=None):
     if meshcat is not None:
         progress("replaying the L-GP loop in meshcat (recording) ...")
         closed_loop(compiled, args.duration, accuracy=args.accuracy, meshcat=meshcat)
+        import sys
+
+        if sys.stdin.isatty():
+            input(f"meshcat recording at {meshcat.web_url()} -- press Enter to exit ")
     for key in runs:
         for name in ("err_l2", "err_max", "tau_rms", "tau_max"):
             figures[f"{name}_{key}"] = metrics[key][name]
     figures["metric_start_s"] = metrics["exact"]["metric_start"]
     lgp_run = runs["lgp"]
     figures["realtime_factor"] = args.duration / lgp_run["wall"]
+    # CPU-time version: the machine is shared, so wall time includes waiting for a core.
+    figures["realtime_factor_cpu"] = args.duration / max(lgp_run["cpu"], 1e-9)
     figures["realtime_factor_parametric"] = args.duration / runs["parametric"]["wall"]
     figures["realtime_factor_exact"] = args.duration / runs["exact"]["wall"]
     figures["lgp_loop_us_per_derivative"] = 1e6 * lgp_run["wall"] / lgp_run["derivative_evaluations"]

@@ -222,3 +222,33 @@ def test_inverse_dynamics_jacobian_vs_finite_differences(iiwa, include):
     # Central differences, h = 1e-6: ~1e-9 truncation + round-off on entries of size ~10.
     np.testing.assert_allclose(Jq, fq, atol=1e-7)
     np.testing.assert_allclose(Jv, fv, atol=1e-7)
+
+
+def test_spring_elements_count_as_potential_forces():
+    # A soft-chain-like pair: RevoluteSpring (k) + joint damping. g(q) must hold the spring
+    # torque k q (conservative), tau_f only the damping; the compiled evaluator agrees.
+    from pydrake.multibody.plant import MultibodyPlant
+    from pydrake.multibody.tree import RevoluteJoint, RevoluteSpring, RotationalInertia, SpatialInertia
+
+    plant = MultibodyPlant(0.0)
+    body = plant.AddRigidBody("link", SpatialInertia.MakeFromCentralInertia(
+        1.0, np.array([0.0, 0.0, -0.5]), RotationalInertia(0.1, 0.1, 0.01)))
+    joint = plant.AddJoint(RevoluteJoint("joint", plant.world_frame(), body.body_frame(),
+                                         np.array([0.0, 1.0, 0.0]), damping=0.7))
+    plant.AddJointActuator("motor", joint)
+    plant.AddForceElement(RevoluteSpring(joint, 0.0, 10.0))
+    plant.Finalize()
+    model = MultibodyModel(plant)
+    assert not model.only_joint_damping
+    fast = model.compile()
+    q, v = np.array([0.4]), np.array([1.5])
+    spring_and_gravity = 10.0 * 0.4 + 1.0 * 9.81 * 0.5 * np.sin(0.4)
+    for m in (model, fast):
+        np.testing.assert_allclose(m.gravity(q), [spring_and_gravity], rtol=1e-12)
+        np.testing.assert_allclose(m.dissipation(q, v), [0.7 * 1.5], rtol=1e-12)
+    ctx = plant.CreateDefaultContext()
+    plant.SetPositions(ctx, q)
+    plant.SetVelocities(ctx, v)
+    plant.get_actuation_input_port().FixValue(ctx, [0.3])
+    vdot = plant.EvalTimeDerivatives(ctx).get_vector().CopyToVector()[1:]
+    np.testing.assert_allclose(fast.forward_dynamics(q, v, np.array([0.3])), vdot, rtol=1e-12)
