@@ -437,3 +437,23 @@ def test_lgp_controller_and_adaptive_observer(lgp):
     qdd = lgp.forward_dynamics(x[:2], x[2:], np.r_[1.0, 0.5])
     sigma = lgp.torque_variance(x[:2], x[2:], qdd)
     np.testing.assert_allclose(K, 5.0 * np.linalg.inv(np.eye(2) + sigma / 0.01), rtol=1e-10)
+
+
+def test_adaptive_gain_periodic_update(model):
+    obs = MomentumObserver(VarianceModel(model), 5.0, adaptive=True, reference_std=0.5,
+                           gain_update_period=0.01)
+    est = obs.GetOutputPort("tau_ext_estimate").get_index()
+    # The held gain removes the feedthrough from "tau" (only "state" and the states remain).
+    assert not obs.HasDirectFeedthrough(obs.GetInputPort("tau").get_index(), est)
+    assert obs.HasDirectFeedthrough(obs.GetInputPort("state").get_index(), est)
+    ctx = obs.CreateDefaultContext()
+    x = np.r_[0.7, 0.2, 0.3, 0.4]
+    obs.GetInputPort("state").FixValue(ctx, x)
+    obs.GetInputPort("tau").FixValue(ctx, np.zeros(2))
+    np.testing.assert_allclose(obs.GetOutputPort("gain").Eval(ctx), [5.0, 5.0])  # K_0 until updated
+    update = obs.EvalUniquePeriodicDiscreteUpdate(ctx)
+    ctx.SetDiscreteState(update)
+    np.testing.assert_allclose(obs.GetOutputPort("gain").Eval(ctx),
+                               5.0 / (1 + 0.59 / 0.25) * np.ones(2), rtol=1e-12)
+    with pytest.raises(ValueError, match="gain_update_period"):
+        MomentumObserver(VarianceModel(model), 5.0, adaptive=True, gain_update_period=0.0)

@@ -20,7 +20,9 @@ is large too, so the gain is lowered there::
 (``σ_ref`` = ``reference_std``, N m: where the posterior std is ``σ_ref`` the gain is halved;
 for ``Σ_τ -> 0`` it is ``K_0``). The acceleration at which the covariance is evaluated is the
 model's ``qdd^ = forward_dynamics(q, qd, tau_m)``; hence the adaptive observer has direct
-feedthrough from ``"tau"`` (declared), the static one only from ``"state"``. A model without
+feedthrough from ``"tau"`` (declared), the static one only from ``"state"`` -- unless
+``gain_update_period`` makes the adaptive gain a periodically updated discrete state (cheaper
+when ``Σ_τ`` is expensive; then no feedthrough from ``"tau"`` either). A model without
 ``torque_variance`` (a parametric ``MultibodyModel``) falls back to the static gain. Our
 reading of the slide's ``dr/dt = K_O(Σ_τ)(dp/dt - dp^/dt)``: we keep the algebraic form
 ``r = K_O(Σ_τ(t)) (p - p^)``, identical for a constant gain and free of the unmeasured ``dp/dt``.
@@ -52,9 +54,13 @@ class MomentumObserver(LeafSystem):
       gain: ``K_0``, a scalar, (N,) diagonal or (N, N) matrix (1/s).
       adaptive: use the Σ-adaptive gain when the model has ``torque_variance``.
       reference_std: ``σ_ref`` in N m for the adaptive gain (default 0.1).
+      gain_update_period: None (default): the adaptive gain is evaluated at every call; a
+        period ``T_s`` in s: it is a discrete state updated every ``T_s`` from the inputs (a
+        posterior covariance can cost milliseconds), and the outputs then have no direct
+        feedthrough from ``"tau"``.
     """
 
-    def __init__(self, model, gain, adaptive=False, *, reference_std=0.1):
+    def __init__(self, model, gain, adaptive=False, *, reference_std=0.1, gain_update_period=None):
         super().__init__()
         self._evaluator, n = resolve_model(model, required=("mass_matrix", "gravity",
                                                             "coriolis_matrix"))
@@ -84,7 +90,15 @@ class MomentumObserver(LeafSystem):
         self._state_port = self.DeclareVectorInputPort("state", 2 * n)
         self._tau_port = self.DeclareVectorInputPort("tau", n)
         prereq = {self.xc_ticket(), self.input_port_ticket(self._state_port.get_index())}
-        if self.adaptive:
+        self._periodic = None
+        if self.adaptive and gain_update_period is not None:
+            period = float(gain_update_period)
+            if not (np.isfinite(period) and period > 0):
+                raise ValueError(f"gain_update_period: expected a positive period (s), found {period}")
+            self._periodic = self.DeclareDiscreteState(self._k0.reshape(-1))
+            self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update_gain)
+            prereq.add(self.xd_ticket())
+        elif self.adaptive:
             prereq.add(self.input_port_ticket(self._tau_port.get_index()))
         self.DeclareVectorOutputPort("tau_ext_estimate", n, self._calc_estimate,
                                      prerequisites_of_calc=prereq)
@@ -138,17 +152,27 @@ class MomentumObserver(LeafSystem):
         x = self._state_port.Eval(context)
         return x if np.all(np.isfinite(x)) else self._last_x
 
+    def _current_gain(self, context):
+        """``K_O`` in use: ``K_0``, the adaptive gain at the inputs, or its held discrete state."""
+        if not self.adaptive:
+            return self._k0
+        if self._periodic is not None:
+            return context.get_discrete_state(self._periodic).get_value().reshape(self._n, self._n)
+        return self.gain_matrix(*self._inputs(context))
+
+    def _update_gain(self, context, discrete_state):
+        K = self.gain_matrix(*self._inputs(context))
+        discrete_state.get_mutable_vector(self._periodic).SetFromVector(K.reshape(-1))
+
     def _calc_estimate(self, context, output):
         p_hat = context.get_continuous_state_vector().CopyToVector()
-        if self.adaptive:
-            x, tau = self._inputs(context)
-        else:
-            x, tau = self._state_input(context), None
-        output.SetFromVector(self.residual(x, tau, p_hat))
+        x = self._state_input(context)
+        n = self._n
+        p = self._evaluator.mass_matrix(x[:n]) @ x[n:]
+        output.SetFromVector(self._current_gain(context) @ (p - p_hat))
 
     def _calc_gain(self, context, output):
-        x, tau = (self._inputs(context) if self.adaptive else (self._state_input(context), None))
-        output.SetFromVector(np.diag(self.gain_matrix(x, tau)).copy())
+        output.SetFromVector(np.diag(self._current_gain(context)).copy())
 
     def _calc_status(self, context, output):
         x, tau = self._state_port.Eval(context), self._tau_port.Eval(context)
@@ -160,7 +184,7 @@ class MomentumObserver(LeafSystem):
         x, tau = self._inputs(context)
         p_hat = context.get_continuous_state_vector().CopyToVector()
         q, qd = x[:n], x[n:]
-        r = self.residual(x, tau, p_hat)
+        r = self._current_gain(context) @ (ev.mass_matrix(q) @ qd - p_hat)
         dp_hat = tau - ev.gravity(q) + ev.coriolis_matrix(q, qd).T @ qd + r
         if self._dissipation is not None:
             dp_hat = dp_hat - self._dissipation(q, qd)
