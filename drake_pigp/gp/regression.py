@@ -108,23 +108,21 @@ class GaussianProcess(Module):
         positive definite.
         """
         X, y = self._inputs(X, y)
-        r = y - self.mean._batch(X)
-        K = self.kernel._gram(X, X) + self.noise**2 * jnp.eye(X.shape[0])
-        if _any_tracer(K, r):
+        if _any_tracer(self, X, y):
+            K, r = _noisy_gram_and_residual(self, X, y)
             return gaussian_log_likelihood(K, r)
+        K, r = _noisy_gram_and_residual_jit(self, X, y)
         L = linalg.cholesky(K, name=_NOISY_NAME)
-        alpha = linalg.cho_solve(L, r)
-        n = X.shape[0]
-        value = -0.5 * jnp.dot(r, alpha) - 0.5 * linalg.logdet_from_cholesky(L) - 0.5 * n * np.log(2 * np.pi)
-        return float(value)
+        return float(_lml_from_factor_jit(L, r))
 
     # --- conditioning --------------------------------------------------------------------
     def condition(self, X, y) -> "Posterior":
         """The posterior given observations ``y`` (n,) at inputs ``X`` (n, d) or (n,)."""
         X, y = self._inputs(X, y)
-        K = self.kernel._gram(X, X) + self.noise**2 * jnp.eye(X.shape[0])
+        traced = _any_tracer(self, X, y)
+        K, r = (_noisy_gram_and_residual if traced else _noisy_gram_and_residual_jit)(self, X, y)
         L = linalg.cholesky(K, name=_NOISY_NAME)
-        alpha = linalg.cho_solve(L, y - self.mean._batch(X))
+        alpha = (linalg.cho_solve if traced else _cho_solve_jit)(L, r)
         return Posterior(self, X, y, L, alpha)
 
     # --- samples ---------------------------------------------------------------------------
@@ -225,6 +223,22 @@ class GaussianProcess(Module):
         return (trained, result) if return_result else trained
 
 
+def _noisy_gram_and_residual(gp, X, y):
+    """``K = k(X, X) + σ_n² I`` and ``r = y - m(X)``."""
+    K = gp.kernel._gram(X, X) + gp.noise**2 * jnp.eye(X.shape[0])
+    return K, y - gp.mean._batch(X)
+
+
+_noisy_gram_and_residual_jit = jax.jit(_noisy_gram_and_residual)
+_cho_solve_jit = jax.jit(linalg.cho_solve)
+
+
+@jax.jit
+def _lml_from_factor_jit(L, r):
+    alpha = linalg.cho_solve(L, r)
+    return -0.5 * jnp.dot(r, alpha) - 0.5 * linalg.logdet_from_cholesky(L) - 0.5 * r.shape[0] * np.log(2 * np.pi)
+
+
 def _name_matches(name: str, pattern: str) -> bool:
     """``pattern`` matches ``name`` exactly, as a glob, or as the base of a vector (``a`` ~ ``a[0]``)."""
     return name == pattern or fnmatch.fnmatchcase(name, pattern) or name.split("[")[0] == pattern
@@ -305,15 +319,7 @@ class Posterior:
         Variances are not clipped: round-off can leave values of order ``-1e-16 · k(x, x)``.
         """
         Xs = self._test_inputs(Xs)
-        Ks = self.kernel._gram(Xs, self.X)
-        mean = self.gp.mean._batch(Xs) + Ks @ self.alpha
-        V = self._solve_lower(Ks.T)
-        noise_var = self.gp.noise**2 if include_noise else 0.0
-        if full_cov:
-            cov = self.kernel._gram(Xs, Xs) - V.T @ V
-            return mean, cov + noise_var * jnp.eye(Xs.shape[0])
-        var = self.kernel._diag(Xs) - jnp.sum(V * V, axis=0)
-        return mean, var + noise_var
+        return _predict(self, Xs, bool(full_cov), bool(include_noise))
 
     def predict_derivatives(self, ts, order: int = 3, *, return_var: bool = False, method: str = "auto"):
         """Posterior means (and variances) of ``d^k f / dt^k`` at 1-D inputs, ``k = 0..order``.
@@ -334,16 +340,9 @@ class Posterior:
         if self.X.shape[1] != 1:
             raise ValueError(f"predict_derivatives: needs a GP on 1-D inputs, the training inputs have d = {self.X.shape[1]}")
         ts = _as_times(ts, "ts")
-        means, variances = [], []
-        for k in range(order + 1):
-            Kd = self.kernel._pairwise_derivative(ts[:, None], self.X[None, :, 0], k, 0, method)
-            means.append(self.gp.mean.derivative(ts, k) + Kd @ self.alpha)
-            if return_var:
-                V = self._solve_lower(Kd.T)
-                prior = self.kernel._pairwise_derivative(ts, ts, k, k, method)
-                variances.append(prior - jnp.sum(V * V, axis=0))
-        means = jnp.stack(means)
-        return (means, jnp.stack(variances)) if return_var else means
+        if method not in ("auto", "closed", "autodiff"):
+            raise ValueError(f"method: expected 'auto', 'closed' or 'autodiff', found {method!r}")
+        return _predict_derivatives(self, ts, order, bool(return_var), method)
 
     def sample(self, Xs, num_samples: int = 1, seed: int = 0, *, jitter: float = 1e-10):
         """Posterior draws of the latent ``f(Xs)``, shape (num_samples, m), reproducible by ``seed``.
@@ -358,6 +357,36 @@ class Posterior:
         r = self.y - self.gp.mean._batch(self.X)
         n = self.X.shape[0]
         return -0.5 * jnp.dot(r, self.alpha) - 0.5 * linalg.logdet_from_cholesky(self.L) - 0.5 * n * np.log(2 * np.pi)
+
+
+@partial(jax.jit, static_argnums=(2, 3))
+def _predict(post, Xs, full_cov, include_noise):
+    """Jitted body of :meth:`Posterior.predict` (one compilation per shape and flags)."""
+    Ks = post.kernel._gram(Xs, post.X)
+    mean = post.gp.mean._batch(Xs) + Ks @ post.alpha
+    V = post._solve_lower(Ks.T)
+    noise_var = post.gp.noise**2 if include_noise else 0.0
+    if full_cov:
+        cov = post.kernel._gram(Xs, Xs) - V.T @ V
+        return mean, cov + noise_var * jnp.eye(Xs.shape[0])
+    var = post.kernel._diag(Xs) - jnp.sum(V * V, axis=0)
+    return mean, var + noise_var
+
+
+@partial(jax.jit, static_argnums=(2, 3, 4))
+def _predict_derivatives(post, ts, order, return_var, method):
+    """Jitted body of :meth:`Posterior.predict_derivatives`."""
+    means, variances = [], []
+    X = post.X[:, 0]
+    for k in range(order + 1):
+        Kd = post.kernel._pairwise_derivative(ts[:, None], X[None, :], k, 0, method)
+        means.append(post.gp.mean.derivative(ts, k) + Kd @ post.alpha)
+        if return_var:
+            V = post._solve_lower(Kd.T)
+            prior = post.kernel._pairwise_derivative(ts, ts, k, k, method)
+            variances.append(prior - jnp.sum(V * V, axis=0))
+    means = jnp.stack(means)
+    return (means, jnp.stack(variances)) if return_var else means
 
 
 jax.tree_util.register_pytree_node(Posterior, Posterior._tree_flatten, Posterior._tree_unflatten)
