@@ -218,9 +218,9 @@ def plots(runs, metrics):
         for key, run in runs.items():
             ax[j, 0].plot(run["t"], run["x"][j], color=colors[key], label=labels[key], **styles[key])
         ax[j, 0].set_ylabel(f"$q_{j + 1}$ [rad]")
-    ax[0, 0].legend(loc="lower center", bbox_to_anchor=(0.5, 1.12), ncol=4, fontsize=8)
+    ax[1, 0].legend(loc="upper center", bbox_to_anchor=(0.5, -0.3), ncol=4, fontsize=8)
     ax[1, 0].set_xlabel("t [s]")
-    ax[0, 0].set_title("Joint angles: augmented PD, $K_p = K_d = 10 I$", pad=28)
+    ax[0, 0].set_title("Joint angles: augmented PD, $K_p = K_d = 10 I$")
 
     fig_e, ax = new_figure(1, 1, figsize=(8, 3.5))
     for key, run in runs.items():
@@ -232,14 +232,21 @@ def plots(runs, metrics):
     ax[0, 0].legend(fontsize=8)
     ax[0, 0].set_title("Tracking error norm")
 
-    fig_u, ax = new_figure(2, 1, figsize=(8, 5), sharex=True)
+    fig_u, ax = new_figure(3, 1, figsize=(8, 7), sharex=True)
     for j in range(2):
         for key, run in runs.items():
             ax[j, 0].plot(run["t"], run["tau"][j], color=colors[key], label=labels[key], **styles[key])
         ax[j, 0].set_ylabel(rf"$\tau_{j + 1}$ [N m]")
-    ax[0, 0].legend(loc="lower center", bbox_to_anchor=(0.5, 1.12), ncol=3, fontsize=8)
-    ax[1, 0].set_xlabel("t [s]")
-    ax[0, 0].set_title("Joint torques", pad=28)
+    ax[0, 0].set_title("Joint torques")
+    t_ex, tau_ex = runs["exact"]["t"], runs["exact"]["tau"]
+    for key in ("parametric", "lgp"):
+        run = runs[key]
+        tau_i = np.stack([np.interp(t_ex, run["t"], row) for row in run["tau"]])
+        ax[2, 0].semilogy(t_ex, np.maximum(np.linalg.norm(tau_i - tau_ex, axis=0), 1e-6),
+                          color=colors[key], label=labels[key], **styles[key])
+    ax[2, 0].set_ylabel(r"$\|\tau - \tau_{exact}\|$ [N m]")
+    ax[2, 0].set_xlabel("t [s]")
+    ax[2, 0].legend(loc="upper center", bbox_to_anchor=(0.5, -0.3), ncol=3, fontsize=8)
     return {"lgp_tracking_angles": fig_q, "lgp_tracking_error": fig_e, "lgp_tracking_torque": fig_u}
 
 
