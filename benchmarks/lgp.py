@@ -10,7 +10,8 @@ Figures (one flat JSON object in ``DIR/lgp.json``):
   ``autodiff_gram_s_n7_n{n}`` (the generic ``𝓛 𝓛'ᵀ k_L`` reference by JAX autodiff);
 * ``fit_s_n7_n500`` (7-DoF arm, hyperparameters on a subsample, conditioned on 500 samples),
   ``fit_s_two_link``, ``fit_s_delan``;
-* ``query_us_n7_n500``: compiled one-state ``(M̂, Ĉ q̇, ĝ)`` at N = 7, n = 500 in µs (target ≤ 200),
+* ``query_us_n7_n500``: compiled one-state ``(M̂, Ĉ q̇, ĝ)`` at N = 7, n = 500 in µs (target ≤ 200;
+  median per call, the mean is reported beside it),
   ``plant_query_us_n7`` and ``query_over_plant_n7`` (against ``CalcMassMatrix + CalcBiasTerm +
   CalcGravityGeneralizedForces`` of the true 7-DoF plant from ``make_iiwa14_plant``);
 * the seed's two-link with dissipation: ``two_link_rms_lgp``, ``two_link_rms_prior``,
@@ -48,6 +49,21 @@ def _best_time(fn, repeats=3):
         fn()
         best = min(best, time.perf_counter() - t0)
     return best
+
+
+def _per_call(fn, states):
+    """Median and mean wall time of ``fn(q, v)`` per call over ``states``.
+
+    The median is the headline figure: on a shared machine a mean is dominated by the calls during
+    which the process was descheduled (both the L-GP and the plant are timed the same way).
+    """
+    fn(*states[0])
+    times = np.empty(len(states))
+    for i, (q, v) in enumerate(states):
+        t0 = time.perf_counter()
+        fn(q, v)
+        times[i] = time.perf_counter() - t0
+    return float(np.median(times)), float(np.mean(times))
 
 
 def _rms(a, b):
@@ -102,11 +118,7 @@ def query_speed(n=500, max_fit_samples=60, seed=0, calls=2000):
     rms = _rms(model.inverse_dynamics(*test[:3])[0], test[3])
     fast = model.compile()
     states = rng.uniform(-1, 1, (calls, 2, N))
-    fast.dynamics_terms(*states[0])
-    t0 = time.perf_counter()
-    for q, v in states:
-        fast.dynamics_terms(q, v)
-    t_q = (time.perf_counter() - t0) / calls
+    t_q, t_q_mean = _per_call(fast.dynamics_terms, states)
 
     ctx = plant.CreateDefaultContext()
 
@@ -115,13 +127,10 @@ def query_speed(n=500, max_fit_samples=60, seed=0, calls=2000):
         plant.SetVelocities(ctx, v)
         return plant.CalcMassMatrix(ctx), plant.CalcBiasTerm(ctx), plant.CalcGravityGeneralizedForces(ctx)
 
-    plant_call(*states[0])
-    t0 = time.perf_counter()
-    for q, v in states:
-        plant_call(q, v)
-    t_p = (time.perf_counter() - t0) / calls
+    t_p, t_p_mean = _per_call(plant_call, states)
     return {f"fit_s_n{N}_n{n}": t_fit, f"fit_subsample_n{N}": max_fit_samples, f"query_us_n{N}_n{n}": 1e6 * t_q,
             f"plant_query_us_n{N}": 1e6 * t_p, f"query_over_plant_n{N}": t_q / t_p,
+            f"query_mean_us_n{N}_n{n}": 1e6 * t_q_mean, f"plant_query_mean_us_n{N}": 1e6 * t_p_mean,
             f"iiwa_test_rms_n{n}": rms, f"iiwa_test_tau_std": float(np.std(test[3]))}
 
 
@@ -207,7 +216,7 @@ def main(argv=None):
     args = parser.parse_args(argv)
     figures = {}
     stages = [
-        ("gram", lambda: gram_speed(n=100 if args.quick else 500, autodiff_n=50 if args.quick else 200, seed=args.seed)),
+        ("gram", lambda: gram_speed(n=100 if args.quick else 500, autodiff_n=50 if args.quick else 500, seed=args.seed)),
         ("query", lambda: query_speed(n=100 if args.quick else 500, seed=args.seed, calls=300 if args.quick else 2000)),
         ("two_link", lambda: two_link_study(seed=args.seed, grid=3 if args.quick else 4,
                                             lgp_restarts=1 if args.quick else 3, blackbox_restarts=1 if args.quick else 3)),

@@ -111,6 +111,7 @@ def test_mass_matrix_symmetric_and_christoffel_skew(which, request):
         S = Mdot - 2 * C
         worst = max(worst, np.max(np.abs(S + S.T)))
         np.testing.assert_allclose(C @ v, model.bias_term(q, v), atol=1e-12)
+    print(f"max |S + Sᵀ| of S = dM̂/dt - 2Ĉ ({which}): {worst:.2e}")
     assert worst < 1e-9
 
 
@@ -131,6 +132,7 @@ def test_energy_conservation_and_passivity(conservative):
     for rtol in (1e-5, 1e-9):
         sol = solve_ivp(rhs, (0.0, 3.0), x0, rtol=rtol, atol=rtol * 1e-2, method="RK45")
         drifts.append(max(abs(energy(x) - E0) for x in sol.y.T) / abs(E0))
+    print(f"relative energy drift over 3 s: rtol 1e-5 -> {drifts[0]:.2e}, rtol 1e-9 -> {drifts[1]:.2e}")
     # conservative learned dynamics: the drift is integrator error, so it falls with the tolerance
     assert drifts[1] < 1e-6 and drifts[1] < 1e-2 * drifts[0], drifts
 
@@ -244,7 +246,7 @@ def test_error_bound_coverage_on_prior_samples():
             np.zeros(N), np.zeros(N + 1), True, None, None, {})
         if d == 0:
             bound = model.torque_error_bound(*Xte, delta=delta)  # covariance does not depend on y
-        err = np.linalg.norm(model.inverse_dynamics(*Xte)[0] - f[n:], axis=1)
+        err = np.linalg.norm(model.compile().torque_mean(*Xte) - f[n:], axis=1)
         covered += bool(np.all(err <= bound))
         pointwise.append(np.mean(err <= bound))
     coverage = covered / draws
@@ -311,3 +313,34 @@ def test_bad_input_names_the_argument(conservative):
         model.inverse_dynamics(np.zeros((4, 2)), np.zeros((4, 2)), np.zeros((3, 2)))
     with pytest.raises(ValueError, match="q"):
         model.compile().mass_matrix(np.zeros(7))
+
+
+def test_inverse_dynamics_jacobian_matches_finite_differences(dissipative):
+    model, _ = dissipative
+    rng = np.random.default_rng(8)
+    q, v, a = rng.uniform(-1, 1, (3, 2))
+    Jq, Jv = model.inverse_dynamics_jacobian(q, v, a)
+    h = 1e-6
+    for J, which in ((Jq, 0), (Jv, 1)):
+        fd = np.empty((2, 2))
+        for j in range(2):
+            e = np.zeros(2)
+            e[j] = h
+            args_p, args_m = [q, v, a], [q, v, a]
+            args_p[which] = args_p[which] + e
+            args_m[which] = args_m[which] - e
+            fd[:, j] = (model.inverse_dynamics(*args_p)[0] - model.inverse_dynamics(*args_m)[0]) / (2 * h)
+        # central differences of a smooth function: error O(h²) + round-off O(eps/h) ≈ 1e-8
+        np.testing.assert_allclose(J, fd, atol=1e-6)
+
+
+def test_fit_from_dataset_and_validation_selection(conservative):
+    from drake_pigp.data import Dataset
+
+    _, (q, v, a, tau) = conservative
+    ds = Dataset(q[:20], v[:20], a[:20], tau[:20])
+    model = LagrangianGP.fit(ds, seed=1, restarts=2, maxiter=15, validation=(q[20:], v[20:], a[20:], tau[20:]))
+    assert model.info["selection"] == "validation"
+    rms = np.sqrt(np.mean((model.inverse_dynamics(q[20:], v[20:], a[20:])[0] - tau[20:]) ** 2))
+    assert abs(rms - model.info["validation_rms"]) < 1e-12
+    assert model.num_samples == 20

@@ -274,6 +274,19 @@ def _gp_parts(p, tr, q, v, *, with_gradient, dissipation):
 
 
 @partial(jax.jit, static_argnames=("dissipation", "with_gradient"))
+def _torque_gp_jacobian(p, tr, q, v, a, *, dissipation, with_gradient):
+    """``jax.jacfwd`` of the GP part ``M̃ q̈ + C̃ q̇ + g̃ + τ̃_f`` w.r.t. ``(q, q̇)`` at one state."""
+
+    def torque(qq, vv):
+        M = _mass_gp(p, tr, qq)
+        dM = jax.jacfwd(lambda x: _mass_gp(p, tr, x))(qq)
+        g = jax.grad(lambda x: _potential_gp(p, tr, x, with_gradient))(qq)
+        return M @ a + _christoffel(dM, vv) @ vv + g + _dissipation_gp(p, tr, dissipation, qq, vv)
+
+    return jax.jacfwd(torque, argnums=(0, 1))(q, v)
+
+
+@partial(jax.jit, static_argnames=("dissipation", "with_gradient"))
 def _cross_cov(p, tr, q, v, a, *, dissipation, with_gradient):
     """``Cov(τ(x*), [τ_train; anchor])`` (b N, n N + n_e) and the prior block ``k_τ(x*, x*)`` (b, N, N)."""
     Xs = (q, v, a)
@@ -348,7 +361,7 @@ class LagrangianGP:
 
     # --- construction ---------------------------------------------------------------------------
     @classmethod
-    def fit(cls, q, v, vdot, tau, prior=None, dissipation=None, seed=0, *, restarts=3,
+    def fit(cls, q, v=None, vdot=None, tau=None, prior=None, dissipation=None, seed=0, *, restarts=3,
             torque_noise=None, accel_noise=None, anchor=None, equilibrium=True,
             max_fit_samples=300, maxiter=200, validation=None, initial=None):
         """Fit hyperparameters by the log marginal likelihood, then condition on all samples.
@@ -373,10 +386,13 @@ class LagrangianGP:
           initial: optional dict of constrained initial values overriding the data-driven ones
             (keys ``len_T, len_G, var_G, Sigma_T, noise_tau, ...``).
         """
-        if hasattr(q, "arrays") and v is None:
-            q, v, vdot, tau = q.arrays()
-        q = np.asarray(q, dtype=float) if not isinstance(q, np.ndarray) else q
         from drake_pigp.data import check_samples
+
+        if hasattr(q, "arrays") and v is None and vdot is None and tau is None:
+            q, v, vdot, tau = q.arrays()  # a drake_pigp.data.Dataset
+        for name, val in (("v", v), ("vdot", vdot), ("tau", tau)):
+            if val is None:
+                raise TypeError(f"{name}: expected an (n, N) array (or pass a Dataset as the only argument), found None")
 
         q = check_samples("q", q)
         n, N = q.shape
@@ -701,6 +717,31 @@ class LagrangianGP:
         """Posterior covariance of the (noise-free) torque ``τ(q, q̇, q̈)`` (N, N)."""
         (q, v, vdot), single = _states(self.num_dof, q=q, v=v, vdot=vdot)
         return _unbatch(self._torque_cov(q, v, vdot), single)
+
+    def inverse_dynamics_jacobian(self, q, v, vdot):
+        """``(∂τ̂/∂q, ∂τ̂/∂q̇)`` (N, N) each, of the posterior-mean torque at one state.
+
+        The GP part by ``jax.jacfwd`` of the closed-form posterior means; a prior's part by its own
+        ``inverse_dynamics_jacobian(q, v, vdot, include_dissipation=...)`` (``MultibodyModel``:
+        Drake AutoDiffXd), which a prior must then provide.
+        """
+        (q, v, vdot), single = _states(self.num_dof, q=q, v=v, vdot=vdot)
+        if not single:
+            outs = [self.inverse_dynamics_jacobian(*row) for row in zip(q, v, vdot)]
+            return tuple(np.stack(o) for o in zip(*outs))
+        q, v, vdot = q[0], v[0], vdot[0]
+        Jq, Jv = (np.asarray(j) for j in _torque_gp_jacobian(self._p, self._tr, jnp.asarray(q), jnp.asarray(v),
+                                                            jnp.asarray(vdot), dissipation=self.dissipation_kind,
+                                                            with_gradient=self.equilibrium))
+        if self.prior is not None:
+            fn = getattr(self.prior, "inverse_dynamics_jacobian", None)
+            if not callable(fn):
+                raise AttributeError("prior: inverse_dynamics_jacobian(q, v, vdot) is needed for the Jacobian of a "
+                                     f"model with a prior; {type(self.prior).__name__} has none")
+            include = self.dissipation_kind is not None and callable(getattr(self.prior, "dissipation", None))
+            Pq, Pv = fn(q, v, vdot, include_dissipation=include)
+            Jq, Jv = Jq + Pq, Jv + Pv
+        return Jq, Jv
 
     def forward_dynamics(self, q, v, tau):
         """``q̈ = M̂⁻¹ (τ - Ĉ q̇ - ĝ - τ̂_f)`` (N,)."""
