@@ -45,7 +45,12 @@ def gain_matrix(value, n, name):
 
 
 class NonFiniteGuard:
-    """Counts non-finite inputs of a system and warns once (the system reports it on "status")."""
+    """Counts non-finite inputs of a system and warns once (the system reports it on "status").
+
+    The systems keep their last finite input/output on the Python object (not in the Context):
+    a simulation goes on with held values instead of stopping. One system instance should
+    therefore drive one simulation at a time.
+    """
 
     def __init__(self, system_name):
         self.system_name = system_name
