@@ -200,6 +200,13 @@ def closed_loop(gps, data, duration, seed, safe_bounds, label):
     out = {key: sink.FindLog(ctx) for key, sink in logs.items()}
     out = {key: (lg.sample_times().copy(), lg.data().T.copy()) for key, lg in out.items()}
     out["wall"] = tm.seconds
+    # cost of one reference evaluation (all ports share it): the jitted batched call per MPC step
+    gen_ctx = gen.GetMyContextFromRoot(ctx)
+    X, alpha = gen.window_data(gen_ctx)[0], gen.weights(gen_ctx)
+    with Timer() as te:
+        for k in range(200):
+            gen.evaluate(t0 + 0.01 * k, X, alpha)
+    out["eval_ms"] = te.seconds / 200 * 1e3
     return out
 
 
@@ -242,6 +249,7 @@ def summarise(log, label):
         f"data_updates_accepted_{label}": int(log["data"][1][-1, 0]),
         f"data_updates_rejected_{label}": int(log["data"][1][-1, 1]),
         f"sim_wall_s_{label}": float(log["wall"]),
+        f"reference_eval_ms_{label}": float(log["eval_ms"]),
     }
 
 
@@ -298,7 +306,7 @@ def plots(data, runs):
         t, x = runs[label]["x"]
         xr = runs[label]["ref"][1][:, :3]
         e = np.sqrt(np.sum((x[:, :2] - xr[:, :2]) ** 2, axis=1) + _wrap(x[:, 2] - xr[:, 2]) ** 2)
-        axe[0, 0].plot(t, e, color=colors[label], label=label)
+        axe[0, 0].semilogy(t, e, color=colors[label], label=label)
     axe[0, 0].set_xlabel("t [s]")
     axe[0, 0].set_ylabel("‖x − x_r‖ (m, rad)")
     axe[0, 0].set_title("State tracking error")

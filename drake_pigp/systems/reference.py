@@ -330,6 +330,10 @@ class GPReferenceGenerator(LeafSystem):
         X, Y, _, _ = self._unpack(context.get_discrete_state(self._state_index).get_value())
         return X.copy(), Y.copy()
 
+    def weights(self, context):
+        """``α`` (n_y, W) of the context's data window (fixed hyperparameters)."""
+        return self._unpack(context.get_discrete_state(self._state_index).get_value())[2].copy()
+
     def _candidate(self, xd, t, y):
         """The state after appending ``(t, y)``, or None if the safety check rejects it."""
         X, Y, alpha, counts = self._unpack(xd)
