@@ -387,3 +387,16 @@ def test_bad_inputs_raise_clear_errors(learning):
         learn_constrained_hyperparameters(problem, solver="osqp")
     with pytest.raises(TypeError, match="problem"):
         learn_constrained_hyperparameters("not a problem")
+
+
+@pytest.mark.slow
+def test_ipopt_reaches_a_feasible_point(learning):
+    """IPOPT with Drake's limited-memory Hessian is slow here (see learn_constrained_hyperparameters);
+    whatever its status after 300 iterations, its iterate must be feasible on the dense grid."""
+    from drake_pigp.systems.reference import learn_constrained_hyperparameters
+
+    problem, theta_ml, fit, _, _ = learning
+    ip = learn_constrained_hyperparameters(problem, theta0=theta_ml, solver="ipopt")
+    dense = problem.grid[0] + np.linspace(0.0, 1.2 * PERIOD, 10 * problem.grid.size)
+    assert problem.violations(ip.theta, dense)["max"] == 0.0, (ip.status, ip.violations)
+    assert ip.status in ("kSolutionFound", "kIterationLimit")

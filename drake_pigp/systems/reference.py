@@ -85,9 +85,12 @@ def learn_constrained_hyperparameters(problem: ReferenceLearningProblem, *, thet
       problem: the :class:`~drake_pigp.models.reference.ReferenceLearningProblem`.
       theta0: initial unconstrained vector (default ``problem.theta0``; the plain ML optimum is a
         good start even when it is infeasible).
-      solver: ``"snopt"`` (default) or ``"ipopt"``. Measured on the unicycle problem (9
-        hyperparameters, 121 grid points): SNOPT converged in ~5 s; IPOPT with Drake's
-        limited-memory Hessian hit 300 iterations (~100 s) at a feasible but worse point.
+      solver: ``"snopt"`` (default) or ``"ipopt"``. Measured on ``diagrams/unicycle_sync``'s
+        problem (9 hyperparameters, 727 constraint rows, 2 loaded cores): SNOPT converged
+        (``kSolutionFound``) in ~12 s at ``−log p = −64.5``; IPOPT (Drake hands it no Hessian, so
+        limited-memory BFGS; ``mu_strategy adaptive``, ``mu_init 1e-3``) ran its 300 iterations
+        (``kIterationLimit``, ~50 s) to a feasible ``−68.2``: the problem is non-convex and the two
+        stop at different points; both are feasible on a 10x denser grid.
       max_iterations, tolerance: solver limits (IPOPT ``max_iter``/``tol``/``constr_viol_tol``,
         SNOPT ``Major iterations limit``/``Major optimality``/``Major feasibility tolerance``).
       print_level: IPOPT print level (0 silent).
@@ -127,6 +130,7 @@ def learn_constrained_hyperparameters(problem: ReferenceLearningProblem, *, thet
         options.SetOption(sid, "tol", float(tolerance))
         options.SetOption(sid, "constr_viol_tol", float(tolerance))
         options.SetOption(sid, "mu_strategy", "adaptive")
+        options.SetOption(sid, "mu_init", 1e-3)
     elif solver == "snopt":
         drake_solver = SnoptSolver()
         sid = SnoptSolver.id()
