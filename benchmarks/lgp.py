@@ -6,7 +6,9 @@
 Figures (one flat JSON object in ``DIR/lgp.json``):
 
 * ``gram_over_cholesky_n7_n500``: closed-form torque-Gram assembly time / Cholesky time of the same
-  (3500 × 3500) matrix at N = 7, n = 500 (target ≤ 1); ``gram_s_n7_n500``, ``cholesky_s_n7_n500``,
+  (3500 × 3500) matrix at N = 7, n = 500 (target ≤ 1; best-of-5 wall time, the faster of JAX's and
+  NumPy's Cholesky; ``gram_over_cholesky_cpu_time_*`` is the same ratio in process CPU time, which is
+  less disturbed by other jobs on a shared machine); ``gram_s_n7_n500``, ``cholesky_s_n7_n500``,
   ``autodiff_gram_s_n7_n{n}`` (the generic ``𝓛 𝓛'ᵀ k_L`` reference by JAX autodiff);
 * ``fit_s_n7_n500`` (7-DoF arm, hyperparameters on a subsample, conditioned on 500 samples),
   ``fit_s_two_link``, ``fit_s_delan``;
@@ -42,12 +44,13 @@ DELAN_PATH = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" / "
 DELAN_REFERENCE_RMS = 0.0033  # per-element test torque RMS of structured DeLaN (its stored 10-seed results)
 
 
-def _best_time(fn, repeats=3):
+def _best_time(fn, repeats=3, clock=time.perf_counter):
+    """Best of ``repeats`` (the least disturbed run on a shared machine)."""
     best = np.inf
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, clock() - t0)
     return best
 
 
@@ -84,14 +87,17 @@ def gram_speed(N=7, n=500, autodiff_n=500, seed=0):
     p = {"Sigma_T": jnp.asarray((L * L) @ (L * L).T), "w_T": jnp.full(N, 0.5), "var_G": 2.0, "w_G": jnp.full(N, 0.5)}
     gram = jax.jit(lambda p, X: torque_gram(p, None, X, X))
     K = gram(p, X).block_until_ready()
-    t_gram = _best_time(lambda: gram(p, X).block_until_ready())
+    t_gram = _best_time(lambda: gram(p, X).block_until_ready(), repeats=5)
+    cpu_gram = _best_time(lambda: gram(p, X).block_until_ready(), repeats=3, clock=time.process_time)
     Kn = K + 1e-2 * jnp.eye(n * N)
     chol = jax.jit(jnp.linalg.cholesky)
     chol(Kn).block_until_ready()
-    t_chol_jax = _best_time(lambda: chol(Kn).block_until_ready())
+    t_chol_jax = _best_time(lambda: chol(Kn).block_until_ready(), repeats=5)
     Kn_np = np.asarray(Kn)
-    t_chol_np = _best_time(lambda: np.linalg.cholesky(Kn_np))
+    t_chol_np = _best_time(lambda: np.linalg.cholesky(Kn_np), repeats=5)
     t_chol = min(t_chol_jax, t_chol_np)
+    cpu_chol = min(_best_time(lambda: chol(Kn).block_until_ready(), clock=time.process_time),
+                   _best_time(lambda: np.linalg.cholesky(Kn_np), clock=time.process_time))
     Xa = tuple(x[:autodiff_n] for x in X)
     ad = jax.jit(lambda p, X: autodiff_torque_gram(p, None, X, X, chunk=2048))
     Ka = ad(p, Xa).block_until_ready()
@@ -99,6 +105,7 @@ def gram_speed(N=7, n=500, autodiff_n=500, seed=0):
     err = float(jnp.max(jnp.abs(Ka - K[: autodiff_n * N, : autodiff_n * N])))
     return {f"gram_s_n{N}_n{n}": t_gram, f"cholesky_s_n{N}_n{n}": t_chol, f"cholesky_jax_s_n{N}_n{n}": t_chol_jax,
             f"cholesky_numpy_s_n{N}_n{n}": t_chol_np, f"gram_over_cholesky_n{N}_n{n}": t_gram / t_chol,
+            f"gram_over_cholesky_cpu_time_n{N}_n{n}": cpu_gram / cpu_chol,
             f"autodiff_gram_s_n{N}_n{autodiff_n}": t_ad, f"autodiff_over_closed_form_max_abs_diff_n{autodiff_n}": err}
 
 
@@ -204,7 +211,45 @@ def delan_study(path=DELAN_PATH, every=1, seed=0, max_fit_samples=250, restarts=
     x = test.extras
     return {"rms": _rms(tau, test.tau), "mass_rms": _rms(model.mass_matrix(test.q), x["mass_matrix"]),
             "gravity_rms": _rms(model.gravity(test.q), x["g"]), "fit_s": t_fit, "num_train": train.num_samples,
-            "num_test": test.num_samples}
+            "num_test": test.num_samples, "arrays": {"tau": test.tau, "tau_hat": tau}}
+
+
+def _plots(figures, delan_arrays, out):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
+    names = ["L-GP", "prior (±50 %)", "black-box GP"]
+    for ax, key, title in zip(axes, ["rms", "mass_rms", "gravity_rms"],
+                              ["torque RMS [N·m]", "M entries RMS [kg·m²]", "g RMS [N·m]"]):
+        vals = [figures.get(f"two_link_{key}_lgp"), figures.get(f"two_link_{key}_prior"),
+                figures.get(f"two_link_{key}_blackbox")]
+        keep = [(n, v) for n, v in zip(names, vals) if v is not None]
+        ax.bar([n for n, _ in keep], [v for _, v in keep], color=["C0", "C1", "C2"][: len(keep)])
+        ax.set_yscale("log")
+        ax.set_title(f"two-link, D = 34: {title}")
+    fig.tight_layout()
+    fig.savefig(out / "lgp_two_link.png", dpi=110)
+    plt.close(fig)
+    if delan_arrays is not None:
+        tau, tau_hat = delan_arrays["tau"], delan_arrays["tau_hat"]
+        fig, axes = plt.subplots(2, 1, figsize=(10, 5), sharex=True)
+        for j, ax in enumerate(axes):
+            ax.plot(tau[:, j], "k", lw=2, label="measured τ")
+            ax.plot(tau_hat[:, j], "C0--", lw=1.2, label="L-GP τ̂")
+            ax2 = ax.twinx()
+            ax2.plot(tau_hat[:, j] - tau[:, j], "C3", lw=0.8)
+            ax2.set_ylabel("error [N·m]", color="C3")
+            ax.set_ylabel(f"τ_{j + 1} [N·m]")
+        axes[0].legend(loc="upper right")
+        axes[0].set_title(f"DeLaN test characters e, q, v (concatenated): RMS {figures['delan_test_rms']:.2e} N·m "
+                          f"vs DeLaN {DELAN_REFERENCE_RMS}")
+        axes[1].set_xlabel("test sample")
+        fig.tight_layout()
+        fig.savefig(out / "lgp_delan.png", dpi=110)
+        plt.close(fig)
 
 
 def main(argv=None):
@@ -215,6 +260,7 @@ def main(argv=None):
     parser.add_argument("--delan", type=pathlib.Path, default=DELAN_PATH)
     args = parser.parse_args(argv)
     figures = {}
+    delan_arrays = {}
     stages = [
         ("gram", lambda: gram_speed(n=100 if args.quick else 500, autodiff_n=50 if args.quick else 500, seed=args.seed)),
         ("query", lambda: query_speed(n=100 if args.quick else 500, seed=args.seed, calls=300 if args.quick else 2000)),
@@ -225,6 +271,8 @@ def main(argv=None):
         def delan():
             full = delan_study(args.delan, every=10 if args.quick else 1, seed=args.seed)
             tenth = delan_study(args.delan, every=10 if not args.quick else 40, seed=args.seed)
+            delan_arrays.update(full.pop("arrays"))
+            tenth.pop("arrays")
             out = {"delan_test_rms": full["rms"], "delan_test_rms_tenth": tenth["rms"],
                    "delan_reference_rms": DELAN_REFERENCE_RMS, "delan_mass_rms": full["mass_rms"],
                    "delan_gravity_rms": full["gravity_rms"], "delan_mass_rms_tenth": tenth["mass_rms"],
@@ -245,7 +293,8 @@ def main(argv=None):
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "lgp.json").write_text(json.dumps(figures, indent=2, sort_keys=True))
-        print(f"wrote {args.out / 'lgp.json'}")
+        _plots(figures, delan_arrays or None, args.out)
+        print(f"wrote {args.out / 'lgp.json'} and PNG plots beside it")
     return figures
 
 

@@ -412,8 +412,6 @@ class LagrangianGP:
         for name, val in (("torque_noise", torque_noise), ("accel_noise", accel_noise)):
             if val is not None and not (np.isfinite(val) and val >= 0):
                 raise ValueError(f"{name}: expected a finite non-negative std, found {val}")
-        if torque_noise == 0 and (accel_noise in (None, 0)) and prior is None:
-            pass
         rng = np.random.default_rng(seed)
         prior_none = prior is None
 
@@ -685,7 +683,6 @@ class LagrangianGP:
 
     def _cholesky(self):
         if self._chol is None:
-            p = self._p_np
             q, v, a = (self._train_np[k] for k in ("q", "v", "a"))
             M0 = self._prior_mass(q)
             n, N = q.shape
@@ -698,7 +695,6 @@ class LagrangianGP:
             Kx = np.asarray(anchor_cross(pj, jnp.asarray(q), jnp.asarray(self._anchor), self.equilibrium))
             Ke = np.asarray(anchor_gram(pj, N, self.equilibrium))
             self._chol = np.asarray(cholesky(np.block([[K, Kx], [Kx.T, Ke]]), name="K + Σ_n (L-GP)"))
-            del p
         return self._chol
 
     def _torque_cov(self, q, v, vdot):
