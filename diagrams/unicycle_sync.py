@@ -159,10 +159,10 @@ def closed_loop(gps, data, duration, seed, safe_bounds, label):
         update_period=SAMPLE_DT, update_offset=t0, safe_bounds=safe_bounds,
         safe_grid=None if safe_bounds is None else np.linspace(0.0, 1.2 * TARGET_PERIOD, 145)))
     target = builder.AddSystem(TargetRobot(seed))
-    # the ego starts 0.4 m behind-left of the target, heading 0.3 rad off the target's heading
+    # the ego starts 0.4 m inside the target's path, heading 0.3 rad off the target's heading
     p0, p1 = target_position(t0), target_position(t0 + 1e-4)
     heading0 = np.arctan2(p1[0] - p0[0], p1[1] - p0[1])
-    x_ego0 = np.array([p0[0] - 0.4, p0[1], heading0 + 0.3])
+    x_ego0 = np.array([p0[0] + 0.4, p0[1], heading0 + 0.3])
     ego = builder.AddSystem(EgoUnicycle())
     align = builder.AddSystem(HeadingAligner(HORIZON))
     mpc = builder.AddSystem(ModelPredictiveController(
@@ -333,6 +333,7 @@ def main(argv=None):
         "constrained_solver_status": fit.solver_status,
         "constrained_solve_s": fit.solve_time,
         "constrained_cost_evaluations": fit.cost_evaluations,
+        "constrained_dense_violation": fit.dense_violations["max"],
         "unconstrained_fit_s": data["ml_time"],
         "neg_lml_constrained": fit.cost,
         "neg_lml_unconstrained": problem.cost_and_gradient(data["theta_ml"])[0],

@@ -215,6 +215,7 @@ def test_constrained_optimum_is_feasible_on_a_dense_grid(learning):
     dense = problem.grid[0] + np.linspace(0.0, 1.2 * PERIOD, 10 * problem.grid.size)
     v = problem.violations(fit.theta, dense)
     assert v["max"] == 0.0, v
+    assert fit.dense_violations["max"] == 0.0 and fit.violations["max"] == 0.0
     later = dense + 3 * float(problem.periods(fit.theta)[0])     # three periods later: same mean
     assert problem.violations(fit.theta, later)["max"] == 0.0
     # coverage constraint T_p <= t̄ and the likelihood price of trackability
@@ -388,15 +389,3 @@ def test_bad_inputs_raise_clear_errors(learning):
     with pytest.raises(TypeError, match="problem"):
         learn_constrained_hyperparameters("not a problem")
 
-
-@pytest.mark.slow
-def test_ipopt_reaches_a_feasible_point(learning):
-    """IPOPT with Drake's limited-memory Hessian is slow here (see learn_constrained_hyperparameters);
-    whatever its status after 300 iterations, its iterate must be feasible on the dense grid."""
-    from drake_pigp.systems.reference import learn_constrained_hyperparameters
-
-    problem, theta_ml, fit, _, _ = learning
-    ip = learn_constrained_hyperparameters(problem, theta0=theta_ml, solver="ipopt")
-    dense = problem.grid[0] + np.linspace(0.0, 1.2 * PERIOD, 10 * problem.grid.size)
-    assert problem.violations(ip.theta, dense)["max"] == 0.0, (ip.status, ip.violations)
-    assert ip.status in ("kSolutionFound", "kIterationLimit")

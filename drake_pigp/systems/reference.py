@@ -41,7 +41,9 @@ class ConstrainedFit:
     ``theta`` is the joint unconstrained vector of the problem, ``gps`` the per-output GPs
     with those hyperparameters; ``status`` is Drake's ``SolutionResult`` name and
     ``solver_status`` the solver's own code (IPOPT ``ApplicationReturnStatus``, SNOPT ``info``).
-    ``violations`` are measured on the optimisation grid with the original bounds.
+    ``violations`` are measured on the optimisation grid with the original bounds,
+    ``dense_violations`` on a grid 10x denser over the same span (between grid points a
+    reference can still leave the sets, e.g. near the flatness singularity ``ẏ = 0``).
     """
 
     theta: np.ndarray
@@ -55,6 +57,7 @@ class ConstrainedFit:
     cost_evaluations: int
     constraint_evaluations: int
     violations: dict = field(default_factory=dict)
+    dense_violations: dict = field(default_factory=dict)
 
 
 def _autodiff_function(value_and_jacobian, counter, key, scalar):
@@ -85,12 +88,14 @@ def learn_constrained_hyperparameters(problem: ReferenceLearningProblem, *, thet
       problem: the :class:`~drake_pigp.models.reference.ReferenceLearningProblem`.
       theta0: initial unconstrained vector (default ``problem.theta0``; the plain ML optimum is a
         good start even when it is infeasible).
-      solver: ``"snopt"`` (default) or ``"ipopt"``. Measured on ``diagrams/unicycle_sync``'s
-        problem (9 hyperparameters, 727 constraint rows, 2 loaded cores): SNOPT converged
-        (``kSolutionFound``) in ~12 s at ``−log p = −64.5``; IPOPT (Drake hands it no Hessian, so
-        limited-memory BFGS; ``mu_strategy adaptive``, ``mu_init 1e-3``) ran its 300 iterations
-        (``kIterationLimit``, ~50 s) to a feasible ``−68.2``: the problem is non-convex and the two
-        stop at different points; both are feasible on a 10x denser grid.
+      solver: ``"snopt"`` (default) or ``"ipopt"``. Measured (9 hyperparameters, ~730 constraint
+        rows, 2 loaded cores): SNOPT converges (``kSolutionFound``) in 5-15 s, and its optimum is
+        feasible on a 10x denser grid (tests). IPOPT gets no Hessian from Drake (limited-memory
+        BFGS; we set ``mu_strategy adaptive``, ``mu_init 1e-3``) and hits its 300 iterations
+        (``kIterationLimit``, 30-50 s): on ``diagrams/unicycle_sync``'s data it stopped at a feasible
+        point slightly better than SNOPT's (``−log p = −68.2`` vs ``−64.5``; non-convex problem), on
+        the test data at an unusable one (``−log p ≈ 1e6``, feasible on the grid but with a
+        near-zero speed between grid points). Check ``success`` and ``dense_violations``.
       max_iterations, tolerance: solver limits (IPOPT ``max_iter``/``tol``/``constr_viol_tol``,
         SNOPT ``Major iterations limit``/``Major optimality``/``Major feasibility tolerance``).
       print_level: IPOPT print level (0 silent).
@@ -160,6 +165,8 @@ def learn_constrained_hyperparameters(problem: ReferenceLearningProblem, *, thet
         cost_evaluations=counter["cost"],
         constraint_evaluations=counter["constraints"],
         violations=problem.violations(theta_star),
+        dense_violations=problem.violations(
+            theta_star, np.linspace(problem.grid.min(), problem.grid.max(), 10 * problem.grid.size)),
     )
 
 
@@ -351,8 +358,8 @@ class GPReferenceGenerator(LeafSystem):
         alpha_n = self._alphas(Xn, Yn)
         if self._safe is not None:
             (yb, xb, ub), grid = self._safe
-            _, xs, us = self._evaluate(jnp.asarray(t + grid), jnp.asarray(Xn), jnp.asarray(alpha_n))
-            ys = np.asarray(_)[0]
+            D, xs, us = self._evaluate(jnp.asarray(t + grid), jnp.asarray(Xn), jnp.asarray(alpha_n))
+            ys = np.asarray(D)[0]
             if max(yb.violation(ys), xb.violation(np.asarray(xs)), ub.violation(np.asarray(us))) > 0.0:
                 return None
         return np.concatenate([Xn, Yn.T.reshape(-1), alpha_n.reshape(-1), counts])
