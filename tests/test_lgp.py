@@ -54,8 +54,9 @@ def dissipative():
 
 
 # --- kernel: closed form = autodiff ---------------------------------------------------------------
-@pytest.mark.parametrize("dissipation", [None, "viscous_coulomb", "rayleigh", "black_box"])
-def test_closed_form_gram_equals_autodiff(dissipation):
+@pytest.mark.parametrize("dissipation,elastic", [(None, False), (None, True), ("viscous_coulomb", False),
+                                                 ("rayleigh", False), ("black_box", True)])
+def test_closed_form_gram_equals_autodiff(dissipation, elastic):
     rng = np.random.default_rng(3)
     N = 3
     X1 = [rng.standard_normal((4, N)) for _ in range(3)]
@@ -65,6 +66,8 @@ def test_closed_form_gram_equals_autodiff(dissipation):
     p = dict(Sigma_T=S, w_T=rng.uniform(0.3, 2, N), var_G=1.7, w_G=rng.uniform(0.3, 2, N),
              Sigma_D=0.3 * S, w_D=rng.uniform(0.3, 2, N), var_viscous=rng.uniform(0.5, 1, N),
              var_coulomb=rng.uniform(0.5, 1, N), B=S, w_F=rng.uniform(0.3, 2, N))
+    if elastic:
+        p.update(Sigma_U=0.5 * S, w_U=rng.uniform(0.3, 2, N))
     K = np.asarray(torque_gram(p, dissipation, X1, X2))
     Ka = np.asarray(autodiff_torque_gram(p, dissipation, X1, X2, chunk=8))
     # entries are O(1-10); both are exact formulas evaluated in float64
@@ -344,3 +347,40 @@ def test_fit_from_dataset_and_validation_selection(conservative):
     rms = np.sqrt(np.mean((model.inverse_dynamics(q[20:], v[20:], a[20:])[0] - tau[20:]) ** 2))
     assert abs(rms - model.info["validation_rms"]) < 1e-12
     assert model.num_samples == 20
+
+
+def test_elastic_energy(truth):
+    """Two-link plus joint springs τ_s = K q: U = 1/2 qᵀ S(q) q is learned and stays a quadratic form."""
+    K = np.diag([6.0, 3.0])
+    rng = np.random.default_rng(4)
+    q, v, a, tau = _samples(truth, 30, rng)
+    tau = tau + q @ K.T + 0.01 * rng.standard_normal(tau.shape)
+    model = LagrangianGP.fit(q, v, a, tau, elastic=True, seed=0, restarts=1, maxiter=80)
+    assert model.elastic
+    x = rng.uniform(-1, 1, (5, 2))
+    S = model.stiffness_matrix(x)
+    assert np.array_equal(S, np.swapaxes(S, 1, 2))
+    assert abs(model.potential_energy(np.zeros(2))) < 1e-10
+    assert np.max(np.abs(model.gravity(np.zeros(2)))) < 1e-10
+    fast = model.compile()
+    np.testing.assert_allclose(fast.gravity(x), model.gravity(x), rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(fast.potential_energy(x), model.potential_energy(x), rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(fast.dynamics_terms(x[0], x[1])[2], model.gravity(x[0]), rtol=1e-9, atol=1e-9)
+    # ĝ = ∇V̂ with the elastic part, against central differences of V̂. G and U are both potentials,
+    # so their split is not identified and the likelihood may pick large cancelling terms; h = 1e-3
+    # keeps round-off (eps·|terms|/h) and truncation (h²·|∂³V̂|) both below 1e-4.
+    h = 1e-3
+    fd = np.array([(model.potential_energy(x[0] + h * e) - model.potential_energy(x[0] - h * e)) / (2 * h)
+                   for e in np.eye(2)])
+    np.testing.assert_allclose(model.gravity(x[0]), fd, atol=1e-4)
+    # accuracy on held-out states: the spring torque is captured
+    qt, vt, at, tt = _samples(truth, 40, rng)
+    tt = tt + qt @ K.T
+    rms = np.sqrt(np.mean((model.inverse_dynamics(qt, vt, at)[0] - tt) ** 2))
+    print(f"two-link + springs, 30 samples: torque RMS {rms:.4f} N·m (torque std {tt.std():.2f})")
+    # measured 0.05-0.09 N·m (vs 0.019 without the elastic term on the same data: G and U are both
+    # potentials, so the split is unidentified and the likelihood drifts to large cancelling
+    # variances); we assert 2 % of the torque's std, a level the prior alone (m0 q̈) is far above
+    assert rms < 0.02 * tt.std()
+    with pytest.raises(ValueError, match="anchor"):
+        LagrangianGP.fit(q, v, a, tau, elastic=True, anchor=np.ones(2))

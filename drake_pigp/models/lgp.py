@@ -123,6 +123,12 @@ def _constrain(raw, N, fixed):
     p["w_G"] = jnp.exp(-2.0 * raw["log_len_G"])
     for key in ("noise_tau", "noise_acc", "m0"):
         p[key] = jnp.exp(raw[f"log_{key}"]) if f"log_{key}" in raw else jnp.asarray(fixed[key])
+    if "chol_U" in raw:
+        Lu = _tril_from_vec(raw["chol_U"], N)
+        Lusq = Lu * Lu
+        Su = Lusq @ Lusq.T
+        p["Sigma_U"] = 0.5 * (Su + Su.T)
+        p["w_U"] = jnp.exp(-2.0 * raw["log_len_U"])
     if "log_var_viscous" in raw:
         p["var_viscous"] = jnp.exp(raw["log_var_viscous"])
     if "log_var_coulomb" in raw:
@@ -232,7 +238,21 @@ def _potential_gp(p, tr, q, with_gradient):
     val = val + var * ke * ae[0]
     if with_gradient:
         val = val + var * ke * (ue @ ae[1:])
+    if "Sigma_U" in p:
+        val = val + 0.5 * q @ _stiffness_gp(p, tr, q) @ q  # Û = 1/2 qᵀ Ŝ q (elastic energy)
     return val
+
+
+def _stiffness_gp(p, tr, q):
+    """GP part of ``Ŝ(q)``: ``Σ_U ∘ Σ_i k_i [sym(α_i q_iᵀ) + 1/2 t_i q_i q_iᵀ]``, ``t_i = α_i·W_U(q - q_i)``."""
+    k, u = se(q[None], tr["q"], p["w_U"])
+    k, u = k[0], u[0]
+    al, qq = tr["alpha"], tr["q"]
+    t = jnp.sum(al * u, axis=1)
+    A = (k[:, None] * al).T @ qq
+    B = ((k * t)[:, None] * qq).T @ qq
+    S = p["Sigma_U"] * (0.5 * (A + A.T) + 0.5 * B)
+    return 0.5 * (S + S.T)
 
 
 def _dissipation_gp(p, tr, dissipation, q, v):
@@ -363,7 +383,7 @@ class LagrangianGP:
     @classmethod
     def fit(cls, q, v=None, vdot=None, tau=None, prior=None, dissipation=None, seed=0, *, restarts=3,
             torque_noise=None, accel_noise=None, anchor=None, equilibrium=True,
-            max_fit_samples=300, maxiter=200, validation=None, initial=None):
+            max_fit_samples=300, maxiter=200, validation=None, initial=None, elastic=False):
         """Fit hyperparameters by the log marginal likelihood, then condition on all samples.
 
         Args:
@@ -385,6 +405,9 @@ class LagrangianGP:
             RMS instead of likelihood.
           initial: optional dict of constrained initial values overriding the data-driven ones
             (keys ``len_T, len_G, var_G, Sigma_T, noise_tau, ...``).
+          elastic: add the elastic energy ``U = 1/2 qᵀ S(q) q`` (``S`` a symmetric matrix GP with
+            ``Σ_U = (L∘L)(L∘L)ᵀ``, zero prior mean: a prior's springs are already in its ``gravity``).
+            ``U(0) = 0``, ``∇U(0) = 0`` hold by construction, so it needs ``anchor = 0``.
         """
         from drake_pigp.data import check_samples
 
@@ -409,6 +432,9 @@ class LagrangianGP:
         anchor = np.zeros(N) if anchor is None else np.asarray(anchor, dtype=float)
         if anchor.shape != (N,) or not np.all(np.isfinite(anchor)):
             raise ValueError(f"anchor: expected a finite ({N},) configuration, found {np.shape(anchor)}")
+        if elastic and np.any(anchor != 0):
+            raise ValueError(f"anchor: the elastic energy vanishes at q = 0, so elastic=True needs anchor = 0, "
+                             f"found {anchor}")
         for name, val in (("torque_noise", torque_noise), ("accel_noise", accel_noise)):
             if val is not None and not (np.isfinite(val) and val >= 0):
                 raise ValueError(f"{name}: expected a finite non-negative std, found {val}")
@@ -453,7 +479,9 @@ class LagrangianGP:
         d_scale = 0.5 * res_std / float(np.mean(v_std))
         init.update({"var_viscous": np.full(N, d_scale ** 2), "var_coulomb": np.full(N, (0.2 * res_std) ** 2),
                      "Sigma_D": d_scale ** 2 * (0.5 * np.eye(N) + 0.5 * np.ones((N, N))), "len_D": 1.5 * q_std,
-                     "B": d_scale ** 2 * np.eye(N), "len_F": 2.0 * v_std})
+                     "B": d_scale ** 2 * np.eye(N), "len_F": 2.0 * v_std,
+                     "Sigma_U": (res_std / float(np.mean(q_std))) ** 2 * (0.5 * np.eye(N) + 0.5 * np.ones((N, N))),
+                     "len_U": 1.5 * q_std})
         if initial:
             unknown = set(initial) - set(init)
             if unknown:
@@ -473,6 +501,9 @@ class LagrangianGP:
             fixed["noise_acc"] = float(accel_noise or 0.0)
         if prior_none:
             raw["log_m0"] = np.log(init["m0"])
+        if elastic:
+            raw["chol_U"] = _chol_init(np.asarray(init["Sigma_U"]))
+            raw["log_len_U"] = np.log(init["len_U"])
         if dissipation in ("viscous", "viscous_coulomb"):
             raw["log_var_viscous"] = np.log(init["var_viscous"])
         if dissipation == "viscous_coulomb":
@@ -636,6 +667,19 @@ class LagrangianGP:
         """``ĝ(q) = ∇V̂(q)`` (N,)."""
         (q,), single = _states(self.num_dof, q=q)
         return _unbatch(self._prior_gravity(q) + self._gp(q)[2], single)
+
+    @property
+    def elastic(self) -> bool:
+        """Whether the model has the elastic energy ``U = 1/2 qᵀ S(q) q``."""
+        return "Sigma_U" in self._p_np
+
+    def stiffness_matrix(self, q):
+        """``Ŝ(q)`` (N, N) of the elastic energy ``Û = 1/2 qᵀ Ŝ q`` (zeros without ``elastic``)."""
+        (q,), single = _states(self.num_dof, q=q)
+        if not self.elastic:
+            return _unbatch(np.zeros((q.shape[0], self.num_dof, self.num_dof)), single)
+        S = np.asarray(jax.vmap(lambda x: _stiffness_gp(self._p, self._tr, x))(jnp.asarray(q)))
+        return _unbatch(np.triu(S) + np.swapaxes(np.triu(S, 1), -1, -2), single)
 
     def potential_energy(self, q):
         """``V̂(q)`` [J]; ``V̂(q_e) = 0`` and (with ``equilibrium``) ``∇V̂(q_e) = 0``."""

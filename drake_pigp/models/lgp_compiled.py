@@ -54,6 +54,8 @@ class CompiledLagrangianGP:
         self._sumSignAl = np.sum(np.sign(self._V) * self._Al, axis=0)
         self._VAl = self._V * self._Al
         self._N = self.num_dof
+        self._SU = p.get("Sigma_U")
+        self._wU = p.get("w_U")
         self._QW = self._Q * self._wT
         self._QWG = self._Q * self._wG
         self._VAl_stack = np.ascontiguousarray(np.stack([self._V, self._Al]))
@@ -138,7 +140,28 @@ class CompiledLagrangianGP:
         ge = -ue * self._ae[0]
         if self._eq:
             ge = ge + w * self._ae[1:] - ue * (ue @ self._ae[1:])
-        return self._varG * (g + ke * ge)
+        return self._varG * (g + ke * ge) + self._elastic(q)[1]
+
+    def _elastic(self, q):
+        """``(Û, ∇Û)`` of the elastic energy ``Û = 1/2 Σ_i k_i h_i``,
+        ``h_i = (q∘α_i)ᵀΣ_U(q∘q_i) + 1/2 t_i (q∘q_i)ᵀΣ_U(q∘q_i)``."""
+        if self._SU is None:
+            return 0.0, 0.0
+        w, S, Al, Q = self._wU, self._SU, self._Al, self._Q
+        d = q - Q
+        U = d * w
+        k = np.exp(-0.5 * np.einsum("ij,ij->i", d, U))
+        t = np.einsum("ij,ij->i", Al, U)
+        A = Al * q
+        B = Q * q
+        SA = A @ S
+        SB = B @ S
+        bSb = np.einsum("ij,ij->i", B, SB)
+        h = np.einsum("ij,ij->i", A, SB) + 0.5 * t * bSb
+        grad_h = Al * SB + Q * SA + 0.5 * (Al * w) * bSb[:, None] + t[:, None] * (Q * SB)
+        val = 0.5 * (k @ h)
+        grad = 0.5 * (k @ grad_h - (k * h) @ U)
+        return val, grad
 
     def _potential_gp(self, q):
         w = self._wG
@@ -152,7 +175,7 @@ class CompiledLagrangianGP:
         val = k @ t + ke * self._ae[0]
         if self._eq:
             val = val + ke * (ue @ self._ae[1:])
-        return self._varG * val
+        return self._varG * val + self._elastic(q)[0]
 
     def _dissipation_gp(self, q, v):
         kind, p = self.dissipation_kind, self._p
@@ -233,6 +256,8 @@ class CompiledLagrangianGP:
         if self._eq:
             ge = ge + wG * self._ae[1:] - ue * (ue @ self._ae[1:])
         g = self._varG * (g + ke * ge)
+        if self._SU is not None:
+            g = g + self._elastic(q)[1]
         if self.prior is None:
             return Mt + self._m0I, Cv, g
         return Mt + self._M0(q), Cv + self._Cv0(q, v), self._g0(q) + g

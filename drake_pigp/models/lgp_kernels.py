@@ -27,7 +27,9 @@ so ``Cov(τ_a, τ'_a') = Σ_bc Σ_bc X^(a)_bc X'^(a')_bc k_SE`` (the ``∂`` of 
 ``⟨sym(e_a xᵀ), y yᵀ⟩_Σ = y_a (Σ(x∘y))_a``, every ``N×N`` block is a diagonal plus a few rank-one
 terms, some weighted elementwise by ``Σ`` (:func:`kinetic_torque_gram`). All pairs are evaluated at
 once as dense elementwise products and small batched matmuls over ``(n1, n2)`` — no per-pair
-autodiff. The potential part is the SE Hessian ``σ_G² (W_G - u u ᵀ) k_G``.
+autodiff. The potential part is the SE Hessian ``σ_G² (W_G - u u ᵀ) k_G``. The optional elastic
+energy ``U = 1/2 qᵀ S(q) q`` (seed: ``k_U = 1/4 (q∘q')ᵀ Θ_U (q∘q')``) has the same structure with
+``q`` in place of ``q̇`` (:func:`elastic_torque_gram`).
 
 :func:`autodiff_torque_gram` is the generic reference: ``𝓛_q 𝓛_q'ᵀ k_L`` from the scalar
 ``k_L`` by JAX (a JVP of the gradient, i.e. Hessian-vector products, never a full Hessian),
@@ -54,6 +56,7 @@ __all__ = [
     "se",
     "kinetic_torque_gram",
     "potential_torque_gram",
+    "elastic_torque_gram",
     "dissipation_torque_gram",
     "torque_gram",
     "anchor_cross",
@@ -132,6 +135,28 @@ def potential_torque_gram(var, w, q1, q2):
     return var * k[..., None, None] * (jnp.diag(w) - u[..., :, None] * u[..., None, :])
 
 
+def elastic_torque_gram(Sigma, w, q1, q2):
+    """Elastic part ``U = 1/2 qᵀ S(q) q`` (``S`` a symmetric matrix GP like ``M``): (n1, n2, N, N).
+
+    ``τ_U,a = ∂_a U = ⟨X^(a), S⟩``, ``X^(a) = sym(e_a qᵀ) + 1/2 q qᵀ ∂_a``, so with ``c = (q∘q')ᵀΣ(q∘q')``::
+
+        Cov = k [1/2 δ_aa' (Σ(q∘q'))_a + 1/2 Σ_aa' q_a' q'_a + 1/2 q'_a (Σ(q∘q'))_a u_a'
+                 - 1/2 u_a q_a' (Σ(q∘q'))_a' + 1/4 c (W_aa' - u_a u_a')]
+    """
+    k, u = se(q1, q2, w)
+    Sqq = _sigma_prod(Sigma, q1, q2)
+    c = jnp.einsum("ik,jk,ijk->ij", q1, q2, Sqq)
+    Q1 = jnp.broadcast_to(q1[:, None, :], u.shape)
+    Q2 = jnp.broadcast_to(q2[None, :, :], u.shape)
+    N = q1.shape[1]
+    K = (0.5 * Sqq + 0.25 * c[..., None] * w)[..., :, None] * jnp.eye(N) \
+        + 0.5 * Sigma * (Q2[..., :, None] * Q1[..., None, :]) \
+        + 0.5 * (Q2 * Sqq)[..., :, None] * u[..., None, :] \
+        - 0.5 * u[..., :, None] * (Q1 * Sqq)[..., None, :] \
+        - 0.25 * c[..., None, None] * u[..., :, None] * u[..., None, :]
+    return k[..., None, None] * K
+
+
 def dissipation_torque_gram(kind, params, q1, v1, q2, v2):
     """Dissipation part of the torque kernel (n1, n2, N, N); zeros for ``kind=None``."""
     n1, N = v1.shape
@@ -166,6 +191,8 @@ def torque_gram(params, dissipation, X1, X2):
     q2, v2, a2 = X2
     K = kinetic_torque_gram(params["Sigma_T"], params["w_T"], q1, v1, a1, q2, v2, a2)
     K = K + potential_torque_gram(params["var_G"], params["w_G"], q1, q2)
+    if "Sigma_U" in params:
+        K = K + elastic_torque_gram(params["Sigma_U"], params["w_U"], q1, q2)
     K = K + dissipation_torque_gram(dissipation, params, q1, v1, q2, v2)
     n1, n2, N, _ = K.shape
     return jnp.transpose(K, (0, 2, 1, 3)).reshape(n1 * N, n2 * N)
@@ -206,6 +233,9 @@ def energy_kernel(params, q, v, q2, v2):
     z = v * v2
     kin = 0.25 * kT * z @ params["Sigma_T"] @ z
     pot = params["var_G"] * jnp.exp(-0.5 * jnp.sum(params["w_G"] * dq * dq))
+    if "Sigma_U" in params:  # k_U = 1/4 (q∘q')ᵀ Θ_U (q∘q'), the seed's elastic kernel
+        zq = q * q2
+        pot = pot + 0.25 * jnp.exp(-0.5 * jnp.sum(params["w_U"] * dq * dq)) * zq @ params["Sigma_U"] @ zq
     return kin + pot
 
 
