@@ -214,3 +214,33 @@ def test_derivative_operators_reject_bad_input():
     with pytest.raises(ValueError, match="method: expected 'auto', 'closed' or 'autodiff'"):
         SquaredExponential().derivative_gram(T1, T2, 1, 0, method="fd")
     assert isinstance(SquaredExponential() + Linear(), Sum)
+
+
+@pytest.mark.parametrize("ell", [0.7, [0.5, 1.3, 2.0]])
+def test_se_gram_custom_jvp_equals_autodiff_of_pairwise_formula(ell):
+    """The SE Gram has a hand-written JVP (matrix form, for a fast reverse pass); check every
+    input's derivative, forward and reverse, against autodiff of the pairwise formula."""
+    rng = np.random.default_rng(3)
+    X = jnp.asarray(rng.uniform(-2, 3, (9, 3)))
+    X2 = jnp.asarray(rng.uniform(-1, 2, (6, 3)))
+    ell = jnp.asarray(ell, dtype=float)
+    C = jnp.asarray(rng.standard_normal((9, 6)))
+
+    def fast(ell, var, X, X2):
+        return jnp.sum(C * SquaredExponential(ell, var)._gram(X, X2))
+
+    def reference(ell, var, X, X2):
+        k = SquaredExponential(ell, var)
+        return jnp.sum(C * jax.vmap(lambda x: jax.vmap(lambda x2: k.evaluate(x, x2))(X2))(X))
+
+    args = (ell, jnp.asarray(1.4), X, X2)
+    g_fast = jax.grad(fast, argnums=(0, 1, 2, 3))(*args)
+    g_ref = jax.grad(reference, argnums=(0, 1, 2, 3))(*args)
+    for a, b in zip(g_fast, g_ref):
+        # the tangent uses expanded squares (|a|² + |b|² - 2ab, centred): round-off ~1e-15·|A|²
+        np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-12)
+    # forward mode (jacfwd) and the symmetric case X2 = X
+    J_fast = jax.jacfwd(lambda e: SquaredExponential(e, 1.4)._gram(X, X))(ell)
+    J_ref = jax.jacfwd(lambda e: jax.vmap(lambda x: jax.vmap(
+        lambda x2: SquaredExponential(e, 1.4).evaluate(x, x2))(X))(X))(ell)
+    np.testing.assert_allclose(J_fast, J_ref, rtol=1e-11, atol=1e-12)

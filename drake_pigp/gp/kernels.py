@@ -249,12 +249,7 @@ class SquaredExponential(Kernel):
         return self.variance * jnp.exp(-0.5 * jnp.sum(u * u))
 
     def _gram(self, X, X2):
-        ell = jnp.broadcast_to(self.lengthscale, (X.shape[1],))
-        sq = 0.0
-        for i in range(X.shape[1]):  # (n, m) per dimension: no (n, m, d) temporary
-            diff = (X[:, None, i] - X2[None, :, i]) / ell[i]
-            sq = sq + diff * diff
-        return self.variance * jnp.exp(-0.5 * sq)
+        return _se_gram(self.lengthscale, self.variance, X, X2)
 
     def _diag(self, X):
         return jnp.full((X.shape[0],), self.variance)
@@ -267,6 +262,59 @@ class SquaredExponential(Kernel):
         h = [-0.5 * (r / ell) ** 2, -r / ell**2, -jnp.ones_like(r) / ell**2] + [jnp.zeros_like(r)] * max(0, n - 2)
         g = _exp_profile_derivatives(h, n)
         return (-1.0) ** b * self.variance * g[n]
+
+
+def _se_sqdist(ell, X, X2):
+    ell = jnp.broadcast_to(ell, (X.shape[1],))
+    sq = 0.0
+    for i in range(X.shape[1]):  # (n, m) per dimension: no (n, m, d) temporary
+        diff = (X[:, None, i] - X2[None, :, i]) / ell[i]
+        sq = sq + diff * diff
+    return sq
+
+
+@jax.custom_jvp
+def _se_gram(ell, var, X, X2):
+    """``σ² exp(-½ Σ_i (X_ji - X2_ki)² / ℓ_i²)``, computed from differences (exactly symmetric
+    for ``X2 is X``, no cancellation)."""
+    return var * jnp.exp(-0.5 * _se_sqdist(ell, X, X2))
+
+
+def _se_gram_jvp(primals, tangents):
+    """Tangent in matrix form, so that its transpose (reverse mode) is a few reductions and
+    one (n, m) x (m, d) product instead of d elementwise passes per residual.
+
+    With ``A = (X - c)/ℓ``, ``B = (X2 - c)/ℓ`` (any constant ``c``: we centre for accuracy),
+    ``s = dℓ/ℓ``:
+      ``dK = K ⊙ [dσ²/σ² + (A²s) 1ᵀ + 1 (B²s)ᵀ - 2 (A⊙s) Bᵀ
+                  - (A⊙dA) 1 1ᵀ - 1 1ᵀ (B⊙dB)ᵀ + A dBᵀ + dA Bᵀ]``,
+    from ``d(A_ji - B_ki) = -(A_ji - B_ki) s_i + dA_ji - dB_ki``. The expanded squares are
+    used only in the tangent; the value itself is computed from differences.
+    """
+    ell, var, X, X2 = primals
+    d_ell, d_var, dX, dX2 = tangents
+    K = _se_gram(ell, var, X, X2)
+    zero = jax.custom_derivatives.SymbolicZero
+    ell_b = jnp.broadcast_to(ell, (X.shape[1],))
+    centre = jax.lax.stop_gradient(jnp.mean(X, axis=0))
+    A = (X - centre) / ell_b
+    B = (X2 - centre) / ell_b
+    inner = jnp.zeros_like(K)
+    if not isinstance(d_var, zero):
+        inner = inner + d_var / var
+    if not isinstance(d_ell, zero):
+        sv = jnp.broadcast_to(d_ell, ell_b.shape) / ell_b
+        inner = inner + ((A * A) @ sv)[:, None] + ((B * B) @ sv)[None, :] - 2.0 * (A * sv) @ B.T
+    if not isinstance(dX, zero):
+        dA = dX / ell_b
+        inner = inner - jnp.sum(A * dA, axis=1)[:, None] + dA @ B.T
+    if not isinstance(dX2, zero):
+        dB = dX2 / ell_b
+        inner = inner - jnp.sum(B * dB, axis=1)[None, :] + A @ dB.T
+    return K, K * inner
+
+
+_se_gram.defjvp(_se_gram_jvp, symbolic_zeros=True)
 
 
 class Periodic(Kernel):
