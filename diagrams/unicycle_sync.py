@@ -122,14 +122,14 @@ class HeadingAligner(LeafSystem):
 
 
 # --- learning ----------------------------------------------------------------------------------
-def learn(seed, solver):
+def learn(seed, solver, grid_points=121):
     """Data, period scan, plain ML fit and constrained fit. Returns a dict of results."""
     t = np.arange(0.0, OBSERVE_FOR - 1e-9, SAMPLE_DT)
     Y = np.stack([noisy_sample(ti, seed) for ti in t])
     gps = [GaussianProcess(Periodic(period=10.0, lengthscale=1.0, variance=float(np.var(Y[:, j]))),
                            mean=0.0, noise=0.1) for j in range(2)]
     t_bar = 1.2 * TARGET_PERIOD
-    grid = OBSERVE_FOR + np.linspace(0.0, t_bar, 121)
+    grid = OBSERVE_FOR + np.linspace(0.0, t_bar, grid_points)
     bounds = dict(y_bounds=([-ARENA, -ARENA], [ARENA, ARENA]),
                   x_bounds=([-ARENA, -ARENA, -np.inf], [ARENA, ARENA, np.inf]),
                   u_bounds=([V_MIN, -W_MAX], [V_MAX, W_MAX]))
@@ -277,7 +277,7 @@ def plots(data, runs):
     for label, theta in (("constrained", fit.theta), ("unconstrained", theta_ml)):
         y, _, _ = problem.trajectories(theta, dense)
         y = np.asarray(y)
-        ax.plot(y[:, 0], y[:, 1], "--", color=colors[label], label=f"{label} GP reference")
+        ax.plot(y[:, 0], y[:, 1], "--", color=colors[label], label=f"{label} GP reference (offline data)")
         x = runs[label]["x"][1]
         ax.plot(x[:, 0], x[:, 1], "-", color=colors[label], lw=1, alpha=0.8, label=f"ego ({label})")
     ax.set_aspect("equal")
@@ -318,13 +318,18 @@ def main(argv=None):
     parser = make_parser(NAME, default_duration=24.0, description=__doc__)
     parser.add_argument("--solver", choices=("snopt", "ipopt"), default="snopt",
                         help="NLP solver of the constrained hyperparameter learning (default snopt)")
+    parser.add_argument("--grid-points", type=int, default=121,
+                        help="constraint grid points over t̄ = 1.2 T_p (default 121; violations are "
+                             "always also measured on a 10x denser grid)")
     args = parser.parse_args(argv)
+    if args.grid_points < 10:
+        parser.error(f"--grid-points: expected at least 10, found {args.grid_points}")
     if args.duration <= 0:
         parser.error(f"--duration: expected a positive number of seconds, found {args.duration}")
     if args.meshcat:
         progress("--meshcat: this diagram has no geometry to show; see the PNG plots")
     progress("learning the target's path from noisy samples")
-    data = learn(args.seed, args.solver)
+    data = learn(args.seed, args.solver, args.grid_points)
     fit, problem = data["fit"], data["problem"]
     figures = {
         "constrained_status": fit.status,

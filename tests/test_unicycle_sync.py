@@ -39,7 +39,7 @@ def test_heading_aligner_picks_the_branch_nearest_the_ego():
 def test_unicycle_sync_smoke(tmp_path):
     from diagrams.unicycle_sync import main
 
-    figures = main(["--duration", "1.0", "--out", str(tmp_path)])
+    figures = main(["--duration", "1.0", "--grid-points", "61", "--out", str(tmp_path)])
     data = json.loads((tmp_path / "unicycle_sync.json").read_text())
     for key in ("tracking_rms_constrained", "tracking_rms_unconstrained", "violations_constrained",
                 "violations_unconstrained", "reference_violation_u_constrained", "constrained_status"):
