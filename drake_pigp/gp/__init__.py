@@ -13,7 +13,14 @@ from drake_pigp.gp.base import Module
 from drake_pigp.gp.kernels import Kernel, Linear, Periodic, Product, Scaled, SquaredExponential, Sum
 from drake_pigp.gp.means import AffineMean, CallableMean, ConstantMean, Mean, QuadraticMean, ZeroMean, as_mean
 from drake_pigp.gp.likelihood import cho_inverse, gaussian_log_likelihood, naive_gaussian_log_likelihood
-from drake_pigp.gp.regression import GaussianProcess, Posterior
+from drake_pigp.gp.regression import GaussianProcess, Posterior, fit_hyperparameters
+from drake_pigp.gp.multioutput import (
+    Coregionalization,
+    IndependentOutputs,
+    MatrixKernel,
+    MultiOutputGP,
+    MultiOutputPosterior,
+)
 
 __all__ = [
     "CholeskyError", "JitterWarning", "cho_solve", "cholesky", "logdet_from_cholesky",
@@ -22,5 +29,6 @@ __all__ = [
     "Kernel", "SquaredExponential", "Periodic", "Linear", "Sum", "Product", "Scaled",
     "Mean", "ZeroMean", "ConstantMean", "AffineMean", "QuadraticMean", "CallableMean", "as_mean",
     "gaussian_log_likelihood", "naive_gaussian_log_likelihood", "cho_inverse",
-    "GaussianProcess", "Posterior",
+    "GaussianProcess", "Posterior", "fit_hyperparameters",
+    "MatrixKernel", "IndependentOutputs", "Coregionalization", "MultiOutputGP", "MultiOutputPosterior",
 ]

@@ -35,7 +35,7 @@ from drake_pigp.gp.optimize import minimize_restarts
 
 jax.config.update("jax_enable_x64", True)
 
-__all__ = ["GaussianProcess", "Posterior"]
+__all__ = ["GaussianProcess", "Posterior", "fit_hyperparameters"]
 
 _NOISY_NAME = "K(X, X) + noise² I"
 
@@ -170,57 +170,66 @@ class GaussianProcess(Module):
         on ``n``); its gradient is the exact custom-JVP gradient, jitted once per shape.
         """
         X, y = self._inputs(X, y)
-        if not isinstance(restarts, (int, np.integer)) or restarts < 1:
-            raise ValueError(f"restarts: expected a positive integer, found {restarts!r}")
-        names = self.vector_names()
-        transforms = []
-        for name, transform, shape in self.parameter_specs():
-            transforms += [transform] * int(np.prod(shape))
-        fixed = (fixed,) if isinstance(fixed, str) else tuple(fixed)
-        for pattern in fixed:
-            if not any(_name_matches(n, pattern) for n in names):
-                raise ValueError(f"fixed: {pattern!r} matches no hyperparameter; expected one of {names}")
-        free = np.array([i for i, n in enumerate(names) if not any(_name_matches(n, p) for p in fixed)], dtype=int)
-        theta0 = np.asarray(self.to_vector(), dtype=np.float64)
-        if free.size == 0:
-            return (self, None) if return_result else self
+        return fit_hyperparameters(self, X, y, restarts=restarts, seed=seed, fixed=fixed, bounds=bounds,
+                                   maxiter=maxiter, return_result=return_result)
 
-        lbfgs_bounds = None
-        if bounds:
-            lbfgs_bounds = [(None, None)] * free.size
-            for pattern, (lo, hi) in bounds.items():
-                hit = False
-                for j, i in enumerate(free):
-                    if _name_matches(names[i], pattern):
-                        hit = True
-                        lbfgs_bounds[j] = _to_unconstrained_bounds(names[i], lo, hi, transforms[i])
-                if not hit:
-                    raise ValueError(f"bounds: {pattern!r} matches no free hyperparameter; expected one of "
-                                     f"{[names[i] for i in free]}")
 
-        rng = np.random.default_rng(seed)
-        y_scale = float(np.std(np.asarray(y))) or 1.0
-        scales = np.array([1.0 if transforms[i] == POSITIVE else y_scale for i in free])
-        starts = [theta0[free]]
-        for _ in range(restarts - 1):
-            starts.append(theta0[free] + scales * rng.standard_normal(free.size))
-        if lbfgs_bounds is not None:
-            lo = np.array([-np.inf if b[0] is None else b[0] for b in lbfgs_bounds])
-            hi = np.array([np.inf if b[1] is None else b[1] for b in lbfgs_bounds])
-            starts = [np.clip(s, lo, hi) for s in starts]  # starting points only, inside the user's box
+def fit_hyperparameters(model, X, y, *, restarts=5, seed=0, fixed=(), bounds=None, maxiter=500,
+                        return_result=False):
+    """Maximum-likelihood hyperparameters of any model with ``to_vector``/``from_vector``/
+    ``vector_names``/``parameter_specs``/``log_marginal_likelihood(X, y)`` (the scalar and the
+    multi-output GP); see :meth:`GaussianProcess.fit` for the arguments."""
+    if not isinstance(restarts, (int, np.integer)) or restarts < 1:
+        raise ValueError(f"restarts: expected a positive integer, found {restarts!r}")
+    names = model.vector_names()
+    transforms = []
+    for name, transform, shape in model.parameter_specs():
+        transforms += [transform] * int(np.prod(shape))
+    fixed = (fixed,) if isinstance(fixed, str) else tuple(fixed)
+    for pattern in fixed:
+        if not any(_name_matches(n, pattern) for n in names):
+            raise ValueError(f"fixed: {pattern!r} matches no hyperparameter; expected one of {names}")
+    free = np.array([i for i, n in enumerate(names) if not any(_name_matches(n, p) for p in fixed)], dtype=int)
+    theta0 = np.asarray(model.to_vector(), dtype=np.float64)
+    if free.size == 0:
+        return (model, None) if return_result else model
 
-        theta_base = jnp.asarray(theta0)
-        free_index = jnp.asarray(free)
+    lbfgs_bounds = None
+    if bounds:
+        lbfgs_bounds = [(None, None)] * free.size
+        for pattern, (lo, hi) in bounds.items():
+            hit = False
+            for j, i in enumerate(free):
+                if _name_matches(names[i], pattern):
+                    hit = True
+                    lbfgs_bounds[j] = _to_unconstrained_bounds(names[i], lo, hi, transforms[i])
+            if not hit:
+                raise ValueError(f"bounds: {pattern!r} matches no free hyperparameter; expected one of "
+                                 f"{[names[i] for i in free]}")
 
-        def value_and_grad(theta_free):
-            v, g = _neg_lml_value_and_grad(jnp.asarray(theta_free), theta_base, free_index, self, X, y)
-            return float(v), np.asarray(g)
+    rng = np.random.default_rng(seed)
+    y_scale = float(np.std(np.asarray(y))) or 1.0
+    scales = np.array([1.0 if transforms[i] == POSITIVE else y_scale for i in free])
+    starts = [theta0[free]]
+    for _ in range(restarts - 1):
+        starts.append(theta0[free] + scales * rng.standard_normal(free.size))
+    if lbfgs_bounds is not None:
+        lo = np.array([-np.inf if b[0] is None else b[0] for b in lbfgs_bounds])
+        hi = np.array([np.inf if b[1] is None else b[1] for b in lbfgs_bounds])
+        starts = [np.clip(s, lo, hi) for s in starts]  # starting points only, inside the user's box
 
-        result = minimize_restarts(value_and_grad, starts, bounds=lbfgs_bounds, maxiter=maxiter)
-        theta = theta0.copy()
-        theta[free] = result.x
-        trained = self.from_vector(jnp.asarray(theta))
-        return (trained, result) if return_result else trained
+    theta_base = jnp.asarray(theta0)
+    free_index = jnp.asarray(free)
+
+    def value_and_grad(theta_free):
+        v, g = _neg_lml_value_and_grad(jnp.asarray(theta_free), theta_base, free_index, model, X, y)
+        return float(v), np.asarray(g)
+
+    result = minimize_restarts(value_and_grad, starts, bounds=lbfgs_bounds, maxiter=maxiter)
+    theta = theta0.copy()
+    theta[free] = result.x
+    trained = model.from_vector(jnp.asarray(theta))
+    return (trained, result) if return_result else trained
 
 
 def _noisy_gram_and_residual(gp, X, y):
