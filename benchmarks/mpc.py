@@ -154,10 +154,9 @@ def casadi_breathing(run, subset, warm=True):
     Gam_s = Gam.copy()
     Gam_s[np.abs(Gam_s) < 1e-16] = 0.0
     Hs, As = ca.DM(H).sparsity(), ca.DM(Gam_s).sparsity()
+    # (qpOASES' dense mode was ~7x slower than its sparse mode here; not repeated)
     for name, plugin, opts in [("qpoases", "qpoases", {"printLevel": "none", "sparse": True,
-                                                     "error_on_fail": False}),
-                               ("qpoases_dense", "qpoases", {"printLevel": "none",
-                                                             "error_on_fail": False})]:
+                                                     "error_on_fail": False})]:
         solver = ca.conic("qp", plugin, {"h": Hs, "a": As}, opts)
         times, u0 = [], []
         Hdm, Adm = ca.DM(H), ca.DM(Gam_s)
@@ -189,8 +188,11 @@ def casadi_breathing(run, subset, warm=True):
         Aeq[i * nx:(i + 1) * nx, (N + 1) * nx + i * nu:(N + 1) * nx + (i + 1) * nu] = B
     Aq = np.vstack([Aeq, np.eye(nz)])
     Hq_s, Aq_s = ca.DM(Hq).sparsity(), ca.DM(Aq).sparsity()
-    # build DMs with those sparsities
-    Hq_dm, Aq_dm = ca.DM(Hq), ca.DM(Aq)
+    # sparse DMs (dense ones made CasADi's OSQP interface take seconds per call)
+    import scipy.sparse as sps
+
+    Hq_dm, Aq_dm = ca.DM(sps.csc_matrix(np.triu(Hq) + np.tril(Hq, -1))), ca.DM(sps.csc_matrix(Aq))
+    Hq_s, Aq_s = Hq_dm.sparsity(), Aq_dm.sparsity()
     solver = ca.conic("qp", "osqp", {"h": Hq_s, "a": Aq_s},
                       {"osqp": {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6,
                                 "polishing": True, "max_iter": 20000},
@@ -297,10 +299,14 @@ def casadi_unicycle(run, subset):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=1500, help="breathing MPC steps (4 ms)")
-    parser.add_argument("--peer-steps", type=int, default=300,
-                        help="steps re-solved by the tight solver and by CasADi")
-    parser.add_argument("--unicycle-steps", type=int, default=300)
+    parser.add_argument("--steps", type=int, default=1000, help="breathing MPC steps (4 ms)")
+    parser.add_argument("--osqp-steps", type=int, default=300,
+                        help="breathing MPC steps with OSQP instead of Clarabel")
+    parser.add_argument("--peer-steps", type=int, default=100,
+                        help="steps (besides the first 50) re-solved by the tight solver")
+    parser.add_argument("--casadi-steps", type=int, default=60,
+                        help="OCPs (from the tight-solve subset) re-solved by each CasADi solver")
+    parser.add_argument("--unicycle-steps", type=int, default=200)
     parser.add_argument("--out", type=pathlib.Path, default=None)
     args = parser.parse_args(argv)
 
@@ -312,15 +318,15 @@ def main(argv=None):
     run_ours(make_breathing_mpc(), 20, x0)  # JIT/first-solve warm-up outside the timed run
     say(f"breathing MPC (Clarabel, the default), {args.steps} steps ...")
     run = run_ours(make_breathing_mpc(), args.steps, x0)
-    say(f"breathing MPC with OSQP (eps 1e-6, polished), {args.steps} steps ...")
-    run_osqp = run_ours(make_breathing_mpc(solver="osqp"), args.steps, x0)
+    say(f"breathing MPC with OSQP (eps 1e-6, polished), {args.osqp_steps} steps ...")
+    run_osqp = run_ours(make_breathing_mpc(solver="osqp"), args.osqp_steps, x0)
     sv, iv = violations(run["x"], run["u"])
     # the transient (first 100 steps) and evenly spread steps: where errors are largest
-    subset = np.unique(np.concatenate([np.arange(min(100, args.steps)),
+    subset = np.unique(np.concatenate([np.arange(min(50, args.steps)),
                                        np.linspace(0, args.steps - 1, args.peer_steps).astype(int)]))
+    osqp_subset = subset[subset < args.osqp_steps]
     say(f"tight re-solves of {len(subset)} visited OCPs ...")
     tight = make_breathing_mpc(solver="clarabel", solver_options=TIGHT)
-    ctx = tight.CreateDefaultContext()
     u_tight, t_clar = [], []  # noqa: F841
     for k in subset:
         ok, code, X, U, _ = tight.solve(run["x"][k], run["ref"][k])
@@ -330,11 +336,13 @@ def main(argv=None):
     u0_err = float(np.abs(run["u"][subset] - u_tight).max())
     # OSQP's first inputs on the OCPs OSQP's own loop visited, against the tight solve
     u_tight_osqp = np.array([tight.solve(run_osqp["x"][k], run_osqp["ref"][k])[3][0]
-                             for k in subset])
-    osqp_u0_err = float(np.abs(run_osqp["u"][subset] - u_tight_osqp).max())
+                             for k in osqp_subset])
+    osqp_u0_err = float(np.abs(run_osqp["u"][osqp_subset] - u_tight_osqp).max())
     del t_clar
     say("CasADi: IPOPT, qpOASES (condensed), OSQP (sparse) on the same OCPs ...")
-    peers = casadi_breathing(run, subset)
+    cas_idx = np.linspace(0, len(subset) - 1, min(args.casadi_steps, len(subset))).astype(int)
+    cas_subset = subset[cas_idx]
+    peers = casadi_breathing(run, cas_subset)
     med, p99, mx = stats(run["ms"])
     figures = {
         "breathing_median_ms": med, "breathing_p99_ms": p99, "breathing_max_ms": mx,
@@ -352,10 +360,10 @@ def main(argv=None):
     qp_best = None
     for name, (ms, u0) in peers.items():
         figures[f"casadi_{name}_median_ms"] = float(np.median(ms))
-        figures[f"casadi_{name}_u0_err"] = float(np.abs(u0 - u_tight).max())
+        figures[f"casadi_{name}_u0_err"] = float(np.abs(u0 - u_tight[cas_idx]).max())
         if name != "ipopt" and (qp_best is None or np.median(ms) < np.median(peers[qp_best][0])):
             qp_best = name
-    ours_sub = np.median(run["ms"][subset])
+    ours_sub = np.median(run["ms"][cas_subset])
     figures["casadi_over_ours"] = float(np.median(peers["ipopt"][0]) / ours_sub)
     figures["casadi_qp_best"] = qp_best
     figures["casadi_qp_over_ours"] = float(np.median(peers[qp_best][0]) / ours_sub)
@@ -364,7 +372,7 @@ def main(argv=None):
     run_unicycle(3)  # warm-up (JIT)
     uni = run_unicycle(args.unicycle_steps)
     umed, up99, umax = stats(uni["ms"])
-    ipopt_uni = casadi_unicycle(uni, np.arange(1, min(args.unicycle_steps, 150)))
+    ipopt_uni = casadi_unicycle(uni, np.arange(1, min(args.unicycle_steps, 60)))
     figures.update({
         "unicycle_median_ms": umed, "unicycle_p99_ms": up99, "unicycle_max_ms": umax,
         "unicycle_period_ms": uni["h"] * 1e3, "unicycle_horizon": uni["N"],

@@ -8,9 +8,13 @@ needle that must follow the patient's breathing in six quantities (x, y, z, A, B
   record (another session of the same patient) and the "online" one during the intervention.
 * Reference: per quantity its own GP with a periodic kernel (``drake_pigp.gp``), hyperparameters
   learned OFFLINE on the offline record (32 s at 5 Hz; time-invariant, patient-specific); ONLINE
-  every 0.2 s the GP is re-conditioned on the last 8 s of measurements (25 Hz) with those fixed
-  hyperparameters ("safe data updates") and its posterior mean and mean derivative over the horizon are the MPC reference
-  (variances not used, as on the slide).
+  at every new measurement (25 Hz) the GP is re-conditioned on the last 8 s of measurements with
+  those fixed hyperparameters ("safe data updates") and its posterior mean and mean derivative over the horizon are the MPC reference
+  (variances not used, as on the slide). Two interchangeable implementations of that reference:
+  ``--reference numpy`` (default; this file's ``GPBreathingReference``, a NumPy Cholesky per
+  update, tested against the library's posterior) and ``--reference generator`` (helper D2's
+  ``GPReferenceGenerator`` with the same GPs; its data update goes through the library's
+  ``condition``, ~0.1 s per GP here, so that run is several times slower).
 * MPC: :class:`~drake_pigp.systems.ModelPredictiveController`, horizon 30 at 4 ms, six decoupled
   double integrators in task space (state ``[p; p_dot]``, input the task acceleration), coupled
   through box constraints on positions (a safety box), velocities and accelerations.
@@ -141,8 +145,8 @@ class PeriodicMeanEvaluator:
     """NumPy posterior mean and its time derivative of a periodic-kernel GP (for callbacks).
 
     ``m(t) = c + sum_i k(t, t_i) alpha_i``, ``k = s2 exp(-2 sin^2(pi (t - t')/T) / l^2)``,
-    ``dk/dt = -k (2 pi / (l^2 T)) sin(2 pi (t - t') / T)``. ``alpha`` comes from the library's
-    ``GaussianProcess.condition`` (tested against ``Posterior.predict_derivatives``).
+    ``dk/dt = -k (2 pi / (l^2 T)) sin(2 pi (t - t') / T)`` (tested against the library's
+    ``GaussianProcess.condition(...).predict_derivatives``).
     """
 
     def __init__(self, gp, scale):
@@ -150,15 +154,26 @@ class PeriodicMeanEvaluator:
         self.T = float(np.asarray(k.period).ravel()[0])
         self.l2 = float(np.asarray(k.lengthscale).ravel()[0]) ** 2
         self.s2 = float(k.variance)
+        self.noise2 = float(gp.noise) ** 2
         self.gp, self.scale = gp, float(scale)
 
     def condition(self, t, y):
-        """Safe data update: condition on (t, y) with the fixed (offline) hyperparameters."""
+        """Safe data update: condition on (t, y) with the fixed (offline) hyperparameters.
+
+        ``alpha = (K + s_n^2 I)^{-1} (y - c) / scale`` by a NumPy/SciPy Cholesky (about 1 ms for
+        200 samples; the library's ``condition`` runs its jitter-policy checks, ~0.1 s per call
+        here, too slow for a 25 Hz update inside a simulation). ``c`` is the window's mean.
+        """
+        import scipy.linalg
+
+        t, y = np.asarray(t, float), np.asarray(y, float)
         self.offset = float(np.mean(y))
-        post = self.gp.condition(np.asarray(t, float), (np.asarray(y, float) - self.offset) / self.scale)
-        self.t_data = np.asarray(t, float)
-        self.alpha = np.asarray(post.alpha).ravel() * self.scale
-        return post
+        d = t[:, None] - t[None, :]
+        K = self.s2 * np.exp(-2.0 * np.sin(np.pi * d / self.T) ** 2 / self.l2)
+        K[np.diag_indices_from(K)] += self.noise2
+        factor = scipy.linalg.cho_factor(K, lower=True)
+        self.t_data = t
+        self.alpha = scipy.linalg.cho_solve(factor, (y - self.offset) / self.scale) * self.scale
 
     def mean_and_rate(self, ts):
         d = ts[:, None] - self.t_data[None, :]
@@ -332,9 +347,9 @@ Q_NOMINAL = np.array([0.0, 0.55, 0.0, -1.45, 0.0, 1.15, 0.0])
 NEEDLE_OFFSET = np.array([0.0, 0.0, 0.15])  # needle tip in the flange (iiwa_link_7) frame
 
 
-def run(duration=12.0, seed=0, meshcat=False, offline_duration=32.0, offline_rate=5.0,
-        online_rate=25.0, window=8.0, update_period=0.2, solver="clarabel", time_step=0.001,
-        reference="generator", log=progress):
+def run(duration=8.0, seed=0, meshcat=False, offline_duration=32.0, offline_rate=5.0,
+        online_rate=25.0, window=8.0, update_period=0.04, solver="clarabel", time_step=0.001,
+        reference="numpy", log=progress):
     """Build, simulate and measure the closed loop; returns (figures, logs)."""
     import jax
 
@@ -496,10 +511,11 @@ def plot(logs):
 
 
 def main(argv=None):
-    parser = make_parser("breathing_compensation", default_duration=12.0, description=__doc__)
+    parser = make_parser("breathing_compensation", default_duration=8.0, description=__doc__)
     parser.add_argument("--solver", default="clarabel", choices=["osqp", "clarabel"])
-    parser.add_argument("--reference", default="generator", choices=["generator", "numpy"],
-                        help="GPReferenceGenerator (default) or this file's NumPy evaluator")
+    parser.add_argument("--reference", default="numpy", choices=["numpy", "generator"],
+                        help="this file's NumPy GP evaluator (default) or helper D2's "
+                             "GPReferenceGenerator (same GPs; ~0.1 s per data update here)")
     args = parser.parse_args(argv)
     figures, logs = run(duration=args.duration, seed=args.seed, meshcat=args.meshcat,
                         solver=args.solver, reference=args.reference)

@@ -50,7 +50,8 @@ def test_numpy_reference_evaluator_matches_the_library_posterior():
     t, _, meas = DEFAULT_PATIENT.record(8.0, 25.0, seed=1)
     gp = GaussianProcess(Periodic(period=4.0, lengthscale=0.8, variance=1.0), noise=0.05)
     ev = PeriodicMeanEvaluator(gp, scale=0.004)
-    post = ev.condition(t, meas[:, 2])
+    ev.condition(t, meas[:, 2])
+    post = gp.condition(t, (meas[:, 2] - ev.offset) / 0.004)
     ts = np.linspace(8.0, 8.12, 31)
     mean, rate = ev.mean_and_rate(ts)
     lib = np.asarray(post.predict_derivatives(ts, order=1))
@@ -62,6 +63,7 @@ def test_short_closed_loop_runs_and_holds_the_boxes():
     from diagrams.breathing_compensation import run
 
     figures, logs = run(duration=0.4, offline_duration=16.0, log=lambda msg: None)
+    assert figures["mpc_steps"] == 100  # 0.4 s at 4 ms
     assert figures["violations"] == 0
     assert figures["max_state_excess"] <= 1e-6 and figures["max_input_excess"] <= 0.0
     assert figures["failed_solves"] == 0 and figures["fallback_steps"] == 0
