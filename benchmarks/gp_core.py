@@ -17,7 +17,7 @@ times, in ONE run and on the SAME data and matrix:
   peer: jitted ``tinygp.GaussianProcess.predict(y, Xs, return_var=True)``).
 
 Each figure is the median of ``--repeats`` runs after one warm-up call (compilation excluded;
-every new n compiles anew), as wall-clock seconds (``*_s_*``) and as process CPU seconds
+every new n compiles anew; the repeats interleave the cases so a varying load hits all alike), as wall-clock seconds (``*_s_*``) and as process CPU seconds
 (``*_cpu_s_*``). By default every library runs on ONE thread (``--threads 1``: OpenBLAS and
 XLA's CPU backend): the 2-core machine these figures are made on is shared, and there
 multi-threaded BLAS spends more time waiting for its threads to be scheduled than computing
@@ -69,16 +69,20 @@ from drake_pigp.gp import GaussianProcess, SquaredExponential  # noqa: E402
 from drake_pigp.gp.likelihood import naive_gaussian_log_likelihood  # noqa: E402
 
 
-def _median_time(fn, repeats):
-    """(median wall seconds, median process-CPU seconds) over ``repeats`` after a warm-up."""
-    jax.block_until_ready(fn())  # warm-up / compile
-    walls, cpus = [], []
+def _round_robin_times(cases, repeats):
+    """Median (wall, CPU) seconds per case; the repeats interleave the cases (ABC ABC ...),
+    so that every case sees the same share of a loaded machine."""
+    for fn in cases.values():
+        jax.block_until_ready(fn())  # warm-up / compile
+    walls = {k: [] for k in cases}
+    cpus = {k: [] for k in cases}
     for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.process_time()
-        jax.block_until_ready(fn())
-        walls.append(time.perf_counter() - t0)
-        cpus.append(time.process_time() - c0)
-    return float(np.median(walls)), float(np.median(cpus))
+        for key, fn in cases.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            jax.block_until_ready(fn())
+            walls[key].append(time.perf_counter() - t0)
+            cpus[key].append(time.process_time() - c0)
+    return {k: (float(np.median(walls[k])), float(np.median(cpus[k]))) for k in cases}
 
 
 def _tinygp_model(theta, X, d):
@@ -121,19 +125,19 @@ def bench_size(n, d, m, repeats, with_naive=True, seed=0):
     v_peer, g_peer = peer(theta, X, y)
     out[f"lml_abs_diff_vs_peer_n{n}"] = float(abs(v_ours - v_peer))
     out[f"grad_max_rel_diff_vs_peer_n{n}"] = float(np.max(np.abs(g_ours - g_peer) / np.abs(g_peer)))
-    def timed(key, fn):
-        out[f"{key}_s_n{n}"], out[f"{key}_cpu_s_n{n}"] = _median_time(fn, repeats)
-
-    timed("cholesky", lambda: chol(K))
-    timed("floor_potrf_potri", floor)
-    timed("lml_grad_ours", lambda: ours(theta, X, y))
-    timed("lml_grad_peer", lambda: peer(theta, X, y))
-    if with_naive:
-        timed("lml_grad_naive", lambda: naive(theta, X, y))
-
     peer_predict = jax.jit(lambda th, X, y, Xs: _tinygp_model(th, X, d).predict(y, Xs, return_var=True))
-    timed("predict_ours", lambda: gp.condition(X, y).predict(Xs))
-    timed("predict_peer", lambda: peer_predict(theta, X, y, Xs))
+    cases = {
+        "cholesky": lambda: chol(K),
+        "floor_potrf_potri": floor,
+        "lml_grad_ours": lambda: ours(theta, X, y),
+        "lml_grad_peer": lambda: peer(theta, X, y),
+        "predict_ours": lambda: gp.condition(X, y).predict(Xs),
+        "predict_peer": lambda: peer_predict(theta, X, y, Xs),
+    }
+    if with_naive:
+        cases["lml_grad_naive"] = lambda: naive(theta, X, y)
+    for key, (wall, cpu) in _round_robin_times(cases, repeats).items():
+        out[f"{key}_s_n{n}"], out[f"{key}_cpu_s_n{n}"] = wall, cpu
     mo, vo = gp.condition(X, y).predict(Xs)
     mp, vp = peer_predict(theta, X, y, Xs)
     out[f"predict_mean_max_abs_diff_vs_peer_n{n}"] = float(np.max(np.abs(mo - mp)))
@@ -178,7 +182,8 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=3, help="timed repeats per figure (median)")
     parser.add_argument("--threads", type=int, default=1,
                         help="BLAS/XLA threads (read before the imports; 0 = library defaults)")
-    parser.add_argument("--no-naive", action="store_true", help="skip the plain-autodiff baseline")
+    parser.add_argument("--naive-max-n", type=int, default=2000,
+                        help="time the plain-autodiff baseline only up to this n (it is the slowest)")
     parser.add_argument("--out", type=pathlib.Path, default=None, help="directory for gp_core.json and gp_core.png")
     args = parser.parse_args(argv)
 
@@ -198,7 +203,7 @@ def main(argv=None):
     t_start = time.perf_counter()
     for n in args.sizes:
         print(f"n = {n} ...", flush=True)
-        results.update(bench_size(n, args.dim, args.test_points, args.repeats, with_naive=not args.no_naive))
+        results.update(bench_size(n, args.dim, args.test_points, args.repeats, with_naive=n <= args.naive_max_n))
     results["total_wall_s"] = time.perf_counter() - t_start
     results["load_average_1min_at_end"] = os.getloadavg()[0]
 

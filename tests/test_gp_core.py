@@ -269,6 +269,8 @@ def test_bad_hyperparameters_name_argument():
         GaussianProcess("rbf")
     with pytest.raises(ValueError, match=r"theta: expected shape \(3,\)"):
         GaussianProcess(SquaredExponential()).from_vector(np.zeros(4))
+    with pytest.raises(ValueError, match=r"theta: expected finite values, found NaN or inf for \['kernel.variance'\]"):
+        GaussianProcess(SquaredExponential()).from_vector(np.array([0.0, np.nan, 0.0]))
 
 
 def test_bad_data_names_argument_and_shape():

@@ -224,6 +224,9 @@ class Module:
                 f"theta: expected shape ({size},) for parameters {self.vector_names()}, "
                 f"found shape {tuple(theta.shape)}"
             )
+        if not is_tracer(theta) and not bool(jnp.all(jnp.isfinite(theta))):
+            bad = [n for n, v in zip(self.vector_names(), np.asarray(theta)) if not np.isfinite(v)]
+            raise ValueError(f"theta: expected finite values, found NaN or inf for {bad}")
         leaves, treedef = jax.tree_util.tree_flatten(self)
         new_leaves, start = [], 0
         for name, transform, shape in specs:
