@@ -18,15 +18,17 @@ noise ``sigma = 0.01 a``; then a dynamical resimulation of the trajectory and tr
   uniform joint torques cancel link by link except at segment ends, i.e. each segment is bent by a
   pure moment, as the chambers/tendons of a PCC soft arm do. The 24 samples are at
   ``t_k = k T / 24``, ``k = 1..24`` (the impulsive instant ``t = 0`` is left out).
-* **Model**: ``LagrangianGP`` (no parametric prior: ``M0 = m0 I`` with learned scale, ``m_G = 0``)
-  with viscous dissipation. The L-GP of this project has no separate elastic ``1/2 q^T S(q) q``
+* **Model**: ``LagrangianGP`` with viscous dissipation and, as prior, the PCC model linearised at
+  the straight arm (:class:`LinearPCCModel`: constant ``M0 = J^T M(0) J``, ``K_r q``, ``D_r qd``). The L-GP of this project has no separate elastic ``1/2 q^T S(q) q``
   term, so the elastic energy is learned as the potential ``G(q)`` (no gravity here), conditioned on
   ``V(0) = 0``, ``grad V(0) = 0`` (the straight arm is the equilibrium).
 * **Resimulation**: ``LagrangianGPDynamics`` of the learned model in a Drake ``Simulator`` under the
   same step, against the reduced ground truth: ``resim_rms`` (rad, RMS over time and segments).
 * **Control**: ``AugmentedPDController`` on the learned model, on the full 100-link chain (state fed
   back through ``P``, torque applied through ``P^T``), tracking ``q_d,i(t) = A_i (1 - cos(w t))``;
-  compared with the same PD gains without a model (``tau = -K_p e - K_d edot``).
+  compared with the same law on the prior model and with the same PD gains without a model
+  (``tau = -K_p e - K_d edot``). Gains ``K_p = 2 N m/rad``, ``K_d = 0.1 N m s/rad``: the feedback is
+  explicit on the discrete chain and ``K_d = 0.4`` already destabilises its link-level modes.
 
     python -m diagrams.soft_robot --out out/soft_robot
 """
@@ -124,6 +126,11 @@ def simulate_chain(duration, *, tau_r=None, controller=None, reference=None, dt=
     logs = {k: s.FindLog(simulator.get_context()) for k, s in sinks.items()}
     K = min(log.num_samples() for log in logs.values())
     x = logs["x"].data().T[:K]
+    finite = np.all(np.isfinite(x), axis=1) & (np.abs(x).max(axis=1) < 1e3)
+    if not np.all(finite):  # a diverging closed loop: keep the samples before it
+        K = int(np.argmin(finite))
+        x = x[:K]
+        progress(f"  {label}: diverged at t = {logs['x'].sample_times()[K]:.3f} s")
     return {"t": logs["x"].sample_times()[:K], "x": x, "x_r": pcc.reduce_state(x),
             "vdot_r": pcc.reduce(logs["vdot"].data().T[:K]), "tau_r": logs["tau_r"].data().T[:K]}
 
@@ -159,9 +166,77 @@ def resimulate(model, duration, tau_r, dt=0.01):
     diagram = builder.Build()
     simulator = Simulator(diagram)
     simulator.get_mutable_integrator().set_target_accuracy(1e-6)
-    simulator.AdvanceTo(duration)
+    try:
+        simulator.AdvanceTo(duration)
+    except RuntimeError as err:  # a learned model can go unstable (e.g. M^ not positive definite)
+        progress(f"  resimulation stopped at t = {simulator.get_context().get_time():.3f} s: {str(err)[:80]}")
     log = sink.FindLog(simulator.get_context())
-    return log.sample_times(), log.data().T
+    keep = np.all(np.isfinite(log.data()), axis=0) & (np.abs(log.data()).max(axis=0) < 1e3)
+    return log.sample_times()[keep], log.data().T[keep]
+
+
+class LinearPCCModel:
+    """The prior: the PCC model linearised at the straight arm (model protocol, NumPy).
+
+    ``M0 = J^T M(0) J`` (constant), ``C0 = 0``, ``g0(q) = K_r q`` and ``tau_f0 = D_r qd`` with the PCC
+    stiffness ``K_r = (k/25) I`` and damping ``D_r = (d/25) I`` (:mod:`drake_pigp.plants.soft_chain`).
+    Exact for small bends; at the 2.5 rad bends of the step the true inertia differs strongly
+    (the arm curls), which is what the L-GP learns on top of it.
+    """
+
+    def __init__(self):
+        from drake_pigp.plants.soft_chain import make_soft_chain_plant
+
+        pcc = _pcc()
+        plant = make_soft_chain_plant(NUM_LINKS)
+        self.M0 = pcc.reduced_mass_matrix(plant, plant.CreateDefaultContext(), np.zeros(NUM_SEGMENTS))
+        self.K = pcc.reduced_stiffness(10.0)
+        self.D = pcc.reduced_damping(1.0)
+        self.num_dof = NUM_SEGMENTS
+        self._zero = np.zeros(NUM_SEGMENTS)
+
+    def mass_matrix(self, q):
+        return self.M0.copy()
+
+    def bias_term(self, q, v):
+        return self._zero.copy()
+
+    def coriolis_matrix(self, q, v):
+        return np.zeros((self.num_dof, self.num_dof))
+
+    def gravity(self, q):
+        return self.K @ np.asarray(q, dtype=float)
+
+    def potential_energy(self, q):
+        q = np.asarray(q, dtype=float)
+        return 0.5 * q @ self.K @ q
+
+    def dissipation(self, q, v):
+        return self.D @ np.asarray(v, dtype=float)
+
+    def inverse_dynamics(self, q, v, vdot):
+        tau = self.M0 @ vdot + self.gravity(q) + self.dissipation(q, v)
+        return tau, np.zeros((self.num_dof, self.num_dof))
+
+    def forward_dynamics(self, q, v, tau):
+        return np.linalg.solve(self.M0, np.asarray(tau) - self.gravity(q) - self.dissipation(q, v))
+
+
+def fit_soft_lgp(train, prior, *, seed=0):
+    """The L-GP of the soft arm: prior :class:`LinearPCCModel`, viscous dissipation, known noise.
+
+    The torque noise is fixed at its known ``0.01 N m`` and the acceleration noise at 0 (the
+    accelerations are the simulator's); the hyperparameter search starts from lengthscales of
+    2 rad and a kinetic scale of half the prior's inertia (``Sigma_T`` ~ (M0 / 2)^2).
+    """
+    from drake_pigp.models import LagrangianGP
+
+    s = np.sqrt(np.diag(prior.M0))
+    initial = {"len_T": np.full(NUM_SEGMENTS, 2.0), "len_G": np.full(NUM_SEGMENTS, 2.0), "var_G": 1.0,
+               "Sigma_T": 0.25 * np.outer(s, s) * (0.5 * np.eye(NUM_SEGMENTS) + 0.5)}
+    return LagrangianGP.fit(train["q"], train["v"], train["vdot"], train["tau"], prior=prior,
+                            dissipation="viscous", seed=seed, torque_noise=NOISE, accel_noise=0.0,
+                            restarts=1, maxiter=100, initial=initial)
 
 
 def tracking_reference(amplitude, omega):
@@ -195,7 +270,7 @@ class _NoModel:
         return np.zeros((self.num_dof, self.num_dof))
 
 
-def run(duration=8.0, seed=0, *, step_duration=3.0, num_samples=24, kp=2.0, kd=0.4,
+def run(duration=8.0, seed=0, *, step_duration=3.0, num_samples=24, kp=2.0, kd=0.1,
         amplitude=(1.6, 1.2, 1.0, 0.8), omega=1.5, meshcat=None):
     """The study; returns ``(figures, series)``."""
     from drake_pigp.models import LagrangianGP
@@ -209,26 +284,41 @@ def run(duration=8.0, seed=0, *, step_duration=3.0, num_samples=24, kp=2.0, kd=0
         step, train = step_training_data(step_duration, num_samples, seed=seed)
     figures["step_sim_time_s"] = t_step.seconds
     progress(f"fitting the L-GP on {num_samples} samples ...")
+    prior = LinearPCCModel()
     with Timer() as t_fit:
-        model = LagrangianGP.fit(train["q"], train["v"], train["vdot"], train["tau"], prior=None,
-                                 dissipation="viscous", seed=seed)
+        model = fit_soft_lgp(train, prior, seed=seed)
     figures["fit_time_s"] = t_fit.seconds
     tau_fit = model.inverse_dynamics(train["q"], train["v"], train["vdot"])[0]
     figures["train_torque_rms"] = float(np.sqrt(np.mean((tau_fit - train["tau_true"]) ** 2)))
+    # held out: every logged instant of the step response after the first sample (exact torque)
+    held = np.arange(int(0.1 * len(step["t"])), len(step["t"]), 10)
+    args = (step["x_r"][held, :NUM_SEGMENTS], step["x_r"][held, NUM_SEGMENTS:], step["vdot_r"][held])
+    tau_true = step["tau_r"][held]
+    figures["heldout_torque_rms_lgp"] = float(np.sqrt(np.mean((model.inverse_dynamics(*args)[0] - tau_true) ** 2)))
+    tau_prior = np.stack([prior.inverse_dynamics(*row)[0] for row in zip(*args)])
+    figures["heldout_torque_rms_prior"] = float(np.sqrt(np.mean((tau_prior - tau_true) ** 2)))
+    eig = np.array([np.linalg.eigvalsh(model.mass_matrix(q)).min() for q in step["x_r"][held, :NUM_SEGMENTS]])
+    figures["mass_matrix_pd_fraction"] = float(np.mean(eig > 0))
+    figures["mass_matrix_min_eig"] = float(eig.min())
 
-    progress("resimulating the step with the learned model ...")
-    t_re, x_re = resimulate(model, step_duration, np.full(NUM_SEGMENTS, STEP))
-    truth_on_re = np.stack([np.interp(t_re, step["t"], step["x_r"][:, i]) for i in range(NUM_SEGMENTS)], 1)
-    err = x_re[:, :NUM_SEGMENTS] - truth_on_re
-    figures["resim_rms"] = float(np.sqrt(np.mean(err**2)))
-    figures["resim_max"] = float(np.abs(err).max())
-    figures["resim_final_error"] = float(np.abs(err[-1]).max())
-    for i in range(NUM_SEGMENTS):
-        figures[f"resim_rms_segment{i + 1}"] = float(np.sqrt(np.mean(err[:, i] ** 2)))
+    progress("resimulating the step with the learned model and with the prior ...")
+    resims = {}
+    for name, m in (("", model), ("_prior", prior)):
+        t_re, x_re = resimulate(m, step_duration, np.full(NUM_SEGMENTS, STEP))
+        resims[name] = (t_re, x_re)
+        truth_on_re = np.stack([np.interp(t_re, step["t"], step["x_r"][:, i]) for i in range(NUM_SEGMENTS)], 1)
+        err = x_re[:, :NUM_SEGMENTS] - truth_on_re
+        figures[f"resim_time_reached_s{name}"] = float(t_re[-1])
+        figures[f"resim_rms{name}"] = float(np.sqrt(np.mean(err**2))) if t_re[-1] >= step_duration - 1e-6 else float("nan")
+        figures[f"resim_max{name}"] = float(np.abs(err).max())
+        if name == "":
+            for i in range(NUM_SEGMENTS):
+                figures[f"resim_rms_segment{i + 1}"] = float(np.sqrt(np.mean(err[:, i] ** 2)))
+    t_re, x_re = resims[""]
 
     reference = tracking_reference(amplitude, omega)
     runs = {}
-    for name, ctrl_model in (("lgp", model), ("pd", _NoModel(NUM_SEGMENTS))):
+    for name, ctrl_model in (("lgp", model), ("prior", prior), ("pd", _NoModel(NUM_SEGMENTS))):
         progress(f"tracking control on the 100-link chain ({name}) ...")
         controller = AugmentedPDController(ctrl_model, kp, kd)
         with Timer() as t_ctl:
@@ -237,12 +327,15 @@ def run(duration=8.0, seed=0, *, step_duration=3.0, num_samples=24, kp=2.0, kd=0
         q_d = reference(log["t"])[0]
         e = log["x_r"][:, :NUM_SEGMENTS] - q_d
         keep = log["t"] >= min(2.0, 0.25 * duration)
-        figures[f"control_rms_{name}"] = float(np.sqrt(np.mean(e[keep] ** 2)))
-        figures[f"control_max_{name}"] = float(np.abs(e[keep]).max())
+        diverged = log["t"].size == 0 or log["t"][-1] < duration - 0.05
+        figures[f"control_diverged_{name}"] = bool(diverged)
+        figures[f"control_rms_{name}"] = float("nan") if diverged else float(np.sqrt(np.mean(e[keep] ** 2)))
+        figures[f"control_max_{name}"] = float("nan") if diverged else float(np.abs(e[keep]).max())
         figures[f"control_torque_rms_{name}"] = float(np.sqrt(np.mean(log["tau_r"] ** 2)))
         figures[f"control_sim_time_s_{name}"] = t_ctl.seconds
         runs[name] = (log, q_d)
-    return figures, {"step": step, "train": train, "resim": (t_re, x_re), "control": runs}
+    return figures, {"step": step, "train": train, "resim": (t_re, x_re), "resim_prior": resims["_prior"],
+                     "control": runs}
 
 
 def plot_resimulation(series):
@@ -252,6 +345,8 @@ def plot_resimulation(series):
         ax = axes[i, 0]
         ax.plot(step["t"], step["x_r"][:, i], "k", lw=2, label="100-link chain (reduced)")
         ax.plot(t_re, x_re[:, i], "C1--", lw=1.5, label="L-GP resimulation")
+        t_p, x_p = series["resim_prior"]
+        ax.plot(t_p, x_p[:, i], "C2:", lw=1.2, label="prior (linear PCC) resimulation")
         ax.plot(train["t"], train["q"][:, i], "C0o", ms=4, label="training samples (D = 24)")
         ax.set_ylabel(f"q_r{i + 1} (rad)")
     axes[0, 0].set_title("1 N m step response: reduced coordinates, ground truth vs L-GP resimulation")
@@ -268,6 +363,8 @@ def plot_control(series):
         log, q_d = runs["lgp"]
         ax.plot(log["t"], q_d[:, i], "k", lw=2, label="reference")
         ax.plot(log["t"], log["x_r"][:, i], "C1", lw=1.3, label="L-GP augmented PD")
+        log_p, _ = runs["prior"]
+        ax.plot(log_p["t"], log_p["x_r"][:, i], "C0-.", lw=1.0, label="prior-model augmented PD")
         log_pd, _ = runs["pd"]
         ax.plot(log_pd["t"], log_pd["x_r"][:, i], "C2--", lw=1.0, label="PD only")
         ax.set_ylabel(f"q_r{i + 1} (rad)")
