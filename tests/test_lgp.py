@@ -217,6 +217,13 @@ def test_beta_matches_its_definition():
         assert abs(M * scipy.stats.chi2.sf(b ** 2, N) - delta) < 1e-10
     with pytest.raises(ValueError, match="delta"):
         beta(1.5, 2, 10)
+    # on a grid point (d = 0) the bound is β sqrt(λ_max); off it the Lipschitz and s(d) terms add
+    cov = np.diag([0.04, 0.01])
+    assert abs(uniform_error_bound(cov, 0.05, 100) - beta(0.05, 2, 100) * 0.2) < 1e-14
+    assert abs(uniform_error_bound(cov, 0.05, 100, d=0.1, s_d=0.0, lipschitz_f=2.0, lipschitz_mu=1.0)
+               - (beta(0.05, 2, 100) * 0.2 + 0.3)) < 1e-14
+    with pytest.raises(ValueError, match="cov"):
+        uniform_error_bound(np.zeros(3), 0.05, 10)
 
 
 def test_error_bound_coverage_on_prior_samples():
@@ -230,13 +237,11 @@ def test_error_bound_coverage_on_prior_samples():
     Xte = [rng.uniform(-1, 1, (m, N)) for _ in range(3)]
     X = [np.vstack([a, b]) for a, b in zip(Xtr, Xte)]
     K = np.asarray(torque_gram(p, None, X, X))
-    # the prior conditioned on the virtual observations is the prior here (they are in the joint
-    # Gram of the model too); draw jointly with them: append the anchor functionals
+    # the model's joint Gram includes the virtual observations V(0) = 0, ∇V(0) = 0
     from drake_pigp.models.lgp_kernels import anchor_cross, anchor_gram
 
     Kx = np.asarray(anchor_cross(p, X[0], np.zeros(N), True))
     Ke = np.asarray(anchor_gram(p, N, True))
-    J = np.block([[K, Kx], [Kx.T, Ke]])
     # condition the function draw on V(0)=0, ∇V(0)=0 (the model's assumption)
     Kc = K - Kx @ np.linalg.solve(Ke, Kx.T)
     Lc = np.linalg.cholesky(Kc + 1e-10 * np.eye(len(Kc)))
@@ -255,7 +260,6 @@ def test_error_bound_coverage_on_prior_samples():
     coverage = covered / draws
     print(f"uniform coverage at δ = {delta}: {coverage:.3f} (pointwise {np.mean(pointwise):.4f})")
     assert coverage >= 1 - delta
-    del J
 
 
 # --- persistence ---------------------------------------------------------------------------------

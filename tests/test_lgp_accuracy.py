@@ -3,8 +3,13 @@
 The studies live in ``benchmarks/lgp.py`` (which also reports them); here they are asserted.
 """
 
+import pathlib
+import sys
+
 import numpy as np
 import pytest
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # the repo root, for `benchmarks`
 
 pytest.importorskip("drake_pigp.plants")
 from benchmarks.lgp import DELAN_REFERENCE_RMS, delan_study, two_link_study  # noqa: E402
