@@ -458,6 +458,11 @@ def _measure(L):
         unit = "mm" if j < 3 else "deg"
         figures[f"gp_ref_err_{name}_{unit}"] = float(np.mean(np.abs((ref0[:, j] - true_ref_t[:, j])
                                                                    * scale[j])))
+    # the MPC's own tracking error: needle against the GP reference it was given
+    for j, name in enumerate(QUANTITIES):
+        unit = "mm" if j < 3 else "deg"
+        r = np.interp(t, t_ref, ref0[:, j])
+        figures[f"mpc_err_{name}_{unit}"] = float(np.mean(np.abs((Xt[:, j] - r) * scale[j])))
     # constraint satisfaction at every logged instant (1 ms) and at every MPC sample
     bound = np.concatenate([P_BOX, V_MAX])
     state_excess = np.abs(Xt) - bound

@@ -81,8 +81,9 @@ class MpcStatus:
 
 
 # Accuracy-first defaults: issue 5 measured Drake's OSQP defaults (eps 1e-3) 0.58 m/s^2 off in a
-# constrained transient; with polishing plus eps 1e-6 the first input is within 1e-4 of a
-# tight solve and bounds hold to ~1e-7 (benchmarks/mpc.py measures both every run).
+# constrained transient; with polishing plus eps 1e-6, on the breathing OCP, the first input was
+# within 6.8e-5 of a tight (Clarabel 1e-11) solve and the velocity box held to 9.2e-7 in closed
+# loop; Clarabel's defaults (1e-8) gave 6.1e-5 and 1e-11 (benchmarks/mpc.py measures both).
 _DEFAULT_OPTIONS = {
     "osqp": {"eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": 1, "max_iter": 20000,
              "check_termination": 5, "eps_prim_inf": 1e-7, "eps_dual_inf": 1e-7},
