@@ -77,12 +77,14 @@ def se(q1, q2, w):
 
 
 def _sigma_prod(S, x, y):
-    """``(Σ (x_i ∘ y_j))_a`` for all pairs: (n1, n2, N)."""
-    return jnp.einsum("ijc,ac->ija", x[:, None, :] * y[None, :, :], S)
+    """``(Σ (x_i ∘ y_j))_a = Σ_c (x_ic Σ_ac) y_jc`` for all pairs: (n1, n2, N), one BLAS matmul."""
+    n1, N = x.shape
+    xs = (x[:, None, :] * S[None, :, :]).reshape(n1 * N, N)  # [i a, c] = x_ic Σ_ac
+    return jnp.transpose((xs @ y.T).reshape(n1, N, -1), (0, 2, 1))
 
 
 def kinetic_torque_gram(Sigma, w, q1, v1, a1, q2, v2, a2):
-    """Closed-form ``Cov(τ_T(x1_i), τ_T(x2_j))`` as (n1, n2, N, N), ``τ_T`` the kinetic torque.
+    """Closed-form ``Cov(τ_T,a(x1_i), τ_T,b(x2_j))`` as (n1, N, n2, N) ``[i, a, j, b]``, ``τ_T`` the kinetic torque.
 
     Sum of the nine terms of ``⟨X^(a), X'^(a')⟩_Σ`` (module docstring), grouped as
     ``k [diag + Σ ∘ (Σ_r y_r x_rᵀ) + Σ_r l_r r_rᵀ]`` per pair.
@@ -107,7 +109,6 @@ def kinetic_torque_gram(Sigma, w, q1, v1, a1, q2, v2, a2):
     # Σ-weighted rank-two part: 1/2 Σ_aa' [y_a x_a'] with x ∈ {a, v} (pair i), y from pair j
     y_a = 0.5 * (A2 + V2 * s2[..., None])
     y_v = 0.5 * (-A2 * s1[..., None] + V2 * e5[..., None])
-    sig_part = Sigma * (y_a[..., :, None] * A1[..., None, :] + y_v[..., :, None] * V1[..., None, :])
     # plain rank-one terms (T3 + T6, T7, T8, T9)
     hA = -0.5 * V2 * Svv  # -1/2 q̇'_a (Σ(q̇∘q̇'))_a
     l1 = -0.5 * V2 * Sav - s1[..., None] * hA
@@ -120,19 +121,22 @@ def kinetic_torque_gram(Sigma, w, q1, v1, a1, q2, v2, a2):
     r4 = -0.5 * V1 * Svv
     l5 = -0.25 * c9[..., None] * u
     r5 = u
-    left = jnp.stack([l1, l2, l3, l4, l5], axis=-1)  # (n1, n2, N, 5)
-    right = jnp.stack([r1, r2, r3, r4, r5], axis=-1)
-    rank_part = jnp.einsum("ijar,ijbr->ijab", left, right)
+    # assemble straight into the (n1, N, n2, N) block layout of the Gram: [i, a, j, b]
+    L = lambda x: jnp.transpose(x, (0, 2, 1))[:, :, :, None]  # noqa: E731  (i, a, j, 1)
+    R = lambda x: x[:, None, :, :]  # noqa: E731  (i, 1, j, b)
     N = q1.shape[1]
-    K = sig_part + rank_part + diag[..., :, None] * jnp.eye(N)
-    return k[..., None, None] * K
+    K = Sigma[None, :, None, :] * (L(y_a) * R(A1) + L(y_v) * R(V1))
+    for l, r in ((l1, r1), (l2, r2), (l3, r3), (l4, r4), (l5, r5)):
+        K = K + L(l) * R(r)
+    K = K + L(diag) * jnp.eye(N)[None, :, None, :]
+    return k[:, None, :, None] * K
 
 
 def potential_torque_gram(var, w, q1, q2):
-    """``Cov(∂_a G(q1_i), ∂_a' G(q2_j)) = σ² (W - u uᵀ) k`` (n1, n2, N, N)."""
+    """``Cov(∂_a G(q1_i), ∂_b G(q2_j)) = σ² (W - u uᵀ) k`` as (n1, N, n2, N) ``[i, a, j, b]``."""
     k, u = se(q1, q2, w)
-    N = q1.shape[1]
-    return var * k[..., None, None] * (jnp.diag(w) - u[..., :, None] * u[..., None, :])
+    uT = jnp.transpose(u, (0, 2, 1))
+    return var * k[:, None, :, None] * (jnp.diag(w)[None, :, None, :] - uT[:, :, :, None] * u[:, None, :, :])
 
 
 def elastic_torque_gram(Sigma, w, q1, q2):
@@ -191,11 +195,16 @@ def torque_gram(params, dissipation, X1, X2):
     q2, v2, a2 = X2
     K = kinetic_torque_gram(params["Sigma_T"], params["w_T"], q1, v1, a1, q2, v2, a2)
     K = K + potential_torque_gram(params["var_G"], params["w_G"], q1, q2)
+    extra = None  # the rarer parts are written pair-major (n1, n2, N, N) and transposed once
     if "Sigma_U" in params:
-        K = K + elastic_torque_gram(params["Sigma_U"], params["w_U"], q1, q2)
-    K = K + dissipation_torque_gram(dissipation, params, q1, v1, q2, v2)
-    n1, n2, N, _ = K.shape
-    return jnp.transpose(K, (0, 2, 1, 3)).reshape(n1 * N, n2 * N)
+        extra = elastic_torque_gram(params["Sigma_U"], params["w_U"], q1, q2)
+    if dissipation is not None:
+        f = dissipation_torque_gram(dissipation, params, q1, v1, q2, v2)
+        extra = f if extra is None else extra + f
+    if extra is not None:
+        K = K + jnp.transpose(extra, (0, 2, 1, 3))
+    n1, N, n2, _ = K.shape
+    return K.reshape(n1 * N, n2 * N)
 
 
 def anchor_cross(params, q1, anchor, with_gradient):
