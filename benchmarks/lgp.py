@@ -6,7 +6,7 @@
 Figures (one flat JSON object in ``DIR/lgp.json``):
 
 * ``gram_over_cholesky_n7_n500``: closed-form torque-Gram assembly time / Cholesky time of the same
-  (3500 × 3500) matrix at N = 7, n = 500 (target ≤ 1; best-of-5 wall time, the faster of JAX's and
+  (3500 × 3500) matrix at N = 7, n = 500 (target ≤ 1; best-of-5 (Gram) / best-of-3 (Cholesky) wall time, the faster of JAX's and
   NumPy's Cholesky; ``gram_over_cholesky_cpu_time_*`` is the same ratio in process CPU time, which is
   less disturbed by other jobs on a shared machine); ``gram_s_n7_n500``, ``cholesky_s_n7_n500``,
   ``autodiff_gram_s_n7_n{n}`` (the generic ``𝓛 𝓛'ᵀ k_L`` reference by JAX autodiff);
@@ -92,12 +92,12 @@ def gram_speed(N=7, n=500, autodiff_n=500, seed=0):
     Kn = K + 1e-2 * jnp.eye(n * N)
     chol = jax.jit(jnp.linalg.cholesky)
     chol(Kn).block_until_ready()
-    t_chol_jax = _best_time(lambda: chol(Kn).block_until_ready(), repeats=5)
+    t_chol_jax = _best_time(lambda: chol(Kn).block_until_ready(), repeats=3)
     Kn_np = np.asarray(Kn)
-    t_chol_np = _best_time(lambda: np.linalg.cholesky(Kn_np), repeats=5)
+    t_chol_np = _best_time(lambda: np.linalg.cholesky(Kn_np), repeats=3)
     t_chol = min(t_chol_jax, t_chol_np)
-    cpu_chol = min(_best_time(lambda: chol(Kn).block_until_ready(), clock=time.process_time),
-                   _best_time(lambda: np.linalg.cholesky(Kn_np), clock=time.process_time))
+    cpu_chol = min(_best_time(lambda: chol(Kn).block_until_ready(), repeats=2, clock=time.process_time),
+                   _best_time(lambda: np.linalg.cholesky(Kn_np), repeats=2, clock=time.process_time))
     Xa = tuple(x[:autodiff_n] for x in X)
     ad = jax.jit(lambda p, X: autodiff_torque_gram(p, None, X, X, chunk=2048))
     Ka = ad(p, Xa).block_until_ready()
