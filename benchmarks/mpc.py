@@ -10,9 +10,11 @@
    closed-loop constraint violations are measured on every step.
 2. The same OCPs (same initial states and references) in CasADi: IPOPT on the sparse
    multiple-shooting NLP (exact Hessian, warm-started from the previous solution) and CasADi's
-   QP interfaces -- qpOASES on the condensed (input-only) QP and OSQP on the sparse QP -- the best
-   of the QP ones is ``casadi_qp_over_ours``'s numerator. Each CasADi answer is checked against
-   the tight solve too (so that it is the same OCP).
+   QP interfaces -- qpOASES on the condensed (input-only) QP, the same split into the six
+   decoupled per-axis QPs, and OSQP (eps 1e-6, polished, warm-started) on the sparse QP. Each
+   CasADi answer is checked against the tight solve (so that it is the same OCP);
+   ``casadi_qp_over_ours``'s numerator is the fastest QP formulation whose first input is within
+   the issue's 1e-4 of the tight solve (``casadi_qp_best`` names it).
 3. Unicycle RTI MPC (horizon 20 at 50 ms, seed model ``x1' = u1 sin x3, x2' = u1 cos x3,
    x3' = u2``, RK4), tracking a periodic path in closed loop; against CasADi + IPOPT on the
    same NLP.
@@ -172,6 +174,35 @@ def casadi_breathing(run, subset, warm=True):
             times.append((time.perf_counter() - t0) * 1e3)
             u0.append(u)
         out[name] = (np.array(times), np.array(u0))
+
+    # (b') the same condensed QP split per axis (the six axes are decoupled: 6 dense QPs of 30
+    # inputs each, one qpOASES instance per axis), the structure-exploiting formulation
+    axis_solvers = []
+    for a in range(6):
+        idx = np.concatenate([np.arange(i * nx, (i + 1) * nx)[[a, 6 + a]] for i in range(N)])
+        cols = np.arange(N) * nu + a
+        Ga = Gam[np.ix_(idx, cols)]
+        Qa = Qbar[np.ix_(idx, idx)]
+        Ha = 2 * (Ga.T @ Qa @ Ga + Rd[a] * np.eye(N))
+        Ha = 0.5 * (Ha + Ha.T)
+        solver_a = ca.conic("qp", "qpoases", {"h": ca.DM(Ha).sparsity(), "a": ca.DM(Ga).sparsity()},
+                            {"printLevel": "none", "error_on_fail": False})
+        axis_solvers.append((idx, cols, Ga, Qa, ca.DM(Ha), ca.DM(Ga), solver_a))
+    times, u0 = [], []
+    for k in subset:
+        x0, ref = run["x"][k], run["ref"][k]
+        t0 = time.perf_counter()
+        free = Phi @ x0 - ref[1:].ravel()
+        lo_all, hi_all = np.tile(x_lo, N) - Phi @ x0, np.tile(x_hi, N) - Phi @ x0
+        u = np.zeros(nu)
+        for a, (idx, cols, Ga, Qa, Hdm_a, Gdm_a, solver_a) in enumerate(axis_solvers):
+            g = 2 * Ga.T @ (Qa @ free[idx])
+            r = solver_a(h=Hdm_a, g=g, a=Gdm_a, lba=lo_all[idx], uba=hi_all[idx],
+                         lbx=np.full(N, -A_MAX[a]), ubx=np.full(N, A_MAX[a]))
+            u[a] = float(r["x"][0])
+        times.append((time.perf_counter() - t0) * 1e3)
+        u0.append(u)
+    out["qpoases_per_axis"] = (np.array(times), np.array(u0))
 
     # (c) sparse QP in (x, u), OSQP through CasADi's conic (tolerances as ours)
     nz = (N + 1) * nx + N * nu
@@ -361,7 +392,9 @@ def main(argv=None):
     for name, (ms, u0) in peers.items():
         figures[f"casadi_{name}_median_ms"] = float(np.median(ms))
         figures[f"casadi_{name}_u0_err"] = float(np.abs(u0 - u_tight[cas_idx]).max())
-        if name != "ipopt" and (qp_best is None or np.median(ms) < np.median(peers[qp_best][0])):
+        accurate = np.abs(u0 - u_tight[cas_idx]).max() <= 1e-4  # the issue's accuracy bar
+        if name != "ipopt" and accurate and (qp_best is None
+                                             or np.median(ms) < np.median(peers[qp_best][0])):
             qp_best = name
     ours_sub = np.median(run["ms"][cas_subset])
     figures["casadi_over_ours"] = float(np.median(peers["ipopt"][0]) / ours_sub)
