@@ -37,8 +37,9 @@ Observers (``MomentumObserver`` with gain ``K_O``, all replaying the same measur
 4. **Σ-adaptive L-GP** -- the same model with ``adaptive=True`` (gain lowered where the L-GP's
    torque posterior variance is large; see ``MomentumObserver``).
 
-Metric, on a validation excitation different from the training one (another random Fourier
-series), after a 1 s start-up: ``std = sqrt(mean_j std_t(r_j - tau_ext,j)^2)`` -- the RMS over
+Metric, on a validation excitation different from the training one (by default the training
+series with 0.9x amplitudes, offset 0.05 rad and a quarter period later, see
+:func:`validation_trajectory`; ``--validation random`` for an independent one), after a 1 s start-up: ``std = sqrt(mean_j std_t(r_j - tau_ext,j)^2)`` -- the RMS over
 the 7 joints of the per-joint standard deviation over time (N m). The RMS error (bias included)
 is reported too (``rms_*``).
 
@@ -160,6 +161,36 @@ def excitation(seed, *, amplitude=(0.9, 0.5, 0.9, 0.6, 0.9, 0.7, 1.0), velocity_
                                      base_frequency=base_frequency, q0=HOME,
                                      position_amplitude=np.asarray(amplitude),
                                      velocity_limit=velocity_limit, rng=seed)
+
+
+class ShiftedTrajectory:
+    """``traj`` started ``shift`` s later: ``t -> traj(t + shift)``."""
+
+    def __init__(self, traj, shift):
+        self.traj, self.shift = traj, float(shift)
+
+    def __call__(self, t):
+        return self.traj(np.asarray(t, dtype=float) + self.shift)
+
+
+def validation_trajectory(train_traj, seed, kind="nearby"):
+    """The validation excitation.
+
+    ``"nearby"`` (default): the training series with 0.9x amplitudes, ``q0`` offset by 0.05 rad on
+    every joint and started a quarter period later -- a different trajectory in the region the
+    training data cover (the deployment case of a learned model). ``"random"``: an independent
+    random excitation (seed + 1000); in 7-D it passes a median ~1.4 rad from the single training
+    trajectory, where any local learner (an SE-kernel GP included) reverts to its prior.
+    """
+    from drake_pigp.models.excitation import FourierTrajectory
+
+    if kind == "random":
+        return excitation(seed + 1000)
+    if kind != "nearby":
+        raise ValueError(f"kind: expected 'nearby' or 'random', found {kind!r}")
+    t = train_traj
+    near = FourierTrajectory(t.q0 + 0.05, 0.9 * t.a, 0.9 * t.b, t.base_frequency)
+    return ShiftedTrajectory(near, 0.25 * t.period)
 
 
 def contact_pulses(t, seed, *, peak=(12.0, 12.0, 8.0, 8.0, 4.0, 2.5, 1.5), first=1.5, spacing=2.0,
@@ -346,20 +377,28 @@ def identify_parametric(meas, nominal_scale, *, coulomb_width, stride=10):
     return model, fit, theta
 
 
-def fit_lgp(meas, prior, *, num_samples, seed):
-    """Fit the L-GP on ``num_samples`` equidistant samples of the training excitation."""
+def fit_lgp(meas, prior, *, num_samples, seed, fit_samples=150, restarts=1, maxiter=60):
+    """Fit the L-GP on ``num_samples`` equidistant samples of the training excitation.
+
+    The hyperparameters are trained on a seeded random subsample of ``fit_samples`` of them
+    (``max_fit_samples``), ``restarts`` L-BFGS-B runs of at most ``maxiter`` iterations, to keep the
+    fit inside the diagram's time budget; the model is then conditioned on all ``num_samples``.
+    ``equilibrium=False``: ``q = 0`` is not an equilibrium of the arm, only the gauge ``V(0) = 0``.
+    """
     from drake_pigp.models import LagrangianGP
 
     idx = np.linspace(0, len(meas["t"]) - 1, num_samples).round().astype(int)
     q, v, a, tau = (meas[k][idx] for k in ("q", "v", "vdot", "tau_m"))
     return LagrangianGP.fit(q, v, a, tau, prior=prior, dissipation="viscous_coulomb", seed=seed,
-                            equilibrium=False)
+                            equilibrium=False, max_fit_samples=min(fit_samples, num_samples),
+                            restarts=restarts, maxiter=maxiter)
 
 
 # ------------------------------------------------------------------------------------------
 # Observers replaying the measurements
 # ------------------------------------------------------------------------------------------
-def run_observers(models: dict, meas, gain, *, adaptive=(), dt=1e-3, label=""):
+def run_observers(models: dict, meas, gain, *, adaptive=(), dt=1e-3, label="", variance_rate=20.0,
+                  reference_std=0.1, info=None):
     """Run one ``MomentumObserver`` per model on the measured ``[q; qd]`` and ``tau_m``.
 
     Returns ``{name: r (K, 7)}`` on the measurement times. The measurements enter through
@@ -379,7 +418,15 @@ def run_observers(models: dict, meas, gain, *, adaptive=(), dt=1e-3, label=""):
     tau_src = builder.AddSystem(TrajectorySource(PiecewisePolynomial.ZeroOrderHold(t, meas["tau_m"].T)))
     observers, sinks = {}, {}
     for name, model in models.items():
-        obs = builder.AddSystem(MomentumObserver(model, gain, adaptive=name in adaptive))
+        if name.startswith("lgp"):
+            if name in adaptive:
+                progress(f"  {name}: evaluating the L-GP torque variance along the record ...")
+            model = ReplayEvaluator(model, meas, stride=max(1, int(round(1.0 / (variance_rate * dt)))),
+                                    with_variance=name in adaptive)
+            if name in adaptive and info is not None:
+                info["lgp_posterior_std_median"] = model.posterior_std_median
+        obs = builder.AddSystem(MomentumObserver(model, gain, adaptive=name in adaptive,
+                                                 reference_std=reference_std))
         obs.set_name(f"observer_{name}")
         builder.Connect(state_src.get_output_port(), obs.GetInputPort("state"))
         builder.Connect(tau_src.get_output_port(), obs.GetInputPort("tau"))
@@ -409,6 +456,72 @@ def run_observers(models: dict, meas, gain, *, adaptive=(), dt=1e-3, label=""):
     return out
 
 
+class ReplayEvaluator:
+    """An L-GP evaluator for replaying one measured record through ``MomentumObserver`` s.
+
+    * Every protocol method is memoized on its exact inputs (one entry per method): the
+      fixed-step RK2 replay evaluates the observer twice per sample on the same zero-order-held
+      inputs, so this is exact and saves a third of the calls.
+    * ``torque_variance`` is **sample-and-hold at** ``variance_rate`` Hz: ``Sigma_tau`` is computed in
+      one batched call at every ``stride``-th measured sample ``(q_k, qd_k, qdd^_k)``, with
+      ``qdd^_k`` the model's forward dynamics under the measured ``tau_m`` (as the observer does), and
+      held until the next one (one unbatched call costs ~0.1 s for n = 400 samples, which would
+      make a 1 kHz replay impossible). A query at a state not on the record is computed directly.
+    """
+
+    def __init__(self, model, meas, *, stride, with_variance=True):
+        self._ev = model.compile() if hasattr(model, "compile") else model
+        self._model = model
+        self.num_dof = model.num_dof
+        self._cache = {}
+        q, v, tau = meas["q"], meas["v"], meas["tau_m"]
+        self._index, self._stride = {}, stride
+        if not with_variance:
+            return
+        grid = np.arange(0, len(q), stride)
+        qdd = np.stack([self._ev.forward_dynamics(q[k], v[k], tau[k]) for k in grid])
+        sigma = np.asarray(model.torque_variance(q[grid], v[grid], qdd))
+        self._index = {q[k].tobytes(): k for k in range(len(q))}
+        self._sigma = sigma
+        self.posterior_std_median = float(np.median(np.sqrt(np.diagonal(sigma, axis1=1, axis2=2))))
+
+    def _memo(self, name, *args):
+        key = b"".join(np.asarray(a, dtype=float).tobytes() for a in args)
+        hit = self._cache.get(name)
+        if hit is not None and hit[0] == key:
+            return hit[1]
+        out = getattr(self._ev, name)(*args)
+        self._cache[name] = (key, out)
+        return out
+
+    def mass_matrix(self, q):
+        return self._memo("mass_matrix", q)
+
+    def bias_term(self, q, v):
+        return self._memo("bias_term", q, v)
+
+    def gravity(self, q):
+        return self._memo("gravity", q)
+
+    def coriolis_matrix(self, q, v):
+        return self._memo("coriolis_matrix", q, v)
+
+    def dissipation(self, q, v):
+        return self._memo("dissipation", q, v)
+
+    def forward_dynamics(self, q, v, tau):
+        return self._memo("forward_dynamics", q, v, tau)
+
+    def inverse_dynamics(self, q, v, vdot):
+        return self._ev.inverse_dynamics(q, v, vdot)
+
+    def torque_variance(self, q, v, vdot):
+        k = self._index.get(np.asarray(q, dtype=float).tobytes())
+        if k is None:
+            return np.asarray(self._model.torque_variance(q, v, vdot))
+        return self._sigma[k // self._stride]
+
+
 def error_std(r, tau_ext, t, skip):
     """``sqrt(mean_j std_t(r_j - tau_ext,j)^2)`` and the RMS error, for ``t >= skip``."""
     K = min(len(r), len(tau_ext))
@@ -427,7 +540,7 @@ LABELS = {"nominal": "nominal (manufacturer)", "parametric": "parametric MO (ide
 
 def run(duration=10.0, seed=0, *, train_duration=20.0, num_samples=400, gain=20.0,
         truth=None, noise=None, include_lgp=True, include_exact=False, meshcat=None,
-        reference_std=None):
+        fit_options=None, reference_std=0.1, validation="nearby"):
     """The whole study; returns ``(figures, series)``: flat figures and the plotted time series."""
     truth = truth or RobotTruth()
     noise = noise or Noise()
@@ -436,10 +549,12 @@ def run(duration=10.0, seed=0, *, train_duration=20.0, num_samples=400, gain=20.
 
     nominal = MultibodyModel(make_iiwa14_plant(friction=False, scale=nominal_scale))
     figures = {"duration_s": duration, "train_duration_s": train_duration, "seed": seed,
-               "observer_gain": gain, "num_samples": num_samples}
+               "observer_gain": gain, "num_samples": num_samples, "adaptive_reference_std": reference_std}
 
     progress("simulating the training excitation ...")
-    train_traj, val_traj = excitation(seed), excitation(seed + 1000)
+    train_traj = excitation(seed)
+    val_traj = validation_trajectory(train_traj, seed, validation)
+    figures["validation"] = validation
     train = measure(simulate_truth(train_traj, train_duration, truth=truth, controller_scale=nominal_scale,
                                    label="training"), noise, seed + 1)
     progress("identifying the parametric model ...")
@@ -459,7 +574,7 @@ def run(duration=10.0, seed=0, *, train_duration=20.0, num_samples=400, gain=20.
     if include_lgp:
         progress(f"fitting the L-GP on {num_samples} samples ...")
         with Timer() as t_fit:
-            lgp = fit_lgp(train, nominal, num_samples=num_samples, seed=seed)
+            lgp = fit_lgp(train, nominal, num_samples=num_samples, seed=seed, **(fit_options or {}))
         figures["fit_time_s"] = t_fit.seconds
         progress(f"  L-GP fitted in {t_fit.seconds:.1f} s")
         models["lgp_static"] = lgp
@@ -474,7 +589,11 @@ def run(duration=10.0, seed=0, *, train_duration=20.0, num_samples=400, gain=20.
                                      tau_ext=ext, label=label, meshcat=meshcat), noise, seed + 3 + len(suffix))
         progress(f"validation ({label}): running {len(models)} observers ...")
         with Timer() as t_obs:
-            r = run_observers(models, val, gain, adaptive=adaptive, label=label)
+            info = {}
+            r = run_observers(models, val, gain, adaptive=adaptive, label=label,
+                              reference_std=reference_std, info=info)
+        for key, value in info.items():
+            figures[f"{key}{suffix}"] = value
         figures[f"observer_sim_time_s{suffix}"] = t_obs.seconds
         for name, est in r.items():
             std, rms = error_std(est, val["tau_ext"], val["t"], skip=min(1.0, 0.2 * duration))
@@ -500,11 +619,19 @@ def plot_estimates(val, r, title):
 
 
 def main(argv=None):
-    parser = make_parser("momentum_observer", default_duration=10.0, description=__doc__)
-    parser.add_argument("--train-duration", type=float, default=20.0,
-                        help="length of the training excitation in s (default 20)")
-    parser.add_argument("--samples", type=int, default=400, help="L-GP training samples (default 400)")
+    parser = make_parser("momentum_observer", default_duration=8.0, description=__doc__)
+    parser.add_argument("--train-duration", type=float, default=15.0,
+                        help="length of the training excitation in s (default 15)")
+    parser.add_argument("--samples", type=int, default=300, help="L-GP training samples (default 300)")
     parser.add_argument("--gain", type=float, default=20.0, help="observer gain K_O in 1/s (default 20)")
+    parser.add_argument("--fit-samples", type=int, default=100,
+                        help="subsample for the L-GP hyperparameters (default 100)")
+    parser.add_argument("--restarts", type=int, default=1, help="L-GP fit restarts (default 1)")
+    parser.add_argument("--maxiter", type=int, default=40, help="L-BFGS-B iterations per restart (default 40)")
+    parser.add_argument("--validation", choices=("nearby", "random"), default="nearby",
+                        help="validation excitation: near the training one (default) or a new random one")
+    parser.add_argument("--reference-std", type=float, default=0.1,
+                        help="sigma_ref of the Σ-adaptive gain K_0 (I + Σ/σ_ref²)^-1, N m (default 0.1)")
     args = parser.parse_args(argv)
     import jax
 
@@ -512,7 +639,10 @@ def main(argv=None):
     meshcat = start_meshcat() if args.meshcat else None
     t0 = time.perf_counter()
     figures, series = run(args.duration, args.seed, train_duration=args.train_duration,
-                          num_samples=args.samples, gain=args.gain, meshcat=meshcat)
+                          num_samples=args.samples, gain=args.gain, meshcat=meshcat,
+                          fit_options={"fit_samples": args.fit_samples, "restarts": args.restarts,
+                                       "maxiter": args.maxiter}, reference_std=args.reference_std,
+                          validation=args.validation)
     figures["wall_time_s"] = time.perf_counter() - t0
     plots = {}
     for suffix, (val, r) in series.items():

@@ -90,8 +90,10 @@ def fit_linear_parameters(regressor, target, *, names=None, lower=None, upper=No
     b = (y * w[None, :]).reshape(n * N)
     if x0 is None:
         x0 = np.linalg.lstsq(A, b, rcond=None)[0]
-    x0 = np.clip(np.asarray(x0, dtype=float), np.where(np.isfinite(lo), lo + 1e-9 * (1 + abs(lo)), -np.inf),
-                 np.where(np.isfinite(hi), hi - 1e-9 * (1 + abs(hi)), np.inf))
+    with np.errstate(invalid="ignore"):  # inf bounds stay inf
+        inner_lo = np.where(np.isfinite(lo), lo + 1e-9 * (1 + np.abs(lo)), -np.inf)
+        inner_hi = np.where(np.isfinite(hi), hi - 1e-9 * (1 + np.abs(hi)), np.inf)
+    x0 = np.clip(np.asarray(x0, dtype=float), inner_lo, inner_hi)
     result = least_squares(lambda x: A @ x - b, x0, jac=lambda x: A, bounds=(lo, hi), method="trf",
                            x_scale="jac")
     residual = (Y @ result.x) - y

@@ -1,0 +1,140 @@
+"""The momentum-observer study: excitation, identification, observers against Drake ground truth."""
+
+import json
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from drake_pigp.models.excitation import FourierTrajectory, random_fourier_trajectory
+from drake_pigp.models.identification import fit_linear_parameters, friction_regressor
+
+
+# --- excitation (closed forms, checked by central differences in the test only) ------------------
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 10_000), st.floats(0.0, 20.0))
+def test_fourier_derivatives_are_consistent(seed, t):
+    traj = random_fourier_trajectory(3, num_harmonics=4, base_frequency=0.7, rng=seed)
+    h = 1e-5
+    q_p, qd_p, _ = traj(t + h)
+    q_m, qd_m, _ = traj(t - h)
+    q, qd, qdd = traj(t)
+    # central differences: truncation O(h^2 * |q'''|) ~ 1e-9, round-off ~ 1e-16 / h ~ 1e-11
+    np.testing.assert_allclose((q_p - q_m) / (2 * h), qd, atol=1e-7)
+    np.testing.assert_allclose((qd_p - qd_m) / (2 * h), qdd, atol=1e-7)
+
+
+def test_fourier_is_periodic_and_scaled():
+    traj = random_fourier_trajectory(7, num_harmonics=5, base_frequency=0.6, q0=np.arange(7.0),
+                                     position_amplitude=0.5, velocity_limit=0.8, rng=1)
+    a = traj(np.array([0.3, 1.1]))
+    b = traj(np.array([0.3, 1.1]) + traj.period)
+    for x, y in zip(a, b):
+        np.testing.assert_allclose(x, y, atol=1e-10)
+    dq, dqd, _ = traj.bounds(20_000)
+    # the scaling samples 2000 points per period: a smooth maximum is then missed by at most
+    # 1/2 |f''| h^2 ~ 1/2 * 3 * (2 pi / 0.6 / 2000)^2 ~ 4e-5 (relative to amplitudes ~ 1)
+    assert np.all(dq <= 0.5 * (1 + 1e-4)) and np.all(dqd <= 0.8 * (1 + 1e-4))
+    assert np.all((np.isclose(dq, 0.5, rtol=1e-3)) | (np.isclose(dqd, 0.8, rtol=1e-3)))
+
+
+def test_fourier_rejects_bad_input():
+    with pytest.raises(ValueError, match="a, b"):
+        FourierTrajectory(np.zeros(2), np.zeros((3, 2)), np.zeros((3, 2)), 1.0)
+    with pytest.raises(ValueError, match="base_frequency"):
+        FourierTrajectory(np.zeros(2), np.zeros((2, 2)), np.zeros((2, 2)), -1.0)
+
+
+# --- identification ------------------------------------------------------------------------------
+def test_linear_identification_recovers_known_parameters():
+    rng = np.random.default_rng(0)
+    n, N = 400, 3
+    Y = rng.standard_normal((n, N, 4))
+    v = rng.standard_normal((n, N))
+    F = friction_regressor(v, 0.02)
+    theta = np.array([0.5, -0.2, 1.0, 0.3])
+    fric = np.r_[0.8, 0.5, 0.2, 1.5, 1.0, 0.4]
+    A = np.concatenate([Y, F], axis=2)
+    y = A @ np.r_[theta, fric] + 0.01 * rng.standard_normal((n, N))
+    fit = fit_linear_parameters(A, y, lower=np.r_[np.full(4, -np.inf), np.zeros(6)])
+    # noise 0.01 on 1200 equations: parameter std ~ 0.01 / sqrt(400) = 5e-4; 5e-3 is 10 sigma.
+    np.testing.assert_allclose(fit.params, np.r_[theta, fric], atol=5e-3)
+    assert fit.rms == pytest.approx(0.01, rel=0.1)
+
+
+def test_identification_respects_bounds_and_rejects_bad_shapes():
+    rng = np.random.default_rng(1)
+    Y = rng.standard_normal((50, 2, 2))
+    y = Y @ np.array([-1.0, 2.0])
+    fit = fit_linear_parameters(Y, y, lower=np.zeros(2))
+    assert fit.params[0] >= 0.0
+    with pytest.raises(ValueError, match="target"):
+        fit_linear_parameters(Y, y[:, :1])
+    with pytest.raises(ValueError, match="regressor"):
+        fit_linear_parameters(Y[:, :, 0], y)
+
+
+# --- the study's machinery on the Drake ground truth --------------------------------------------
+@pytest.fixture(scope="module")
+def exact_study():
+    """A short study whose truth has no armature, so an exact model exists (and no L-GP fit)."""
+    from diagrams import momentum_observer as mo
+
+    truth = mo.RobotTruth(armature=np.zeros(7) + 1e-9)
+    return mo.run(duration=2.5, seed=0, train_duration=4.0, include_lgp=False, include_exact=True,
+                  truth=truth)
+
+
+def test_exact_model_observer_beats_nominal_and_tracks_pulses(exact_study):
+    figures, series = exact_study
+    # the exact model leaves only measurement noise (K_O * sigma_v * M ~ 0.05 N m) in r
+    assert figures["std_exact"] < 0.25 * figures["std_nominal"]
+    assert figures["std_exact_ext"] < figures["std_nominal_ext"]
+    assert figures["std_exact"] < 0.15
+    # with pulses, the exact observer is the first-order low pass dr/dt = K_O (tau_ext - r):
+    # compare with that filter applied to the true tau_ext (exact discretisation at 1 ms).
+    val, r = series["_ext"]
+    assert np.abs(val["tau_ext"]).max() > 1.0  # there are pulses to see
+    k_o, dt = figures["observer_gain"], 1e-3
+    decay = np.exp(-k_o * dt)
+    lag = np.zeros_like(val["tau_ext"])
+    for k in range(1, len(lag)):
+        lag[k] = decay * lag[k - 1] + (1 - decay) * val["tau_ext"][k - 1]
+    err = r["exact"][: len(lag)] - lag[: len(r["exact"])]
+    keep = val["t"][: len(err)] >= 0.5
+    # what is left is measurement noise through K_O (~0.05 N m) and the 1 ms hold of tau_m
+    assert np.sqrt(np.mean(err[keep] ** 2)) < 0.15
+
+
+def test_parametric_identification_improves_on_nominal(exact_study):
+    figures, _ = exact_study
+    # without armature the truth's link dynamics are in the identified class: identification helps
+    assert figures["std_parametric"] < figures["std_nominal"]
+    assert figures["identification_residual_rms"] < 0.5
+
+
+def test_contact_pulses_are_smooth_and_bounded():
+    from diagrams.momentum_observer import contact_pulses
+
+    t = np.arange(0.0, 10.0, 1e-3)
+    tau = contact_pulses(t, 3)
+    assert tau.shape == (t.size, 7)
+    assert np.all(np.abs(tau) <= np.array([12, 12, 8, 8, 4, 2.5, 1.5]) + 1e-12)
+    assert np.all(tau[t < 1.5] == 0.0)
+    # smooth onsets: the largest step between 1 ms samples is bounded by peak * pi / (2 ramp) * dt
+    assert np.abs(np.diff(tau, axis=0)).max() < 12 * np.pi / (2 * 0.06) * 1e-3 + 1e-9
+
+
+def test_diagram_smoke(tmp_path):
+    from diagrams import momentum_observer as mo
+
+    mo.main(["--duration", "1.5", "--train-duration", "3", "--samples", "60", "--fit-samples", "40",
+             "--restarts", "1", "--maxiter", "15", "--out", str(tmp_path)])
+    data = json.loads((tmp_path / "momentum_observer.json").read_text())
+    for key in ("std_nominal", "std_parametric", "std_lgp_static", "std_lgp_adaptive"):
+        for suffix in ("", "_ext"):
+            assert np.isfinite(data[key + suffix]) and data[key + suffix] >= 0
+    assert np.isfinite(data["fit_time_s"])
+    assert (tmp_path / "momentum_observer_free.png").exists()
+    assert (tmp_path / "momentum_observer_ext.png").exists()
