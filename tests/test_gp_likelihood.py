@@ -37,7 +37,7 @@ def test_custom_gradient_equals_autodiff_of_naive_lml(n, lapack, monkeypatch):
     fast = lambda th: gp.from_vector(th).log_marginal_likelihood(X, y)  # noqa: E731
     naive = lambda th: _naive_lml(gp.from_vector(th), X, y)  # noqa: E731
     v1, g1 = jax.jit(jax.value_and_grad(fast))(theta)
-    v2, g2 = jax.value_and_grad(naive)(theta)
+    v2, g2 = jax.jit(jax.value_and_grad(naive))(theta)
     np.testing.assert_allclose(v1, v2, rtol=1e-12)
     np.testing.assert_allclose(v1, gp.log_marginal_likelihood(X, y), rtol=1e-12)
     # Both gradients are exact; they differ by round-off only (~cond(K)·eps ~ 1e-12).

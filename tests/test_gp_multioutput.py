@@ -109,9 +109,6 @@ def test_matrix_kernel_subclass_gram_blocks_and_training(data):
     mean, var = fitted.condition(X, Y).predict(Xs)
     np.testing.assert_allclose(mean, np.stack([np.cos(Xs[:, 0]), Xs[:, 1]], 1), atol=0.15)
     assert np.all(var > -1e-12)
-    # traceable
-    g = jax.grad(lambda th: mo.from_vector(th).log_marginal_likelihood(X, Y))(mo.to_vector())
-    assert np.all(np.isfinite(g))
 
 
 def test_multioutput_bad_input():

@@ -67,6 +67,18 @@ def check_real(value, argument: str, owner: str):
     return jnp.asarray(arr)
 
 
+def _to_float_array(value, name, expected):
+    """A float64 array: NumPy for concrete values (cheap checks, no device round trips), the
+    JAX array itself for tracers."""
+    if isinstance(value, (list, tuple)):
+        value = np.asarray(value, dtype=np.float64)
+    if not hasattr(value, "shape"):
+        raise TypeError(f"{name}: expected an array of shape {expected}, found {type(value).__name__}")
+    if is_tracer(value):
+        return value.astype(jnp.float64)
+    return np.asarray(value, dtype=np.float64)
+
+
 def as_inputs(X, name: str = "X", *, dim: int | None = None):
     """Validate GP inputs and return them as a float64 (n, d) JAX array.
 
@@ -74,11 +86,7 @@ def as_inputs(X, name: str = "X", *, dim: int | None = None):
     other ranks, for zero points, for a dimension different from ``dim``, and (for concrete
     arrays) for NaN or inf entries.
     """
-    if isinstance(X, (list, tuple)):
-        X = np.asarray(X, dtype=np.float64)
-    if not hasattr(X, "shape"):
-        raise TypeError(f"{name}: expected an array of shape (n, d) or (n,), found {type(X).__name__}")
-    X = jnp.asarray(X).astype(jnp.float64)
+    X = _to_float_array(X, name, "(n, d) or (n,)")
     if X.ndim == 1:
         X = X[:, None]
     if X.ndim != 2:
@@ -89,25 +97,21 @@ def as_inputs(X, name: str = "X", *, dim: int | None = None):
         raise ValueError(
             f"{name}: expected input dimension d = {dim}, found shape {tuple(X.shape)} (d = {X.shape[1]})"
         )
-    if not is_tracer(X) and not bool(jnp.all(jnp.isfinite(X))):
-        bad = np.argwhere(~np.isfinite(np.asarray(X)))
+    if isinstance(X, np.ndarray) and not np.all(np.isfinite(X)):
+        bad = np.argwhere(~np.isfinite(X))
         raise ValueError(f"{name}: expected finite values, found NaN or inf at index {tuple(int(i) for i in bad[0])}")
-    return X
+    return jnp.asarray(X)
 
 
 def as_targets(y, n: int, name: str = "y"):
     """Validate targets: a float64 (n,) array with finite entries (concrete arrays)."""
-    if isinstance(y, (list, tuple)):
-        y = np.asarray(y, dtype=np.float64)
-    if not hasattr(y, "shape"):
-        raise TypeError(f"{name}: expected an array of shape ({n},), found {type(y).__name__}")
-    y = jnp.asarray(y).astype(jnp.float64)
+    y = _to_float_array(y, name, f"({n},)")
     if y.shape != (n,):
         raise ValueError(f"{name}: expected shape ({n},) to match the inputs, found shape {tuple(y.shape)}")
-    if not is_tracer(y) and not bool(jnp.all(jnp.isfinite(y))):
-        bad = np.argwhere(~np.isfinite(np.asarray(y)))
+    if isinstance(y, np.ndarray) and not np.all(np.isfinite(y)):
+        bad = np.argwhere(~np.isfinite(y))
         raise ValueError(f"{name}: expected finite values, found NaN or inf at index {int(bad[0][0])}")
-    return y
+    return jnp.asarray(y)
 
 
 class Module:

@@ -84,6 +84,10 @@ class GaussianProcess(Module):
             object.__setattr__(obj, "noise", fixed_noise)
         return obj
 
+    def __repr__(self):
+        text = super().__repr__()
+        return text if "noise" in self._leaf_names()[1] else text[:-1] + ", noise=0.0 (fixed))"
+
     # --- the Gram matrix of the observations --------------------------------------------------
     def _inputs(self, X, y=None):
         X = as_inputs(X, "X")
@@ -111,18 +115,25 @@ class GaussianProcess(Module):
         if _any_tracer(self, X, y):
             K, r = _noisy_gram_and_residual(self, X, y)
             return gaussian_log_likelihood(K, r)
-        K, r = _noisy_gram_and_residual_jit(self, X, y)
-        L = linalg.cholesky(K, name=_NOISY_NAME)
+        L, alpha, r, ok = _factor_jit(self, X, y)
+        if not bool(ok):  # jitter policy: JitterWarning, or CholeskyError naming cond(K)
+            K, r = _noisy_gram_and_residual_jit(self, X, y)
+            L = linalg.cholesky(K, name=_NOISY_NAME)
         return float(_lml_from_factor_jit(L, r))
 
     # --- conditioning --------------------------------------------------------------------
     def condition(self, X, y) -> "Posterior":
         """The posterior given observations ``y`` (n,) at inputs ``X`` (n, d) or (n,)."""
         X, y = self._inputs(X, y)
-        traced = _any_tracer(self, X, y)
-        K, r = (_noisy_gram_and_residual if traced else _noisy_gram_and_residual_jit)(self, X, y)
-        L = linalg.cholesky(K, name=_NOISY_NAME)
-        alpha = (linalg.cho_solve if traced else _cho_solve_jit)(L, r)
+        if _any_tracer(self, X, y):
+            K, r = _noisy_gram_and_residual(self, X, y)
+            L = linalg.cholesky(K, name=_NOISY_NAME)
+            return Posterior(self, X, y, L, linalg.cho_solve(L, r))
+        L, alpha, r, ok = _factor_jit(self, X, y)  # one dispatch in the common case
+        if not bool(ok):  # jitter policy: JitterWarning, or CholeskyError naming cond(K)
+            K, r = _noisy_gram_and_residual_jit(self, X, y)
+            L = linalg.cholesky(K, name=_NOISY_NAME)
+            alpha = _cho_solve_jit(L, r)
         return Posterior(self, X, y, L, alpha)
 
     # --- samples ---------------------------------------------------------------------------
@@ -239,6 +250,17 @@ def _noisy_gram_and_residual(gp, X, y):
 
 
 _noisy_gram_and_residual_jit = jax.jit(_noisy_gram_and_residual)
+
+
+@jax.jit
+def _factor_jit(gp, X, y):
+    """Plain Cholesky of ``K``, ``α``, ``r`` and whether the factor is finite (if not, the
+    caller re-factorises with the jitter policy of :func:`drake_pigp.gp.linalg.cholesky`)."""
+    K, r = _noisy_gram_and_residual(gp, X, y)
+    ok = jnp.all(jnp.isfinite(K))
+    L = jnp.linalg.cholesky(K)
+    ok = ok & jnp.all(jnp.isfinite(L))
+    return L, linalg.cho_solve(L, r), r, ok
 _cho_solve_jit = jax.jit(linalg.cho_solve)
 
 
