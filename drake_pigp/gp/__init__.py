@@ -1,10 +1,18 @@
 """GP core (JAX, float64; never imports pydrake).
 
 Kernels (:mod:`~drake_pigp.gp.kernels`), means (:mod:`~drake_pigp.gp.means`), exact
-regression and training (:mod:`~drake_pigp.gp.regression`), the log marginal likelihood
+regression and training (:mod:`~drake_pigp.gp.regression`), multi-output GPs with
+matrix-valued kernels (:mod:`~drake_pigp.gp.multioutput`), the log marginal likelihood
 with its fast exact derivative (:mod:`~drake_pigp.gp.likelihood`), dense linear algebra with
 a jitter policy (:mod:`~drake_pigp.gp.linalg`) and L-BFGS-B restarts
 (:mod:`~drake_pigp.gp.optimize`).
+
+    from drake_pigp.gp import SquaredExponential, Periodic, GaussianProcess
+    gp = GaussianProcess(SquaredExponential(lengthscale=0.5) + Periodic(period=2.0), noise=0.1)
+    trained = gp.fit(t, y, restarts=5, seed=0)
+    post = trained.condition(t, y)
+    mean, var = post.predict(ts)                       # latent f at ts
+    derivs = post.predict_derivatives(ts, order=3)     # d^k mean / dt^k, k = 0..3
 """
 
 from drake_pigp.gp.linalg import CholeskyError, JitterWarning, cho_solve, cholesky, logdet_from_cholesky

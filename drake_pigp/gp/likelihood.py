@@ -17,10 +17,18 @@ JAX's reverse-mode derivative of the Cholesky factorisation costs several factor
 
 which is linear in ``(dK, dr)``, so JAX transposes it for reverse mode into the cotangent
 ``½ (ααᵀ - K⁻¹)`` for ``K`` — the gradient ``½ tr((ααᵀ - K⁻¹) ∂K/∂θ)`` — and the chain rule
-through ``K(θ)`` is ordinary autodiff of the Gram matrix (cheap, O(n² d)). ``K⁻¹`` comes from
-the Cholesky factor with LAPACK ``dpotri`` (triangular inverse + ``LᵀL`` product, about two
-thirds of the flops of a second and third factorisation) through :func:`jax.pure_callback`;
-:func:`cho_inverse` also has a pure-JAX fallback (``method="jax"``) for comparison.
+through ``K(θ)`` is ordinary autodiff of the Gram matrix (O(n² d); the squared-exponential
+Gram has its own matrix-form JVP so that this pass costs a few reductions and one GEMM).
+``K⁻¹`` comes from the Cholesky factor with LAPACK ``dpotri`` (triangular inverse + ``LᵀL``
+product: 2/3 n³ flops, twice a factorisation) through :func:`jax.pure_callback` for
+``n >= LAPACK_INVERSE_MIN_SIZE``, and from two JAX triangular solves below.
+
+Measured (``python -m benchmarks.gp_core``, one thread, n = 4000, d = 4): value + gradient
+about 2x the bare Cholesky and 5x faster than tinygp, whose gradient is JAX's reverse-mode
+Cholesky; gradients agree with it to ~1e-13.
+
+Limitation: second derivatives (a Hessian of the likelihood) are available only below
+``LAPACK_INVERSE_MIN_SIZE`` (a host callback has no derivative).
 """
 
 from __future__ import annotations
@@ -54,7 +62,7 @@ def _potri_host(L):
     inv, info = scipy.linalg.lapack.dpotri(L.T, lower=0, overwrite_c=0)
     if info != 0:
         return np.full(L.shape, np.nan)
-    return np.asarray(inv)  # upper triangle (Fortran view) valid = lower triangle in C view
+    return np.asarray(inv)  # inv[i, j] = K⁻¹[i, j] for i <= j; the rest is unspecified
 
 
 def _cho_inverse_upper(L):

@@ -258,7 +258,7 @@ def _factor_jit(gp, X, y):
     caller re-factorises with the jitter policy of :func:`drake_pigp.gp.linalg.cholesky`)."""
     K, r = _noisy_gram_and_residual(gp, X, y)
     ok = jnp.all(jnp.isfinite(K))
-    L = jnp.linalg.cholesky(K)
+    L = jax.lax.linalg.cholesky(K, symmetrize_input=False)  # K is symmetric by construction
     ok = ok & jnp.all(jnp.isfinite(L))
     return L, linalg.cho_solve(L, r), r, ok
 _cho_solve_jit = jax.jit(linalg.cho_solve)
@@ -395,7 +395,8 @@ def _predict(post, Xs, full_cov, include_noise):
     """Jitted body of :meth:`Posterior.predict` (one compilation per shape and flags)."""
     Ks = post.kernel._gram(Xs, post.X)
     mean = post.gp.mean._batch(Xs) + Ks @ post.alpha
-    V = post._solve_lower(Ks.T)
+    # V = L⁻¹ Ksᵀ, computed as (Ks L⁻ᵀ)ᵀ: a right-side solve needs no transposed copy of Ks.
+    V = jax.lax.linalg.triangular_solve(post.L, Ks, left_side=False, lower=True, transpose_a=True).T
     noise_var = post.gp.noise**2 if include_noise else 0.0
     if full_cov:
         cov = post.kernel._gram(Xs, Xs) - V.T @ V
