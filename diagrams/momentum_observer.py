@@ -43,6 +43,18 @@ series with 0.9x amplitudes, offset 0.05 rad and a quarter period later, see
 the 7 joints of the per-joint standard deviation over time (N m). The RMS error (bias included)
 is reported too (``rms_*``).
 
+Reading the table (see the final report of the run for numbers):
+
+* the parametric class here nearly contains the truth (link scales + viscous/Coulomb absorb most
+  of the armature and Stribeck effects: link 1's scale absorbs joint 1's armature, its mass does
+  not enter the dynamics), and least squares uses ~1500 samples against the L-GP's 300, so the
+  identified model is a strong baseline in this simulation;
+* the Σ-adaptive gain of ``MomentumObserver`` is ``K_0 (I + Σ_τ/σ_ref²)^-1`` in the algebraic form
+  ``r = K_O(t) (p - p^)``: with ``σ_ref`` (0.1 N m) far below the posterior std (~1 N m) the gain
+  collapses, so ``r`` stays near 0 -- a small error when ``tau_ext = 0`` for the wrong reason, and
+  a long lag on pulses; a time-varying gain in that form also makes ``r`` jump when ``Σ_τ``
+  changes (visible as steps at the 20 Hz variance rate).
+
     python -m diagrams.momentum_observer --out out/momentum_observer
 """
 
