@@ -152,7 +152,7 @@ def step_training_data(duration, num_samples=24, *, seed=0, noise=NOISE):
 def resimulate(model, duration, tau_r, dt=0.01):
     """Simulate the learned model's ``LagrangianGPDynamics`` from rest under ``tau_r``."""
     from pydrake.systems.analysis import Simulator
-    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.framework import DiagramBuilder, EventStatus
     from pydrake.systems.primitives import ConstantVectorSource, VectorLogSink
 
     from drake_pigp.systems import LagrangianGPDynamics
@@ -165,9 +165,23 @@ def resimulate(model, duration, tau_r, dt=0.01):
     builder.Connect(dyn.GetOutputPort("state"), sink.get_input_port())
     diagram = builder.Build()
     simulator = Simulator(diagram)
-    simulator.get_mutable_integrator().set_target_accuracy(1e-6)
+    integrator = simulator.get_mutable_integrator()
+    integrator.set_target_accuracy(1e-6)
+    integrator.set_requested_minimum_step_size(1e-7)  # a diverging model fails fast, not in minutes
+    integrator.set_throw_on_minimum_step_size_violation(True)
+    dyn_context = dyn.GetMyContextFromRoot(simulator.get_context())
+
+    def monitor(root_context):
+        x = dyn_context.get_continuous_state_vector().CopyToVector()
+        if not np.all(np.isfinite(x)) or np.abs(x).max() > 100.0:
+            return EventStatus.ReachedTermination(dyn, "state left |x| <= 100 (diverged)")
+        return EventStatus.Succeeded()
+
+    simulator.set_monitor(monitor)
     try:
-        simulator.AdvanceTo(duration)
+        status = simulator.AdvanceTo(duration)
+        if status.reason() == status.ReturnReason.kReachedTerminationCondition:
+            progress(f"  resimulation stopped at t = {simulator.get_context().get_time():.3f} s: diverged")
     except RuntimeError as err:  # a learned model can go unstable (e.g. M^ not positive definite)
         progress(f"  resimulation stopped at t = {simulator.get_context().get_time():.3f} s: {str(err)[:80]}")
     log = sink.FindLog(simulator.get_context())
