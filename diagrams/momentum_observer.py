@@ -32,14 +32,16 @@ Observers (``MomentumObserver`` with gain ``K_O``, all replaying the same measur
    the same ``eps``), by linear least squares against ``tau_m`` on the training excitation
    (:mod:`drake_pigp.models.identification`);
 3. **static L-GP** -- ``LagrangianGP`` with the manufacturer model as prior and viscous-Coulomb
-   dissipation, fitted on ``n`` samples of the same training excitation (``--samples``, default 400,
-   equidistant in time; the marginal-likelihood optimisation is the L-GP's own);
+   dissipation, fitted on ``n`` samples of the same training excitation (``--samples``, default 300,
+   equidistant in time; hyperparameters on a 100-sample subsample, 1 restart, 40 L-BFGS-B
+   iterations -- see :func:`fit_lgp`);
 4. **Σ-adaptive L-GP** -- the same model with ``adaptive=True`` (gain lowered where the L-GP's
    torque posterior variance is large; see ``MomentumObserver``).
 
 Metric, on a validation excitation different from the training one (by default the training
 series with 0.9x amplitudes, offset 0.05 rad and a quarter period later, see
-:func:`validation_trajectory`; ``--validation random`` for an independent one), after a 1 s start-up: ``std = sqrt(mean_j std_t(r_j - tau_ext,j)^2)`` -- the RMS over
+:func:`validation_trajectory`; ``--validation random`` for an independent one), after a 1 s
+start-up: ``std = sqrt(mean_j std_t(r_j - tau_ext,j)^2)`` -- the RMS over
 the 7 joints of the per-joint standard deviation over time (N m). The RMS error (bias included)
 is reported too (``rms_*``).
 
@@ -550,7 +552,7 @@ LABELS = {"nominal": "nominal (manufacturer)", "parametric": "parametric MO (ide
           "lgp_static": "static L-GP-MO", "lgp_adaptive": "Σ-adaptive L-GP-MO", "exact": "exact model"}
 
 
-def run(duration=10.0, seed=0, *, train_duration=20.0, num_samples=400, gain=20.0,
+def run(duration=8.0, seed=0, *, train_duration=15.0, num_samples=300, gain=20.0,
         truth=None, noise=None, include_lgp=True, include_exact=False, meshcat=None,
         fit_options=None, reference_std=0.1, validation="nearby"):
     """The whole study; returns ``(figures, series)``: flat figures and the plotted time series."""
