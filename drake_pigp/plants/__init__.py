@@ -5,18 +5,14 @@
 * :class:`MultibodyModel` -- ``mass_matrix`` / ``bias_term`` / ``gravity`` / ``dissipation`` /
   ``coriolis_matrix`` / ``inverse_dynamics`` / ``forward_dynamics`` of any such plant (exact or
   with wrong parameters), and ``compile()`` for Drake callbacks.
-* ``make_soft_chain_plant``, ``PiecewiseConstantCurvature`` (``soft_chain.py``) when present.
+* :func:`make_soft_chain_plant`, :class:`PiecewiseConstantCurvature` -- the 100-link soft arm and
+  its piecewise-constant-curvature reduction.
 """
 
 from .adapter import MultibodyModel
 from .iiwa import make_iiwa14_plant
+from .soft_chain import PiecewiseConstantCurvature, make_soft_chain_plant
 from .two_link import make_two_link_plant, two_link_closed_form
 
-__all__ = ["MultibodyModel", "make_iiwa14_plant", "make_two_link_plant", "two_link_closed_form"]
-
-try:
-    from .soft_chain import PiecewiseConstantCurvature, make_soft_chain_plant  # noqa: F401
-except ImportError:
-    pass
-else:
-    __all__ += ["PiecewiseConstantCurvature", "make_soft_chain_plant"]
+__all__ = ["MultibodyModel", "PiecewiseConstantCurvature", "make_iiwa14_plant",
+           "make_soft_chain_plant", "make_two_link_plant", "two_link_closed_form"]

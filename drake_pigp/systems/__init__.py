@@ -5,27 +5,15 @@
   AutoDiffXd, so ``Linearize``/LQR/``DirectCollocation`` work on it).
 * :class:`AugmentedPDController` -- the seed's augmented PD tracking law.
 * :class:`MomentumObserver` -- generalized-momentum observer, static or Σ-adaptive gain.
-* ``ModelPredictiveController`` (``mpc.py``) and ``GPReferenceGenerator`` (``reference.py``)
-  when those modules are present.
+* :class:`ModelPredictiveController` -- MPC built once, updated in place (QP / RTI / NLP).
+* :class:`GPReferenceGenerator` -- GP reference and its flat-output derivatives over a horizon.
 """
 
 from .controllers import AugmentedPDController
 from .dynamics import LagrangianGPDynamics, LagrangianGPDynamics_
+from .mpc import ModelPredictiveController
 from .observers import MomentumObserver
+from .reference import GPReferenceGenerator
 
-__all__ = ["AugmentedPDController", "LagrangianGPDynamics", "LagrangianGPDynamics_",
-           "MomentumObserver"]
-
-try:
-    from .mpc import ModelPredictiveController  # noqa: F401
-except ImportError:
-    pass
-else:
-    __all__.append("ModelPredictiveController")
-
-try:
-    from .reference import GPReferenceGenerator  # noqa: F401
-except ImportError:
-    pass
-else:
-    __all__.append("GPReferenceGenerator")
+__all__ = ["AugmentedPDController", "GPReferenceGenerator", "LagrangianGPDynamics",
+           "LagrangianGPDynamics_", "ModelPredictiveController", "MomentumObserver"]
