@@ -192,6 +192,29 @@ def test_compiled_matches_model(dissipative, request):
     np.testing.assert_allclose(model.mass_matrix(q)[2], model.mass_matrix(q[2]), atol=1e-14)
 
 
+
+def test_compiled_control_terms_match_model(conservative, dissipative):
+    """``control_terms(q, v, w) = (M̂, Ĉ(q, v) w, ĝ)``: one fused pass (bilinear Christoffel form)
+    against the JAX model's ``coriolis_matrix(q, v) @ w`` (∂M̃ by ``jax.jacfwd``). Round-off only:
+    1e-9 relative to each quantity's size is far above the ~1e-14 measured."""
+    rng = np.random.default_rng(21)
+    for model in (conservative[0], dissipative[0]):
+        fast = model.compile()
+        for q, v, w in rng.uniform(-1.5, 1.5, (8, 3, 2)):
+            M, Cw, g = fast.control_terms(q, v, w)
+            C = model.coriolis_matrix(q, v)
+            for A, B in ((M, model.mass_matrix(q)), (Cw, C @ w), (g, model.gravity(q))):
+                np.testing.assert_allclose(A, B, rtol=0, atol=1e-9 * max(1.0, np.max(np.abs(B))))
+            assert np.array_equal(M, M.T)  # bitwise symmetric
+            # Ĉ(q, v) v is the bias term (w = v), and the fused dynamics_terms agree
+            np.testing.assert_allclose(fast.control_terms(q, v, v)[1], fast.dynamics_terms(q, v)[1],
+                                       rtol=1e-12, atol=1e-12)
+        qb, vb, wb = rng.uniform(-1, 1, (3, 4, 2))
+        Mb, Cb, gb = fast.control_terms(qb, vb, wb)  # batched = looped
+        np.testing.assert_allclose(Cb[1], fast.control_terms(qb[1], vb[1], wb[1])[1], atol=1e-14)
+        with pytest.raises(ValueError, match="w"):
+            fast.control_terms(q, v, np.r_[np.nan, 0.0])
+
 def test_accuracy_against_drake_ground_truth(dissipative):
     model, true = dissipative
     rng = np.random.default_rng(12)

@@ -68,14 +68,18 @@ class CompiledLagrangianGP:
         T = np.concatenate([np.einsum("ib,ic->ibc", self._Al, self._A), np.einsum("ib,ic->ibc", self._Al, self._V),
                             np.einsum("ib,ic->ibc", self._V, self._V)]).reshape(3 * n, N * N)
         self._T = np.ascontiguousarray(T)
-        self._G = np.ascontiguousarray(T * self._Sigma.reshape(1, -1))  # rows · vec(q̇q̇ᵀ) = (q̇∘x)ᵀ Σ (q̇∘y)
+        self._n = n
+        self._halfSigma = np.ascontiguousarray(0.5 * self._Sigma)
+        self._P = np.ascontiguousarray(np.vstack([self._QW, self._VAlw]))  # [W q_i; W q̇_i; W α_i] (3n, N)
+        self._PG = np.ascontiguousarray(np.vstack([self._QWG, self._AlwG]))  # [W_G q_i; W_G α_i] (2n, N)
 
     # --- helpers --------------------------------------------------------------------------------
     def _check(self, name, x):
-        x = np.asarray(x, dtype=float)
+        if type(x) is not np.ndarray or x.dtype != np.float64:
+            x = np.asarray(x, dtype=float)
         if x.shape[-1:] != (self.num_dof,) or x.ndim > 2:
             raise ValueError(f"{name}: expected shape ({self.num_dof},) or (batch, {self.num_dof}), found {x.shape}")
-        if not np.all(np.isfinite(x)):
+        if not np.isfinite(x).all():
             raise ValueError(f"{name}: expected finite values, found NaN or inf")
         return x
 
@@ -211,56 +215,81 @@ class CompiledLagrangianGP:
         return np.asarray(self.prior.dissipation(q, v), dtype=float)
 
     # --- single-state kernels ---------------------------------------------------------------------
-    def _one_dynamics_terms(self, q, v):
-        """``(M̂, Ĉ q̇, ĝ)`` fused into a few BLAS calls over precomputed per-sample tensors.
+    def _one_terms(self, q, v, w=None):
+        """``(M̂, Ĉ(q, q̇) w, ĝ)`` (``w = q̇`` when None) fused into a few BLAS calls.
 
-        With ``T = [α_i q̈_iᵀ; α_i q̇_iᵀ; q̇_i q̇_iᵀ]`` (3n, N²) precomputed, ``M̃ = Σ ∘ sym(c · T)`` and
-        ``dM̃/dt = Σ ∘ sym(ċ · T)`` for per-sample coefficient vectors ``c, ċ`` (one (2, 3n) @ (3n, N²)
-        product); the Christoffel gradient term uses ``(Σ ∘ T) vec(q̇q̇ᵀ)``. ``s_i, t_i`` and their
-        time derivatives are affine in ``q, q̇`` (one (2n, N) @ (N, 2) product).
+        Per-sample tensors are precomputed: ``T = [α_i q̈_iᵀ; α_i q̇_iᵀ; q̇_i q̇_iᵀ]`` (3n, N²) and
+        ``P = [W q_i; W q̇_i; W α_i]`` (3n, N). One ``X Pᵀ`` product with ``X = [q; q̇; w]`` gives
+        ``k_i`` and ``s_i, t_i`` with their directional derivatives (they are affine in the state);
+        one ``coef @ T`` product gives ``M̃ = Σ ∘ sym(c · T)`` together with ``∂_q̇ M̃`` and ``∂_w M̃``
+        (``c`` and its directional derivatives). ``Ĉ(q, q̇) w`` is the Christoffel form, bilinear
+        and symmetric in ``(q̇, w)``::
+
+            Ĉ(q, q̇) w = 1/2 [(∂_q̇ M̂) w + (∂_w M̂) q̇ - ∇_q (q̇ᵀ M̂ w)],
+
+        whose last term is ``Σ_i ∇_q k_i (e1 + s e2 - 1/2 t e3)`` with ``e = T vec(Σ ∘ sym(q̇ wᵀ))``.
+        The prior's ``Ĉ0(q, q̇) w`` is the polarization ``[b0(q, q̇ + w) - b0(q, q̇ - w)] / 4``
+        (exact for a Christoffel quadratic form ``b0``).
         """
-        N, w, wG = self._N, self._wT, self._wG
-        qv = np.stack([q, v], axis=1)  # (N, 2)
-        QWqv = self._QW @ qv  # [Q W q, Q W v]
-        wq = w * q
-        k = np.exp(-0.5 * (q @ wq - 2.0 * QWqv[:, 0] + self._QwQ_T))
-        st = self._VAlw @ qv  # (2n, 2): rows [V W; Al W], columns [q, v]
-        n = k.shape[0]
-        s, t = st[:n, 0] - self._cs, st[n:, 0] - self._ct
-        ds, dt = st[:n, 1], st[n:, 1]
-        dk = -k * (wq @ v - QWqv[:, 1])
-        coef = np.empty((2, 3 * n))
-        coef[0, :n] = k
-        coef[0, n:2 * n] = k * s
-        coef[0, 2 * n:] = -0.5 * k * t
-        coef[1, :n] = dk
-        coef[1, n:2 * n] = dk * s + k * ds
-        coef[1, 2 * n:] = -0.5 * (dk * t + k * dt)
-        R = (coef @ self._T).reshape(2, N, N)
-        Mt = 0.5 * (R[0] + R[0].T) * self._Sigma
-        Mt = 0.5 * (Mt + Mt.T)
-        Mdot = 0.5 * (R[1] + R[1].T) * self._Sigma
-        e = (self._G @ np.outer(v, v).reshape(-1)).reshape(3, n)  # e1, e2, e3
-        c = k * (e[0] + s * e[1] - 0.5 * t * e[2])
-        grad = -(wq * c.sum() - self._QW.T @ c) + w * (self._V.T @ (k * e[1]) - 0.5 * (self._Al.T @ (k * e[2])))
-        Cv = Mdot @ v - 0.5 * grad
-        # gravity
+        n, wT = self._n, self._wT
+        X = np.array((q, v) if w is None else (q, v, w))  # (r + 1, N)
+        wq = wT * q
+        Y = X @ self._P.T  # (r + 1, 3n): x·(W q_i), x·(W q̇_i), x·(W α_i)
+        k = np.exp(-0.5 * (q @ wq - 2.0 * Y[0, :n] + self._QwQ_T))
+        s = Y[0, n:2 * n] - self._cs
+        t = Y[0, 2 * n:] - self._ct
+        kt = np.empty((X.shape[0], n))  # [k; ∂_v k; ∂_w k]
+        kt[0] = k
+        kt[1:] = (Y[1:, :n] - (X[1:] @ wq)[:, None]) * k
+        coef = np.empty((X.shape[0], 3 * n))
+        coef[:, :n] = kt
+        coef[:, n:2 * n] = kt * s
+        coef[:, 2 * n:] = kt * (-0.5 * t)
+        coef[1:, n:2 * n] += k * Y[1:, n:2 * n]
+        coef[1:, 2 * n:] -= (0.5 * k) * Y[1:, 2 * n:]
+        R = (coef @ self._T).reshape(X.shape[0], self._N, self._N)
+        S = (R + R.transpose(0, 2, 1)) * self._halfSigma  # [M̃, ∂_v M̃, ∂_w M̃], bitwise symmetric
+        ww = v if w is None else w
+        o = np.outer(v, ww)
+        ke = (self._T @ ((o + o.T) * self._halfSigma).reshape(-1)).reshape(3, n) * k
+        c = ke[0] + s * ke[1] - 0.5 * t * ke[2]
+        ke[0] = c
+        ke[2] *= -0.5
+        grad = self._P.T @ ke.reshape(-1) - wq * c.sum()  # ∇_q (vᵀ M̃ w)
+        Cw = 0.5 * (S[1] @ ww + S[-1] @ v - grad)
+        g = self._gravity_fast(q)
+        if self.prior is None:
+            return S[0] + self._m0I, Cw, g
+        pr = self.prior
+        if w is None:
+            Cw0 = pr.bias_term(q, v)
+        else:
+            Cw0 = 0.25 * (np.asarray(pr.bias_term(q, v + w)) - np.asarray(pr.bias_term(q, v - w)))
+        return S[0] + pr.mass_matrix(q), Cw + Cw0, g + pr.gravity(q)
+
+    def _gravity_fast(self, q):
+        """GP part of ``ĝ(q)``: one ``(2n, N)`` matvec each way (``[W_G q_i; W_G α_i]`` stacked)."""
+        n, wG = self._n, self._wG
         wGq = wG * q
-        kG = np.exp(-0.5 * (q @ wGq - 2.0 * (self._QWG @ q) + self._QwQ_G))
-        tG = self._AlwG @ q - self._ctG
-        ktG = kG * tG
-        g = wG * (self._Al.T @ kG) - (wGq * ktG.sum() - self._QWG.T @ ktG)
-        ue = wG * (q - self._anchor)
-        ke = np.exp(-0.5 * ue @ (q - self._anchor))
+        a = self._PG @ q
+        kG = np.exp(-0.5 * (q @ wGq - 2.0 * a[:n] + self._QwQ_G))
+        z = np.empty(2 * n)
+        z[:n] = kG * (a[n:] - self._ctG)
+        z[n:] = kG
+        g = self._PG.T @ z - wGq * z[:n].sum()
+        d = q - self._anchor
+        ue = wG * d
+        ke = np.exp(-0.5 * (ue @ d))
         ge = -ue * self._ae[0]
         if self._eq:
             ge = ge + wG * self._ae[1:] - ue * (ue @ self._ae[1:])
         g = self._varG * (g + ke * ge)
         if self._SU is not None:
             g = g + self._elastic(q)[1]
-        if self.prior is None:
-            return Mt + self._m0I, Cv, g
-        return Mt + self._M0(q), Cv + self._Cv0(q, v), self._g0(q) + g
+        return g
+
+    def _one_dynamics_terms(self, q, v):
+        return self._one_terms(q, v)
 
     # --- the protocol -----------------------------------------------------------------------------
     def mass_matrix(self, q):
@@ -283,7 +312,15 @@ class CompiledLagrangianGP:
 
     def dynamics_terms(self, q, v):
         """``(M̂, Ĉ q̇, ĝ)`` in one pass (shares the kernel evaluation) — the Drake hot path."""
-        return self._batch(self._one_dynamics_terms, ("q", "v"), q, v)
+        return self._batch(self._one_terms, ("q", "v"), q, v)
+
+    def control_terms(self, q, v, w):
+        """``(M̂(q), Ĉ(q, q̇) w, ĝ(q))`` in one pass: the augmented-PD feedforward's pieces.
+
+        ``Ĉ(q, q̇) w`` (e.g. ``w = q̇_d``) comes from the same kernel evaluation as ``M̂`` (the
+        Christoffel form is bilinear in ``(q̇, w)``, see :meth:`_one_terms`); no ``∂M̂`` tensor.
+        """
+        return self._batch(self._one_terms, ("q", "v", "w"), q, v, w)
 
     def coriolis_matrix(self, q, v):
         """``Ĉ(q, q̇)`` (N, N): Christoffel form from directional derivatives of ``M̃`` along each axis."""

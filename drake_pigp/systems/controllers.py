@@ -16,7 +16,8 @@ quadratic form ``b(q, v) = C(q, v) v = Gamma_q(v, v)`` (symmetric in its two slo
 polarization gives ``C(q, a) b = Gamma_q(a, b) = [b(q, a + b) - b(q, a - b)] / 4`` exactly —
 two bias-term calls instead of the ``dM/dq`` tensor (``coriolis="polarization"``, default;
 with a compiled model's ``dynamics_terms(q, v) -> (M, C v, g)`` the first call also yields ``M``
-and ``g`` from one shared kernel evaluation).
+and ``g`` from one shared kernel evaluation). A model with ``control_terms(q, v, w) ->
+(M, C(q, v) w, g)`` (the compiled ``LagrangianGP``) gives all three from one kernel pass.
 ``coriolis="matrix"`` uses ``model.coriolis_matrix(q, qd) @ qd_d`` instead.
 
 Ports: inputs ``"state"`` ``[q; qd]`` (2N), ``"desired_state"`` ``[q_d; qd_d]`` (2N),
@@ -68,6 +69,8 @@ class AugmentedPDController(LeafSystem):
         self._polarization = coriolis == "polarization"
         # Optional fast path of compiled models: dynamics_terms(q, v) -> (M, C(q, v) v, g).
         self._terms = getattr(self._evaluator, "dynamics_terms", None)
+        # Faster still: control_terms(q, v, w) -> (M, C(q, v) w, g) in one pass (compiled L-GP).
+        self._control_terms = getattr(self._evaluator, "control_terms", None)
         self._guard = NonFiniteGuard("AugmentedPDController")
         self._last_tau = np.zeros(n)
 
@@ -92,7 +95,11 @@ class AugmentedPDController(LeafSystem):
         n, ev = self._n, self._evaluator
         q, qd = x[:n], x[n:]
         q_d, qd_d = x_d[:n], x_d[n:]
-        if self._polarization and self._terms is not None:
+        if self._polarization and self._control_terms is not None:
+            # One shared kernel pass for (M, C(q, qd) qd_d, g) (bilinear Christoffel form).
+            M, c_qd_d, g = self._control_terms(q, qd, qd_d)
+            tau = M @ qdd_d + c_qd_d + g
+        elif self._polarization and self._terms is not None:
             # One shared kernel pass for (M, b(q, qd + qd_d), g), one more for b(q, qd - qd_d).
             M, b_plus, g = self._terms(q, qd + qd_d)
             tau = M @ qdd_d + 0.25 * (b_plus - ev.bias_term(q, qd - qd_d)) + g
