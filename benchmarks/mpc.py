@@ -3,11 +3,14 @@
 1. Breathing MPC (the seed's shape: 6 task-space double integrators, horizon 30 at 4 ms, boxes
    on positions, velocities and accelerations) in closed loop with the exact model, starting
    on the breathing reference (amplitudes x 1.2) so that the z velocity box is active
-   at the deep-breath peaks. Per step we time the controller's whole periodic update (linear-cost and
-   bound updates, OSQP solve through Drake, fallback logic) from its ``"status"`` port.
-   Accuracy: every visited OCP is re-solved by Clarabel at tolerance 1e-11 (the "tight
-   solve"); ``breathing_u0_err`` is the largest first-input deviation over the run, and the
-   closed-loop constraint violations are measured on every step.
+   at the deep-breath peaks. Per step we time the controller's whole periodic update (port
+   reads, linear-cost and bound updates, the six per-axis condensed OSQP solves through Drake,
+   fallback logic) from its ``"status"`` port. The previous default (one sparse (x, u) program,
+   Clarabel) runs in the same process for comparison (``breathing_sparse_clarabel_*``).
+   Accuracy: every visited OCP is re-solved on the SPARSE formulation by Clarabel at tolerance
+   1e-11 (the "tight solve", independent of the condensed fast path); ``breathing_u0_err`` is
+   the largest first-input deviation over the run, and the closed-loop constraint violations
+   are measured on every step.
 2. The same OCPs (same initial states and references) in CasADi: IPOPT on the sparse
    multiple-shooting NLP (exact Hessian, warm-started from the previous solution) and CasADi's
    QP interfaces -- qpOASES on the condensed (input-only) QP, the same split into the six
@@ -19,7 +22,7 @@
    x3' = u2``, RK4), tracking a periodic path in closed loop; against CasADi + IPOPT on the
    same NLP.
 
-Run: ``python -m benchmarks.mpc --out out/bench`` (default < 3 min on 2 cores).
+Run: ``python -m benchmarks.mpc --out out/bench`` (default < 2 min on 2 cores).
 """
 
 from __future__ import annotations
@@ -67,7 +70,7 @@ def run_ours(mpc, steps, x0):
     A, B = task_space_model()
     ctx = mpc.CreateDefaultContext()
     x = x0.copy()
-    times, xs, refs, us, codes, fallbacks = [], [], [], [], [], []
+    times, xs, refs, us, codes, fallbacks, iters = [], [], [], [], [], [], []
     for k in range(steps):
         ref = breathing_reference(k * PERIOD)
         mpc.GetInputPort("state").FixValue(ctx, x)
@@ -78,12 +81,13 @@ def run_ours(mpc, steps, x0):
         u = values.get_vector(0).value().copy()
         times.append(status[MpcStatus.SOLVE_TIME] * 1e3)
         codes.append(status[MpcStatus.CODE])
+        iters.append(status[MpcStatus.ITERATIONS])
         fallbacks.append(status[MpcStatus.FALLBACK])
         xs.append(x.copy()), refs.append(ref), us.append(u)
         x = A @ x + B @ u
     xs.append(x)
     return dict(ms=np.array(times), x=np.array(xs), ref=np.array(refs), u=np.array(us),
-                codes=np.array(codes), fallbacks=np.array(fallbacks))
+                codes=np.array(codes), fallbacks=np.array(fallbacks), iters=np.array(iters))
 
 
 def violations(x, u):
@@ -331,8 +335,9 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=1000, help="breathing MPC steps (4 ms)")
-    parser.add_argument("--osqp-steps", type=int, default=300,
-                        help="breathing MPC steps with OSQP instead of Clarabel")
+    parser.add_argument("--sparse-steps", type=int, default=300,
+                        help="breathing MPC steps with the sparse Clarabel program (the old "
+                             "default) for comparison")
     parser.add_argument("--peer-steps", type=int, default=100,
                         help="steps (besides the first 50) re-solved by the tight solver")
     parser.add_argument("--casadi-steps", type=int, default=60,
@@ -347,17 +352,21 @@ def main(argv=None):
         print(f"[{time.perf_counter() - t_start:6.1f} s] {msg}", flush=True)
 
     run_ours(make_breathing_mpc(), 20, x0)  # JIT/first-solve warm-up outside the timed run
-    say(f"breathing MPC (Clarabel, the default), {args.steps} steps ...")
-    run = run_ours(make_breathing_mpc(), args.steps, x0)
-    say(f"breathing MPC with OSQP (eps 1e-6, polished), {args.osqp_steps} steps ...")
-    run_osqp = run_ours(make_breathing_mpc(solver="osqp"), args.osqp_steps, x0)
+    mpc = make_breathing_mpc()
+    say(f"breathing MPC ({mpc.formulation}, {len(mpc._blocks)} blocks, {mpc.solver_name}, the "
+        f"default), {args.steps} steps ...")
+    run = run_ours(mpc, args.steps, x0)
+    say(f"breathing MPC, sparse program with Clarabel, {args.sparse_steps} steps ...")
+    run_ours(make_breathing_mpc(solver="clarabel", formulation="sparse"), 20, x0)
+    run_sparse = run_ours(make_breathing_mpc(solver="clarabel", formulation="sparse"),
+                          args.sparse_steps, x0)
     sv, iv = violations(run["x"], run["u"])
     # the transient (first 100 steps) and evenly spread steps: where errors are largest
     subset = np.unique(np.concatenate([np.arange(min(50, args.steps)),
                                        np.linspace(0, args.steps - 1, args.peer_steps).astype(int)]))
-    osqp_subset = subset[subset < args.osqp_steps]
+    sparse_subset = subset[subset < args.sparse_steps]
     say(f"tight re-solves of {len(subset)} visited OCPs ...")
-    tight = make_breathing_mpc(solver="clarabel", solver_options=TIGHT)
+    tight = make_breathing_mpc(solver="clarabel", solver_options=TIGHT, formulation="sparse")
     u_tight, t_clar = [], []  # noqa: F841
     for k in subset:
         ok, code, X, U, _ = tight.solve(run["x"][k], run["ref"][k])
@@ -365,10 +374,10 @@ def main(argv=None):
         u_tight.append(U[0])
     u_tight = np.array(u_tight)
     u0_err = float(np.abs(run["u"][subset] - u_tight).max())
-    # OSQP's first inputs on the OCPs OSQP's own loop visited, against the tight solve
-    u_tight_osqp = np.array([tight.solve(run_osqp["x"][k], run_osqp["ref"][k])[3][0]
-                             for k in osqp_subset])
-    osqp_u0_err = float(np.abs(run_osqp["u"][osqp_subset] - u_tight_osqp).max())
+    # the sparse program's first inputs on the OCPs its own loop visited, against the tight solve
+    u_tight_sparse = np.array([tight.solve(run_sparse["x"][k], run_sparse["ref"][k])[3][0]
+                               for k in sparse_subset])
+    sparse_u0_err = float(np.abs(run_sparse["u"][sparse_subset] - u_tight_sparse).max())
     del t_clar
     say("CasADi: IPOPT, qpOASES (condensed), OSQP (sparse) on the same OCPs ...")
     cas_idx = np.linspace(0, len(subset) - 1, min(args.casadi_steps, len(subset))).astype(int)
@@ -381,11 +390,14 @@ def main(argv=None):
         "breathing_u0_err": u0_err,
         "breathing_state_violation": sv, "breathing_input_violation": iv,
         "breathing_fallback_steps": int(np.sum(run["fallbacks"] > 0)),
-        "breathing_solver": "clarabel",
-        "breathing_osqp_median_ms": stats(run_osqp["ms"])[0],
-        "breathing_osqp_p99_ms": stats(run_osqp["ms"])[1],
-        "breathing_osqp_u0_err": osqp_u0_err,
-        "breathing_osqp_state_violation": violations(run_osqp["x"], run_osqp["u"])[0],
+        "breathing_solver": mpc.solver_name, "breathing_formulation": mpc.formulation,
+        "breathing_blocks": len(mpc._blocks),
+        "breathing_iterations_median": float(np.median(run["iters"])),
+        "breathing_sparse_clarabel_median_ms": stats(run_sparse["ms"])[0],
+        "breathing_sparse_clarabel_p99_ms": stats(run_sparse["ms"])[1],
+        "breathing_sparse_clarabel_u0_err": sparse_u0_err,
+        "breathing_sparse_clarabel_state_violation": violations(run_sparse["x"],
+                                                                run_sparse["u"])[0],
         "breathing_velocity_box_use": float(np.max(np.abs(run["x"][:, 6:]) / V_MAX)),
     }
     qp_best = None

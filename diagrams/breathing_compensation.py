@@ -60,14 +60,18 @@ def task_space_model(period=PERIOD):
     return A, B
 
 
-def make_breathing_mpc(center=None, solver="clarabel", solver_options=None, period=PERIOD,
+def make_breathing_mpc(center=None, solver="osqp", solver_options=None, period=PERIOD,
                        horizon=HORIZON, **kw):
     """The breathing MPC: track ``[p_ref; v_ref]`` with box constraints around ``center``.
 
-    Solver: Clarabel (interior point) by default. On this OCP (mm-scale positions, 4 ms steps,
-    a DARE terminal weight ~1e5) OSQP's ADMM needs 100-150 iterations per step on the reference
-    and thousands in constrained transients; Clarabel takes ~10 iterations, satisfies the boxes
-    to ~1e-11 and had the lower p99 (``benchmarks/mpc.py`` times both).
+    Formulation and solver (``benchmarks/mpc.py`` times them in one run): the controller
+    detects that the six axes decouple and condenses each into its own 30-input QP (built once;
+    ``LinearCost.UpdateCoefficients`` and ``LinearConstraint.set_bounds`` per step), solved by
+    OSQP (eps 1e-6, polished) warm-started from the shifted previous plan. That was 1.3-1.7 ms
+    per step on the 2 loaded cores, against 3.7 ms for the sparse (x, u) program with Clarabel
+    and ~20 ms for the sparse program with OSQP (its ADMM needs hundreds to thousands of
+    iterations on this badly scaled sparse form: mm positions, DARE terminal weight ~1e5).
+    Pass ``formulation="sparse"`` (and ``solver="clarabel"``) for the general program.
     """
     import jax.numpy as jnp
 
@@ -348,7 +352,7 @@ NEEDLE_OFFSET = np.array([0.0, 0.0, 0.15])  # needle tip in the flange (iiwa_lin
 
 
 def run(duration=8.0, seed=0, meshcat=False, offline_duration=32.0, offline_rate=5.0,
-        online_rate=25.0, window=8.0, update_period=0.04, solver="clarabel", time_step=0.001,
+        online_rate=25.0, window=8.0, update_period=0.04, solver="osqp", time_step=0.001,
         reference="numpy", log=progress):
     """Build, simulate and measure the closed loop; returns (figures, logs)."""
     import jax
@@ -517,7 +521,7 @@ def plot(logs):
 
 def main(argv=None):
     parser = make_parser("breathing_compensation", default_duration=8.0, description=__doc__)
-    parser.add_argument("--solver", default="clarabel", choices=["osqp", "clarabel"])
+    parser.add_argument("--solver", default="osqp", choices=["osqp", "clarabel"])
     parser.add_argument("--reference", default="numpy", choices=["numpy", "generator"],
                         help="this file's NumPy GP evaluator (default) or helper D2's "
                              "GPReferenceGenerator (same GPs; ~0.1 s per data update here)")

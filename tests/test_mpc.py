@@ -98,10 +98,13 @@ def build_closed_loop(x0, vmax=0.5, umax=1.0, N=20, duration=6.0, **kw):
     return mpc, {k: v.FindLog(ctx).data() for k, v in logs.items()}
 
 
-@pytest.mark.parametrize("solver", ["osqp", "clarabel"])
-def test_constraints_hold_on_every_closed_loop_step(solver):
+@pytest.mark.parametrize("solver,formulation", [("osqp", "condensed"), ("clarabel", "condensed"),
+                                                ("osqp", "sparse"), ("clarabel", "sparse")])
+def test_constraints_hold_on_every_closed_loop_step(solver, formulation):
     vmax, umax = 0.5, 1.0
-    mpc, log = build_closed_loop([3.0, 0.0], vmax, umax, duration=12.0, solver=solver)
+    mpc, log = build_closed_loop([3.0, 0.0], vmax, umax, duration=12.0, solver=solver,
+                                 formulation=formulation)
+    assert mpc.formulation == formulation
     v, u, status = log["x"][1], log["u"][0], log["status"]
     # Done-means bound: violations <= 1e-6 (states), inputs exactly inside (projected).
     assert np.max(np.abs(v)) - vmax <= 1e-6
@@ -268,3 +271,77 @@ def test_bad_arguments_give_clear_errors():
         mpc.GetInputPort("reference").FixValue(ctx, np.zeros(5))
     with pytest.raises(ValueError, match="'state' holds non-finite"):
         first_update(mpc, np.array([np.nan, 0.0]))
+
+
+# --------------------------------------------------------------------------- condensed fast path
+def two_axis(x, u):
+    """Two decoupled double integrators, state [p1, p2, v1, v2] (interleaved like the breathing
+    model, so that the blocks are not contiguous index ranges)."""
+    A = np.block([[np.eye(2), H * np.eye(2)], [np.zeros((2, 2)), np.eye(2)]])
+    B = np.vstack([0.5 * H * H * np.eye(2), H * np.eye(2)])
+    return jnp.asarray(A) @ x + jnp.asarray(B) @ u
+
+
+def coupled(x, u):
+    """A damped oscillator with an input coupling both states (one block), plus a drift c."""
+    A = np.array([[1.0, H], [-0.3 * H, 1.0 - 0.1 * H]])
+    return jnp.asarray(A) @ x + jnp.asarray(B_DI) @ u + jnp.array([0.0, 0.01])
+
+
+@pytest.mark.parametrize("case", ["two_axis", "coupled_output_terminal"])
+def test_condensed_equals_the_sparse_program(case):
+    """The condensed per-block QP is the same OCP as the sparse (x, u) program: plans agree
+    with a tight sparse Clarabel solve in constrained transients (boxes active)."""
+    if case == "two_axis":
+        dyn, nx, nu, blocks = two_axis, 4, 2, 2
+        kw = dict(x_bounds=([-np.inf, -np.inf, -0.5, -0.4], [np.inf, np.inf, 0.5, 0.4]),
+                  u_bounds=([-1.0, -0.8], [1.0, 0.8]))
+        Q, R = np.diag([1.0, 2.0, 0.1, 0.1]), np.diag([0.01, 0.02])
+        starts = [[3.0, -2.0, 0.0, 0.3], [1.0, 0.5, 0.45, -0.35], [-2.0, 0.0, 0.5, 0.0]]
+        ref = np.zeros(21 * 4)
+    else:
+        dyn, nx, nu, blocks = coupled, 2, 1, 1
+        kw = dict(output_map=np.array([[1.0, 0.0]]), y_bounds=([-1.0], [1.0]),
+                  x_bounds=([-np.inf, -0.6], [np.inf, 0.6]), u_bounds=(-1.0, 1.0),
+                  terminal_set=("box", [-0.3, -0.3], [0.3, 0.3]))
+        Q, R = np.array([[1.0]]), np.array([[0.01]])
+        starts = [[0.8, 0.5], [0.5, -0.6], [-0.8, -0.2]]
+        ref = np.linspace(0.5, 0.0, 21)
+    args = (dyn, nx, nu, 20, H, Q, R)
+    fast = ModelPredictiveController(*args, **kw)
+    tight = ModelPredictiveController(*args, solver="clarabel", formulation="sparse",
+                                      solver_options={"tol_gap_abs": 1e-11, "tol_gap_rel": 1e-11,
+                                                      "tol_feas": 1e-11}, **kw)
+    assert fast.formulation == "condensed" and len(fast._blocks) == blocks
+    assert tight.formulation == "sparse"
+    active = False
+    for x0 in starts:
+        x0 = np.array(x0)
+        ok_f, _, Xf, Uf, _ = fast.solve(x0, ref)
+        ok_t, _, Xt, Ut, _ = tight.solve(x0, ref)
+        assert ok_f and ok_t
+        # the issue's bar on the first input; the whole plan to the same figure
+        np.testing.assert_allclose(Uf, Ut, atol=1e-4)
+        # the predicted states are the model's rollout of the plan, within the boxes
+        np.testing.assert_allclose(Xf[0], x0)
+        for i in range(20):
+            np.testing.assert_allclose(Xf[i + 1], np.asarray(dyn(Xf[i], Uf[i])), atol=1e-12)
+        lo, hi = fast.x_lo, fast.x_hi
+        assert np.all(Xf[1:] >= lo - 1e-6) and np.all(Xf[1:] <= hi + 1e-6)
+        active |= bool(np.any(np.isclose(np.abs(Uf), fast.u_hi, atol=1e-6)))
+        if case != "two_axis":
+            assert np.all(np.abs(Xf[1:, 0]) <= 1.0 + 1e-6) and np.all(np.abs(Xf[-1]) <= 0.3 + 1e-6)
+    assert active  # not vacuous: an input box is active somewhere
+
+
+def test_decouple_false_and_unstable_models_choose_their_formulation():
+    mpc = ModelPredictiveController(two_axis, 4, 2, 10, H, np.eye(4), np.eye(2), decouple=False)
+    assert mpc.formulation == "condensed" and len(mpc._blocks) == 1
+    unstable = ModelPredictiveController(lambda x, u: 1.2 * x + u, 1, 1, 10, H, [[1.0]], [[1.0]])
+    assert unstable.formulation == "sparse"  # condensing would be ill-conditioned
+    with pytest.raises(ValueError, match="formulation"):
+        ModelPredictiveController(double_integrator, 2, 1, 5, H, np.eye(2), [[1.0]],
+                                  formulation="dense")
+    with pytest.raises(ValueError, match="condensed"):
+        ModelPredictiveController(unicycle, 3, 2, 5, H, np.eye(3), np.eye(2),
+                                  formulation="condensed")

@@ -29,14 +29,38 @@ Readings taken where the slide is silent (state them, since they change the numb
   controller then predicts ``x_{k+1} = f(x_k, u_applied)`` and solves the OCP from it; reference
   stage 0 then belongs to ``t_{k+1}``. This is the usual computational-delay compensation.
 
-Formulation (what makes it fast; see issue 5 for the measurements behind it): the program is
-sparse in ``(x_0..x_N, u_0..u_{N-1})``, built ONCE; each step only ``set_bounds`` (the initial
-state), one ``LinearCost.UpdateCoefficients`` (the references enter linearly) and, for
-nonlinear models, the per-stage dynamics ``UpdateCoefficients`` run. Linear models solve one QP
-(OSQP, or Clarabel); nonlinear ones by the real-time iteration (RTI, Diehl et al. 2005): one QP
-per step, the dynamics linearised by JAX around the shifted previous plan; or, when asked, the
-full NLP with IPOPT/SNOPT (vectorised constraints with JAX Jacobians), warm-started from the
-shifted plan.
+Formulations (``formulation=``; what makes it fast, measured in ``benchmarks/mpc.py``):
+
+* ``"sparse"``, the general one: the program in ``(x_0..x_N, u_0..u_{N-1})``, built ONCE; each
+  step only ``set_bounds`` (the initial state), one ``LinearCost.UpdateCoefficients`` (the
+  references enter linearly) and, for nonlinear models, the per-stage dynamics
+  ``UpdateCoefficients`` run. Linear models solve one QP (OSQP, or Clarabel); nonlinear ones by
+  the real-time iteration (RTI, Diehl et al. 2005): one QP per step, the dynamics linearised by
+  JAX around the shifted previous plan; or, when asked, the full NLP with IPOPT/SNOPT
+  (vectorised constraints with JAX Jacobians), warm-started from the shifted plan.
+* ``"condensed"``, the fast path for linear QPs (chosen by ``"auto"`` when ``method="qp"``, no
+  ellipsoidal terminal set, and the model is (marginally) stable, spectral radius <= 1, where
+  condensing stays well conditioned): the states are eliminated, ``X = Phi x_0 + Gam U + w``;
+  the Hessian ``2 (Gam' Qbar Gam + Rbar)`` and the constraint matrices are fixed, only the
+  linear cost (one matrix-vector product of ``x_0`` and the references) and the row bounds
+  (shifted by ``Phi x_0 + w``) change, in place. With ``decouple=True`` (default) the connected
+  components of the coupling graph of ``A, B, C, Q, R, P`` become separate programs (the
+  breathing model: six axes, six 30-input QPs), and each is warm-started from its shifted
+  previous plan (Drake's OSQP wrapper passes the primal guess to OSQP: on the breathing OCP
+  this halved the ADMM iterations, 63 -> 24 per axis).
+
+Measured on the breathing OCP (6 double integrators, N = 30, 2 shared loaded cores, one run of
+``python -m benchmarks.mpc``): sparse + Clarabel 7.9 ms median per step (3.8 ms when the machine
+was quieter), sparse + OSQP ~20 ms (ADMM needs hundreds to thousands of iterations on the
+badly scaled sparse form), one condensed program + OSQP 2.6 ms, condensed + Clarabel ~5 ms
+(~0.8 ms per 30-variable QP even without equilibration), condensed per axis + warm-started
+OSQP 1.8 ms, first input within 2.4e-5 of a tight solve. Where that time goes (median, per
+step, six Solves): OSQP's own setup 0.64 ms (Drake's wrapper re-runs ``osqp_setup``, i.e. the
+scaling and KKT factorisation, on every ``Solve``), the ADMM iterations and polish 0.6 ms,
+Drake's conversion of the program into OSQP's format 0.25 ms, our Python updates 0.1 ms. The
+floor of Drake's per-``Solve`` overhead on an empty 1-variable QP is 0.02 ms; the cost is the
+per-call re-setup, which a persistent solver workspace (CasADi's qpOASES, the ``osqp``
+package) avoids.
 
 When a solve fails (infeasible, iteration limit, ...) the controller applies the shifted previous
 plan (fallback level 1) and, when that is used up or missing, the saturated safe input (level 2);
@@ -186,6 +210,12 @@ class ModelPredictiveController(LeafSystem):
         initial_input: the input held before the first update (default: the safe input).
         offset: time of the first update (s).
         rti_initial_iterations: SQP iterations in the very first RTI step (no plan to shift yet).
+        formulation: ``"auto"``, ``"sparse"`` or ``"condensed"`` (module docstring); the chosen
+            one is ``self.formulation``.
+        decouple: condensed only: one program per decoupled block of the model (``True``) or
+            one program for all (``False``).
+
+    ``"status"``'s iteration count is the sum over the blocks' solves.
     """
 
     def __init__(self, dynamics, num_states, num_inputs, horizon, period, Q, R, *, P=None,
@@ -193,7 +223,7 @@ class ModelPredictiveController(LeafSystem):
                  terminal_set=None, continuous=False, method="auto", solver=None,
                  solver_options=None, input_reference=False, safe_input=None,
                  delay_compensation=False, initial_input=None, offset=0.0, rk4_substeps=1,
-                 rti_initial_iterations=10):
+                 rti_initial_iterations=10, formulation="auto", decouple=True):
         super().__init__()
         jax.config.update("jax_enable_x64", True)
         nx, nu, N = int(num_states), int(num_inputs), int(horizon)
@@ -339,7 +369,22 @@ class ModelPredictiveController(LeafSystem):
 
         # ---- the program, built once -------------------------------------------------------
         self._terminal_set = terminal_set
-        self._build_program()
+        if formulation not in ("auto", "sparse", "condensed"):
+            raise ValueError(f"formulation must be 'auto', 'sparse' or 'condensed', found "
+                             f"{formulation!r}")
+        condensable = (method == "qp" and (terminal_set is None or terminal_set[0] == "box"))
+        if formulation == "condensed" and not condensable:
+            raise ValueError("formulation='condensed' needs method='qp' (affine model and output) "
+                             "and no ellipsoidal terminal set")
+        if formulation == "auto":
+            # condensing is well conditioned for (marginally) stable models only
+            rho = np.abs(np.linalg.eigvals(A0)).max() if nx else 0.0
+            formulation = "condensed" if condensable and rho <= 1.0 + 1e-9 else "sparse"
+        self.formulation = formulation
+        if formulation == "condensed":
+            self._build_condensed(bool(decouple))
+        else:
+            self._build_program()
         if method == "nlp":
             self._build_nlp_constraints()
 
@@ -384,6 +429,154 @@ class ModelPredictiveController(LeafSystem):
                                atol=1e-9 * (1.0 + np.abs(pred).max())):
                 return False
         return True
+
+    def _build_condensed(self, decouple):
+        """Condensed (input-only) QP, split into independent blocks when the model decouples.
+
+        ``X = [x_1; ...; x_N] = Phi x_0 + Gam U + w`` (``w`` from the affine term ``c``)
+        eliminates the states: cost ``1/2 U' H U + f' U`` with the FIXED Hessian
+        ``H = 2 (Gam' Qbar Gam + Rbar)`` and ``f = F_x x_0 + F_r r + F_u u_ref + f_w`` (one
+        matrix-vector product per step), state/output/terminal-box rows ``Gam U`` with bounds
+        shifted by ``Phi x_0 + w``. The graph of nonzero couplings (A, B, C, Q, R, P) splits the
+        states/inputs into connected components; each becomes its own program, built once, with
+        a fixed ``QuadraticCost``, a ``LinearCost`` (``UpdateCoefficients`` per step), one
+        ``LinearConstraint`` (``set_bounds`` per step) and the fixed input box.
+        """
+        import scipy.sparse
+        from scipy.sparse.csgraph import connected_components
+
+        nx, nu, ny, N = self.nx, self.nu, self.ny, self.N
+        A, B, c, C = self._A0, self._B0, self._c0, self._C
+        # ---- condensing matrices (stage-major) ------------------------------------------
+        Phi = np.zeros((N * nx, nx))
+        Gam = np.zeros((N * nx, N * nu))
+        w = np.zeros(N * nx)
+        Ak, wk = np.eye(nx), np.zeros(nx)
+        AkB = [B]
+        for i in range(1, N):
+            AkB.append(A @ AkB[-1])
+        for i in range(N):
+            Ak = A @ Ak
+            wk = A @ wk + c
+            Phi[i * nx:(i + 1) * nx] = Ak
+            w[i * nx:(i + 1) * nx] = wk
+            for j in range(i + 1):
+                Gam[i * nx:(i + 1) * nx, j * nu:(j + 1) * nu] = AkB[i - j]
+        H_stage = C.T @ self.Q @ C
+        H_term = self.P if self.P_on_state else C.T @ self.P @ C
+        Qbar = scipy.linalg.block_diag(*([H_stage] * (N - 1) + [H_term]))
+        H = 2.0 * (Gam.T @ Qbar @ Gam + np.kron(np.eye(N), self.R))
+        H = 0.5 * (H + H.T)
+        # linear term: g_x(r) for stages 1..N (stage 0's state cost is constant in U)
+        G_ref = np.zeros((N * nx, (N + 1) * ny))
+        for i in range(1, N):
+            G_ref[(i - 1) * nx:i * nx, i * ny:(i + 1) * ny] = -2.0 * C.T @ self.Q
+        G_ref[(N - 1) * nx:, N * ny:] = (-2.0 * self.P @ self._C_pinv if self.P_on_state
+                                         else -2.0 * C.T @ self.P)
+        self._F_x = 2.0 * Gam.T @ Qbar @ Phi
+        self._F_r = Gam.T @ G_ref
+        self._F_u = -2.0 * np.kron(np.eye(N), self.R)
+        self._f_w = 2.0 * Gam.T @ Qbar @ w
+        self._Phi, self._Gam, self._w = Phi, Gam, w
+        # ---- inequality rows: x_{1..N} boxes, y_{1..N} boxes, terminal box ----------------
+        rows_M, rows_O, rows_lo, rows_hi, rows_node = [], [], [], [], []
+
+        def add_rows(M_state, lo, hi, nodes):  # M_state: rows acting on X (N nx)
+            keep = np.isfinite(lo) | np.isfinite(hi)
+            rows_M.append(M_state[keep]), rows_lo.append(lo[keep]), rows_hi.append(hi[keep])
+            rows_node.append(nodes[keep])
+
+        I_X = np.eye(N * nx)
+        add_rows(I_X, np.tile(self.x_lo, N), np.tile(self.x_hi, N), np.tile(np.arange(nx), N))
+        if np.any(np.isfinite(self.y_lo)) or np.any(np.isfinite(self.y_hi)):
+            add_rows(np.kron(np.eye(N), C), np.tile(self.y_lo, N), np.tile(self.y_hi, N),
+                     np.tile(nx + nu + np.arange(ny), N))
+        ts = self._terminal_set
+        if ts is not None:
+            lo, hi = _as_bounds("terminal_set box", (ts[1], ts[2]), nx)
+            add_rows(I_X[(N - 1) * nx:], lo, hi, np.arange(nx))
+        M_rows = np.vstack(rows_M)
+        self._row_G = M_rows @ Gam                      # rows acting on U
+        self._row_off = (M_rows @ Phi, M_rows @ w)      # offset O x0 + o
+        self._row_lo, self._row_hi = np.concatenate(rows_lo), np.concatenate(rows_hi)
+        row_node = np.concatenate(rows_node).astype(int)
+        # ---- blocks: connected components of the coupling graph --------------------------
+        n_nodes = nx + nu + ny
+        adj = np.zeros((n_nodes, n_nodes), dtype=bool)
+        sx, su, sy = slice(0, nx), slice(nx, nx + nu), slice(nx + nu, n_nodes)
+        adj[sx, sx] |= (A != 0) | (H_stage != 0) | (H_term != 0)
+        adj[sx, su] |= B != 0
+        adj[sy, sx] |= C != 0
+        adj[sy, sy] |= (self.Q != 0) | ((self.P != 0) if not self.P_on_state else False)
+        adj[su, su] |= self.R != 0
+        if decouple:
+            n_comp, label = connected_components(scipy.sparse.csr_matrix(adj | adj.T),
+                                                 directed=False)
+            with_input = set(label[nx:nx + nu])
+            if any(lab not in with_input for lab in label[:nx]):
+                n_comp, label = 1, np.zeros(n_nodes, int)  # an uncontrolled part: keep one block
+        else:
+            n_comp, label = 1, np.zeros(n_nodes, int)
+        self._blocks = []
+        for b in sorted(set(label[nx:nx + nu])):
+            inputs = np.flatnonzero(label[nx:nx + nu] == b)
+            cols = (np.arange(N)[:, None] * nu + inputs[None, :]).ravel()  # stage-major
+            rows = np.flatnonzero(label[row_node] == b)
+            G_b = self._row_G[np.ix_(rows, cols)]
+            prog = MathematicalProgram()
+            Ub = prog.NewContinuousVariables(len(cols), f"u_block{b}")
+            prog.AddQuadraticCost(H[np.ix_(cols, cols)], np.zeros(len(cols)), 0.0, Ub,
+                                  is_convex=True)
+            lin = prog.AddLinearCost(np.zeros(len(cols)), 0.0, Ub)
+            con = None
+            if len(rows):
+                con = prog.AddLinearConstraint(G_b, self._row_lo[rows], self._row_hi[rows], Ub)
+            lo_u, hi_u = np.tile(self.u_lo, N)[cols], np.tile(self.u_hi, N)[cols]
+            if np.any(np.isfinite(lo_u)) or np.any(np.isfinite(hi_u)):
+                prog.AddBoundingBoxConstraint(lo_u, hi_u, Ub)
+            self._blocks.append(dict(prog=prog, U=Ub, cols=cols, rows=rows, lin=lin, con=con,
+                                     nu=len(inputs), guess=None))
+        # the blocks must not couple through the rows (true by construction; checked)
+        covered = np.zeros(self._row_G.shape, bool)
+        for blk in self._blocks:
+            covered[np.ix_(blk["rows"], blk["cols"])] = True
+        if np.any(self._row_G[~covered] != 0):
+            raise AssertionError("condensed blocks couple through constraint rows")
+
+    def _solve_condensed(self, x0, reference, uref):
+        nx, nu, N = self.nx, self.nu, self.N
+        f = (self._F_x @ x0 + self._F_r @ reference.ravel() + self._F_u @ uref.ravel()
+             + self._f_w)
+        off = self._row_off[0] @ x0 + self._row_off[1]
+        lo, hi = self._row_lo - off, self._row_hi - off
+        U = np.empty(N * nu)
+        success, code, iterations = True, 0, 0
+        for blk in self._blocks:
+            cols = blk["cols"]
+            blk["lin"].evaluator().UpdateCoefficients(f[cols], 0.0)
+            if blk["con"] is not None:
+                rows = blk["rows"]
+                blk["con"].evaluator().set_bounds(lo[rows], hi[rows])
+            result = self._solver.Solve(blk["prog"], blk["guess"], self._options)
+            iterations += self._iterations(result)
+            Ub = result.GetSolution()
+            if not result.is_success() or not np.all(np.isfinite(Ub)):
+                if success:
+                    success = False
+                    code = int(result.get_solution_result())
+                    if code == 0:
+                        code = int(SolutionResult.kSolverSpecificError)
+                blk["guess"] = None
+                Ub = np.zeros(len(cols)) if not np.all(np.isfinite(Ub)) else Ub
+            else:
+                # warm start of the next step: this plan shifted by one stage (OSQP uses the
+                # primal guess; interior-point solvers ignore it)
+                k = blk["nu"]
+                blk["guess"] = np.concatenate([Ub[k:], Ub[-k:]])
+            U[cols] = Ub
+        X = self._Phi @ x0 + self._Gam @ U + self._w
+        Xs = np.vstack([x0[None, :], X.reshape(N, nx)])
+        return success, code, Xs, U.reshape(N, nu), iterations
 
     def _build_program(self):
         nx, nu, ny, N = self.nx, self.nu, self.ny, self.N
@@ -531,6 +724,8 @@ class ModelPredictiveController(LeafSystem):
         reference = np.asarray(reference, float).reshape(N + 1, self.ny)
         uref = np.zeros((N, nu)) if input_reference is None else \
             np.asarray(input_reference, float).reshape(N, nu)
+        if self.formulation == "condensed":
+            return self._solve_condensed(np.asarray(x0, float), reference, uref)
         self._init.evaluator().set_bounds(x0, x0)
         if guess is None:
             Xg = np.tile(x0, (N + 1, 1))
