@@ -147,6 +147,52 @@ def _constrain(raw, N, fixed):
     return p
 
 
+_LOG_BOUND_KEYS = ("len_T", "len_G", "var_G", "noise_tau", "noise_acc", "m0", "len_U", "var_viscous",
+                   "var_coulomb", "len_D", "len_F")
+_CHOL_BOUND_KEYS = {"Sigma_T": "chol_T", "Sigma_U": "chol_U", "Sigma_D": "chol_D"}
+
+
+def _raw_bounds(bounds, raw, N):
+    """Flat ``(lo, hi)`` arrays in the optimisation space of ``raw`` from constrained ``bounds``."""
+    if not isinstance(bounds, dict):
+        raise TypeError(f"bounds: expected a dict of (lo, hi) pairs, found {type(bounds).__name__}")
+    lo = {k: np.full(np.shape(v), -np.inf) for k, v in raw.items()}
+    hi = {k: np.full(np.shape(v), np.inf) for k, v in raw.items()}
+    for key, pair in bounds.items():
+        if not (isinstance(pair, (tuple, list)) and len(pair) == 2):
+            raise ValueError(f"bounds[{key!r}]: expected a (lo, hi) pair, found {pair!r}")
+        b_lo, b_hi = pair
+        if key in _LOG_BOUND_KEYS:
+            rk = f"log_{key}"
+            if rk not in raw:
+                raise ValueError(f"bounds[{key!r}]: this fit does not learn {key} (fixed or not in the model)")
+            for side, val, out in (("lo", b_lo, lo), ("hi", b_hi, hi)):
+                if val is None:
+                    continue
+                val = np.broadcast_to(np.asarray(val, dtype=float), np.shape(raw[rk]))
+                if not np.all(np.isfinite(val) & (val > 0)):
+                    raise ValueError(f"bounds[{key!r}]: expected finite {side} > 0, found {val}")
+                out[rk] = np.log(val).copy()
+            if np.any(lo[rk] > hi[rk]):
+                raise ValueError(f"bounds[{key!r}]: expected lo <= hi, found {pair!r}")
+        elif key in _CHOL_BOUND_KEYS:
+            rk = _CHOL_BOUND_KEYS[key]
+            if rk not in raw:
+                raise ValueError(f"bounds[{key!r}]: this fit has no {key}")
+            if b_lo is not None:
+                raise ValueError(f"bounds[{key!r}]: only an upper bound on diag {key} is supported, found lo={b_lo!r}")
+            h = np.broadcast_to(np.asarray(b_hi, dtype=float), (N,))
+            if not np.all(np.isfinite(h) & (h > 0)):
+                raise ValueError(f"bounds[{key!r}]: expected a finite hi > 0 (scalar or ({N},)), found {b_hi!r}")
+            rows = np.tril_indices(N)[0]
+            b = (h[rows] / (rows + 1.0)) ** 0.25  # Σ_ii = Σ_k L_ik⁴ ≤ (i + 1) b_i⁴ = h_i
+            lo[rk], hi[rk] = -b, b
+        else:
+            raise ValueError(f"bounds: unknown key {key!r}; expected some of "
+                             f"{sorted(_LOG_BOUND_KEYS + tuple(_CHOL_BOUND_KEYS))}")
+    return np.asarray(ravel_pytree(lo)[0]), np.asarray(ravel_pytree(hi)[0])
+
+
 def _chol_init(Sigma):
     """``L`` with ``(L∘L)(L∘L)ᵀ = Σ`` for a Σ whose Cholesky factor is entrywise non-negative."""
     C = np.linalg.cholesky(Sigma)
@@ -383,7 +429,7 @@ class LagrangianGP:
     @classmethod
     def fit(cls, q, v=None, vdot=None, tau=None, prior=None, dissipation=None, seed=0, *, restarts=3,
             torque_noise=None, accel_noise=None, anchor=None, equilibrium=True,
-            max_fit_samples=300, maxiter=200, validation=None, initial=None, elastic=False):
+            max_fit_samples=300, maxiter=200, validation=None, initial=None, elastic=False, bounds=None):
         """Fit hyperparameters by the log marginal likelihood, then condition on all samples.
 
         Args:
@@ -408,6 +454,15 @@ class LagrangianGP:
           elastic: add the elastic energy ``U = 1/2 qᵀ S(q) q`` (``S`` a symmetric matrix GP with
             ``Σ_U = (L∘L)(L∘L)ᵀ``, zero prior mean: a prior's springs are already in its ``gravity``).
             ``U(0) = 0``, ``∇U(0) = 0`` hold by construction, so it needs ``anchor = 0``.
+          bounds: optional dict of box bounds ``(lo, hi)`` on constrained hyperparameters for the
+            L-BFGS-B search (default: none, the unbounded search). Keys ``len_T, len_G, var_G,
+            noise_tau, noise_acc, m0, len_U, var_viscous, var_coulomb, len_D, len_F`` bound the value
+            (scalar or per-entry; ``None`` for an open side). ``Sigma_T, Sigma_U, Sigma_D`` take
+            ``(None, hi)`` with ``hi`` (scalar or (N,)) an upper bound on ``diag Σ``: with
+            ``Σ = (L∘L)(L∘L)ᵀ`` it is imposed as ``|L_ik| ≤ (hi_i / (i + 1))^(1/4)``, which gives
+            ``Σ_ii = Σ_k L_ik⁴ ≤ hi_i`` (sufficient, slightly conservative). Use it to tie a weakly
+            identified part to the prior's scale (e.g. ``Σ_T`` to the ±50 % prior error). Initial
+            points outside the box are moved onto it.
         """
         from drake_pigp.data import check_samples
 
@@ -519,6 +574,10 @@ class LagrangianGP:
         theta0, _ = ravel_pytree(raw)
         theta0 = np.asarray(theta0)
         fixed_items = tuple(sorted(fixed.items()))
+        box = None
+        if bounds:
+            box = _raw_bounds(bounds, raw, N)
+            theta0 = np.clip(theta0, box[0], box[1])
 
         # subsample for the hyperparameters
         fit_idx = np.sort(rng.choice(n, size=max_fit_samples, replace=False)) if n > max_fit_samples else np.arange(n)
@@ -532,10 +591,13 @@ class LagrangianGP:
             return float(val), np.asarray(grad)
 
         starts = [theta0] + [theta0 + rng.normal(0.0, 0.7, theta0.shape) for _ in range(int(restarts) - 1)]
+        if box is not None:
+            starts = [np.clip(x0, box[0], box[1]) for x0 in starts]
         runs = []
         for x0 in starts:
             try:
-                res = minimize_restarts(value_and_grad, [x0], maxiter=maxiter)
+                res = minimize_restarts(value_and_grad, [x0], maxiter=maxiter,
+                                        bounds=None if box is None else list(zip(box[0], box[1])))
                 runs.append(res)
             except RuntimeError:
                 continue
