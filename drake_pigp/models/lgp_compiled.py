@@ -19,6 +19,8 @@ Single states ``(N,)`` are the fast path; a leading batch axis is accepted and l
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 __all__ = ["CompiledLagrangianGP"]
@@ -65,13 +67,34 @@ class CompiledLagrangianGP:
         self._ct = np.sum(self._Al * self._QW, axis=1)
         self._AlwG = np.ascontiguousarray(self._Al * self._wG)
         self._ctG = np.sum(self._Al * self._QWG, axis=1)
+        # T = [α_i q̈_iᵀ; α_i q̇_iᵀ; -1/2 q̇_i q̇_iᵀ] (3n, N²): M̃ = Σ ∘ sym([k, k s, k t] · T)
         T = np.concatenate([np.einsum("ib,ic->ibc", self._Al, self._A), np.einsum("ib,ic->ibc", self._Al, self._V),
-                            np.einsum("ib,ic->ibc", self._V, self._V)]).reshape(3 * n, N * N)
-        self._T = np.ascontiguousarray(T)
+                            -0.5 * np.einsum("ib,ic->ibc", self._V, self._V)]).reshape(3 * n, N * N)
+        # Only sym(T_i) matters (M̃ is symmetrised, and e pairs T_i with a symmetric matrix): store its
+        # upper triangle, (3n, N(N+1)/2) — 43 % less memory traffic at N = 7 than (3n, N²).
+        iu = np.triu_indices(N)
+        self._iu_flat = np.ravel_multi_index(iu, (N, N))
+        T3 = T.reshape(3 * n, N, N)
+        self._T = np.ascontiguousarray((0.5 * (T3 + T3.transpose(0, 2, 1)))[:, iu[0], iu[1]])
+        packed = np.empty((N, N), dtype=np.intp)
+        packed[iu] = np.arange(iu[0].size)
+        packed[iu[1], iu[0]] = np.arange(iu[0].size)
+        self._packed_index = packed  # (N, N) -> position in the packed upper triangle
+        self._halfSigma_packed = 0.5 * self._Sigma * np.where(np.eye(N, dtype=bool), 1.0, 2.0)
+        self._cst = np.concatenate([self._cs, self._ct]).reshape(2, n)
+        self._hQwQ_T = -0.5 * self._QwQ_T
+        self._hQwQ_G = -0.5 * self._QwQ_G
+        # fast dissipation paths: the prior's (bound method or None) and the viscous GP coefficient
+        self._prior_dissipation = (self.prior.dissipation if self.prior is not None and self.dissipation_kind is not None
+                                   and callable(getattr(self.prior, "dissipation", None)) else None)
+        self._viscous = (np.asarray(p["var_viscous"], dtype=float) * self._sumVAl if self.dissipation_kind == "viscous"
+                         else None)
         self._n = n
         self._halfSigma = np.ascontiguousarray(0.5 * self._Sigma)
         self._P = np.ascontiguousarray(np.vstack([self._QW, self._VAlw]))  # [W q_i; W q̇_i; W α_i] (3n, N)
-        self._PG = np.ascontiguousarray(np.vstack([self._QWG, self._AlwG]))  # [W_G q_i; W_G α_i] (2n, N)
+        self._PT = np.ascontiguousarray(self._P.T)
+        self._PGT = np.ascontiguousarray(np.vstack([self._QWG, self._AlwG]).T)  # [W_G q_i; W_G α_i]ᵀ (N, 2n)
+
 
     # --- helpers --------------------------------------------------------------------------------
     def _check(self, name, x):
@@ -85,7 +108,7 @@ class CompiledLagrangianGP:
 
     def _batch(self, fn, names, *args):
         args = [self._check(n, a) for n, a in zip(names, args)]
-        if all(a.ndim == 1 for a in args):
+        if max(a.ndim for a in args) == 1:
             return fn(*args)
         b = args[0].shape[0]
         if any(a.shape != (b, self.num_dof) for a in args):
@@ -227,35 +250,32 @@ class CompiledLagrangianGP:
 
             Ĉ(q, q̇) w = 1/2 [(∂_q̇ M̂) w + (∂_w M̂) q̇ - ∇_q (q̇ᵀ M̂ w)],
 
-        whose last term is ``Σ_i ∇_q k_i (e1 + s e2 - 1/2 t e3)`` with ``e = T vec(Σ ∘ sym(q̇ wᵀ))``.
+        whose last term is ``∇_q Σ_i k_i (e1 + s e2 - 1/2 t e3)`` with ``e = T vec(Σ ∘ sym(q̇ wᵀ))``.
         The prior's ``Ĉ0(q, q̇) w`` is the polarization ``[b0(q, q̇ + w) - b0(q, q̇ - w)] / 4``
         (exact for a Christoffel quadratic form ``b0``).
         """
-        n, wT = self._n, self._wT
+        n, N = self._n, self._N
         X = np.array((q, v) if w is None else (q, v, w))  # (r + 1, N)
-        wq = wT * q
-        Y = X @ self._P.T  # (r + 1, 3n): x·(W q_i), x·(W q̇_i), x·(W α_i)
-        k = np.exp(-0.5 * (q @ wq - 2.0 * Y[0, :n] + self._QwQ_T))
-        s = Y[0, n:2 * n] - self._cs
-        t = Y[0, 2 * n:] - self._ct
-        kt = np.empty((X.shape[0], n))  # [k; ∂_v k; ∂_w k]
+        r1 = X.shape[0]
+        wq = self._wT * q
+        Y = (X @ self._PT).reshape(r1, 3, n)  # x·(W q_i), x·(W q̇_i), x·(W α_i)
+        k = np.exp(Y[0, 0] + (self._hQwQ_T - 0.5 * (q @ wq)))
+        st = Y[0, 1:] - self._cst  # [s; t] (2, n)
+        coef = np.empty((r1, 3, n))  # c = [k, k s, k t] and its directional derivatives
+        kt = coef[:, 0]
         kt[0] = k
-        kt[1:] = (Y[1:, :n] - (X[1:] @ wq)[:, None]) * k
-        coef = np.empty((X.shape[0], 3 * n))
-        coef[:, :n] = kt
-        coef[:, n:2 * n] = kt * s
-        coef[:, 2 * n:] = kt * (-0.5 * t)
-        coef[1:, n:2 * n] += k * Y[1:, n:2 * n]
-        coef[1:, 2 * n:] -= (0.5 * k) * Y[1:, 2 * n:]
-        R = (coef @ self._T).reshape(X.shape[0], self._N, self._N)
-        S = (R + R.transpose(0, 2, 1)) * self._halfSigma  # [M̃, ∂_v M̃, ∂_w M̃], bitwise symmetric
+        kt[1:] = (Y[1:, 0] - (X[1:] @ wq)[:, None]) * k
+        Y[0, 1:] = 0.0  # rows 1.. of Y[:, 1:] are the derivatives [ds; dt]
+        np.multiply(kt[:, None, :], st, out=coef[:, 1:])
+        coef[:, 1:] += k * Y[:, 1:]
+        R = coef.reshape(r1, 3 * n) @ self._T  # packed upper triangles of sym(c · T)
+        S = R[:, self._packed_index] * self._Sigma  # [M̃, ∂_v M̃, ∂_w M̃] (r1, N, N), bitwise symmetric
         ww = v if w is None else w
         o = np.outer(v, ww)
-        ke = (self._T @ ((o + o.T) * self._halfSigma).reshape(-1)).reshape(3, n) * k
-        c = ke[0] + s * ke[1] - 0.5 * t * ke[2]
-        ke[0] = c
-        ke[2] *= -0.5
-        grad = self._P.T @ ke.reshape(-1) - wq * c.sum()  # ∇_q (vᵀ M̃ w)
+        y = ((o + o.T) * self._halfSigma_packed).take(self._iu_flat)  # Σ ∘ sym(v wᵀ), packed
+        ke = (self._T @ y).reshape(3, n) * k  # k ∘ [e1; e2; -e3/2]
+        ke[0] += st[0] * ke[1] + st[1] * ke[2]  # c = k (e1 + s e2 - t e3 / 2)
+        grad = self._PT @ ke.reshape(-1) - wq * ke[0].sum()  # ∇_q (vᵀ M̃ w)
         Cw = 0.5 * (S[1] @ ww + S[-1] @ v - grad)
         g = self._gravity_fast(q)
         if self.prior is None:
@@ -271,16 +291,16 @@ class CompiledLagrangianGP:
         """GP part of ``ĝ(q)``: one ``(2n, N)`` matvec each way (``[W_G q_i; W_G α_i]`` stacked)."""
         n, wG = self._n, self._wG
         wGq = wG * q
-        a = self._PG @ q
-        kG = np.exp(-0.5 * (q @ wGq - 2.0 * a[:n] + self._QwQ_G))
+        a = q @ self._PGT
+        kG = np.exp(a[:n] + (self._hQwQ_G - 0.5 * (q @ wGq)))
         z = np.empty(2 * n)
         z[:n] = kG * (a[n:] - self._ctG)
         z[n:] = kG
-        g = self._PG.T @ z - wGq * z[:n].sum()
+        g = self._PGT @ z - wGq * z[:n].sum()
         d = q - self._anchor
         ue = wG * d
-        ke = np.exp(-0.5 * (ue @ d))
-        ge = -ue * self._ae[0]
+        ke = math.exp(-0.5 * float(ue @ d))
+        ge = ue * -self._ae[0]
         if self._eq:
             ge = ge + wG * self._ae[1:] - ue * (ue @ self._ae[1:])
         g = self._varG * (g + ke * ge)
@@ -307,8 +327,12 @@ class CompiledLagrangianGP:
     def gravity(self, q):
         return self._batch(lambda q: self._g0(q) + self._gravity_gp(q), ("q",), q)
 
+    def _one_dissipation(self, q, v):
+        f = self._viscous * v if self._viscous is not None else self._dissipation_gp(q, v)
+        return f if self._prior_dissipation is None else f + np.asarray(self._prior_dissipation(q, v))
+
     def dissipation(self, q, v):
-        return self._batch(lambda q, v: self._f0(q, v) + self._dissipation_gp(q, v), ("q", "v"), q, v)
+        return self._batch(self._one_dissipation, ("q", "v"), q, v)
 
     def dynamics_terms(self, q, v):
         """``(M̂, Ĉ q̇, ĝ)`` in one pass (shares the kernel evaluation) — the Drake hot path."""
