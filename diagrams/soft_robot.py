@@ -18,17 +18,42 @@ noise ``sigma = 0.01 a``; then a dynamical resimulation of the trajectory and tr
   uniform joint torques cancel link by link except at segment ends, i.e. each segment is bent by a
   pure moment, as the chambers/tendons of a PCC soft arm do. The 24 samples are at
   ``t_k = k T / 24``, ``k = 1..24`` (the impulsive instant ``t = 0`` is left out).
-* **Model**: ``LagrangianGP`` with viscous dissipation and, as prior, the PCC model linearised at
-  the straight arm (:class:`LinearPCCModel`: constant ``M0 = J^T M(0) J``, ``K_r q``, ``D_r qd``). The L-GP of this project has no separate elastic ``1/2 q^T S(q) q``
-  term, so the elastic energy is learned as the potential ``G(q)`` (no gravity here), conditioned on
-  ``V(0) = 0``, ``grad V(0) = 0`` (the straight arm is the equilibrium).
+* **Model**: ``LagrangianGP`` with viscous dissipation and, as prior, the PCC Galerkin model
+  (:class:`drake_pigp.plants.soft_chain.PCCGalerkinModel`: ``M0(q_r) = J^T M(J q_r) J`` of the chain,
+  its Christoffel ``C0``, ``K_r q``, ``D_r qd``). The L-GP of this project learns the elastic
+  energy as the potential ``G(q)`` (no gravity here), conditioned on ``V(0) = 0``,
+  ``grad V(0) = 0`` (the straight arm is the equilibrium).
+
+  *Why this prior and the Σ_T bound* (the earlier version used the constant ``M0(0)`` of the
+  linearised PCC model and an unbounded fit, and its ``M̂`` was indefinite along 100 % of the
+  step, so the resimulation diverged after 0.03 s): the reduced inertia is tiny next to the
+  stiffness/damping torques and badly conditioned (``λ(M0) ≈ 1e-4 … 0.32``), while 24 samples of
+  a step identify it only weakly. The unbounded kinetic GP then fits the torques with a
+  correction ``M̃`` of ~1e-3, ten times the prior's smallest eigenvalue, in the direction that
+  makes ``M̂`` indefinite. Fix: (c) a prior that is PD at every ``q`` and right in shape (the
+  Galerkin mass matrix, which also follows the curling arm), and (a) the kinetic GP's variance
+  tied to the prior: ``diag Σ_T ≤ (λ_min(M0(0)) / 2)²`` (``LagrangianGP.fit(bounds=...)``), i.e.
+  the GP may move ``M̂`` by about half the prior's smallest inertia eigenvalue. The bound
+  ``(0.5 M0_ii)²`` of the ±50 % prior error was tried and is not enough here (``M̂`` not PD at 11 %
+  of the step, resimulation diverging at 0.7 s), because ``M0`` is so badly conditioned that an
+  entrywise 50 % change already makes it indefinite. With the bound the torque model still
+  learns (held-out torque error below the Galerkin prior's) through its potential and dissipation.
 * **Resimulation**: ``LagrangianGPDynamics`` of the learned model in a Drake ``Simulator`` under the
   same step, against the reduced ground truth: ``resim_rms`` (rad, RMS over time and segments).
 * **Control**: ``AugmentedPDController`` on the learned model, on the full 100-link chain (state fed
   back through ``P``, torque applied through ``P^T``), tracking ``q_d,i(t) = A_i (1 - cos(w t))``;
-  compared with the same law on the prior model and with the same PD gains without a model
+  compared with the same law on the Galerkin prior and with the same PD gains without a model
   (``tau = -K_p e - K_d edot``). Gains ``K_p = 2 N m/rad``, ``K_d = 0.1 N m s/rad``: the feedback is
   explicit on the discrete chain and ``K_d = 0.4`` already destabilises its link-level modes.
+
+Measured (``python -m diagrams.soft_robot --out out/soft_robot``, seed 0, this 2-core machine):
+``M̂ ≻ 0`` at 100 % of the step (min eigenvalue 1.03e-4, the prior's 1.03e-4); held-out torque
+RMS 0.032 N m (Galerkin prior 0.150, linear PCC 1.29); ``resim_rms`` 0.189 rad over the 3 s step
+whose segments bend to ~2.5 rad (Galerkin prior 0.237, linear PCC 1.100). Tracking on the
+100-link chain (RMS for t ≥ 2 s): L-GP 0.184 rad, Galerkin prior 0.077, PD only 0.356 — the
+learned model beats model-free PD but *not* its own prior here: the reference returns the first
+two segments to ``q_r = 0`` at speed, a region the step data never visits, where the learned
+potential/dissipation corrections are extrapolations.
 
     python -m diagrams.soft_robot --out out/soft_robot
 """
@@ -237,20 +262,23 @@ class LinearPCCModel:
 
 
 def fit_soft_lgp(train, prior, *, seed=0):
-    """The L-GP of the soft arm: prior :class:`LinearPCCModel`, viscous dissipation, known noise.
+    """The L-GP of the soft arm: prior the PCC Galerkin model, viscous dissipation, known noise.
 
     The torque noise is fixed at its known ``0.01 N m`` and the acceleration noise at 0 (the
-    accelerations are the simulator's); the hyperparameter search starts from lengthscales of
-    2 rad and a kinetic scale of half the prior's inertia (``Sigma_T`` ~ (M0 / 2)^2).
+    accelerations are the simulator's). The kinetic GP is bounded to ``diag Σ_T ≤ (λ_min(M0(0))/2)²``
+    (``LagrangianGP.fit(bounds=...)``): its posterior correction of ``M̂`` then stays a fraction of
+    the prior's smallest inertia eigenvalue, so ``M̂ = M0(q) + M̃(q)`` inherits the prior's
+    positive definiteness (module docstring: why the unbounded fit does not).
     """
     from drake_pigp.models import LagrangianGP
 
-    s = np.sqrt(np.diag(prior.M0))
+    M00 = prior.mass_matrix(np.zeros(NUM_SEGMENTS))
+    hi = (0.5 * np.linalg.eigvalsh(M00).min()) ** 2
     initial = {"len_T": np.full(NUM_SEGMENTS, 2.0), "len_G": np.full(NUM_SEGMENTS, 2.0), "var_G": 1.0,
-               "Sigma_T": 0.25 * np.outer(s, s) * (0.5 * np.eye(NUM_SEGMENTS) + 0.5)}
+               "Sigma_T": 0.25 * hi * (0.5 * np.eye(NUM_SEGMENTS) + 0.5)}
     return LagrangianGP.fit(train["q"], train["v"], train["vdot"], train["tau"], prior=prior,
                             dissipation="viscous", seed=seed, torque_noise=NOISE, accel_noise=0.0,
-                            restarts=1, maxiter=100, initial=initial)
+                            restarts=1, maxiter=100, initial=initial, bounds={"Sigma_T": (None, hi)})
 
 
 def tracking_reference(amplitude, omega):
@@ -298,7 +326,10 @@ def run(duration=8.0, seed=0, *, step_duration=3.0, num_samples=24, kp=2.0, kd=0
         step, train = step_training_data(step_duration, num_samples, seed=seed)
     figures["step_sim_time_s"] = t_step.seconds
     progress(f"fitting the L-GP on {num_samples} samples ...")
-    prior = LinearPCCModel()
+    from drake_pigp.plants.soft_chain import PCCGalerkinModel
+
+    prior = PCCGalerkinModel(NUM_LINKS, NUM_SEGMENTS)
+    linear = LinearPCCModel()
     with Timer() as t_fit:
         model = fit_soft_lgp(train, prior, seed=seed)
     figures["fit_time_s"] = t_fit.seconds
@@ -309,15 +340,19 @@ def run(duration=8.0, seed=0, *, step_duration=3.0, num_samples=24, kp=2.0, kd=0
     args = (step["x_r"][held, :NUM_SEGMENTS], step["x_r"][held, NUM_SEGMENTS:], step["vdot_r"][held])
     tau_true = step["tau_r"][held]
     figures["heldout_torque_rms_lgp"] = float(np.sqrt(np.mean((model.inverse_dynamics(*args)[0] - tau_true) ** 2)))
-    tau_prior = np.stack([prior.inverse_dynamics(*row)[0] for row in zip(*args)])
-    figures["heldout_torque_rms_prior"] = float(np.sqrt(np.mean((tau_prior - tau_true) ** 2)))
-    eig = np.array([np.linalg.eigvalsh(model.mass_matrix(q)).min() for q in step["x_r"][held, :NUM_SEGMENTS]])
+    for name, m in (("prior", prior), ("linear", linear)):
+        tau_m = np.stack([m.inverse_dynamics(*row)[0] for row in zip(*args)])
+        figures[f"heldout_torque_rms_{name}"] = float(np.sqrt(np.mean((tau_m - tau_true) ** 2)))
+    # M^ along the whole logged step response (every 10 ms, t = 0 included)
+    eig = np.array([np.linalg.eigvalsh(model.mass_matrix(q)).min() for q in step["x_r"][::10, :NUM_SEGMENTS]])
     figures["mass_matrix_pd_fraction"] = float(np.mean(eig > 0))
     figures["mass_matrix_min_eig"] = float(eig.min())
+    figures["prior_mass_matrix_min_eig"] = float(min(np.linalg.eigvalsh(prior.mass_matrix(q)).min()
+                                                     for q in step["x_r"][::10, :NUM_SEGMENTS]))
 
     progress("resimulating the step with the learned model and with the prior ...")
     resims = {}
-    for name, m in (("", model), ("_prior", prior)):
+    for name, m in (("", model), ("_prior", prior), ("_linear", linear)):
         t_re, x_re = resimulate(m, step_duration, np.full(NUM_SEGMENTS, STEP))
         resims[name] = (t_re, x_re)
         truth_on_re = np.stack([np.interp(t_re, step["t"], step["x_r"][:, i]) for i in range(NUM_SEGMENTS)], 1)
@@ -349,6 +384,7 @@ def run(duration=8.0, seed=0, *, step_duration=3.0, num_samples=24, kp=2.0, kd=0
         figures[f"control_sim_time_s_{name}"] = t_ctl.seconds
         runs[name] = (log, q_d)
     return figures, {"step": step, "train": train, "resim": (t_re, x_re), "resim_prior": resims["_prior"],
+                     "resim_linear": resims["_linear"],
                      "control": runs}
 
 
@@ -360,7 +396,9 @@ def plot_resimulation(series):
         ax.plot(step["t"], step["x_r"][:, i], "k", lw=2, label="100-link chain (reduced)")
         ax.plot(t_re, x_re[:, i], "C1--", lw=1.5, label="L-GP resimulation")
         t_p, x_p = series["resim_prior"]
-        ax.plot(t_p, x_p[:, i], "C2:", lw=1.2, label="prior (linear PCC) resimulation")
+        ax.plot(t_p, x_p[:, i], "C2:", lw=1.2, label="prior (PCC Galerkin) resimulation")
+        t_l, x_l = series["resim_linear"]
+        ax.plot(t_l, x_l[:, i], "C3-.", lw=0.9, label="linear PCC resimulation")
         ax.plot(train["t"], train["q"][:, i], "C0o", ms=4, label="training samples (D = 24)")
         ax.set_ylabel(f"q_r{i + 1} (rad)")
     axes[0, 0].set_title("1 N m step response: reduced coordinates, ground truth vs L-GP resimulation")

@@ -102,3 +102,43 @@ def test_bad_inputs_are_refused():
         make_soft_chain_plant(num_links=4, stiffness=-1.0)
     with pytest.raises(ValueError, match="num_links"):
         make_soft_chain_plant(num_links=0)
+
+
+@pytest.fixture(scope="module")
+def galerkin():
+    from drake_pigp.plants.soft_chain import PCCGalerkinModel
+
+    return PCCGalerkinModel(100, 4)
+
+
+@settings(max_examples=8, deadline=None)
+@given(arrays(float, 4, elements=finite), arrays(float, 4, elements=finite))
+def test_galerkin_model_is_the_chain_on_pcc_shapes(galerkin, chain, q_r, v_r):
+    plant, context, full = chain
+    q, v = PCC.expand(q_r), PCC.expand(v_r)
+    J = PCC.J
+    # M_r = J^T M J, b_r = J^T C(q, J v_r) J v_r, g_r = K_r q_r, tau_f,r = D_r v_r (virtual work)
+    M = galerkin.mass_matrix(q_r)
+    np.testing.assert_allclose(M, J.T @ full.mass_matrix(q) @ J, atol=1e-12)
+    assert np.all(np.linalg.eigvalsh(M) > 0)
+    np.testing.assert_allclose(galerkin.bias_term(q_r, v_r), J.T @ full.bias_term(q, v), atol=1e-10)
+    np.testing.assert_allclose(galerkin.gravity(q_r), 0.4 * q_r, atol=1e-12)  # K_r = k / 25, no gravity
+    np.testing.assert_allclose(galerkin.dissipation(q_r, v_r), 0.04 * v_r, atol=1e-15)
+    # the polarised Christoffel matrix: C v = b, and dM/dt - 2C skew (dM/dt by central differences
+    # along v_r; step 1e-5 gives ~1e-10 truncation error on entries of order 0.1)
+    C = galerkin.coriolis_matrix(q_r, v_r)
+    np.testing.assert_allclose(C @ v_r, galerkin.bias_term(q_r, v_r), atol=1e-10)
+    h = 1e-5
+    Mdot = (galerkin.mass_matrix(q_r + h * v_r) - galerkin.mass_matrix(q_r - h * v_r)) / (2 * h)
+    N = Mdot - 2 * C
+    np.testing.assert_allclose(N, -N.T, atol=1e-7 * max(1.0, np.abs(Mdot).max()))
+    # forward and inverse dynamics are inverse to each other
+    tau, _ = galerkin.inverse_dynamics(q_r, v_r, v_r)
+    np.testing.assert_allclose(galerkin.forward_dynamics(q_r, v_r, tau), v_r, rtol=1e-6, atol=1e-6)
+
+
+def test_galerkin_model_refuses_bad_states(galerkin):
+    with pytest.raises(ValueError, match="q_r"):
+        galerkin.mass_matrix(np.zeros(3))
+    with pytest.raises(ValueError, match="q_r"):
+        galerkin.mass_matrix(np.array([0.0, np.nan, 0.0, 0.0]))

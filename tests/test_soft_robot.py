@@ -44,11 +44,24 @@ def test_diagram_smoke(tmp_path):
 
     sr.main(["--duration", "1.0", "--step-duration", "1.0", "--out", str(tmp_path)])
     data = json.loads((tmp_path / "soft_robot.json").read_text())
-    assert "resim_rms" in data and "resim_rms_prior" in data
-    for key in ("train_torque_rms", "heldout_torque_rms_lgp", "resim_rms_prior", "control_rms_pd",
-                "control_rms_prior", "fit_time_s"):
-        assert data[key] is not None and np.isfinite(data[key])
-    # the learned model explains the step's torques far better than the linear prior it starts from
+    for key in ("resim_rms", "resim_rms_prior", "resim_rms_linear", "train_torque_rms", "heldout_torque_rms_lgp",
+                "control_rms_lgp", "control_rms_prior", "control_rms_pd", "fit_time_s"):
+        assert data[key] is not None and np.isfinite(data[key]), key
+    # M^ stays positive definite along the whole logged step (the bounded kinetic GP on the PD
+    # Galerkin prior); its smallest eigenvalue stays within a factor 2 of the prior's (the bound
+    # lets the GP move M^ by about half the prior's smallest eigenvalue)
+    assert data["mass_matrix_pd_fraction"] == 1.0
+    assert data["mass_matrix_min_eig"] > 0.5 * data["prior_mass_matrix_min_eig"]
+    # the learned model resimulates the whole step ...
+    assert data["resim_time_reached_s"] == pytest.approx(1.0)
+    # ... closer than its prior and far closer than the linear PCC model (measured 0.13 / 0.32 /
+    # 0.84 rad), and within 10 % of the 2.5 rad bend each segment settles to
+    assert data["resim_rms"] < data["resim_rms_prior"] < data["resim_rms_linear"]
+    assert data["resim_rms"] < 0.1 * 2.5
+    # the learned model explains the step's torques far better than its priors
     assert data["heldout_torque_rms_lgp"] < 0.5 * data["heldout_torque_rms_prior"]
+    assert data["heldout_torque_rms_prior"] < data["heldout_torque_rms_linear"]
+    # model-based tracking beats model-free PD on the chain (measured 0.07 vs 0.34 rad)
+    assert data["control_rms_lgp"] < 0.5 * data["control_rms_pd"]
     assert (tmp_path / "soft_robot_resimulation.png").exists()
     assert (tmp_path / "soft_robot_control.png").exists()

@@ -44,7 +44,7 @@ from pydrake.multibody.tree import (
     SpatialInertia,
 )
 
-__all__ = ["make_soft_chain_plant", "PiecewiseConstantCurvature"]
+__all__ = ["make_soft_chain_plant", "PiecewiseConstantCurvature", "PCCGalerkinModel"]
 
 
 def _positive(value, name, allow_zero=False):
@@ -218,3 +218,77 @@ class PiecewiseConstantCurvature:
             raise ValueError(f"q_r: expected a single state ({self.num_segments},), found {q_r.shape}")
         plant.SetPositions(context, self.expand(q_r))
         return self.J.T @ plant.CalcMassMatrix(context) @ self.J
+
+
+class PCCGalerkinModel:
+    """The PCC (Galerkin) reduced model of a soft chain, in the model protocol (float NumPy).
+
+    On the PCC shapes ``q = J q_r`` the chain's Lagrangian gives (virtual work, ``J`` constant)::
+
+        M_r(q_r) = J^T M(J q_r) J,   C_r(q_r, v_r) = J^T C(J q_r, J v_r) J,
+        g_r(q_r) = K_r q_r (+ J^T g(J q_r) with gravity),   tau_f,r = D_r v_r.
+
+    ``C_r`` is the Christoffel matrix of ``M_r`` (``dM_r/dt - 2 C_r = J^T (dM/dt - 2C) J`` is skew).
+    Drake gives ``C(q, v) v`` (``CalcBiasTerm``); the matrix follows *exactly* by polarisation of
+    that quadratic form (the Christoffel symbols are symmetric in their last two indices, so
+    ``C(v) w = C(w) v`` and ``C(v) w = 1/2 [b(v + w) - b(v) - b(w)]`` with ``b(v) = C(v) v``).
+
+    The chain's own dynamics are not exactly PCC (uniform segment torques bend it into arcs only
+    statically), so this is a *prior*, not the ground truth: the L-GP learns the rest.
+    """
+
+    def __init__(self, num_links=100, num_segments=4, stiffness=10.0, damping=1.0, **plant_kwargs):
+        self.pcc = PiecewiseConstantCurvature(num_links, num_segments)
+        self.plant = make_soft_chain_plant(num_links, stiffness=stiffness, damping=damping, **plant_kwargs)
+        self.context = self.plant.CreateDefaultContext()
+        self.K = self.pcc.reduced_stiffness(stiffness)
+        self.D = self.pcc.reduced_damping(damping)
+        self.num_dof = int(num_segments)
+        self._J = self.pcc.J
+
+    def _set(self, q_r, v_r=None):
+        q_r = np.asarray(q_r, dtype=float)
+        if q_r.shape != (self.num_dof,) or not np.all(np.isfinite(q_r)):
+            raise ValueError(f"q_r: expected a finite ({self.num_dof},) vector, found shape {q_r.shape}")
+        self.plant.SetPositions(self.context, self._J @ q_r)
+        if v_r is not None:
+            self.plant.SetVelocities(self.context, self._J @ np.asarray(v_r, dtype=float))
+
+    def _bias(self, v_r):
+        self.plant.SetVelocities(self.context, self._J @ v_r)
+        return self._J.T @ self.plant.CalcBiasTerm(self.context)
+
+    def mass_matrix(self, q):
+        self._set(q)
+        return self._J.T @ self.plant.CalcMassMatrix(self.context) @ self._J
+
+    def bias_term(self, q, v):
+        self._set(q, v)
+        return self._J.T @ self.plant.CalcBiasTerm(self.context)
+
+    def coriolis_matrix(self, q, v):
+        self._set(q)
+        v = np.asarray(v, dtype=float)
+        b_v = self._bias(v)
+        C = np.empty((self.num_dof, self.num_dof))
+        for j in range(self.num_dof):
+            e = np.zeros(self.num_dof)
+            e[j] = 1.0
+            C[:, j] = 0.5 * (self._bias(v + e) - b_v - self._bias(e))
+        return C
+
+    def gravity(self, q):
+        self._set(q)
+        g = -self._J.T @ self.plant.CalcGravityGeneralizedForces(self.context)
+        return self.K @ np.asarray(q, dtype=float) + g
+
+    def dissipation(self, q, v):
+        return self.D @ np.asarray(v, dtype=float)
+
+    def inverse_dynamics(self, q, v, vdot):
+        tau = self.mass_matrix(q) @ vdot + self.bias_term(q, v) + self.gravity(q) + self.dissipation(q, v)
+        return tau, np.zeros((self.num_dof, self.num_dof))
+
+    def forward_dynamics(self, q, v, tau):
+        rhs = np.asarray(tau, dtype=float) - self.bias_term(q, v) - self.gravity(q) - self.dissipation(q, v)
+        return np.linalg.solve(self.mass_matrix(q), rhs)
