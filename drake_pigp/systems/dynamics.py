@@ -13,9 +13,8 @@ It is a ``TemplateSystem`` over ``float`` and ``AutoDiffXd`` so that Drake's ``L
 ``LinearQuadraticRegulator`` and ``DirectCollocation`` work on a learned model. For
 ``AutoDiffXd`` the derivative of ``vdot`` is propagated by the chain rule with the Jacobians
 ``(dvdot/dq, dvdot/dv, dvdot/dtau)`` of :func:`forward_dynamics_jacobian_fn`: the model's own
-``forward_dynamics_jacobian``, or its ``inverse_dynamics_jacobian`` through the implicit function
-theorem, or JAX ``jacfwd`` (of a ``LagrangianGP``'s posterior-mean pieces, or of a JAX
-``forward_dynamics_jax``).
+``forward_dynamics_jacobian``, or its public ``inverse_dynamics_jacobian`` through the implicit
+function theorem, or JAX ``jacfwd`` of a JAX ``forward_dynamics_jax``.
 
 A non-finite ``tau``/``tau_ext`` does not stop a simulation: the last finite input is held, a
 warning is logged once and ``"status"`` reads ``[1, count]`` (``[0, count]`` when finite).
@@ -39,20 +38,17 @@ def forward_dynamics_jacobian_fn(model):
     In order of preference:
 
     1. ``model.forward_dynamics_jacobian`` (e.g. ``MultibodyModel``: Drake AutoDiffXd);
-    2. ``model.inverse_dynamics_jacobian(q, v, vdot) -> (dtau/dq, dtau/dv)`` through the implicit
-       function theorem on ``tau = ID(q, v, vdot)``: ``dvdot/dtau = M^{-1}``,
-       ``dvdot/d(q, v) = -M^{-1} dID/d(q, v)`` at ``vdot = FD(q, v, tau)``;
-    3. a ``LagrangianGP`` without either: JAX ``jacfwd`` of its GP posterior-mean pieces plus its
-       prior's ``inverse_dynamics_jacobian`` (then route 2);
-    4. JAX ``jacfwd`` of ``model.forward_dynamics_jax`` (a JAX function), else of
+    2. ``model.inverse_dynamics_jacobian(q, v, vdot) -> (dtau/dq, dtau/dv)`` (e.g. the public
+       ``LagrangianGP.inverse_dynamics_jacobian``: JAX for the GP part, Drake AutoDiffXd for its
+       prior) through the implicit function theorem on ``tau = ID(q, v, vdot)``:
+       ``dvdot/dtau = M^{-1}``, ``dvdot/d(q, v) = -M^{-1} dID/d(q, v)`` at ``vdot = FD(q, v, tau)``;
+    3. JAX ``jacfwd`` of ``model.forward_dynamics_jax`` (a JAX function), else of
        ``model.forward_dynamics`` when it traces under JAX.
     """
     if callable(getattr(model, "forward_dynamics_jacobian", None)):
         return model.forward_dynamics_jacobian
     id_jac = getattr(model, "inverse_dynamics_jacobian", None)
-    if not callable(id_jac):
-        id_jac = _lagrangian_gp_inverse_dynamics_jacobian(model)
-    if id_jac is not None:
+    if callable(id_jac):
         evaluator = model.compile() if callable(getattr(model, "compile", None)) else model
 
         def implicit(q, v, tau):
@@ -81,50 +77,6 @@ def forward_dynamics_jacobian_fn(model):
         return np.asarray(Jq), np.asarray(Jv), np.asarray(Jt)
 
     return jacobian
-
-
-def _lagrangian_gp_inverse_dynamics_jacobian(model):
-    """``(dtau/dq, dtau/dv)`` of a ``LagrangianGP``'s posterior mean torque, or None.
-
-    Stop-gap until ``LagrangianGP`` exposes ``inverse_dynamics_jacobian`` itself: the GP part
-    ``M~(q) vdot + C~(q, v) v + g~(q) + tau~_f(q, v)`` is differentiated by ``jax.jacfwd`` of the
-    model's own JAX posterior-mean functions (``drake_pigp.models.lgp``); the prior part by the
-    prior's ``inverse_dynamics_jacobian`` (a ``MultibodyModel``: Drake AutoDiffXd).
-    """
-    try:
-        from drake_pigp.models import lgp as _lgp
-    except ImportError:  # pragma: no cover
-        return None
-    if not isinstance(model, _lgp.LagrangianGP):
-        return None
-    prior = model.prior
-    if prior is not None and not callable(getattr(prior, "inverse_dynamics_jacobian", None)):
-        return None
-    import jax
-    import jax.numpy as jnp
-
-    jax.config.update("jax_enable_x64", True)
-    p, tr = model._p, model._tr
-    kind, with_gradient = model.dissipation_kind, model.equilibrium
-
-    def torque_gp(q, v, a):
-        M = _lgp._mass_gp(p, tr, q)
-        dM = jax.jacfwd(lambda x: _lgp._mass_gp(p, tr, x))(q)
-        g = jax.grad(lambda x: _lgp._potential_gp(p, tr, x, with_gradient))(q)
-        return M @ a + _lgp._christoffel(dM, v) @ v + g + _lgp._dissipation_gp(p, tr, kind, q, v)
-
-    jac = jax.jit(jax.jacfwd(torque_gp, argnums=(0, 1)))
-    include_dissipation = kind is not None and callable(getattr(prior, "dissipation", None))
-
-    def inverse_dynamics_jacobian(q, v, vdot):
-        Jq, Jv = (np.asarray(j) for j in jac(jnp.asarray(q), jnp.asarray(v), jnp.asarray(vdot)))
-        if prior is not None:
-            Pq, Pv = prior.inverse_dynamics_jacobian(q, v, vdot,
-                                                     include_dissipation=include_dissipation)
-            Jq, Jv = Jq + Pq, Jv + Pv
-        return Jq, Jv
-
-    return inverse_dynamics_jacobian
 
 
 def _value_and_gradient(x):
