@@ -60,6 +60,24 @@ def breathing_reference(t0, N=HORIZON, h=PERIOD):
     return np.hstack([p, v])  # (N+1, 12)
 
 
+def solve_floor_ms(repeats=300):
+    """Drake's per-``Solve`` overhead floor: OSQP on a 1-variable box QP, pre-created solver."""
+    from pydrake.solvers import MathematicalProgram, OsqpSolver, SolverOptions
+
+    prog = MathematicalProgram()
+    z = prog.NewContinuousVariables(1)
+    prog.AddQuadraticCost(np.eye(1), np.zeros(1), z, is_convex=True)
+    prog.AddBoundingBoxConstraint(-1.0, 1.0, z)
+    solver, options = OsqpSolver(), SolverOptions()
+    options.SetOption(solver.solver_id(), "polishing", 0)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        solver.Solve(prog, None, options)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times) * 1e3)
+
+
 def stats(ms):
     ms = np.asarray(ms)
     return float(np.median(ms)), float(np.percentile(ms, 99)), float(ms.max())
@@ -360,6 +378,16 @@ def main(argv=None):
     run_ours(make_breathing_mpc(solver="clarabel", formulation="sparse"), 20, x0)
     run_sparse = run_ours(make_breathing_mpc(solver="clarabel", formulation="sparse"),
                           args.sparse_steps, x0)
+    # profile of the same steps (a separate pass, so that the timed run carries no probes):
+    # where one step's time goes
+    prof_mpc = make_breathing_mpc()
+    prof_mpc.record_profile = True
+    prof = []
+    for k in range(min(300, args.steps)):
+        t0 = time.perf_counter()
+        prof_mpc.solve(run["x"][k], run["ref"][k])
+        prof.append(np.concatenate([[time.perf_counter() - t0], prof_mpc.profile]))
+    prof = np.median(np.array(prof), 0) * 1e3  # [step, Solve wall, solver own, solver setup]
     sv, iv = violations(run["x"], run["u"])
     # the transient (first 100 steps) and evenly spread steps: where errors are largest
     subset = np.unique(np.concatenate([np.arange(min(50, args.steps)),
@@ -393,6 +421,14 @@ def main(argv=None):
         "breathing_solver": mpc.solver_name, "breathing_formulation": mpc.formulation,
         "breathing_blocks": len(mpc._blocks),
         "breathing_iterations_median": float(np.median(run["iters"])),
+        # medians per step, summed over the six per-axis Solves
+        "profile_step_ms": float(prof[0]),
+        "profile_drake_solve_ms": float(prof[1]),
+        "profile_osqp_own_ms": float(prof[2]),
+        "profile_osqp_setup_ms": float(prof[3]),
+        "profile_drake_conversion_ms": float(prof[1] - prof[2]),
+        "profile_python_updates_ms": float(prof[0] - prof[1]),
+        "profile_solve_floor_ms": float(solve_floor_ms()),
         "breathing_sparse_clarabel_median_ms": stats(run_sparse["ms"])[0],
         "breathing_sparse_clarabel_p99_ms": stats(run_sparse["ms"])[1],
         "breathing_sparse_clarabel_u0_err": sparse_u0_err,

@@ -72,6 +72,11 @@ def make_breathing_mpc(center=None, solver="osqp", solver_options=None, period=P
     and ~20 ms for the sparse program with OSQP (its ADMM needs hundreds to thousands of
     iterations on this badly scaled sparse form: mm positions, DARE terminal weight ~1e5).
     Pass ``formulation="sparse"`` (and ``solver="clarabel"``) for the general program.
+
+    OSQP's solution polishing is off here (``solver_options`` overrides): on this OCP it changed
+    neither the first input's error against the tight solve (2.1e-5 both) nor the constraints
+    beyond 3.6e-8 (closed-loop state violation, against the issue's 1e-6), and with it on OSQP
+    prints "Polishing not needed" to stdout on every solve without active constraints.
     """
     import jax.numpy as jnp
 
@@ -83,12 +88,14 @@ def make_breathing_mpc(center=None, solver="osqp", solver_options=None, period=P
     # weights: 1 mm (or 1 mrad) of error costs 1e-2 per stage, like 1 m/s^2 of acceleration
     Q = np.concatenate([np.full(6, 1e4), np.full(6, 1.0)])
     R = np.full(6, 1e-2)
+    options = {"polishing": 0} if solver == "osqp" else {}
+    options.update(solver_options or {})
     x_lo = np.concatenate([center - P_BOX, -V_MAX])
     x_hi = np.concatenate([center + P_BOX, V_MAX])
     return ModelPredictiveController(
         lambda x, u: Aj @ x + Bj @ u, 12, 6, horizon, period, Q, R,
         x_bounds=(x_lo, x_hi), u_bounds=(-A_MAX, A_MAX), solver=solver,
-        solver_options=solver_options, **kw)
+        solver_options=options, **kw)
 
 
 

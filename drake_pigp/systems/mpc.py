@@ -235,6 +235,9 @@ class ModelPredictiveController(LeafSystem):
             raise TypeError(f"dynamics must be a JAX function (x, u) -> x, found {type(dynamics)}")
         self.nx, self.nu, self.N, self.period = nx, nu, N, float(period)
         self._delay = bool(delay_compensation)
+        #: condensed path: set True to record ``self.profile`` per step (costs a few us)
+        self.record_profile = False
+        self.profile = np.zeros(3)
         self.rti_initial_iterations = rti_initial_iterations
 
         # ---- prediction model x+ = f_d(x, u) ------------------------------------------------
@@ -543,8 +546,18 @@ class ModelPredictiveController(LeafSystem):
         if np.any(self._row_G[~covered] != 0):
             raise AssertionError("condensed blocks couple through constraint rows")
 
+    def _record(self, wall, result):
+        """Profile of one ``Solve`` (``record_profile=True``): wall time, the solver's own time
+        and, for OSQP, its setup time; summed over the blocks of a step in ``self.profile``."""
+        details = result.get_solver_details()
+        own = getattr(details, "run_time", getattr(details, "solve_time", np.nan))
+        setup = getattr(details, "setup_time", 0.0)
+        self.profile += np.array([wall, own, setup])
+
     def _solve_condensed(self, x0, reference, uref):
         nx, nu, N = self.nx, self.nu, self.N
+        if self.record_profile:
+            self.profile = np.zeros(3)  # [Solve wall, solver's own, solver's setup] (s)
         f = (self._F_x @ x0 + self._F_r @ reference.ravel() + self._F_u @ uref.ravel()
              + self._f_w)
         off = self._row_off[0] @ x0 + self._row_off[1]
@@ -557,7 +570,11 @@ class ModelPredictiveController(LeafSystem):
             if blk["con"] is not None:
                 rows = blk["rows"]
                 blk["con"].evaluator().set_bounds(lo[rows], hi[rows])
+            if self.record_profile:
+                t_solve = time.perf_counter()
             result = self._solver.Solve(blk["prog"], blk["guess"], self._options)
+            if self.record_profile:
+                self._record(time.perf_counter() - t_solve, result)
             iterations += self._iterations(result)
             Ub = result.GetSolution()
             if not result.is_success() or not np.all(np.isfinite(Ub)):
