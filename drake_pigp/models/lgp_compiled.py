@@ -8,11 +8,17 @@ elementwise products and ``(N, n) @ (n, N)`` matmuls per call). The formulas are
 
 * ``M̃ = Σ_T ∘ (sym(A) - 1/2 B)``, ``A = Σ_i k_i α_i q̈_iᵀ + Σ_i k_i s_i α_i q̇_iᵀ``,
   ``B = Σ_i k_i t_i q̇_i q̇_iᵀ``, ``s_i = q̇_i·u_i``, ``t_i = α_i·u_i``;
-* ``C̃ q̇ = (d/dt M̃) q̇ - 1/2 ∇_q(q̇ᵀ M̃ q̇)`` (the Christoffel form, contracted with ``q̇``): the
-  directional derivative of ``M̃`` along ``q̇`` and the gradient of the scalar quadratic form, both in
-  closed form — no ``∂M̃`` tensor;
+* ``C̃(q, q̇) w = 1/2 [(∂_q̇ M̃) w + (∂_w M̃) q̇ - ∇_q(q̇ᵀ M̃ w)]`` (the Christoffel form, bilinear and
+  symmetric in ``(q̇, w)``; ``w = q̇`` gives the bias term ``(d/dt M̃) q̇ - 1/2 ∇_q(q̇ᵀ M̃ q̇)``): directional
+  derivatives of ``M̃`` and the gradient of a scalar bilinear form, all in closed form — no ``∂M̃``
+  tensor. :meth:`CompiledLagrangianGP.control_terms` gives ``(M̂, Ĉ(q, q̇) q̇_d, ĝ)`` — the augmented-PD
+  feedforward — from one kernel evaluation;
 * ``g̃ = σ_G² [w_G ∘ Σ_i k_i α_i - Σ_i k_i t_i u_i]`` plus the anchor's virtual observations.
 
+Per call at one state: a ``(r+1, N) @ (N, 3n)`` product for ``k_i, s_i, t_i`` and their directional
+derivatives, one ``(r+1, 3n) @ (3n, N(N+1)/2)`` product against the packed per-sample tensor
+(``sym(α_i q̈_iᵀ), sym(α_i q̇_iᵀ), -1/2 q̇_i q̇_iᵀ``, upper triangles) for ``M̃`` and its derivatives, one
+matvec with the same tensor for the bilinear form, and one ``(2n, N)`` matvec each way for ``g̃``.
 Everything is tested against the JAX model (which uses ``jax.jacfwd`` for ``∂M̃``).
 Single states ``(N,)`` are the fast path; a leading batch axis is accepted and looped over.
 """
@@ -379,16 +385,14 @@ class CompiledLagrangianGP:
 
     def inverse_dynamics(self, q, v, vdot):
         """``(τ̂, Cov τ)``; the mean is NumPy, the covariance goes through the JAX model (not hot path)."""
-        tau = self._batch(lambda q, v, a: (lambda M, Cv, g: M @ a + Cv + g + self._f0(q, v)
-                                           + self._dissipation_gp(q, v))(*self._one_dynamics_terms(q, v)),
-                          ("q", "v", "vdot"), q, v, vdot)
+        tau = self.torque_mean(q, v, vdot)
         return tau, self.model.torque_variance(q, v, vdot)
 
     def torque_mean(self, q, v, vdot):
         """``τ̂ = M̂ q̈ + Ĉ q̇ + ĝ + τ̂_f`` only (NumPy)."""
         def one(q, v, a):
-            M, Cv, g = self._one_dynamics_terms(q, v)
-            return M @ a + Cv + g + self._f0(q, v) + self._dissipation_gp(q, v)
+            M, Cv, g = self._one_terms(q, v)
+            return M @ a + Cv + g + self._one_dissipation(q, v)
         return self._batch(one, ("q", "v", "vdot"), q, v, vdot)
 
     def torque_variance(self, q, v, vdot):
@@ -396,8 +400,8 @@ class CompiledLagrangianGP:
 
     def forward_dynamics(self, q, v, tau):
         def one(q, v, tau):
-            M, Cv, g = self._one_dynamics_terms(q, v)
-            return np.linalg.solve(M, tau - Cv - g - self._f0(q, v) - self._dissipation_gp(q, v))
+            M, Cv, g = self._one_terms(q, v)
+            return np.linalg.solve(M, tau - Cv - g - self._one_dissipation(q, v))
         return self._batch(one, ("q", "v", "tau"), q, v, tau)
 
     def __repr__(self):
