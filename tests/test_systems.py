@@ -337,17 +337,23 @@ def test_adaptive_gain_formula_and_fallback(model):
     obs = MomentumObserver(VarianceModel(model), 5.0, adaptive=True, reference_std=0.5)
     assert obs.adaptive
     est = obs.GetOutputPort("tau_ext_estimate").get_index()
-    assert obs.HasDirectFeedthrough(obs.GetInputPort("tau").get_index(), est)
+    # the sample-and-hold gain is a discrete state: no feedthrough from "tau"
+    assert not obs.HasDirectFeedthrough(obs.GetInputPort("tau").get_index(), est)
     ctx = obs.CreateDefaultContext()
     x = np.r_[0.7, 0.2, 0.3, 0.4]
     obs.GetInputPort("state").FixValue(ctx, x)
     obs.GetInputPort("tau").FixValue(ctx, np.zeros(2))
-    # K_O = K_0 (I + Σ/σ_ref²)^{-1} = 5 / (1 + (0.1 + 0.49) / 0.25) per joint.
+    ctx.SetDiscreteState(obs.EvalUniquePeriodicDiscreteUpdate(ctx))
+    # K_O = K_0 (I + D^-1 Σ D^-1)^{-1} = 5 / (1 + (0.1 + 0.49) / 0.25) per joint.
     np.testing.assert_allclose(obs.GetOutputPort("gain").Eval(ctx),
                                5.0 / (1 + 0.59 / 0.25) * np.ones(2), rtol=1e-12)
     with pytest.warns(UserWarning, match="falls back"):
         static = MomentumObserver(model, 5.0, adaptive=True)
     assert not static.adaptive
+    with pytest.raises(ValueError, match="reference_std"):
+        MomentumObserver(VarianceModel(model), 5.0, adaptive=True, reference_std=-1.0)
+    with pytest.raises(ValueError, match="training inputs"):  # "auto" needs a learned model's data
+        MomentumObserver(VarianceModel(model), 5.0, adaptive=True)
     # With σ_ref = 1e3 N m, Σ/σ_ref² < 1e-5 along the run: the adaptive observer reproduces
     # the static first-order lag to ~1e-5 relative.
     times = np.array([0.2, 0.6])
@@ -355,6 +361,42 @@ def test_adaptive_gain_formula_and_fallback(model):
                                         reference_std=1e3), np.r_[1.0, 0.5], 0.6, times)
     np.testing.assert_allclose(r, (1 - np.exp(-5.0 * times))[:, None] * np.r_[1.0, 0.5],
                                atol=1e-5)
+
+
+def test_adaptive_observer_recovers_constant_torque_under_varying_gain(model):
+    # σ_ref = 0.5: the gain varies between ~1.4 and ~3.5 1/s with q_1 along the run; between
+    # updates dr/dt = K_k (tau_ext - r) exactly, so r -> tau_ext with rate >= ~1.4 1/s:
+    # after 8 s the lag left is <= e^{-11} ~ 2e-5 of |tau_ext|.
+    tau_ext = np.r_[1.0, -0.5]
+    obs = MomentumObserver(VarianceModel(model), 5.0, adaptive=True, reference_std=0.5)
+    r = _observer_loop(obs, tau_ext, 8.0, np.array([8.0]))
+    np.testing.assert_allclose(r[-1], tau_ext, atol=1e-4)
+
+
+def test_adaptive_residual_is_continuous_across_a_gain_change(model):
+    obs = MomentumObserver(VarianceModel(model), 5.0, adaptive=True, reference_std=0.5)
+    ctx = obs.CreateDefaultContext()
+    x = np.r_[0.7, 0.2, 0.3, 0.4]
+    obs.GetInputPort("state").FixValue(ctx, x)
+    obs.GetInputPort("tau").FixValue(ctx, np.zeros(2))
+    ctx.SetContinuousState(np.r_[0.05, -0.02])  # p - p^ != 0
+    port = obs.GetOutputPort("tau_ext_estimate")
+    e = model.mass_matrix(x[:2]) @ x[2:] - np.r_[0.05, -0.02]
+    r0 = port.Eval(ctx).copy()
+    np.testing.assert_allclose(r0, 5.0 * e, atol=1e-14)  # K_0 (p - p^) before the first update
+    for q1 in (0.7, 0.0, 1.5):  # three gain changes (K = 5 -> 1.49 -> 2.86 -> 0.49 per joint)
+        x[0] = q1
+        obs.GetInputPort("state").FixValue(ctx, x)
+        r_before = port.Eval(ctx).copy()
+        gain_before = obs.GetOutputPort("gain").Eval(ctx).copy()
+        ctx.SetDiscreteState(obs.EvalUniquePeriodicDiscreteUpdate(ctx))
+        gain_after = obs.GetOutputPort("gain").Eval(ctx)
+        assert np.all(np.abs(gain_after - gain_before) > 0.3)  # the gain did change
+        # r = K (p - p^) - o is continuous: the offset absorbs (K_new - K_old)(p - p^)
+        np.testing.assert_allclose(port.Eval(ctx), r_before, atol=1e-13)
+        # ... while the algebraic form K(t)(p - p^) would have jumped
+        e_now = model.mass_matrix(x[:2]) @ x[2:] - np.r_[0.05, -0.02]
+        assert np.abs(gain_after * e_now - gain_before * e_now).max() > 0.05
 
 
 def test_direct_collocation_on_learned_dynamics(model):
@@ -430,10 +472,18 @@ def test_lgp_controller_and_adaptive_observer(lgp):
     ctx = obs.CreateDefaultContext()
     obs.GetInputPort("state").FixValue(ctx, x)
     obs.GetInputPort("tau").FixValue(ctx, np.r_[1.0, 0.5])
+    ctx.SetDiscreteState(obs.EvalUniquePeriodicDiscreteUpdate(ctx))
     gain = obs.GetOutputPort("gain").Eval(ctx)
     # K_O = K_0 (I + Σ/σ²)^{-1}: Σ ⪰ 0 so every gain lies in (0, K_0].
     assert np.all(gain > 0) and np.all(gain <= 5.0 + 1e-12)
     K = obs.gain_matrix(x, np.r_[1.0, 0.5])
+    np.testing.assert_allclose(gain, np.diag(K), rtol=1e-12)
+    # "auto": σ_ref,j = median over the training inputs of the posterior std sqrt(Σ_τ,jj)
+    auto = MomentumObserver(lgp, 5.0, adaptive=True)
+    tr = lgp._train_np
+    sig = np.asarray(lgp.torque_variance(tr["q"], tr["v"], tr["a"]))
+    np.testing.assert_allclose(auto.reference_std,
+                               np.median(np.sqrt(np.diagonal(sig, axis1=1, axis2=2)), axis=0), rtol=1e-10)
     qdd = lgp.forward_dynamics(x[:2], x[2:], np.r_[1.0, 0.5])
     sigma = lgp.torque_variance(x[:2], x[2:], qdd)
     np.testing.assert_allclose(K, 5.0 * np.linalg.inv(np.eye(2) + sigma / 0.01), rtol=1e-10)
@@ -456,4 +506,4 @@ def test_adaptive_gain_periodic_update(model):
     np.testing.assert_allclose(obs.GetOutputPort("gain").Eval(ctx),
                                5.0 / (1 + 0.59 / 0.25) * np.ones(2), rtol=1e-12)
     with pytest.raises(ValueError, match="gain_update_period"):
-        MomentumObserver(VarianceModel(model), 5.0, adaptive=True, gain_update_period=0.0)
+        MomentumObserver(VarianceModel(model), 5.0, adaptive=True, reference_std=0.5, gain_update_period=0.0)

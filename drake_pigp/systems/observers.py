@@ -15,17 +15,27 @@ i.e. ``r = K_O [p - p(0) - ∫ (tau_m + C^T qd - g - tau_f + r) dt]``. The conti
 ``Σ_τ = model.torque_variance(q, qd, qdd^)`` is large, the model error that leaks into ``r``
 is large too, so the gain is lowered there::
 
-    K_O(Σ_τ) = K_0 (I + Σ_τ / σ_ref²)^{-1}
+    K_O(Σ_τ) = K_0 (I + D^-1 Σ_τ D^-1)^-1,   D = diag(σ_ref)
 
-(``σ_ref`` = ``reference_std``, N m: where the posterior std is ``σ_ref`` the gain is halved;
-for ``Σ_τ -> 0`` it is ``K_0``). The acceleration at which the covariance is evaluated is the
-model's ``qdd^ = forward_dynamics(q, qd, tau_m)``; hence the adaptive observer has direct
-feedthrough from ``"tau"`` (declared), the static one only from ``"state"`` -- unless
-``gain_update_period`` makes the adaptive gain a periodically updated discrete state (cheaper
-when ``Σ_τ`` is expensive; then no feedthrough from ``"tau"`` either). A model without
-``torque_variance`` (a parametric ``MultibodyModel``) falls back to the static gain. Our
-reading of the slide's ``dr/dt = K_O(Σ_τ)(dp/dt - dp^/dt)``: we keep the algebraic form
-``r = K_O(Σ_τ(t)) (p - p^)``, identical for a constant gain and free of the unmeasured ``dp/dt``.
+(for ``Σ_τ -> 0`` it is ``K_0``; where the posterior std of joint j is ``σ_ref,j`` its gain is
+about halved). ``σ_ref`` (``reference_std``) is a number or (N,) in N m, or ``"auto"`` (default):
+per joint, the median posterior torque std ``sqrt(Σ_τ,jj)`` over (up to 64 evenly spaced of) the
+model's training inputs, so the gain is ~``K_0/2`` at the uncertainty the model has where it was
+trained and lower where it is less sure. The acceleration at which ``Σ_τ`` is evaluated is the
+model's ``qdd^ = forward_dynamics(q, qd, tau_m)``. A model without ``torque_variance`` (a
+parametric ``MultibodyModel``) falls back to the static gain.
+
+*Time-varying gain* (our reading of the slide's ``dr/dt = K_O(Σ_τ)(dp/dt - dp^/dt)``, which has the
+unmeasured ``dp/dt``): the adaptive gain is sample-and-hold, updated every
+``gain_update_period`` (default 10 ms) from the inputs, and ``r`` carries an offset ``o``::
+
+    r = K_k (p - p^) - o,    at each update  o <- o + (K_{k+1} - K_k)(p - p^),
+
+so between updates ``dr/dt = K_k (dp/dt - dp^/dt)`` and across an update ``r`` is continuous:
+exactly the slide's law integrated with a piecewise-constant ``K_O``. (The algebraic form
+``r = K_O(t)(p - p^)`` would jump by ``ΔK (p - p^)`` at every gain change.) ``K_k`` and ``o`` are
+discrete states, so the outputs have no direct feedthrough from ``"tau"``; with an exact model
+``dr/dt = K (tau_ext - r)`` still holds between updates, so a constant ``tau_ext`` is recovered.
 
 Ports: inputs ``"state"`` ``[q; qd]`` (2N), ``"tau"`` motor torque (N); outputs
 ``"tau_ext_estimate"`` ``r`` (N), ``"gain"`` (the N diagonal entries of ``K_O`` in use) and
@@ -45,6 +55,20 @@ from ._protocol import NonFiniteGuard, gain_matrix, resolve_model
 __all__ = ["MomentumObserver"]
 
 
+def _training_inputs(model):
+    """``(q, v, vdot)`` training inputs of a learned model, or None (for ``reference_std="auto"``).
+
+    A model may provide ``training_inputs()``; a ``LagrangianGP`` keeps them as ``_train_np``.
+    """
+    fn = getattr(model, "training_inputs", None)
+    if callable(fn):
+        return fn()
+    tr = getattr(model, "_train_np", None)
+    if isinstance(tr, dict) and all(k in tr for k in ("q", "v", "a")):
+        return tr["q"], tr["v"], tr["a"]
+    return None
+
+
 class MomentumObserver(LeafSystem):
     """Generalized-momentum observer (see the module docstring).
 
@@ -53,14 +77,12 @@ class MomentumObserver(LeafSystem):
         optionally ``dissipation``, ``torque_variance``, ``compile``).
       gain: ``K_0``, a scalar, (N,) diagonal or (N, N) matrix (1/s).
       adaptive: use the Σ-adaptive gain when the model has ``torque_variance``.
-      reference_std: ``σ_ref`` in N m for the adaptive gain (default 0.1).
-      gain_update_period: None (default): the adaptive gain is evaluated at every call; a
-        period ``T_s`` in s: it is a discrete state updated every ``T_s`` from the inputs (a
-        posterior covariance can cost milliseconds), and the outputs then have no direct
-        feedthrough from ``"tau"``.
+      reference_std: ``σ_ref`` in N m for the adaptive gain: ``"auto"`` (default, the median
+        posterior std over the model's training inputs), a positive number or (N,) array.
+      gain_update_period: the adaptive gain's sample-and-hold period in s (default 0.01).
     """
 
-    def __init__(self, model, gain, adaptive=False, *, reference_std=0.1, gain_update_period=None):
+    def __init__(self, model, gain, adaptive=False, *, reference_std="auto", gain_update_period=0.01):
         super().__init__()
         self._evaluator, n = resolve_model(model, required=("mass_matrix", "gravity",
                                                             "coriolis_matrix"))
@@ -70,10 +92,6 @@ class MomentumObserver(LeafSystem):
         if not np.all(np.linalg.eigvals(self._k0).real > 0):
             raise ValueError(f"gain: expected a positive definite K_O, found eigenvalues "
                              f"{np.linalg.eigvals(self._k0)}")
-        reference_std = float(reference_std)
-        if not (np.isfinite(reference_std) and reference_std > 0):
-            raise ValueError(f"reference_std: expected a positive finite std (N m), found {reference_std}")
-        self._inv_ref_var = 1.0 / reference_std**2
         self._variance = getattr(self._evaluator, "torque_variance", None)
         if self._variance is None:
             self._variance = getattr(model, "torque_variance", None)
@@ -81,6 +99,10 @@ class MomentumObserver(LeafSystem):
             warnings.warn(f"MomentumObserver: {type(model).__name__} has no torque_variance; "
                           "adaptive=True falls back to the static gain", stacklevel=2)
         self.adaptive = bool(adaptive) and self._variance is not None
+        self.reference_std = None
+        if self.adaptive:
+            self.reference_std = self._reference_std(model, reference_std)
+            self._inv_ref = 1.0 / self.reference_std
         self._dissipation = getattr(self._evaluator, "dissipation", None)
         self._guard = NonFiniteGuard("MomentumObserver")
         self._last_x = np.zeros(2 * n)
@@ -91,15 +113,15 @@ class MomentumObserver(LeafSystem):
         self._tau_port = self.DeclareVectorInputPort("tau", n)
         prereq = {self.xc_ticket(), self.input_port_ticket(self._state_port.get_index())}
         self._periodic = None
-        if self.adaptive and gain_update_period is not None:
-            period = float(gain_update_period)
+        if self.adaptive:
+            period = float(gain_update_period) if gain_update_period is not None else float("nan")
             if not (np.isfinite(period) and period > 0):
-                raise ValueError(f"gain_update_period: expected a positive period (s), found {period}")
-            self._periodic = self.DeclareDiscreteState(self._k0.reshape(-1))
+                raise ValueError(f"gain_update_period: expected a positive period (s), found {gain_update_period}")
+            self.gain_update_period = period
+            # discrete state: [vec(K_k) (N*N); offset o (N)]
+            self._periodic = self.DeclareDiscreteState(np.r_[self._k0.reshape(-1), np.zeros(n)])
             self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update_gain)
             prereq.add(self.xd_ticket())
-        elif self.adaptive:
-            prereq.add(self.input_port_ticket(self._tau_port.get_index()))
         self.DeclareVectorOutputPort("tau_ext_estimate", n, self._calc_estimate,
                                      prerequisites_of_calc=prereq)
         self.DeclareVectorOutputPort("gain", n, self._calc_gain, prerequisites_of_calc=prereq)
@@ -107,6 +129,30 @@ class MomentumObserver(LeafSystem):
             "status", 2, self._calc_status,
             prerequisites_of_calc={self.input_port_ticket(self._state_port.get_index()),
                                    self.input_port_ticket(self._tau_port.get_index())})
+
+    def _reference_std(self, model, reference_std):
+        n = self._n
+        if isinstance(reference_std, str):
+            if reference_std != "auto":
+                raise ValueError(f"reference_std: expected 'auto', a number or ({n},) N m, found {reference_std!r}")
+            data = _training_inputs(model)
+            if data is None:
+                raise ValueError(f"reference_std='auto': {type(model).__name__} exposes no training inputs "
+                                 "(training_inputs() or a LagrangianGP); pass a number in N m")
+            q, v, a = (np.asarray(x, dtype=float).reshape(-1, n) for x in data)
+            idx = np.unique(np.linspace(0, len(q) - 1, min(64, len(q))).round().astype(int))
+            sigma = np.asarray(self._variance(q[idx], v[idx], a[idx]), dtype=float).reshape(len(idx), n, n)
+            std = np.median(np.sqrt(np.clip(np.diagonal(sigma, axis1=1, axis2=2), 0.0, None)), axis=0)
+            if not np.all(np.isfinite(std) & (std > 0)):
+                raise ValueError(f"reference_std='auto': the model's posterior std at its training inputs is {std}; "
+                                 "pass a positive number in N m")
+            return std
+        std = np.broadcast_to(np.asarray(reference_std, dtype=float), (n,)).copy() \
+            if np.ndim(reference_std) in (0, 1) and np.size(reference_std) in (1, n) else None
+        if std is None or not np.all(np.isfinite(std) & (std > 0)):
+            raise ValueError(f"reference_std: expected a positive finite std (N m), scalar or ({n},), "
+                             f"found {reference_std!r}")
+        return std
 
     @property
     def num_dof(self):
@@ -126,20 +172,15 @@ class MomentumObserver(LeafSystem):
 
     # --- the observer --------------------------------------------------------------------
     def gain_matrix(self, x, tau_m):
-        """``K_O`` (N, N) at state ``x`` and motor torque ``tau_m``."""
+        """``K_O`` (N, N) at state ``x`` and motor torque ``tau_m`` (``K_0`` when not adaptive)."""
         if not self.adaptive:
             return self._k0
         n = self._n
         q, qd = x[:n], x[n:]
         qdd = self._evaluator.forward_dynamics(q, qd, tau_m)
         sigma = np.asarray(self._variance(q, qd, qdd), dtype=float).reshape(n, n)
-        return self._k0 @ np.linalg.inv(np.eye(n) + self._inv_ref_var * sigma)
-
-    def residual(self, x, tau_m, p_hat):
-        """``r = K_O (M^(q) qd - p^)``."""
-        n = self._n
-        p = self._evaluator.mass_matrix(x[:n]) @ x[n:]
-        return self.gain_matrix(x, tau_m) @ (p - p_hat)
+        scaled = self._inv_ref[:, None] * sigma * self._inv_ref[None, :]
+        return self._k0 @ np.linalg.inv(np.eye(n) + scaled)
 
     def _inputs(self, context):
         x = self._state_port.Eval(context)
@@ -152,27 +193,36 @@ class MomentumObserver(LeafSystem):
         x = self._state_port.Eval(context)
         return x if np.all(np.isfinite(x)) else self._last_x
 
-    def _current_gain(self, context):
-        """``K_O`` in use: ``K_0``, the adaptive gain at the inputs, or its held discrete state."""
+    def _held(self, context):
+        """``(K_O, offset)`` in use: ``(K_0, 0)``, or the held adaptive gain and its offset."""
         if not self.adaptive:
-            return self._k0
-        if self._periodic is not None:
-            return context.get_discrete_state(self._periodic).get_value().reshape(self._n, self._n)
-        return self.gain_matrix(*self._inputs(context))
+            return self._k0, 0.0
+        z = context.get_discrete_state(self._periodic).get_value()
+        n = self._n
+        return z[:n * n].reshape(n, n), z[n * n:]
+
+    def _momentum_error(self, context, x):
+        n = self._n
+        p_hat = context.get_continuous_state_vector().CopyToVector()
+        return self._evaluator.mass_matrix(x[:n]) @ x[n:] - p_hat
+
+    def _residual(self, context, x):
+        K, offset = self._held(context)
+        return K @ self._momentum_error(context, x) - offset
 
     def _update_gain(self, context, discrete_state):
-        K = self.gain_matrix(*self._inputs(context))
-        discrete_state.get_mutable_vector(self._periodic).SetFromVector(K.reshape(-1))
+        x, tau = self._inputs(context)
+        K_old, offset = self._held(context)
+        K_new = self.gain_matrix(x, tau)
+        # r = K (p - p^) - o stays continuous: o absorbs the jump (K_new - K_old)(p - p^)
+        offset = offset + (K_new - K_old) @ self._momentum_error(context, x)
+        discrete_state.get_mutable_vector(self._periodic).SetFromVector(np.r_[K_new.reshape(-1), offset])
 
     def _calc_estimate(self, context, output):
-        p_hat = context.get_continuous_state_vector().CopyToVector()
-        x = self._state_input(context)
-        n = self._n
-        p = self._evaluator.mass_matrix(x[:n]) @ x[n:]
-        output.SetFromVector(self._current_gain(context) @ (p - p_hat))
+        output.SetFromVector(self._residual(context, self._state_input(context)))
 
     def _calc_gain(self, context, output):
-        output.SetFromVector(np.diag(self._current_gain(context)).copy())
+        output.SetFromVector(np.diag(self._held(context)[0]).copy())
 
     def _calc_status(self, context, output):
         x, tau = self._state_port.Eval(context), self._tau_port.Eval(context)
@@ -182,9 +232,8 @@ class MomentumObserver(LeafSystem):
     def DoCalcTimeDerivatives(self, context, derivatives):
         n, ev = self._n, self._evaluator
         x, tau = self._inputs(context)
-        p_hat = context.get_continuous_state_vector().CopyToVector()
         q, qd = x[:n], x[n:]
-        r = self._current_gain(context) @ (ev.mass_matrix(q) @ qd - p_hat)
+        r = self._residual(context, x)
         dp_hat = tau - ev.gravity(q) + ev.coriolis_matrix(q, qd).T @ qd + r
         if self._dissipation is not None:
             dp_hat = dp_hat - self._dissipation(q, qd)
