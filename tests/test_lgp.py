@@ -215,6 +215,25 @@ def test_compiled_control_terms_match_model(conservative, dissipative):
         with pytest.raises(ValueError, match="w"):
             fast.control_terms(q, v, np.r_[np.nan, 0.0])
 
+
+def test_compiled_torque_variance_matches_model(conservative, dissipative):
+    """NumPy ``k** - k*ᵀ (K + Σ_n)⁻¹ k*`` (ported kernel, BLAS trsm on the cached Cholesky factor)
+    against the JAX model's ``torque_variance``. Both form the same difference of O(prior-variance)
+    terms, so the error is round-off times that scale: 1e-9 relative to the largest entry (measured
+    ~3e-13 here, ~4e-11 at N = 7, n = 500)."""
+    rng = np.random.default_rng(22)
+    for model in (conservative[0], dissipative[0]):
+        fast = model.compile()
+        q, v, a = rng.uniform(-1.5, 1.5, (3, 6, 2))
+        ref = model.torque_variance(q, v, a)
+        got = fast.torque_variance(q, v, a)  # batched -> looped single states
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-9 * np.max(np.abs(ref)))
+        one = fast.torque_variance(q[0], v[0], a[0])
+        np.testing.assert_allclose(one, ref[0], rtol=0, atol=1e-9 * np.max(np.abs(ref[0])))
+        assert np.array_equal(one, one.T) and np.all(np.linalg.eigvalsh(one) > -1e-12)
+        with pytest.raises(ValueError, match="vdot"):
+            fast.torque_variance(q[0], v[0], np.ones(3))
+
 def test_accuracy_against_drake_ground_truth(dissipative):
     model, true = dissipative
     rng = np.random.default_rng(12)

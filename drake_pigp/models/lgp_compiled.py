@@ -93,6 +93,7 @@ class CompiledLagrangianGP:
         # fast dissipation paths: the prior's (bound method or None) and the viscous GP coefficient
         self._prior_dissipation = (self.prior.dissipation if self.prior is not None and self.dissipation_kind is not None
                                    and callable(getattr(self.prior, "dissipation", None)) else None)
+        self._solve_L = None  # whitening by the Cholesky factor of K + Σ_n (built on first use)
         self._viscous = (np.asarray(p["var_viscous"], dtype=float) * self._sumVAl if self.dissipation_kind == "viscous"
                          else None)
         self._n = n
@@ -395,8 +396,70 @@ class CompiledLagrangianGP:
             return M @ a + Cv + g + self._one_dissipation(q, v)
         return self._batch(one, ("q", "v", "vdot"), q, v, vdot)
 
+    def _torque_blocks(self, q, v, a, Q2, V2, A2):
+        """``Cov(τ(q, v, a), τ(x2_j))`` as (n2, N, N) ``[j, a, b]``: NumPy port, for one query state,
+        of :func:`.lgp_kernels.torque_gram` (kinetic + potential + viscous/Coulomb parts; the
+        variable names follow ``kinetic_torque_gram``)."""
+        p, S, w = self._p, self._Sigma, self._wT
+        d = q - Q2
+        u = d * w
+        k = np.exp(-0.5 * np.einsum("jk,jk->j", d, u))
+        s1 = u @ v
+        s2 = np.einsum("jk,jk->j", V2, u)
+        vWv = V2 @ (v * w)
+        Saa, Sav, Sva, Svv = ((Y * x) @ S for x, Y in ((a, A2), (a, V2), (v, A2), (v, V2)))
+        c9 = np.einsum("jk,jk->j", V2 * v, Svv)
+        e5 = vWv - s1 * s2
+        diag = 0.5 * (Saa + Sav * s2[:, None] - Sva * s1[:, None] + Svv * e5[:, None]) + 0.25 * c9[:, None] * w
+        y_a = 0.5 * (A2 + V2 * s2[:, None])
+        y_v = 0.5 * (-A2 * s1[:, None] + V2 * e5[:, None])
+        hA = -0.5 * V2 * Svv
+        Ls = np.stack([-0.5 * V2 * Sav - s1[:, None] * hA, hA, u, V2 * w - u * s2[:, None], -0.25 * c9[:, None] * u])
+        Rs = np.stack([u, np.broadcast_to(v * w, u.shape), 0.5 * v * Sva, -0.5 * v * Svv, u])
+        K = S * (y_a[:, :, None] * a + y_v[:, :, None] * v) + np.einsum("rja,rjb->jab", Ls, Rs)
+        K = K + diag[:, :, None] * np.eye(self._N)
+        K = k[:, None, None] * K
+        # potential: σ_G² (W_G - u uᵀ) k_G
+        uG = (q - Q2) * self._wG
+        kG = np.exp(-0.5 * np.einsum("jk,jk->j", q - Q2, uG))
+        K = K + self._varG * kG[:, None, None] * (np.diag(self._wG) - uG[:, :, None] * uG[:, None, :])
+        kind = self.dissipation_kind
+        if kind in ("viscous", "viscous_coulomb"):
+            dg = np.asarray(p["var_viscous"]) * v * V2
+            if kind == "viscous_coulomb":
+                dg = dg + np.asarray(p["var_coulomb"]) * np.sign(v) * np.sign(V2)
+            K = K + dg[:, :, None] * np.eye(self._N)
+        return K
+
+    def _one_torque_variance(self, q, v, a):
+        N, n = self._N, self._n
+        Kx = self._torque_blocks(q, v, a, self._Q, self._V, self._A).transpose(1, 0, 2).reshape(N, n * N)
+        ue = self._wG * (q - self._anchor)
+        ke = math.exp(-0.5 * float(ue @ (q - self._anchor)))
+        Ka = (-self._varG * ke * ue)[:, None]
+        if self._eq:
+            Ka = np.concatenate([Ka, self._varG * ke * (np.diag(self._wG) - np.outer(ue, ue))], axis=1)
+        Kss = self._torque_blocks(q, v, a, q[None], v[None], a[None])[0]
+        Z = self._solve_L(np.concatenate([Kx, Ka], axis=1).T)  # the transpose of a C array is Fortran-ordered
+        cov = Kss - Z.T @ Z
+        return 0.5 * (cov + cov.T)
+
     def torque_variance(self, q, v, vdot):
-        return self.model.torque_variance(q, v, vdot)
+        """Posterior covariance of ``τ(q, q̇, q̈)`` (N, N): ``k** - k*ᵀ (K + Σ_n)⁻¹ k*`` in NumPy.
+
+        ``k*`` is the closed-form cross-covariance with the training torques and the anchor's virtual
+        observations, whitened by the model's cached Cholesky factor (one triangular solve with
+        ``N`` right-hand sides). Dissipation kinds other than None/viscous/viscous-Coulomb and the
+        elastic energy go through the JAX model.
+        """
+        if self._SU is not None or self.dissipation_kind not in (None, "viscous", "viscous_coulomb"):
+            return self.model.torque_variance(q, v, vdot)
+        if self._solve_L is None:
+            from scipy.linalg.blas import dtrsm
+
+            L = np.asfortranarray(self.model._cholesky())  # BLAS trsm: L⁻¹ B, B (n_tot, N) Fortran-ordered
+            self._solve_L = lambda B: dtrsm(1.0, L, B, lower=1)
+        return self._batch(self._one_torque_variance, ("q", "v", "vdot"), q, v, vdot)
 
     def forward_dynamics(self, q, v, tau):
         def one(q, v, tau):
