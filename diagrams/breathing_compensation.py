@@ -76,7 +76,12 @@ def make_breathing_mpc(center=None, solver="osqp", solver_options=None, period=P
     OSQP's solution polishing is off here (``solver_options`` overrides): on this OCP it changed
     neither the first input's error against the tight solve (2.1e-5 both) nor the constraints
     beyond 3.6e-8 (closed-loop state violation, against the issue's 1e-6), and with it on OSQP
-    prints "Polishing not needed" to stdout on every solve without active constraints.
+    prints "Polishing not needed" to stdout on every solve without active constraints. Five
+    Ruiz scaling passes instead of OSQP's ten (a cheaper ``osqp_setup``, which Drake's wrapper
+    re-runs on every solve) with eps 3e-7 instead of 1e-6: 1.34-1.43 against 1.48-1.56 ms per
+    step in three interleaved A/B runs of 400 steps, first-input error 2.3e-5 against 2.1e-5,
+    closed-loop state excess 1.6e-7 against 3.6e-8 (scaling 5 at eps 1e-6 gave 8e-5 and 6e-7:
+    too close to the bars).
     """
     import jax.numpy as jnp
 
@@ -88,7 +93,8 @@ def make_breathing_mpc(center=None, solver="osqp", solver_options=None, period=P
     # weights: 1 mm (or 1 mrad) of error costs 1e-2 per stage, like 1 m/s^2 of acceleration
     Q = np.concatenate([np.full(6, 1e4), np.full(6, 1.0)])
     R = np.full(6, 1e-2)
-    options = {"polishing": 0} if solver == "osqp" else {}
+    options = {"polishing": 0, "scaling": 5, "eps_abs": 3e-7, "eps_rel": 3e-7} \
+        if solver == "osqp" else {}
     options.update(solver_options or {})
     x_lo = np.concatenate([center - P_BOX, -V_MAX])
     x_hi = np.concatenate([center + P_BOX, V_MAX])
