@@ -51,17 +51,17 @@ Formulations (``formulation=``; what makes it fast, measured in ``benchmarks/mpc
 
 Measured on the breathing OCP (6 double integrators, N = 30, 2 shared cores under load from
 other jobs; ``python -m benchmarks.mpc``, everything in one run): condensed per axis + warm-started
-OSQP (eps 1e-6) 1.7-1.9 ms median per step, first input within 2.4e-5 of a tight solve, state
-boxes held to 4e-8; the sparse program with Clarabel 3.7 ms in the same run (7.9 ms in a more
-loaded one, where ours took 1.8 ms); sparse + OSQP ~20 ms (ADMM needs hundreds to thousands of
+OSQP (``make_breathing_mpc``'s settings) 1.35 ms median per step, first input within 3.9e-5 of a
+tight solve, state boxes held to 2.1e-7; the sparse program with Clarabel 4.2 ms in the same
+run; sparse + OSQP ~20 ms (ADMM needs hundreds to thousands of
 iterations on the badly scaled sparse form); one condensed program for all axes + OSQP 2.6 ms;
 condensed + Clarabel ~5 ms (0.55-0.8 ms per 30-variable QP whatever its settings). Where one
-step's time goes (``profile_*`` keys; medians, six Solves): OSQP's setup 0.63 ms (Drake's
+step's time goes (``profile_*`` keys; medians, six Solves): OSQP's setup 0.50 ms (Drake's
 wrapper re-runs ``osqp_setup``, i.e. Ruiz scaling and the KKT factorisation, on every ``Solve``:
 Drake issue #10048; only the primal guess is passed on), ADMM iterations 0.46 ms, Drake's
-conversion of the program into OSQP's format 0.21 ms, our Python updates 0.19 ms. Drake's
+conversion of the program into OSQP's format 0.24 ms, our Python updates 0.18 ms. Drake's
 per-``Solve`` floor on an empty 1-variable QP is 0.01 ms; the setup + conversion of six QPs,
-~0.85 ms before the first ADMM iteration, is what keeps this above CasADi's per-axis qpOASES
+~0.75 ms before the first ADMM iteration, is what keeps this above CasADi's per-axis qpOASES
 (0.8 ms; an active-set solver on the dense 30-variable QPs, no per-call factorisation of a
 sparse KKT system) and above issue 5's 1 ms median target
 on this machine. Python's ``gc`` ran no collection during the timed steps (the p99 is load).
