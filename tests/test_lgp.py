@@ -216,13 +216,16 @@ def test_compiled_control_terms_match_model(conservative, dissipative):
             fast.control_terms(q, v, np.r_[np.nan, 0.0])
 
 
-def test_compiled_torque_variance_matches_model(conservative, dissipative):
+def test_compiled_torque_variance_matches_model(conservative, dissipative, truth):
     """NumPy ``k** - k*ᵀ (K + Σ_n)⁻¹ k*`` (ported kernel, BLAS trsm on the cached Cholesky factor)
     against the JAX model's ``torque_variance``. Both form the same difference of O(prior-variance)
     terms, so the error is round-off times that scale: 1e-9 relative to the largest entry (measured
     ~3e-13 here, ~4e-11 at N = 7, n = 500)."""
     rng = np.random.default_rng(22)
-    for model in (conservative[0], dissipative[0]):
+    # the Coulomb branch too (a few optimiser steps: only the kernel's algebra is under test)
+    coulomb = LagrangianGP.fit(*_samples(truth, 15, rng, noise=0.05), dissipation="viscous_coulomb", seed=0,
+                               restarts=1, maxiter=3)
+    for model in (conservative[0], dissipative[0], coulomb):
         fast = model.compile()
         q, v, a = rng.uniform(-1.5, 1.5, (3, 6, 2))
         ref = model.torque_variance(q, v, a)
