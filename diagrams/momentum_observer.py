@@ -51,11 +51,22 @@ Reading the table (see the final report of the run for numbers):
   of the armature and Stribeck effects: link 1's scale absorbs joint 1's armature, its mass does
   not enter the dynamics), and least squares uses ~1500 samples against the L-GP's 300, so the
   identified model is a strong baseline in this simulation;
-* the Σ-adaptive gain of ``MomentumObserver`` is ``K_0 (I + Σ_τ/σ_ref²)^-1`` in the algebraic form
-  ``r = K_O(t) (p - p^)``: with ``σ_ref`` (0.1 N m) far below the posterior std (~1 N m) the gain
-  collapses, so ``r`` stays near 0 -- a small error when ``tau_ext = 0`` for the wrong reason, and
-  a long lag on pulses; a time-varying gain in that form also makes ``r`` jump when ``Σ_τ``
-  changes (visible as steps at the 20 Hz variance rate).
+* the Σ-adaptive gain of ``MomentumObserver`` is ``K_0 (I + D^-1 Σ_τ D^-1)^-1``, sample-and-hold at
+  20 Hz (``gain_update_period``) with the offset that keeps ``r`` continuous (the slide's
+  ``dr/dt = K_O(Σ_τ)(dp/dt - dp^/dt)``), ``D = diag(σ_ref)``. With the default ``σ_ref = "auto"``
+  (median posterior std at the L-GP's *training inputs*, 0.01-0.09 N m per joint) the posterior
+  std along the validation run (~0.8 N m free, ~2 N m with contacts) is far above it, so the gain
+  collapses (``adaptive_gain_ratio_median`` ~0.003 of ``K_0``): ``r`` stays near 0, a small std
+  at ``tau_ext = 0`` *for the wrong reason* and a long lag on pulses. ``--reference-std 2`` keeps the
+  median gain at ~0.8-0.96 ``K_0`` and gives 0.43 / 1.85 N m (static 0.43 / 1.19): in this
+  simulation lowering the gain where the L-GP is unsure does not pay, because the contacts push
+  the arm to exactly the states where it is unsure, and the lowered gain then lags the pulses.
+
+Measured (default run, seed 0, this 2-core machine; std N m, tau_ext = 0 / tau_ext(t)): nominal
+1.041 / 1.402, parametric 0.188 / 0.804, static L-GP 0.432 / 1.190, Σ-adaptive L-GP ("auto",
+collapsed gain) 0.039 / 2.232. The L-GP fit (100-sample subsample, 1 restart, 40 iterations)
+is not the limit of the method: its ``M^`` was found worse than its own prior (21 % vs 14 % relative
+error, from the earlier review; not re-measured here).
 
     python -m diagrams.momentum_observer --out out/momentum_observer
 """
@@ -412,7 +423,7 @@ def fit_lgp(meas, prior, *, num_samples, seed, fit_samples=150, restarts=1, maxi
 # Observers replaying the measurements
 # ------------------------------------------------------------------------------------------
 def run_observers(models: dict, meas, gain, *, adaptive=(), dt=1e-3, label="", variance_rate=20.0,
-                  reference_std=0.1, info=None):
+                  reference_std="auto", info=None):
     """Run one ``MomentumObserver`` per model on the measured ``[q; qd]`` and ``tau_m``.
 
     Returns ``{name: r (K, 7)}`` on the measurement times. The measurements enter through
@@ -433,19 +444,21 @@ def run_observers(models: dict, meas, gain, *, adaptive=(), dt=1e-3, label="", v
     observers, sinks = {}, {}
     for name, model in models.items():
         if name.startswith("lgp"):
-            if name in adaptive:
-                progress(f"  {name}: evaluating the L-GP torque variance along the record ...")
-            model = ReplayEvaluator(model, meas, stride=max(1, int(round(1.0 / (variance_rate * dt)))),
-                                    with_variance=name in adaptive)
-            if name in adaptive and info is not None:
-                info["lgp_posterior_std_median"] = model.posterior_std_median
+            model = ReplayEvaluator(model)
         obs = builder.AddSystem(MomentumObserver(model, gain, adaptive=name in adaptive,
-                                                 reference_std=reference_std))
+                                                 reference_std=reference_std,
+                                                 gain_update_period=1.0 / variance_rate))
+        if obs.adaptive and info is not None:
+            for j, s_j in enumerate(obs.reference_std):
+                info[f"adaptive_reference_std_joint{j + 1}"] = float(s_j)
         obs.set_name(f"observer_{name}")
         builder.Connect(state_src.get_output_port(), obs.GetInputPort("state"))
         builder.Connect(tau_src.get_output_port(), obs.GetInputPort("tau"))
         sinks[name] = builder.AddSystem(VectorLogSink(NUM_DOF, publish_period=dt))
         builder.Connect(obs.GetOutputPort("tau_ext_estimate"), sinks[name].get_input_port())
+        if obs.adaptive:
+            sinks[f"{name}__gain"] = builder.AddSystem(VectorLogSink(NUM_DOF, publish_period=0.01))
+            builder.Connect(obs.GetOutputPort("gain"), sinks[f"{name}__gain"].get_input_port())
         observers[name] = obs
     diagram = builder.Build()
     simulator = Simulator(diagram)
@@ -464,6 +477,10 @@ def run_observers(models: dict, meas, gain, *, adaptive=(), dt=1e-3, label="", v
     out = {}
     for name, sink in sinks.items():
         log = sink.FindLog(context)
+        if name.endswith("__gain"):  # the adaptive gain in use, relative to K_0
+            if info is not None:
+                info["adaptive_gain_ratio_median"] = float(np.median(log.data()) / gain)
+            continue
         r = log.data().T
         K = min(len(t), r.shape[0])
         out[name] = r[:K]
@@ -473,31 +490,22 @@ def run_observers(models: dict, meas, gain, *, adaptive=(), dt=1e-3, label="", v
 class ReplayEvaluator:
     """An L-GP evaluator for replaying one measured record through ``MomentumObserver`` s.
 
-    * Every protocol method is memoized on its exact inputs (one entry per method): the
-      fixed-step RK2 replay evaluates the observer twice per sample on the same zero-order-held
-      inputs, so this is exact and saves a third of the calls.
-    * ``torque_variance`` is **sample-and-hold at** ``variance_rate`` Hz: ``Sigma_tau`` is computed in
-      one batched call at every ``stride``-th measured sample ``(q_k, qd_k, qdd^_k)``, with
-      ``qdd^_k`` the model's forward dynamics under the measured ``tau_m`` (as the observer does), and
-      held until the next one (one unbatched call costs ~0.1 s for n = 400 samples, which would
-      make a 1 kHz replay impossible). A query at a state not on the record is computed directly.
+    Every protocol method is memoized on its exact inputs (one entry per method): the fixed-step
+    RK2 replay evaluates the observer twice per sample on the same zero-order-held inputs, so
+    this is exact and saves a third of the calls. ``torque_variance`` is the model's own (the
+    adaptive observer asks for it once per ``gain_update_period``, at its own ``qdd^``).
     """
 
-    def __init__(self, model, meas, *, stride, with_variance=True):
+    def __init__(self, model, meas=None, *, stride=None, with_variance=True):
         self._ev = model.compile() if hasattr(model, "compile") else model
         self._model = model
         self.num_dof = model.num_dof
         self._cache = {}
-        q, v, tau = meas["q"], meas["v"], meas["tau_m"]
-        self._index, self._stride = {}, stride
-        if not with_variance:
-            return
-        grid = np.arange(0, len(q), stride)
-        qdd = np.stack([self._ev.forward_dynamics(q[k], v[k], tau[k]) for k in grid])
-        sigma = np.asarray(model.torque_variance(q[grid], v[grid], qdd))
-        self._index = {q[k].tobytes(): k for k in range(len(q))}
-        self._sigma = sigma
-        self.posterior_std_median = float(np.median(np.sqrt(np.diagonal(sigma, axis1=1, axis2=2))))
+
+    def training_inputs(self):
+        """The wrapped L-GP's training ``(q, v, vdot)`` (for ``reference_std="auto"``)."""
+        tr = self._model._train_np
+        return tr["q"], tr["v"], tr["a"]
 
     def _memo(self, name, *args):
         key = b"".join(np.asarray(a, dtype=float).tobytes() for a in args)
@@ -530,10 +538,7 @@ class ReplayEvaluator:
         return self._ev.inverse_dynamics(q, v, vdot)
 
     def torque_variance(self, q, v, vdot):
-        k = self._index.get(np.asarray(q, dtype=float).tobytes())
-        if k is None:
-            return np.asarray(self._model.torque_variance(q, v, vdot))
-        return self._sigma[k // self._stride]
+        return np.asarray(self._model.torque_variance(q, v, vdot))
 
 
 def error_std(r, tau_ext, t, skip):
@@ -554,7 +559,7 @@ LABELS = {"nominal": "nominal (manufacturer)", "parametric": "parametric MO (ide
 
 def run(duration=8.0, seed=0, *, train_duration=15.0, num_samples=300, gain=20.0,
         truth=None, noise=None, include_lgp=True, include_exact=False, meshcat=None,
-        fit_options=None, reference_std=0.1, validation="nearby"):
+        fit_options=None, reference_std="auto", validation="nearby"):
     """The whole study; returns ``(figures, series)``: flat figures and the plotted time series."""
     truth = truth or RobotTruth()
     noise = noise or Noise()
@@ -563,7 +568,8 @@ def run(duration=8.0, seed=0, *, train_duration=15.0, num_samples=300, gain=20.0
 
     nominal = MultibodyModel(make_iiwa14_plant(friction=False, scale=nominal_scale))
     figures = {"duration_s": duration, "train_duration_s": train_duration, "seed": seed,
-               "observer_gain": gain, "num_samples": num_samples, "adaptive_reference_std": reference_std}
+               "observer_gain": gain, "num_samples": num_samples,
+               "adaptive_reference_std": reference_std if isinstance(reference_std, str) else float(reference_std)}
 
     progress("simulating the training excitation ...")
     train_traj = excitation(seed)
@@ -644,8 +650,9 @@ def main(argv=None):
     parser.add_argument("--maxiter", type=int, default=40, help="L-BFGS-B iterations per restart (default 40)")
     parser.add_argument("--validation", choices=("nearby", "random"), default="nearby",
                         help="validation excitation: near the training one (default) or a new random one")
-    parser.add_argument("--reference-std", type=float, default=0.1,
-                        help="sigma_ref of the Σ-adaptive gain K_0 (I + Σ/σ_ref²)^-1, N m (default 0.1)")
+    parser.add_argument("--reference-std", default="auto",
+                        help="sigma_ref of the Σ-adaptive gain K_0 (I + D^-1 Σ D^-1)^-1, D = diag(sigma_ref): "
+                             "'auto' (default: the median posterior std over the training inputs) or N m")
     args = parser.parse_args(argv)
     import jax
 
@@ -655,7 +662,8 @@ def main(argv=None):
     figures, series = run(args.duration, args.seed, train_duration=args.train_duration,
                           num_samples=args.samples, gain=args.gain, meshcat=meshcat,
                           fit_options={"fit_samples": args.fit_samples, "restarts": args.restarts,
-                                       "maxiter": args.maxiter}, reference_std=args.reference_std,
+                                       "maxiter": args.maxiter},
+                          reference_std=args.reference_std if args.reference_std == "auto" else float(args.reference_std),
                           validation=args.validation)
     figures["wall_time_s"] = time.perf_counter() - t0
     plots = {}
