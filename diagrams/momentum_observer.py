@@ -57,8 +57,8 @@ Reading the table (see the final report of the run for numbers):
   (median posterior std at the L-GP's *training inputs*, 0.01-0.09 N m per joint) the posterior
   std along the validation run (~0.8 N m free, ~2 N m with contacts) is far above it, so the gain
   collapses (``adaptive_gain_ratio_median`` ~0.003 of ``K_0``): ``r`` stays near 0, a small std
-  at ``tau_ext = 0`` *for the wrong reason* and a long lag on pulses. ``--reference-std 2`` keeps the
-  median gain at ~0.8-0.96 ``K_0`` and gives 0.43 / 1.85 N m (static 0.43 / 1.19): in this
+  at ``tau_ext = 0`` *for the wrong reason* and a long lag on pulses. ``--reference-std 2`` keeps the median gain at 0.87 ``K_0`` (free) / 0.50 ``K_0`` (contacts) and
+  gives 0.36 / 1.84 N m (static 0.43 / 1.19): in this
   simulation lowering the gain where the L-GP is unsure does not pay, because the contacts push
   the arm to exactly the states where it is unsure, and the lowered gain then lags the pulses.
 
