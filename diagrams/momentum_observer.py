@@ -492,7 +492,7 @@ class ReplayEvaluator:
 
     Every protocol method is memoized on its exact inputs (one entry per method): the fixed-step
     RK2 replay evaluates the observer twice per sample on the same zero-order-held inputs, so
-    this is exact and saves a third of the calls. ``torque_variance`` is the model's own (the
+    this is exact and saves a third of the calls. ``torque_variance`` is the compiled model's (the
     adaptive observer asks for it once per ``gain_update_period``, at its own ``qdd^``).
     """
 
@@ -538,7 +538,8 @@ class ReplayEvaluator:
         return self._ev.inverse_dynamics(q, v, vdot)
 
     def torque_variance(self, q, v, vdot):
-        return np.asarray(self._model.torque_variance(q, v, vdot))
+        fn = getattr(self._ev, "torque_variance", None) or self._model.torque_variance  # compiled NumPy if any
+        return np.asarray(fn(q, v, vdot))
 
 
 def error_std(r, tau_ext, t, skip):
