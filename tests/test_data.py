@@ -31,8 +31,10 @@ def test_validation_names_the_argument():
 
 def test_does_not_freeze_the_callers_arrays():
     q = np.zeros((3, 2))
-    Dataset(q, q, q, q)
-    q[0, 0] = 1.0  # still writable
+    ds = Dataset(q, q, q, q)
+    assert q.flags.writeable
+    q[0, 0] = 1.0  # the caller's array stays writable ...
+    assert ds.q[0, 0] == 0.0  # ... and the dataset holds its own copy
 
 
 def test_npz_round_trip_is_exact(tmp_path):
