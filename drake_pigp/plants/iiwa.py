@@ -23,6 +23,8 @@ from pydrake.multibody.tree import (
     SpatialInertia,
 )
 
+from drake_pigp.plants._params import per_joint
+
 __all__ = ["IIWA14_LINKS", "IIWA14_JOINTS", "IIWA14_POSITION_LIMITS", "make_iiwa14_plant"]
 
 _HALF_PI = 1.570796326794897
@@ -57,19 +59,6 @@ IIWA14_POSITION_LIMITS = np.array([2.96705972839, 2.09439510239, 2.96705972839, 
 _BASE_LINK = (5.0, (-0.1, 0.0, 0.07), (0.05, 0.06, 0.03, 0.0, 0.0, 0.0))
 
 
-def _per_link(value, name, default):
-    if value is None:
-        return np.full(7, float(default))
-    arr = np.asarray(value, dtype=float)
-    if arr.ndim == 0:
-        arr = np.full(7, float(arr))
-    if arr.shape != (7,):
-        raise ValueError(f"{name}: expected a scalar or shape (7,), found shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name}: expected finite values, found {arr}")
-    return arr
-
-
 def make_iiwa14_plant(friction=True, scale=None, *, damping=None, gravity=9.81,
                       builder=None, time_step=0.0, name="iiwa14"):
     """Build the KUKA iiwa 14 (7 revolute joints, finalized ``MultibodyPlant``).
@@ -87,10 +76,10 @@ def make_iiwa14_plant(friction=True, scale=None, *, damping=None, gravity=9.81,
     Returns:
       the finalized plant; 7 actuators in joint order, so the actuation input is ``tau``.
     """
-    factors = _per_link(scale, "scale", 1.0)
+    factors = per_joint(scale, "scale", 7, default=1.0)
     if np.any(factors <= 0):
         raise ValueError(f"scale: expected positive factors, found {factors}")
-    d = _per_link(damping, "damping", 0.5) if friction else np.zeros(7)
+    d = per_joint(damping, "damping", 7, default=0.5) if friction else np.zeros(7)
     if np.any(d < 0):
         raise ValueError(f"damping: expected non-negative values, found {d}")
 

@@ -29,18 +29,9 @@ from pydrake.multibody.tree import (
     SpatialInertia,
 )
 
+from drake_pigp.plants._params import per_joint
+
 __all__ = ["make_two_link_plant", "two_link_closed_form"]
-
-
-def _pair(value, name):
-    arr = np.asarray(value, dtype=float)
-    if arr.ndim == 0:
-        arr = np.full(2, float(arr))
-    if arr.shape != (2,):
-        raise ValueError(f"{name}: expected a scalar or a pair (2,), found shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name}: expected finite values, found {arr}")
-    return arr
 
 
 def make_two_link_plant(
@@ -70,9 +61,9 @@ def make_two_link_plant(
       the finalized plant; both joints are actuated, actuator order = joint order, so the
       actuation input is the generalized force ``tau`` (N m).
     """
-    m = _pair(masses, "masses")
-    length = _pair(lengths, "lengths")
-    d = _pair(damping, "damping")
+    m = per_joint(masses, "masses", 2)
+    length = per_joint(lengths, "lengths", 2)
+    d = per_joint(damping, "damping", 2)
     if np.any(m <= 0):
         raise ValueError(f"masses: expected positive values, found {m}")
     if np.any(length <= 0):
@@ -139,8 +130,8 @@ def make_two_link_plant(
 
 def two_link_closed_form(q, masses=(1.0, 1.0), lengths=(1.0, 1.0), gravity=10.0):
     """Closed-form ``M(q)`` (2, 2) and ``g(q)`` (2,) of :func:`make_two_link_plant` (module docstring)."""
-    m1, m2 = _pair(masses, "masses")
-    l1, l2 = _pair(lengths, "lengths")
+    m1, m2 = per_joint(masses, "masses", 2)
+    l1, l2 = per_joint(lengths, "lengths", 2)
     q = np.asarray(q, dtype=float)
     lc1, lc2 = 0.5 * l1, 0.5 * l2
     i1, i2 = m1 * l1**2 / 12.0, m2 * l2**2 / 12.0
