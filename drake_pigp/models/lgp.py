@@ -111,38 +111,41 @@ def _tril_from_vec(vec, N):
     return L.at[jnp.tril_indices(N)].set(vec)
 
 
+def _psd_from_factor(vec, N, *, square_entries=True):
+    """Symmetric PSD matrix from a lower-triangular factor's entries.
+
+    ``square_entries=True``: ``Σ = (L∘L)(L∘L)ᵀ`` (seed 001, PSD with non-negative entries, the
+    energy kernels' scales); ``False``: ``LLᵀ`` (the black-box dissipation kernel). The result is
+    symmetrised so that it stays exactly symmetric after the matrix product.
+    """
+    L = _tril_from_vec(vec, N)
+    if square_entries:
+        L = L * L
+    S = L @ L.T
+    return 0.5 * (S + S.T)
+
+
 def _constrain(raw, N, fixed):
     """Unconstrained dict ``raw`` -> constrained hyperparameters (JAX-traceable)."""
     p = {}
-    Lt = _tril_from_vec(raw["chol_T"], N)
-    Lsq = Lt * Lt
-    St = Lsq @ Lsq.T  # Σ = (L∘L)(L∘L)ᵀ: PSD with non-negative entries
-    p["Sigma_T"] = 0.5 * (St + St.T)
+    p["Sigma_T"] = _psd_from_factor(raw["chol_T"], N)
     p["w_T"] = jnp.exp(-2.0 * raw["log_len_T"])
     p["var_G"] = jnp.exp(raw["log_var_G"])
     p["w_G"] = jnp.exp(-2.0 * raw["log_len_G"])
     for key in ("noise_tau", "noise_acc", "m0"):
         p[key] = jnp.exp(raw[f"log_{key}"]) if f"log_{key}" in raw else jnp.asarray(fixed[key])
     if "chol_U" in raw:
-        Lu = _tril_from_vec(raw["chol_U"], N)
-        Lusq = Lu * Lu
-        Su = Lusq @ Lusq.T
-        p["Sigma_U"] = 0.5 * (Su + Su.T)
+        p["Sigma_U"] = _psd_from_factor(raw["chol_U"], N)
         p["w_U"] = jnp.exp(-2.0 * raw["log_len_U"])
     if "log_var_viscous" in raw:
         p["var_viscous"] = jnp.exp(raw["log_var_viscous"])
     if "log_var_coulomb" in raw:
         p["var_coulomb"] = jnp.exp(raw["log_var_coulomb"])
     if "chol_D" in raw:
-        Ld = _tril_from_vec(raw["chol_D"], N)
-        Ldsq = Ld * Ld
-        Sd = Ldsq @ Ldsq.T
-        p["Sigma_D"] = 0.5 * (Sd + Sd.T)
+        p["Sigma_D"] = _psd_from_factor(raw["chol_D"], N)
         p["w_D"] = jnp.exp(-2.0 * raw["log_len_D"])
     if "chol_B" in raw:
-        Lb = _tril_from_vec(raw["chol_B"], N)
-        Bb = Lb @ Lb.T
-        p["B"] = 0.5 * (Bb + Bb.T)
+        p["B"] = _psd_from_factor(raw["chol_B"], N, square_entries=False)
         p["w_F"] = jnp.exp(-2.0 * raw["log_len_F"])
     return p
 
