@@ -107,8 +107,10 @@ def test_job_key_is_the_same_in_a_fresh_interpreter_which_loads_neither_drake_no
 def test_job_rejects_bad_input_naming_it():
     with pytest.raises(ValueError, match="name"):
         Job(draw, {"n": 1}, seed=0, name="a/b")
-    with pytest.raises(ValueError, match="seed"):
+    with pytest.raises(ValueError, match="'seed' is a field"):
         Job(draw, {"n": 1, "seed": 2}, seed=0)
+    with pytest.raises(ValueError, match="'key' is a field"):
+        Job(draw, {"n": 1, "key": 2}, seed=0)
     with pytest.raises(TypeError, match=r"params\['n'\]"):
         Job(draw, {"n": np.zeros(3)}, seed=0)
     with pytest.raises(ValueError, match=r"params\['n'\]"):

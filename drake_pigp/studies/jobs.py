@@ -58,6 +58,8 @@ class Job:
         name: a filename-safe label (letters, digits, ``_ . -``); ``fn.__name__`` by default.
 
     Attributes:
+        params: after construction, the ``(name, value)`` pairs sorted by name (immutable);
+            :attr:`kwargs` gives them back as a dict with the seed.
         key: ``"<name>-s<seed>-<hash>"``, the first 16 hex digits of SHA-256 of the canonical JSON
             of ``(name, params, seed)``: stable across processes, machines and Python versions.
     """
@@ -80,8 +82,8 @@ class Job:
         for param, value in self.params.items():
             if not isinstance(param, str) or not param.isidentifier():
                 raise TypeError(f"params: expected keyword names, found {param!r}")
-            if param == "seed":
-                raise ValueError("params: 'seed' is the job's own field, found it among the params")
+            if param in ("seed", "key", "name"):
+                raise ValueError(f"params: {param!r} is a field of the job and its table row, found it among the params")
             params[param] = _as_param(value, param)
         seed = _as_seed(self.seed, "seed")
         object.__setattr__(self, "name", name)

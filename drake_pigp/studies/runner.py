@@ -22,7 +22,8 @@ The executor:
   cluster's workers. Dask's ``ClientExecutor`` is a ``concurrent.futures.Executor`` whose
   ``submit`` returns ``concurrent.futures.Future`` objects, so one code path
   (``concurrent.futures.as_completed``) serves both. Pass the executor, not the ``Client``:
-  the client's own futures are not ``concurrent.futures`` futures.
+  the client's own futures are not ``concurrent.futures`` futures. The cluster's workers need
+  ``drake_pigp`` and the job function's module importable; results come back to this process.
 * any other ``concurrent.futures.Executor`` (e.g. a ``ThreadPoolExecutor`` for pure-NumPy jobs
   in tests). An executor passed in is left running; the default one is shut down.
 """

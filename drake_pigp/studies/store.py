@@ -1,8 +1,8 @@
 """Results on disk: one JSON file per job, ``<directory>/<job.key>.json``, written atomically.
 
 A record is written the moment its job finishes, to a temporary file in the same directory that
-is flushed, ``fsync``-ed and renamed over the final name with :func:`os.replace` (atomic on POSIX
-and Windows). A study killed at any instant therefore leaves every finished job's file complete
+is flushed, ``fsync``-ed and renamed over the final name with :func:`os.replace` (atomic on
+POSIX file systems). A study killed at any instant therefore leaves every finished job's file complete
 and no half-written one under a final name; at worst a hidden ``.<key>.*.tmp`` file remains,
 which nothing reads.
 
