@@ -10,7 +10,7 @@ import sys
 
 import pytest
 
-MODULES = ["drake_pigp.gp", "drake_pigp.models", "drake_pigp.data"]
+MODULES = ["drake_pigp.gp", "drake_pigp.models", "drake_pigp.data", "drake_pigp.studies"]
 
 
 @pytest.mark.parametrize("module", MODULES)
