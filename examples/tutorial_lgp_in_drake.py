@@ -127,7 +127,8 @@ ARM_URDF = """<?xml version="1.0"?>
 
 # The robot as it is ...
 TRUE_PARAMETERS = dict(mass1=2.0, mass2=1.0, com1=0.30, com2=0.25, damping1=0.4, damping2=0.2)
-# ... and as the data sheet says it is: every parameter off by 30-50 %.
+# ... and as the data sheet says it is: masses +40 % / -40 %, centres of mass +30 % / -30 %,
+# dampings -50 % / +50 % (the rod inertias follow the wrong masses).
 WRONG_PARAMETERS = dict(mass1=2.8, mass2=0.6, com1=0.39, com2=0.175, damping1=0.2, damping2=0.3)
 
 
@@ -206,7 +207,7 @@ def sum_of_sines(amplitudes, phases, duration, step=0.02):
 
 
 def excitation(seed, duration):
-    """A random sum of sines (amplitudes up to ~1.2 rad at the shoulder, ~1.5 rad at the elbow)."""
+    """A random sum of sines: three amplitudes of 0.2-0.5 rad per joint (x 1.2 at the elbow)."""
     rng = np.random.default_rng(seed)
     amplitudes = rng.uniform(0.2, 0.5, (2, 3)) * np.array([[1.0], [1.2]])
     phases = rng.uniform(0.0, 2 * np.pi, (2, 3))
@@ -303,7 +304,9 @@ def torque_rms(model, log):
 # for any model of the protocol -- `MultibodyModel` and `LagrangianGP` alike -- so the two
 # controllers differ only in the model they are given. Its input ports are `"state"`
 # `[q; v]`, `"desired_state"` `[q_d; v_d]` and `"desired_acceleration"` `vdot_d`; its output is
-# `"tau"`. With an exact model the error obeys `M e'' + (C + K_d) e' + K_p e = 0` and vanishes;
+# `"tau"`. The controller calls `model.compile()` for you where the model has it (for the L-GP, a
+# NumPy evaluator with precomputed weights, cheap enough for every integrator step). With an
+# exact model the error obeys `M e'' + (C + K_d) e' + K_p e = 0` and vanishes;
 # a wrong model leaves a residual that only the gains fight.
 #
 # The reference is again a Drake `TrajectorySource`: with `output_derivative_order=2` it outputs
@@ -368,6 +371,13 @@ def tracking_rms(run):
 # model through a file, `model.save(path)` and `LagrangianGP.load(path, prior=...)`: the file
 # stores the GP, not the prior, so you pass the same prior back when loading (here, the wrong
 # plant's `MultibodyModel`), and the loaded model drives the L-GP controller.
+#
+# The table has a third row, `exact`: the true plant's own `MultibodyModel`. It is a check of
+# the data -- its held-out torque error is round-off, so the logged torque is exactly
+# `M vdot + C v + g + D v` of the true arm and the logs, the transposes and the sign conventions
+# agree -- and the best any model can do in the closed loop (what is left is the integrator's
+# error). The real-time factor is simulated time over wall time of `AdvanceTo`: the price of the
+# learned model in the loop.
 
 # %%
 def main(argv=None):
@@ -419,9 +429,12 @@ def main(argv=None):
         figures[f"realtime_factor_{key}"] = task_duration / runs[key]["wall"]
 
     print()
-    print(f"{'model':<22}{'held-out torque RMS [N m]':>27}{'tracking ||[e, edot]|| RMS':>29}")
-    for key, label in (("parametric", "parametric (wrong)"), ("lgp", "L-GP"), ("exact", "exact (ground truth)")):
-        print(f"{label:<22}{figures[f'torque_rms_{key}']:>27.4g}{figures[f'tracking_rms_{key}']:>29.4g}")
+    print(f"{'model':<22}{'held-out torque RMS [N m]':>27}{'tracking ||[e, edot]|| RMS':>29}"
+          f"{'real-time factor':>18}")
+    labels = {"parametric": "parametric (wrong)", "lgp": "L-GP", "exact": "exact (ground truth)"}
+    for key, label in labels.items():
+        print(f"{label:<22}{figures[f'torque_rms_{key}']:>27.4g}{figures[f'tracking_rms_{key}']:>29.4g}"
+              f"{figures[f'realtime_factor_{key}']:>18.1f}")
     print()
 
     (args.out / "tutorial_lgp_in_drake.json").write_text(json.dumps(figures, indent=2) + "\n")
