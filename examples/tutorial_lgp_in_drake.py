@@ -279,6 +279,11 @@ def to_dataset(log, rng, every=1):
 # with the exact torque the simulation applied (the RMS below is per joint, in N m):
 #
 # $$\text{RMS} = \sqrt{\tfrac{1}{m N} \sum_{i, j} (\hat\tau_{ij} - \tau_{ij})^2}.$$
+#
+# `inverse_dynamics(q, v, vdot)` returns the torque *and* its posterior covariance (zeros for a
+# parametric model): the L-GP says where it is unsure. `torque_within_2std` is the share of
+# held-out torque entries whose error is within two posterior standard deviations (about 95 %
+# for a calibrated Gaussian; it needs enough data to get there).
 
 # %%
 def fit_lgp(train, prior, *, restarts, maxiter, seed=0):
@@ -290,6 +295,13 @@ def torque_rms(model, log):
     """Per-joint torque RMS [N m] of ``model.inverse_dynamics`` on exact logged samples."""
     tau_hat, _ = model.inverse_dynamics(log["q"], log["v"], log["vdot"])
     return float(np.sqrt(np.mean((tau_hat - log["tau"]) ** 2)))
+
+
+def torque_within_2std(model, log):
+    """Share of held-out torque entries with ``|tau_hat - tau| <= 2 sqrt(cov_jj)``."""
+    tau_hat, cov = model.inverse_dynamics(log["q"], log["v"], log["vdot"])
+    std = np.sqrt(np.diagonal(cov, axis1=1, axis2=2))
+    return float(np.mean(np.abs(tau_hat - log["tau"]) <= 2 * std))
 
 
 # %% [markdown]
@@ -419,6 +431,8 @@ def main(argv=None):
     lgp = LagrangianGP.load(path, prior=parametric_model)
     for key, model in (("parametric", parametric_model), ("lgp", lgp), ("exact", true_model)):
         figures[f"torque_rms_{key}"] = torque_rms(model, test_log)
+    figures["torque_within_2std_lgp"] = torque_within_2std(lgp, test_log)
+    print(f"   held-out torque within 2 posterior std: {100 * figures['torque_within_2std_lgp']:.0f} %")
 
     print("4. tracking the task with the augmented PD law and each model ...")
     reference = task_reference(task_duration)
@@ -454,9 +468,12 @@ def plot(test_log, models, runs, path):
     colors = {"parametric": "tab:red", "lgp": "tab:blue", "exact": "tab:green"}
     fig, ax = plt.subplots(2, 1, figsize=(8, 6))
     for key, model in models.items():
-        tau_hat, _ = model.inverse_dynamics(test_log["q"], test_log["v"], test_log["vdot"])
+        tau_hat, cov = model.inverse_dynamics(test_log["q"], test_log["v"], test_log["vdot"])
         ax[0].plot(test_log["t"], np.linalg.norm(tau_hat - test_log["tau"], axis=1),
                    color=colors[key], label=key)
+        if np.any(cov):
+            ax[0].plot(test_log["t"], 2 * np.sqrt(np.trace(cov, axis1=1, axis2=2)), color=colors[key],
+                       ls="--", lw=1, label=f"{key}: 2 posterior std")
     ax[0].set(xlabel="t [s]", ylabel=r"$\|\hat\tau - \tau\|$ [N m]", title="held-out torque error")
     for key, run in runs.items():
         ax[1].semilogy(run["t"], np.maximum(np.linalg.norm(run["error"], axis=1), 1e-9),
