@@ -24,10 +24,11 @@
 #    plant, simulate with Drake's `Simulator`, and compare the tracking errors.
 #
 # It is a plain Python script in "percent" format: Jupyter (with jupytext) and VS Code open it as
-# a notebook, one cell per `# %%`. From a shell:
+# a notebook, one cell per `# %%`. From a shell in the repository root, with the package
+# installed as the README's set-up does:
 #
 # ```bash
-# python examples/tutorial_lgp_in_drake.py --out out/tutorial          # about a minute
+# python examples/tutorial_lgp_in_drake.py --out out/tutorial          # about 20 s
 # python examples/tutorial_lgp_in_drake.py --quick --out out/tutorial  # what the tests run
 # ```
 #
@@ -181,7 +182,8 @@ def make_models():
 # In simulation the acceleration is exact. **On a real robot** you measure only `q` (and maybe
 # `v`): estimate `v` and `vdot` by a smoothing differentiator (e.g. a Savitzky-Golay filter,
 # `scipy.signal.savgol_filter(q, window, 3, deriv=2, delta=dt, axis=0)`) or by the derivative of
-# a spline fitted to `q`; its error is what `accel_noise` models below.
+# a spline fitted to `q`; its error is the acceleration noise that `LagrangianGP.fit` learns
+# below (its `accel_noise`, learned unless you give it).
 #
 # Sensors are noisy, so we add Gaussian noise to the logged torque (`SIGMA_TAU`) and
 # acceleration (`SIGMA_VDOT`) before the data goes into a `Dataset`.
