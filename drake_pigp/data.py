@@ -129,6 +129,49 @@ class Dataset:
         return Dataset(*(np.concatenate([a, b]) for a, b in zip(self.arrays(), other.arrays())),
                        {k: np.concatenate([self.extras[k], other.extras[k]]) for k in keys})
 
+    # --- from a simulation's logs ---------------------------------------------------------------
+    @classmethod
+    def from_logs(cls, state_log, vdot_log, tau_log, *, every: int = 1, skip: float = 0.0) -> "Dataset":
+        """Samples from Drake ``VectorLog``s (``LogVectorOutput(...).FindLog(context)``).
+
+        ``state_log`` records ``x = [q; v]`` (2N rows), ``vdot_log`` the accelerations (N rows, e.g.
+        ``MultibodyPlant``'s ``generalized_acceleration`` port) and ``tau_log`` the applied
+        generalized forces (N rows). Each log is an object with ``data()`` — an array with one
+        *column* per sample, as Drake stores it — and ``sample_times()``; all three must share
+        their sample times (loggers of one diagram with the same publish period do). ``skip``
+        drops the samples before that time (e.g. an initial transient), ``every`` keeps every
+        ``every``-th sample after it. Nothing here imports pydrake: any object with those two
+        methods works.
+        """
+        logs = {"state_log": state_log, "vdot_log": vdot_log, "tau_log": tau_log}
+        data, times = {}, None
+        for name, log in logs.items():
+            if not (callable(getattr(log, "data", None)) and callable(getattr(log, "sample_times", None))):
+                raise TypeError(f"{name}: expected a Drake VectorLog (an object with data() and sample_times()), "
+                                f"found {type(log).__name__}")
+            d = np.asarray(log.data(), dtype=float)
+            t = np.asarray(log.sample_times(), dtype=float)
+            if d.ndim != 2 or d.shape[1] != t.shape[0]:
+                raise ValueError(f"{name}: expected data() of shape (size, {t.shape[0]}) for {t.shape[0]} sample "
+                                 f"times, found {d.shape}")
+            if times is None:
+                times = t
+            elif t.shape != times.shape or not np.array_equal(t, times):
+                raise ValueError(f"{name}: expected the sample times of state_log ({times.shape[0]} samples), "
+                                 f"found {t.shape[0]} different ones; log all three with the same period")
+            data[name] = d.T
+        N = data["vdot_log"].shape[1]
+        if data["state_log"].shape[1] != 2 * N or data["tau_log"].shape[1] != N:
+            raise ValueError(f"state_log, tau_log: expected 2N = {2 * N} state rows and N = {N} torque rows "
+                             f"(N from vdot_log), found {data['state_log'].shape[1]} and {data['tau_log'].shape[1]}")
+        if int(every) != every or every < 1:
+            raise ValueError(f"every: expected a positive integer, found {every!r}")
+        keep = np.flatnonzero(times >= skip)[:: int(every)]
+        if keep.size == 0:
+            raise ValueError(f"skip: expected a time before the last sample ({times[-1]} s), found {skip}")
+        x = data["state_log"][keep]
+        return cls(x[:, :N], x[:, N:], data["vdot_log"][keep], data["tau_log"][keep])
+
     # --- I/O -----------------------------------------------------------------------------------
     def save_npz(self, path) -> None:
         """Write an ``.npz`` (float64 as is, so :meth:`load_npz` gives back identical arrays)."""

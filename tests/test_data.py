@@ -84,3 +84,55 @@ def test_delan_split(delan_path):
         x = part.extras
         assert np.max(np.abs(part.tau - x["m"] - x["c"] - x["g"])) < 1e-12
         np.testing.assert_allclose(np.einsum("nij,nj->ni", x["mass_matrix"], part.vdot), x["m"], atol=1e-9)
+
+
+def test_from_logs_matches_the_plant_it_logged():
+    """A Drake simulation's VectorLogs become a Dataset whose torques satisfy the plant's own
+    inverse dynamics (M vdot + C v - tau_g = tau, no damping) to round-off."""
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput
+
+    from drake_pigp.plants import MultibodyModel, make_two_link_plant
+
+    plant = make_two_link_plant()
+    builder = DiagramBuilder()
+    builder.AddSystem(plant)
+    tau = builder.AddSystem(ConstantVectorSource([0.3, -0.2]))
+    builder.Connect(tau.get_output_port(), plant.get_actuation_input_port())
+    loggers = [LogVectorOutput(port, builder, publish_period=0.01) for port in
+               (plant.get_state_output_port(), plant.get_generalized_acceleration_output_port(),
+                tau.get_output_port())]
+    diagram = builder.Build()
+    simulator = Simulator(diagram)
+    plant.SetPositions(plant.GetMyMutableContextFromRoot(simulator.get_mutable_context()), [0.4, -0.3])
+    simulator.AdvanceTo(1.0)
+    logs = [lg.FindLog(simulator.get_context()) for lg in loggers]
+    data = Dataset.from_logs(*logs, skip=0.1, every=2)
+    assert data.num_dof == 2 and data.num_samples == (101 - 10 + 1) // 2
+    np.testing.assert_array_equal(data.tau, np.tile([0.3, -0.2], (data.num_samples, 1)))
+    model = MultibodyModel(make_two_link_plant())
+    worst = max(np.max(np.abs(model.inverse_dynamics(q, v, a)[0] - t))
+                for q, v, a, t in zip(*data.arrays()))
+    assert worst < 1e-9
+
+
+def test_from_logs_names_the_bad_log():
+    class Log:
+        def __init__(self, rows, times):
+            self._d, self._t = np.zeros((rows, len(times))), np.asarray(times, dtype=float)
+
+        def data(self):
+            return self._d
+
+        def sample_times(self):
+            return self._t
+
+    t = [0.0, 0.1, 0.2]
+    with pytest.raises(TypeError, match="vdot_log"):
+        Dataset.from_logs(Log(4, t), np.zeros((2, 3)), Log(2, t))
+    with pytest.raises(ValueError, match="tau_log: expected the sample times"):
+        Dataset.from_logs(Log(4, t), Log(2, t), Log(2, [0.0, 0.1]))
+    with pytest.raises(ValueError, match="2N = 4"):
+        Dataset.from_logs(Log(3, t), Log(2, t), Log(2, t))
+    assert Dataset.from_logs(Log(4, t), Log(2, t), Log(2, t)).num_samples == 3
