@@ -241,11 +241,10 @@ def log_excitation_run(reference, duration, dt, kp=(40.0, 15.0), kd=(8.0, 3.0)):
     simulator.get_mutable_integrator().set_target_accuracy(1e-6)
     simulator.AdvanceTo(duration)
 
-    x = state_log.FindLog(context).data().T  # VectorLogSink stores one column per sample
+    # Dataset.from_logs splits the state log into q and v (a VectorLog stores one column per sample)
+    data = Dataset.from_logs(*(log.FindLog(context) for log in (state_log, vdot_log, tau_log)))
     return {"t": state_log.FindLog(context).sample_times().copy(),
-            "q": x[:, :2].copy(), "v": x[:, 2:].copy(),
-            "vdot": vdot_log.FindLog(context).data().T.copy(),
-            "tau": tau_log.FindLog(context).data().T.copy()}
+            "q": data.q, "v": data.v, "vdot": data.vdot, "tau": data.tau}
 
 
 def to_dataset(log, rng, every=1):
