@@ -17,12 +17,12 @@ from drake_pigp.models.identification import fit_linear_parameters, friction_reg
 def test_fourier_derivatives_are_consistent(seed, t):
     traj = random_fourier_trajectory(3, num_harmonics=4, base_frequency=0.7, rng=seed)
     h = 1e-5
-    q_p, qd_p, _ = traj(t + h)
-    q_m, qd_m, _ = traj(t - h)
-    q, qd, qdd = traj(t)
+    q_p, v_p, _ = traj(t + h)
+    q_m, v_m, _ = traj(t - h)
+    q, v, vdot = traj(t)
     # central differences: truncation O(h^2 * |q'''|) ~ 1e-9, round-off ~ 1e-16 / h ~ 1e-11
-    np.testing.assert_allclose((q_p - q_m) / (2 * h), qd, atol=1e-7)
-    np.testing.assert_allclose((qd_p - qd_m) / (2 * h), qdd, atol=1e-7)
+    np.testing.assert_allclose((q_p - q_m) / (2 * h), v, atol=1e-7)
+    np.testing.assert_allclose((v_p - v_m) / (2 * h), vdot, atol=1e-7)
 
 
 def test_fourier_is_periodic_and_scaled():
@@ -32,11 +32,11 @@ def test_fourier_is_periodic_and_scaled():
     b = traj(np.array([0.3, 1.1]) + traj.period)
     for x, y in zip(a, b):
         np.testing.assert_allclose(x, y, atol=1e-10)
-    dq, dqd, _ = traj.bounds(20_000)
+    q_range, v_range, _ = traj.bounds(20_000)
     # the scaling samples 2000 points per period: a smooth maximum is then missed by at most
     # 1/2 |f''| h^2 ~ 1/2 * 3 * (2 pi / 0.6 / 2000)^2 ~ 4e-5 (relative to amplitudes ~ 1)
-    assert np.all(dq <= 0.5 * (1 + 1e-4)) and np.all(dqd <= 0.8 * (1 + 1e-4))
-    assert np.all((np.isclose(dq, 0.5, rtol=1e-3)) | (np.isclose(dqd, 0.8, rtol=1e-3)))
+    assert np.all(q_range <= 0.5 * (1 + 1e-4)) and np.all(v_range <= 0.8 * (1 + 1e-4))
+    assert np.all((np.isclose(q_range, 0.5, rtol=1e-3)) | (np.isclose(v_range, 0.8, rtol=1e-3)))
 
 
 def test_fourier_rejects_bad_input():
@@ -82,11 +82,12 @@ def exact_study():
     exact model carries the armature through ``MultibodyModel(plant, context)``."""
     from diagrams import momentum_observer as mo
 
-    return mo.run(duration=2.5, seed=0, train_duration=4.0, include_lgp=False, include_exact=True)
+    results = mo.run(mo.make_scenario(0), duration=2.5, train_duration=4.0, include_lgp=False, include_exact=True)
+    return mo.report(results), results
 
 
 def test_exact_model_observer_beats_nominal_and_tracks_pulses(exact_study):
-    figures, series = exact_study
+    figures, results = exact_study
     # the exact model is the simulated arm (armature from the plant context, Stribeck friction):
     # its inverse dynamics reproduce the logged motor torque to round-off
     assert figures["torque_rms_exact"] < 1e-9 and figures["mass_matrix_error_exact"] < 1e-12
@@ -97,15 +98,16 @@ def test_exact_model_observer_beats_nominal_and_tracks_pulses(exact_study):
     assert figures["std_exact"] < 0.15
     # with pulses, the exact observer is the first-order low pass dr/dt = K_O (tau_ext - r):
     # compare with that filter applied to the true tau_ext (exact discretisation at 1 ms).
-    val, r = series["_ext"]
-    assert np.abs(val["tau_ext"]).max() > 1.0  # there are pulses to see
+    val = results.validations["_ext"]
+    tau_ext, r = val.measured["tau_ext"], val.estimates
+    assert np.abs(tau_ext).max() > 1.0  # there are pulses to see
     k_o, dt = figures["observer_gain"], 1e-3
     decay = np.exp(-k_o * dt)
-    lag = np.zeros_like(val["tau_ext"])
+    lag = np.zeros_like(tau_ext)
     for k in range(1, len(lag)):
-        lag[k] = decay * lag[k - 1] + (1 - decay) * val["tau_ext"][k - 1]
+        lag[k] = decay * lag[k - 1] + (1 - decay) * tau_ext[k - 1]
     err = r["exact"][: len(lag)] - lag[: len(r["exact"])]
-    keep = val["t"][: len(err)] >= 0.5
+    keep = val.measured["t"][: len(err)] >= 0.5
     # what is left is measurement noise through K_O (~0.05 N m) and the 1 ms hold of tau_m
     assert np.sqrt(np.mean(err[keep] ** 2)) < 0.15
 
@@ -118,10 +120,10 @@ def test_parametric_identification_improves_on_nominal(exact_study):
 
 
 def test_contact_pulses_are_smooth_and_bounded():
-    from diagrams.momentum_observer import contact_pulses
+    from drake_pigp.models.excitation import contact_pulses
 
     t = np.arange(0.0, 10.0, 1e-3)
-    tau = contact_pulses(t, 3)
+    tau = contact_pulses(t, [12, 12, 8, 8, 4, 2.5, 1.5], rng=3)
     assert tau.shape == (t.size, 7)
     assert np.all(np.abs(tau) <= np.array([12, 12, 8, 8, 4, 2.5, 1.5]) + 1e-12)
     assert np.all(tau[t < 1.5] == 0.0)

@@ -5,14 +5,19 @@
 * :class:`MultibodyModel` -- ``mass_matrix`` / ``bias_term`` / ``gravity`` / ``dissipation`` /
   ``coriolis_matrix`` / ``inverse_dynamics`` / ``forward_dynamics`` of any such plant (exact or
   with wrong parameters), and ``compile()`` for Drake callbacks.
+  :func:`set_rotor_inertia` puts reflected rotor inertias into a plant context.
+* :class:`StribeckCoulombFriction`, :class:`ModelWithFriction` -- a drive's friction law and a
+  model with it added (:mod:`.friction`).
 * :func:`make_soft_chain_plant`, :class:`PiecewiseConstantCurvature` -- the 100-link soft arm and
-  its piecewise-constant-curvature reduction.
+  its piecewise-constant-curvature reduction (its reduced models: :mod:`.soft_chain`).
 """
 
-from .adapter import MultibodyModel
+from .adapter import MultibodyModel, set_rotor_inertia
+from .friction import ModelWithFriction, StribeckCoulombFriction
 from .iiwa import make_iiwa14_plant
 from .soft_chain import PiecewiseConstantCurvature, make_soft_chain_plant
 from .two_link import make_two_link_plant, two_link_closed_form
 
-__all__ = ["MultibodyModel", "PiecewiseConstantCurvature", "make_iiwa14_plant",
-           "make_soft_chain_plant", "make_two_link_plant", "two_link_closed_form"]
+__all__ = ["ModelWithFriction", "MultibodyModel", "PiecewiseConstantCurvature", "StribeckCoulombFriction",
+           "make_iiwa14_plant", "make_soft_chain_plant", "make_two_link_plant", "set_rotor_inertia",
+           "two_link_closed_form"]

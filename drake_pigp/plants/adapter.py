@@ -1,6 +1,11 @@
 """``MultibodyModel``: the model protocol of the project, evaluated by a ``MultibodyPlant``.
 
-The protocol (see ``contracts.md``) uses the convention of the seed and of Drake::
+The model protocol is what every model of the project (parametric, learned, this adapter)
+offers and every system consumes: ``num_dof``, ``mass_matrix(q)``, ``bias_term(q, v)``,
+``gravity(q)``, ``dissipation(q, v)``, ``coriolis_matrix(q, v)``, ``inverse_dynamics(q, v, vdot)``
+returning ``(tau, cov)`` (``cov`` zeros for a parametric model), ``forward_dynamics(q, v, tau)``
+and optionally ``compile()`` (a cheap evaluator for Drake callbacks). It uses the convention of
+the seed and of Drake::
 
     tau = M(q) vdot + C(q, v) v + g(q) + tau_f(q, v)
 
@@ -19,6 +24,9 @@ torque spent on the dissipative force elements (joint damping): ``tau_f = -tau_d
   ``CalcBiasTerm`` and ``dM/dt - 2 C`` is skew-symmetric (both tested).
 
 All methods take single states (1-D arrays); a leading batch axis is accepted and looped over.
+
+:func:`set_rotor_inertia` puts reflected rotor inertias into a plant context, for
+``MultibodyModel(plant, context)`` and for simulations.
 """
 
 from __future__ import annotations
@@ -26,9 +34,34 @@ from __future__ import annotations
 import numpy as np
 from pydrake.autodiffutils import AutoDiffXd, ExtractGradient, ExtractValue, InitializeAutoDiff
 from pydrake.multibody.plant import MultibodyPlant
-from pydrake.multibody.tree import JointIndex, MultibodyForces_
+from pydrake.multibody.tree import JointActuatorIndex, JointIndex, MultibodyForces_
 
-__all__ = ["MultibodyModel"]
+__all__ = ["MultibodyModel", "set_rotor_inertia"]
+
+
+def set_rotor_inertia(plant, context, rotor_inertia, gear_ratio=1.0):
+    """Reflected rotor inertias in ``context``: ``M(q) += diag(rho^2 I_r)`` on the actuated joints.
+
+    Drake adds each actuator's ``rotor_inertia`` times ``gear_ratio^2`` to the diagonal entry of
+    its joint in ``CalcMassMatrix`` (the armature of a geared drive). One entry per actuator, in
+    actuator order.
+
+    Args:
+      plant: a finalized ``MultibodyPlant``.
+      context: a context of ``plant`` (modified).
+      rotor_inertia: (num_actuators,) ``I_r`` in kg m^2, >= 0.
+      gear_ratio: scalar or (num_actuators,) ``rho`` (default 1: ``I_r`` is the reflected inertia).
+    """
+    inertia = np.asarray(rotor_inertia, dtype=float)
+    n = plant.num_actuators()
+    if inertia.shape != (n,) or not np.all(np.isfinite(inertia) & (inertia >= 0)):
+        raise ValueError(f"rotor_inertia: expected ({n},) finite values >= 0 (one per actuator), "
+                         f"found {inertia!r}")
+    ratio = np.broadcast_to(np.asarray(gear_ratio, dtype=float), (n,))
+    for i in range(n):
+        actuator = plant.get_joint_actuator(JointActuatorIndex(i))
+        actuator.SetRotorInertia(context, float(inertia[i]))
+        actuator.SetGearRatio(context, float(ratio[i]))
 
 
 def _check(name, x, n):
@@ -78,8 +111,8 @@ class MultibodyModel:
     Evaluation uses one private context per scalar type (not thread-safe).
 
     ``context``: a context of ``plant`` whose *parameters* the model uses instead of the plant's
-    defaults -- e.g. reflected rotor inertias (``JointActuator.SetRotorInertia`` /
-    ``SetGearRatio``, which ``CalcMassMatrix`` adds to ``M``), masses or joint damping set in a
+    defaults -- e.g. reflected rotor inertias (:func:`set_rotor_inertia`, which
+    ``CalcMassMatrix`` adds to ``M``), masses or joint damping set in a
     simulation's context. It is copied (its state is ignored); later changes to it are not seen.
     """
 

@@ -44,7 +44,7 @@ from pydrake.multibody.tree import (
     SpatialInertia,
 )
 
-__all__ = ["make_soft_chain_plant", "PiecewiseConstantCurvature", "PCCGalerkinModel"]
+__all__ = ["make_soft_chain_plant", "LinearPCCModel", "PiecewiseConstantCurvature", "PCCGalerkinModel"]
 
 
 def _positive(value, name, allow_zero=False):
@@ -292,3 +292,50 @@ class PCCGalerkinModel:
     def forward_dynamics(self, q, v, tau):
         rhs = np.asarray(tau, dtype=float) - self.bias_term(q, v) - self.gravity(q) - self.dissipation(q, v)
         return np.linalg.solve(self.mass_matrix(q), rhs)
+
+
+class LinearPCCModel:
+    """The PCC model of the chain linearised at the straight arm (model protocol, NumPy evaluation).
+
+    ``M0 = J^T M(0) J`` (constant), ``C0 = 0``, ``g0(q) = K_r q`` and ``tau_f0 = D_r v`` with the PCC
+    stiffness ``K_r = (k / n_j) I`` and damping ``D_r = (d / n_j) I`` (module docstring). Exact for
+    small bends; where the segments bend far, the true inertia differs strongly (the arm curls),
+    which :class:`PCCGalerkinModel` follows and this model does not.
+
+    Args: as :class:`PCCGalerkinModel`.
+    """
+
+    def __init__(self, num_links=100, num_segments=4, stiffness=10.0, damping=1.0, **plant_kwargs):
+        pcc = PiecewiseConstantCurvature(num_links, num_segments)
+        plant = make_soft_chain_plant(num_links, stiffness=stiffness, damping=damping, **plant_kwargs)
+        self.M0 = pcc.reduced_mass_matrix(plant, plant.CreateDefaultContext(), np.zeros(int(num_segments)))
+        self.K = pcc.reduced_stiffness(stiffness)
+        self.D = pcc.reduced_damping(damping)
+        self.num_dof = int(num_segments)
+        self._zero = np.zeros(self.num_dof)
+
+    def mass_matrix(self, q):
+        return self.M0.copy()
+
+    def bias_term(self, q, v):
+        return self._zero.copy()
+
+    def coriolis_matrix(self, q, v):
+        return np.zeros((self.num_dof, self.num_dof))
+
+    def gravity(self, q):
+        return self.K @ np.asarray(q, dtype=float)
+
+    def potential_energy(self, q):
+        q = np.asarray(q, dtype=float)
+        return 0.5 * q @ self.K @ q
+
+    def dissipation(self, q, v):
+        return self.D @ np.asarray(v, dtype=float)
+
+    def inverse_dynamics(self, q, v, vdot):
+        tau = self.M0 @ vdot + self.gravity(q) + self.dissipation(q, v)
+        return tau, np.zeros((self.num_dof, self.num_dof))
+
+    def forward_dynamics(self, q, v, tau):
+        return np.linalg.solve(self.M0, np.asarray(tau) - self.gravity(q) - self.dissipation(q, v))

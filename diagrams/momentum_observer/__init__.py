@@ -1,0 +1,143 @@
+"""L-GP-based momentum observers on a simulated 7-DoF KUKA iiwa 14 (seed 001, "L-GP-MOs").
+
+Seed ``001_4e261a0bf7300cac.txt`` ("L-GP-based Momentum Observers", Evangelisti & Hirche, IEEE
+T-RO 40, 2024): four generalized-momentum observers, all fed the same measured signals, estimate
+the external joint torque; the table reports the standard deviation of the estimation error
+``r - tau_ext`` without and with an external torque. The README compares the measured figures
+with the seed's.
+
+**Scenario** (:mod:`.scenario`, :mod:`.truth`). The simulated "real robot" is a continuous
+``MultibodyPlant``: the link inertials of the published iiwa 14 (``make_iiwa14_plant``) plus drive
+effects that no link-parameter model contains -- reflected rotor inertia (armature, added to
+``M`` through the actuators' ``rotor_inertia``, :func:`~drake_pigp.plants.set_rotor_inertia`) and
+a Stribeck-Coulomb friction (:class:`~drake_pigp.plants.friction.StribeckCoulombFriction`, a
+:class:`~drake_pigp.systems.friction.JointFriction` ``LeafSystem`` into the plant's
+``applied_generalized_force`` port) beside the plant's own viscous damping; the external torque
+``tau_ext(t)`` of contact-like pulses (:func:`~drake_pigp.models.excitation.contact_pulses`)
+enters the same port. Drake's ``InverseDynamicsController`` on the manufacturer model drives the
+arm along Fourier excitations (:mod:`drake_pigp.models.excitation`). Measurements at 1 kHz:
+``q``, ``v``, ``vdot`` (for learning only) and the motor torque ``tau_m``, with Gaussian noise
+(:class:`~.scenario.Noise`).
+
+**Run** (:mod:`.models`, :mod:`.replay`, :func:`~.study.run`). ``MomentumObserver`` s with gain
+``K_O`` replay the measured ``[q; v]`` and ``tau_m`` (:func:`drake_pigp.systems.replay.replay_observers`:
+zero-order holds, fixed-step RK2 at 1 ms), one per model:
+
+1. **nominal** -- the manufacturer model: link masses and inertias off by a random factor in
+   [0.75, 1.25] per link (seeded), no friction, no armature;
+2. **parametric** -- the manufacturer model with identified parameters: one scale factor per link
+   and per-joint viscous and Coulomb friction (tanh, the drives' ``eps``), by linear least squares
+   against ``tau_m`` on the training excitation (:func:`~.models.identify_parametric`);
+3. **static L-GP** -- ``LagrangianGP`` with the manufacturer model as prior and viscous-Coulomb
+   dissipation, fitted on ``--samples`` samples of the training excitation with bounds from what
+   an engineer knows of the arm (:func:`~.models.fit_lgp`);
+4. **Σ-adaptive L-GP** -- the same model with ``adaptive=True``: the gain
+   ``K_0 (I + D^-1 Σ_τ D^-1)^-1``, ``D = diag(σ_ref)`` (``--reference-std``), sample-and-hold at
+   100 Hz, ``Σ_τ`` at the (filtered, ``--acceleration-time-constant``) acceleration of the
+   static-gain residual ``r_0``, with ``MomentumObserver``'s contact test: ``C_0``, the per-joint
+   mean square of ``r_0`` on a contact-free calibration record
+   (:func:`drake_pigp.systems.replay.contact_free_residual_covariance`), and a residual that
+   ``Σ_τ + C_0`` does not explain at chi2 level 0.999 switches to the contact gain ``K_c``
+   (``--contact-gain``) until the test is quiet again (``--no-contact-test``: without it);
+5. **control** ``lgp_median_gain`` (``--no-control``: without it) -- the adaptive observer with
+   the same test and contact gain but ``Σ_τ`` frozen
+   (:class:`~drake_pigp.systems.evaluators.FrozenVariance`) where the gain law gives, per joint,
+   the adaptive gain's median outside contacts on the same record: what the *variation* of the
+   gain with ``Σ_τ`` buys;
+6. **exact model** -- the truth's own plant and friction law, the floor of the static gain.
+
+``σ_ref``, ``K_c`` and the acceleration filter's time constant were chosen on seed 2, not on the
+reported runs; ``--sweep 0.02,0.05,0.1,0.2,0.5`` adds Σ-adaptive observers over ``σ_ref``.
+
+**Report** (:func:`~.study.report`). On a validation excitation different from the training one
+(``--validation``: ``nearby``, default, or ``random``), after a 1 s start-up:
+``std = sqrt(mean_j std_t(r_j - tau_ext,j)^2)`` (N m), without contact (``std_*``) and with the
+pulses (``std_*_ext``), and the RMS error ``rms_*``; the models' inverse-dynamics error, mass-matrix
+error and posterior calibration on the free validation run (``model_quality``); what the adaptive
+observers did (gain medians, the share of time the contact test fired).
+
+**Plot** (:mod:`.plots`): ``momentum_observer_free.png`` / ``_ext.png`` (estimates against the
+true ``tau_ext``), ``momentum_observer_gain_*.png`` (the test and the gains at work) and, with
+``--sweep``, ``momentum_observer_sweep.png``.
+
+    python -m diagrams.momentum_observer --out out/momentum_observer
+"""
+
+from __future__ import annotations
+
+from diagrams._common import Timer, make_parser, start_meshcat, write_report
+
+from .plots import plot
+from .scenario import CONTACT_PEAK, HOME, NUM_DOF, Noise, RobotTruth, Scenario, excitation, make_scenario
+from .study import LABELS, OBSERVERS, StudyResults, model_quality, report, run, sweep_name
+
+__all__ = ["CONTACT_PEAK", "HOME", "LABELS", "NUM_DOF", "Noise", "OBSERVERS", "RobotTruth", "Scenario",
+           "StudyResults", "excitation", "main", "make_scenario", "model_quality", "plot", "print_table",
+           "report", "run", "sweep_name"]
+
+
+def print_table(figures):
+    """The observers' table: ``std`` without and with contact (N m)."""
+    print("\nobserver                      τ_ext = 0   τ_ext(t)")
+    for name in OBSERVERS:
+        a, b = figures.get(f"std_{name}"), figures.get(f"std_{name}_ext")
+        if a is not None:
+            print(f"{LABELS[name]:<28}  {a:9.4f}  {b:9.4f}")
+
+
+def main(argv=None):
+    parser = make_parser("momentum_observer", default_duration=8.0, description=__doc__)
+    parser.add_argument("--train-duration", type=float, default=15.0,
+                        help="length of the training excitation in s (default 15)")
+    parser.add_argument("--samples", type=int, default=300, help="L-GP training samples (default 300)")
+    parser.add_argument("--gain", type=float, default=20.0, help="observer gain K_O in 1/s (default 20)")
+    parser.add_argument("--fit-samples", type=int, default=100,
+                        help="subsample for the L-GP hyperparameters (default 100)")
+    parser.add_argument("--restarts", type=int, default=1, help="L-GP fit restarts (default 1)")
+    parser.add_argument("--maxiter", type=int, default=40, help="L-BFGS-B iterations per restart (default 40)")
+    parser.add_argument("--validation", choices=("nearby", "random"), default="nearby",
+                        help="validation excitation: near the training one (default) or a new random one")
+    parser.add_argument("--reference-std", default="0.05",
+                        help="sigma_ref of the Σ-adaptive gain K_0 (I + D^-1 Σ D^-1)^-1, D = diag(sigma_ref): "
+                             "N m (default 0.05), 'auto' (the median prior std over the training inputs) or "
+                             "'residual' (the contact-free residual's std)")
+    parser.add_argument("--no-contact-test", action="store_true",
+                        help="the adaptive observers without MomentumObserver's contact test")
+    parser.add_argument("--contact-gain", type=float, default=80.0,
+                        help="the adaptive observers' gain during a detected contact in 1/s (default 80; "
+                             "0: the static gain)")
+    parser.add_argument("--acceleration-time-constant", type=float, default=0.05,
+                        help="time constant in s of the filter of the acceleration at which the adaptive "
+                             "gain evaluates Σ_τ (default 0.05; 0: unfiltered)")
+    parser.add_argument("--no-control", action="store_true",
+                        help="leave out the control row: the Σ-adaptive observer's median gain, held constant")
+    parser.add_argument("--acceleration", choices=("residual", "model"), default="residual",
+                        help="where the adaptive gain evaluates Σ_τ: FD(q, v, tau_m + r_0) with a static-gain "
+                             "residual r_0 (default) or FD(q, v, tau_m) (see MomentumObserver)")
+    parser.add_argument("--sweep", default="",
+                        help="comma-separated sigma_ref values (N m) of extra Σ-adaptive observers, e.g. "
+                             "0.5,1,2,4,8: the gain-strength trade-off, plotted in momentum_observer_sweep.png")
+    args = parser.parse_args(argv)
+    sweep = tuple(float(v) for v in args.sweep.split(",") if v.strip())
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    meshcat = start_meshcat() if args.meshcat else None
+    scenario = make_scenario(args.seed, args.validation)
+    with Timer() as wall:
+        results = run(scenario, duration=args.duration, train_duration=args.train_duration,
+                      num_samples=args.samples, gain=args.gain, meshcat=meshcat,
+                      fit_options={"fit_samples": args.fit_samples, "restarts": args.restarts,
+                                   "maxiter": args.maxiter},
+                      reference_std=args.reference_std if args.reference_std in ("auto", "residual")
+                      else float(args.reference_std),
+                      sweep=sweep, acceleration=args.acceleration, contact_test=not args.no_contact_test,
+                      contact_gain=args.contact_gain if args.contact_gain > 0 else None,
+                      median_gain_control=not args.no_control,
+                      acceleration_time_constant=args.acceleration_time_constant or None)
+    figures = report(results)
+    figures["wall_time_s"] = wall.seconds
+    write_report(args.out, "momentum_observer", figures, plots=plot(results, figures, sweep),
+                 title="momentum observers: STD of r - τ_ext (N m), RMS over joints of per-joint std")
+    print_table(figures)
+    return figures

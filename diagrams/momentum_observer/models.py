@@ -1,0 +1,102 @@
+"""The observers' models: the manufacturer model, the identified parametric model, the L-GP."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .scenario import NUM_DOF
+
+
+def nominal_model(scale):
+    """The manufacturer model: the published iiwa 14 with per-link mass/inertia factors ``scale``,
+    no friction, no armature."""
+    from drake_pigp.plants import MultibodyModel, make_iiwa14_plant
+
+    return MultibodyModel(make_iiwa14_plant(friction=False, scale=scale))
+
+
+def identify_parametric(meas, nominal_scale, *, coulomb_width, stride=10):
+    """Least-squares identification of per-link scales and per-joint viscous/Coulomb friction.
+
+    ``tau_m = tau_nominal + sum_i (theta_i - 1) dY_i + D_v v + F_c tanh(v / eps)`` where ``dY_i`` is
+    the change of the manufacturer model's inverse dynamics when link i's mass and inertia double
+    (exact: rigid-body dynamics are linear in them). Returns ``(model, fit, theta)``: the identified
+    model (``MultibodyModel`` of ``make_iiwa14_plant(scale=nominal_scale * theta, damping=D_v)``
+    with the Coulomb term added), the :class:`~drake_pigp.models.identification.LinearFit` and the
+    link factors ``theta``.
+    """
+    from drake_pigp.models.identification import fit_linear_parameters, friction_regressor
+    from drake_pigp.plants import MultibodyModel, StribeckCoulombFriction, make_iiwa14_plant
+
+    q, v, vdot, tau = (meas[k][::stride] for k in ("q", "v", "vdot", "tau_m"))
+    n = NUM_DOF
+    base = nominal_model(nominal_scale).inverse_dynamics(q, v, vdot)[0]
+    columns = []
+    for i in range(n):
+        doubled = nominal_scale.copy()
+        doubled[i] *= 2.0
+        tau_i = nominal_model(doubled).inverse_dynamics(q, v, vdot)[0]
+        columns.append(tau_i - base)
+    Y = np.concatenate([np.stack(columns, axis=2), friction_regressor(v, coulomb_width)], axis=2)
+    # parameter vector: theta - 1 (7), D_v (7), F_c (7)
+    names = [f"scale_link{i + 1}" for i in range(n)] + [f"viscous{i + 1}" for i in range(n)] + \
+            [f"coulomb{i + 1}" for i in range(n)]
+    lower = np.r_[np.full(n, 0.2 - 1.0), np.zeros(2 * n)]
+    upper = np.r_[np.full(n, 5.0 - 1.0), np.full(2 * n, np.inf)]
+    fit = fit_linear_parameters(Y, tau - base, names=names, lower=lower, upper=upper)
+    theta = 1.0 + fit.params[:n]
+    d_v, f_c = fit.params[n:2 * n], fit.params[2 * n:]
+    plant = make_iiwa14_plant(friction=True, scale=nominal_scale * theta, damping=d_v)
+    model = StribeckCoulombFriction(f_c, coulomb_width).wrap(MultibodyModel(plant))
+    return model, fit, theta
+
+
+def fit_lgp(meas, prior, *, num_samples, seed, fit_samples=100, restarts=1, maxiter=40,
+            lengthscale_min=2.0, coulomb_width=None):
+    """Fit the L-GP on ``num_samples`` equidistant samples of the training excitation.
+
+    The hyperparameters are trained on a seeded random subsample of ``fit_samples`` of them
+    (``max_fit_samples``), ``restarts`` L-BFGS-B runs of at most ``maxiter`` iterations, to keep the
+    fit inside the diagram's time budget; the model is then conditioned on all ``num_samples``.
+    ``equilibrium=False``: ``q = 0`` is not an equilibrium of the arm, only the gauge ``V(0) = 0``.
+
+    What an engineer knows about the arm enters as initial values and box bounds (``fit(initial=,
+    bounds=)``); without them the likelihood overfits (a larger torque error on the validation
+    run and an *indefinite* ``M^`` further from the truth than the prior; more iterations or
+    hyperparameter samples made it worse). Chosen on two other excitations (seeds 1 and 2), never
+    on the reported validation:
+
+    * the kinetic GP is diagonal (``Sigma_T`` starts diagonal and stays so: the model's
+      corrections of ``M`` are per joint, like the prior's errors -- link scales and rotor
+      inertia), its 1-sigma at most 25 % of the prior's mean inertia (the manufacturer's tolerance)
+      plus 0.1 kg m^2 of unmodelled rotor inertia per joint;
+    * length scales of the kinetic and potential GPs at least ``lengthscale_min`` = 2 rad, above the
+      excitation's per-joint range: smooth corrections, not interpolation;
+    * the potential GP's torque std at most twice the prior's largest per-joint residual std;
+    * friction: the Coulomb variance starts at 4 (N m)^2 instead of a small data-driven value that
+      pinned it far below the arm's friction levels (which short-length-scale kinetic/potential
+      corrections then absorbed), viscous/Coulomb variances at most 4 / 9;
+    * ``coulomb_width``: the Coulomb feature ``tanh(v / eps)`` with the drives' ``eps`` (the same
+      shape the identified parametric model uses) instead of ``sign(v)``.
+
+    The resulting model quality is reported by the study (``torque_rms_lgp_static``,
+    ``mass_matrix_error_lgp_static``).
+    """
+    from drake_pigp.models import LagrangianGP
+
+    idx = np.linspace(0, len(meas["t"]) - 1, num_samples).round().astype(int)
+    q, v, vdot, tau = (meas[k][idx] for k in ("q", "v", "vdot", "tau_m"))
+    n = q.shape[1]
+    m0_diag = np.mean([np.diag(prior.mass_matrix(x)) for x in q], axis=0)
+    sigma_T_max = (0.25 * m0_diag + 0.1) ** 2
+    resid = tau - np.asarray(prior.inverse_dynamics(q, v, vdot)[0])
+    var_G_max = (2.0 * lengthscale_min * float(np.max(np.std(resid, axis=0)))) ** 2
+    initial = {"Sigma_T": np.diag(sigma_T_max / 4.0),
+               "var_viscous": np.full(n, 1.0), "var_coulomb": np.full(n, 4.0)}
+    bounds = {"len_T": (lengthscale_min, None), "len_G": (lengthscale_min, None),
+              "Sigma_T": (None, sigma_T_max), "var_G": (None, var_G_max),
+              "var_viscous": (None, 4.0), "var_coulomb": (None, 9.0)}
+    return LagrangianGP.fit(q, v, vdot, tau, prior=prior, dissipation="viscous_coulomb", seed=seed,
+                            equilibrium=False, max_fit_samples=min(fit_samples, num_samples),
+                            restarts=restarts, maxiter=maxiter, initial=initial, bounds=bounds,
+                            coulomb_width=coulomb_width)
