@@ -6,129 +6,67 @@ Santina et al. (2020) discretised into ``N_FEM = 100`` rigid links with ``k_FEM 
 plane, no gravity); an L-GP on the 4-segment piecewise-constant-curvature (PCC) description,
 trained on ``D = 24`` equidistant samples of the response to a step ``a = 1 N m`` with torque
 noise ``sigma = 0.01 a``; then a dynamical resimulation of the trajectory and tracking control.
+The measured figures and what they say are in the README.
 
-* **Ground truth**: the 100-link chain, a *discrete* ``MultibodyPlant`` (``time_step`` 1 ms; Drake
+**Scenario** (:class:`Scenario`).
+
+* *Ground truth*: the 100-link chain, a *discrete* ``MultibodyPlant`` (``time_step`` 1 ms; Drake
   treats joint damping implicitly, which keeps the stiff, heavily damped high modes of the chain
   stable); reduced coordinates ``q_r = P q`` (the segments' bending angles). Accelerations for the
   training set are the discrete plant's own ``generalized_acceleration`` output, reduced by ``P``
   (the continuous forward dynamics at a discrete state is ill-conditioned: the overdamped
-  link-level modes have time constants ~1e-6 s, far below the step).
-* **Step**: the reduced torque ``tau_r = a [1, 1, 1, 1]`` from rest at ``q = 0``, applied to the chain
+  link-level modes are far faster than the step).
+* *Step*: the reduced torque ``tau_r = a [1, 1, 1, 1]`` from rest at ``q = 0``, applied to the chain
   as the uniform joint torque ``a`` on every joint (``tau = P^T tau_r``, so ``J^T tau = tau_r``);
   uniform joint torques cancel link by link except at segment ends, i.e. each segment is bent by a
   pure moment, as the chambers/tendons of a PCC soft arm do. The 24 samples are at
-  ``t_k = k T / 24``, ``k = 1..24`` (the impulsive instant ``t = 0`` is left out).
-* **Model**: ``LagrangianGP`` with viscous dissipation and, as prior, the PCC Galerkin model
-  (:class:`drake_pigp.plants.soft_chain.PCCGalerkinModel`: ``M0(q_r) = J^T M(J q_r) J`` of the chain,
-  its Christoffel ``C0``, ``K_r q``, ``D_r qd``). The L-GP of this project learns the elastic
-  energy as the potential ``G(q)`` (no gravity here), conditioned on ``V(0) = 0``,
-  ``grad V(0) = 0`` (the straight arm is the equilibrium).
+  ``t_k = k T / 24``, ``k = 1..24`` (the impulsive instant ``t = 0`` is left out). A second step of
+  ``0.9 a`` (``heldout_step``) is never trained on.
+* *References* for tracking: the step response itself (:func:`step_reference`, the logged
+  ``q_r, v_r, vdot_r`` of the chain: the in-distribution experiment, whose exact feedforward is the
+  step) and, as ``_ood``, ``q_d,i(t) = A_i (1 - cos(w t))`` (:func:`tracking_reference`,
+  ``A = (1.6, 1.2, 1.0, 0.8)``, ``w = 1.5``, RMS for ``t >= 2 s``), off the step's data.
 
-  *Why this prior and the Σ_T bound* (the earlier version used the constant ``M0(0)`` of the
-  linearised PCC model and an unbounded fit, and its ``M̂`` was indefinite along 100 % of the
-  step, so the resimulation diverged after 0.03 s): the reduced inertia is tiny next to the
-  stiffness/damping torques and badly conditioned (``λ(M0) ≈ 1e-4 … 0.32``), while 24 samples of
-  a step identify it only weakly. The unbounded kinetic GP then fits the torques with a
-  correction ``M̃`` of ~1e-3, ten times the prior's smallest eigenvalue, in the direction that
-  makes ``M̂`` indefinite. Fix: (c) a prior that is PD at every ``q`` and right in shape (the
-  Galerkin mass matrix, which also follows the curling arm), and (a) the kinetic GP's variance
-  tied to the prior: ``diag Σ_T ≤ (λ_min(M0(0)) / 2)²`` (``LagrangianGP.fit(bounds=...)``), i.e.
-  the GP may move ``M̂`` by about half the prior's smallest inertia eigenvalue. The bound
-  ``(0.5 M0_ii)²`` of the ±50 % prior error was tried and is not enough here (``M̂`` not PD at 11 %
-  of the step, resimulation diverging at 0.7 s), because ``M0`` is so badly conditioned that an
-  entrywise 50 % change already makes it indefinite. *Consequence* (measured, ``correction_rms_*``):
-  the bound switches the kinetic GP practically off (``M̃ q̈`` 1e-4 N m RMS along the step,
-  ``C̃ q̇`` 1e-3); everything the L-GP adds to its prior is a potential correction ``g̃ = ĝ - g0``
-  (0.15 N m RMS, up to 1.07 N m) and a small viscous one (0.015 N m).
-* **Resimulation**: ``LagrangianGPDynamics`` of the learned model in a Drake ``Simulator`` under the
-  same step, against the reduced ground truth: ``resim_rms`` (rad, RMS over time and segments).
-  Also for a *held-out* step of ``0.9 a`` that is never trained on (``heldout_step_*``).
-* **Control** (``AugmentedPDController`` on the full 100-link chain: state fed back through ``P``,
-  torque applied through ``P^T``; gains ``K_p = 2 N m/rad``, ``K_d = 0.1 N m s/rad``: the feedback is
-  explicit on the discrete chain and ``K_d = 0.4`` already destabilises its link-level modes), each
-  law on the L-GP, on its Galerkin prior, and plain PD (``tau = -K_p e - K_d edot``):
+**Run** (:func:`run`).
 
-  - default (``control_*``): the reference is the step response itself (``step_reference``, the
-    logged ``q_r, v_r, vdot_r`` of the chain; the issue: "resimulate the trajectory with the learned
-    model and control it"), RMS over the whole ``step_duration``. Its exact feedforward is the step
-    ``a [1, 1, 1, 1]``; the 24 samples are on it, so this is the *in-distribution* experiment.
-  - ``_ood`` (``control_*_ood``): ``q_d,i(t) = A_i (1 - cos(w t))``, ``A = (1.6, 1.2, 1.0, 0.8)``,
-    ``w = 1.5``, for ``--duration`` s, RMS for ``t >= 2 s`` (the earlier default, kept and reported).
+* *Model* (:func:`fit_soft_lgp`): ``LagrangianGP`` with viscous dissipation and, as prior, the
+  PCC Galerkin model (:class:`~drake_pigp.plants.soft_chain.PCCGalerkinModel`: ``M0(q_r) = J^T M(J q_r) J``
+  of the chain, its Christoffel ``C0``, ``K_r q``, ``D_r v``). The L-GP learns the elastic energy
+  as the potential ``G(q)`` (no gravity here), conditioned on ``V(0) = 0``, ``grad V(0) = 0`` (the
+  straight arm is the equilibrium). *Why this prior and the Σ_T bound*: the reduced inertia is
+  tiny next to the stiffness/damping torques and badly conditioned, while 24 samples of a step
+  identify it only weakly; an unbounded kinetic GP on a constant linearised prior fits the
+  torques with an inertia correction larger than the prior's smallest eigenvalue, in the
+  direction that makes ``M̂`` indefinite (the resimulation then diverges). Hence (c) a prior that
+  is positive definite at every ``q`` and right in shape (the Galerkin mass matrix, which also
+  follows the curling arm), and (a) the kinetic GP's variance tied to it:
+  ``diag Σ_T ≤ (λ_min(M0(0)) / 2)²``, so the GP may move ``M̂`` by about half the prior's
+  smallest inertia eigenvalue (an entrywise bound of half the prior's diagonal is not enough,
+  because ``M0`` is so badly conditioned). Consequence, reported as ``correction_rms_*``: the
+  kinetic GP is practically off; what the L-GP adds to its prior is a potential correction
+  ``g̃ = ĝ - g0`` and a small viscous one. ``--fit smooth`` bounds the potential's length scales
+  below by 3 rad and learns the torque noise, so the part of the residual that is no smooth
+  function of ``q_r`` goes to the noise.
+* *Resimulation*: ``LagrangianGPDynamics`` of the learned model (and of the Galerkin and the
+  linear PCC prior, :class:`~drake_pigp.plants.soft_chain.LinearPCCModel`) in a Drake
+  ``Simulator`` under the same step, and under the held-out step.
+* *Control* (``AugmentedPDController`` on the full 100-link chain: state fed back through ``P``,
+  torque applied through ``P^T``; ``K_p = 2 N m/rad``, ``K_d = 0.1 N m s/rad``: the feedback is
+  explicit on the discrete chain and a much larger ``K_d`` destabilises its link-level modes),
+  each law on the L-GP, on its Galerkin prior, and plain PD, tracking both references.
 
-**Why the L-GP law tracks the cosine reference worse than its prior's** (measured in this diagram,
-``--out`` keys in brackets; plot ``soft_robot_diagnosis.png``). The reduced truth at a desired state
-``(q_d, qd_d, qdd_d)`` alone does not exist: the chain has 96 more (non-PCC) shape coordinates, so its
-reduced torque depends on their hidden state too. The comparable ground truth are the chain's own
-reduced samples ``(q_r, v_r, vdot_r, tau_r)`` of a closed-loop run, here the prior-controlled run,
-which tracks the reference to 0.077 rad RMS.
+**Report** (:func:`report`): ``resim_rms*`` (rad, RMS over time and segments against the reduced
+truth), ``heldout_torque_rms_*`` (N m, along the training step after its first 10 %),
+``heldout_step_*`` (the 0.9 a step), ``mass_matrix_*`` (``M̂ ≻ 0`` along the step),
+``control_*[_ood]`` (tracking RMS, max, torque), ``closed_loop_torque_rms_*`` (each model's torque
+error on the chain's own reduced samples of the prior-controlled run: the reduced truth at a
+desired state alone does not exist, the chain's 96 non-PCC shape coordinates are hidden state)
+and the diagnosis of the learned corrections and posterior std along both references
+(``correction_*``, ``torque_std_*``).
 
-* *Which term*: only the potential. Along the cosine reference ``g̃`` is 0.31 N m RMS, up to 1.02 N m
-  (``correction_*_potential_ood``), against ``M̃ q̈_d`` 2e-6, ``C̃ q̇_d`` 4e-6, ``τ̃_f`` 0.007 N m.
-  The L-GP run's extra tracking error times ``K_p`` follows ``g̃`` at the states it reaches
-  (right panels of the diagnosis plot): the law's feedforward is off by ``g̃`` and the PD term
-  pays for it. Since a uniform segment torque bends every joint by ``tau/k`` (static balance
-  ``k q_j = tau_j``), the true *static* reduced torque is exactly the prior's ``K_r q_r``: ``g̃`` is
-  the L-GP's static torque error, and it is a fit of dynamic residual, not of an elastic potential.
-* *Torque error on the chain's samples near the cosine reference*: L-GP 0.33 N m, prior 0.10
-  (``closed_loop_torque_rms_*_ood``); along the step itself the L-GP's is 0.032 against 0.150. Even
-  on the prior-controlled run of the *step* reference (within 0.17 rad of the training trajectory,
-  its torque 0.2 N m RMS off the step's in segment 1) the L-GP's torque error is 0.13 against the
-  prior's 0.086 (``closed_loop_torque_rms_*``): the learned correction holds on the step's own motion
-  only. The L-GP
-  law still tracks the step best because it drives the chain along exactly that motion
-  (``control_torque_rms_lgp`` 0.99 N m, the step's 1).
-* *It is not a question of range*: per segment the reference stays within the bends the step visits
-  (``q_r1`` -0.3 … 3.6 rad there, 0 … 3.2 here); the step is one curve through the 4-D configuration
-  space (left panel) and the potential GP has length scales of ~1 rad in ``q_r1, q_r2``. Even the
-  held-out 0.9 a step, a 10 % smaller step, is modelled worse by the L-GP than by its prior (torque
-  0.135 vs 0.124 N m, resimulation 0.29 vs 0.16 rad; ``--seed 1``: 0.106 vs 0.124 N m, 0.24 vs 0.16
-  rad; a 1.1 a step, measured once: 0.79 vs 0.30 rad).
-  Along the step the Galerkin residual is a smooth function of time, hence of ``q`` along the curve,
-  and the potential GP interpolates it; on any other motion the hidden shape modes give another
-  residual. A least-squares fit of that residual on the step, linear in ``q̈``, ``q̇`` or ``q``
-  (scratch study), does not lower it on the tracking runs either: it is not a function of the
-  reduced state.
-* *Posterior std*: the L-GP does flag the reference, its torque std there is 0.09 N m RMS (up to
-  0.23) against 0.018 along the step (``torque_std_*``), but it is over-confident off the data: on the
-  held-out step its error is 0.135 N m against a std of 0.056 (``heldout_step_torque_std_rms_lgp``), and
-  at the peaks of ``g̃`` the ±2σ torque band around it excludes 0, where the static truth is
-  ``g̃ = 0``. The likelihood sees the 0.01 N m sensor noise, not the ~0.14 N m of the reduction's
-  model-form error.
-
-**Options, and the choice.** (1) The seed's experiment in the data's region: tracking the trajectory
-that was learned (the default now), with the out-of-distribution reference kept as ``_ood``.
-(2) More data covering the reference: not done, the seed's training set is 24 samples of one step.
-(3) A fit that does not turn the residual into a potential: ``--fit smooth`` bounds the potential's
-length scales below by 3 rad (the bend range) and learns the torque noise; the likelihood then puts
-the residual into the noise (0.138 N m) and the L-GP stays close to its prior plus a viscous term.
-Measured (seed 0), seed fit / smooth fit / Galerkin prior:
-
-  ======================================================  ========  ========  ========
-  figure                                                  seed fit  smooth    prior
-  ======================================================  ========  ========  ========
-  ``resim_rms`` (rad, training step)                      0.189     0.214     0.237
-  ``heldout_torque_rms`` (N m, along the training step)   0.032     0.110     0.150
-  ``heldout_step_resim_rms`` (rad, 0.9 a step)             0.288     0.153     0.165
-  ``heldout_step_torque_rms`` (N m, 0.9 a step)            0.135     0.095     0.124
-  ``control_rms`` (rad, step response reference)          0.011     0.037     0.052
-  ``control_rms_ood`` (rad, cosine reference)             0.184     0.072     0.077
-  ======================================================  ========  ========  ========
-
-The smooth fit is at or better than the prior on these figures but gains little (near the cosine
-reference its closed-loop torque error is the prior's, 0.103 vs 0.098 N m; on a 1.1 a step, measured
-once, its resimulation is worse, 0.37 vs 0.30 rad); the seed fit is 5x better than the prior on its
-trajectory and worse off it. No fit of a 4-DoF Lagrangian model to one step response can
-do both, because what it lacks is the chain's hidden shape state, so the default stays the seed's fit
-(its ``resim_rms`` and held-out torque error are what the issue asks for) and both are reported.
-
-Measured (``python -m diagrams.soft_robot --out out/soft_robot``, seed 0, this 2-core machine, ~50 s):
-``M̂ ≻ 0`` at 100 % of the step (min eigenvalue 1.03e-4, the prior's 1.03e-4); held-out torque
-RMS 0.032 N m (Galerkin prior 0.150, linear PCC 1.29); ``resim_rms`` 0.189 rad over the 3 s step
-whose segments bend to ~2.5 rad (Galerkin prior 0.237, linear PCC 1.100). Tracking the step
-response on the 100-link chain (RMS over 3 s): L-GP 0.011 rad, Galerkin prior 0.052, PD only 0.458.
-Tracking the cosine reference (``_ood``, RMS for t >= 2 s): L-GP 0.184 rad, Galerkin prior 0.077,
-PD only 0.356. With ``--seed 1`` (other noise draws): ``resim_rms`` 0.113, step response 0.014 /
-0.052 / 0.458, cosine reference 0.148 / 0.077 / 0.356 rad: the same picture.
+**Plot** (:func:`plot`): ``soft_robot_resimulation.png``, ``soft_robot_control.png``,
+``soft_robot_control_ood.png`` and ``soft_robot_diagnosis.png`` (where the data are, and the
+potential correction along the cosine reference against the L-GP run's extra tracking error).
 
     python -m diagrams.soft_robot --out out/soft_robot
     python -m diagrams.soft_robot --fit smooth --out out/soft_robot_smooth
@@ -138,16 +76,84 @@ from __future__ import annotations
 
 import sys
 import time
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from diagrams._common import (Timer, advance_with_progress, make_parser, new_figure, progress,
                               start_meshcat, write_report)
+from drake_pigp.metrics import rms
 
 NUM_LINKS, NUM_SEGMENTS = 100, 4
 STEP = 1.0  # N m
 NOISE = 0.01 * STEP  # N m
 TIME_STEP = 1e-3  # s, the discrete chain plant
+
+
+# ------------------------------------------------------------------------------------------
+# Scenario
+# ------------------------------------------------------------------------------------------
+@dataclass
+class Scenario:
+    """The study's settings (module docstring).
+
+    ``duration``: s of the cosine-reference experiment (``_ood``); ``step_duration``: s of the
+    step response the ``num_samples`` training samples span (and of the in-distribution tracking);
+    ``kp``, ``kd``: the augmented PD gains; ``amplitude``, ``omega``: the cosine reference;
+    ``heldout_step``: the held-out step as a fraction of ``a``; ``fit``: one of :data:`FITS`.
+    """
+
+    duration: float = 8.0
+    seed: int = 0
+    step_duration: float = 3.0
+    num_samples: int = 24
+    kp: float = 2.0
+    kd: float = 0.1
+    amplitude: tuple = (1.6, 1.2, 1.0, 0.8)
+    omega: float = 1.5
+    heldout_step: float = 0.9
+    fit: str = "seed"
+
+    def settings(self):
+        """The scenario as flat figures."""
+        return {"duration_s": self.duration, "seed": self.seed, "step_duration_s": self.step_duration,
+                "num_samples": self.num_samples, "step_torque_Nm": STEP, "torque_noise_Nm": NOISE,
+                "kp": self.kp, "kd": self.kd, "heldout_step_torque_Nm": self.heldout_step * STEP,
+                "fit": self.fit}
+
+    def references(self, step):
+        """``{suffix: (reference, duration, tracking RMS from, closed-loop torque error from, knot step)}``:
+        ``""`` the step response ``step`` itself, ``"_ood"`` the cosine reference."""
+        late = min(2.0, 0.25 * self.duration)
+        return {"": (step_reference(step), self.step_duration, 0.0, 0.1 * self.step_duration, TIME_STEP),
+                "_ood": (tracking_reference(self.amplitude, self.omega), self.duration, late, late, 0.005)}
+
+
+def tracking_reference(amplitude, omega):
+    """``q_d = A (1 - cos(w t))`` per segment (starts at rest at 0) and its derivatives."""
+    A = np.asarray(amplitude, dtype=float)
+
+    def ref(t):
+        t = np.asarray(t, dtype=float)[:, None]
+        return A * (1 - np.cos(omega * t)), A * omega * np.sin(omega * t), A * omega**2 * np.cos(omega * t)
+
+    return ref
+
+
+def step_reference(step):
+    """The logged step response as a reference: ``t -> (q_r, v_r, vdot_r)`` of the chain, linearly
+    interpolated between the 1 ms log samples (held at the last one beyond its end).
+
+    Its exact feedforward is the step itself: ``tau_r = a [1, 1, 1, 1]`` open loop reproduces it.
+    """
+    t_log, x_r, a_r = step["t"], step["x_r"], step["vdot_r"]
+
+    def ref(t):
+        t = np.asarray(t, dtype=float)
+        interp = lambda Y: np.stack([np.interp(t, t_log, Y[:, i]) for i in range(Y.shape[1])], axis=1)
+        return interp(x_r[:, :NUM_SEGMENTS]), interp(x_r[:, NUM_SEGMENTS:]), interp(a_r)
+
+    return ref
 
 
 def _pcc():
@@ -161,13 +167,16 @@ def _block_diag2(A):
     return np.block([[A, Z], [Z, A]])
 
 
+# ------------------------------------------------------------------------------------------
+# Simulation of the chain and of a learned model; the L-GP fit
+# ------------------------------------------------------------------------------------------
 def simulate_chain(duration, *, tau_r=None, controller=None, reference=None, dt=0.01,
                    knot_step=0.005, meshcat=None, label="chain"):
     """Simulate the 100-link chain from rest at ``q = 0``; return reduced logs.
 
     Exactly one of ``tau_r`` (a constant reduced torque (4,)) or ``controller`` (a system with
     inputs ``"state"``, ``"desired_state"``, ``"desired_acceleration"`` and output ``"tau"``, all in
-    reduced coordinates; ``reference`` then is a callable ``t -> (q_d, qd_d, qdd_d)`` on arrays,
+    reduced coordinates; ``reference`` then is a callable ``t -> (q_d, v_d, vdot_d)`` on arrays,
     sampled every ``knot_step`` s into a first-order-hold ``TrajectorySource``) is given. Returns a
     dict: ``t`` (K,), ``x`` full state (K, 200), ``x_r`` reduced state (K, 8), ``vdot_r`` (K, 4),
     ``tau_r`` (K, 4).
@@ -200,9 +209,9 @@ def simulate_chain(duration, *, tau_r=None, controller=None, reference=None, dt=
         torque_port = source.get_output_port()
     else:
         knots = np.arange(0.0, duration + 0.05, knot_step)
-        q_d, qd_d, qdd_d = reference(knots)
+        q_d, v_d, vdot_d = reference(knots)
         ref = builder.AddSystem(TrajectorySource(
-            PiecewisePolynomial.FirstOrderHold(knots, np.hstack([q_d, qd_d, qdd_d]).T)))
+            PiecewisePolynomial.FirstOrderHold(knots, np.hstack([q_d, v_d, vdot_d]).T)))
         demux = builder.AddSystem(Demultiplexer([2 * NUM_SEGMENTS, NUM_SEGMENTS]))
         builder.Connect(ref.get_output_port(), demux.get_input_port())
         builder.AddSystem(controller)
@@ -288,53 +297,6 @@ def resimulate(model, duration, tau_r, dt=0.01):
     return log.sample_times()[keep], log.data().T[keep]
 
 
-class LinearPCCModel:
-    """The prior: the PCC model linearised at the straight arm (model protocol, NumPy).
-
-    ``M0 = J^T M(0) J`` (constant), ``C0 = 0``, ``g0(q) = K_r q`` and ``tau_f0 = D_r qd`` with the PCC
-    stiffness ``K_r = (k/25) I`` and damping ``D_r = (d/25) I`` (:mod:`drake_pigp.plants.soft_chain`).
-    Exact for small bends; at the 2.5 rad bends of the step the true inertia differs strongly
-    (the arm curls), which is what the L-GP learns on top of it.
-    """
-
-    def __init__(self):
-        from drake_pigp.plants.soft_chain import make_soft_chain_plant
-
-        pcc = _pcc()
-        plant = make_soft_chain_plant(NUM_LINKS)
-        self.M0 = pcc.reduced_mass_matrix(plant, plant.CreateDefaultContext(), np.zeros(NUM_SEGMENTS))
-        self.K = pcc.reduced_stiffness(10.0)
-        self.D = pcc.reduced_damping(1.0)
-        self.num_dof = NUM_SEGMENTS
-        self._zero = np.zeros(NUM_SEGMENTS)
-
-    def mass_matrix(self, q):
-        return self.M0.copy()
-
-    def bias_term(self, q, v):
-        return self._zero.copy()
-
-    def coriolis_matrix(self, q, v):
-        return np.zeros((self.num_dof, self.num_dof))
-
-    def gravity(self, q):
-        return self.K @ np.asarray(q, dtype=float)
-
-    def potential_energy(self, q):
-        q = np.asarray(q, dtype=float)
-        return 0.5 * q @ self.K @ q
-
-    def dissipation(self, q, v):
-        return self.D @ np.asarray(v, dtype=float)
-
-    def inverse_dynamics(self, q, v, vdot):
-        tau = self.M0 @ vdot + self.gravity(q) + self.dissipation(q, v)
-        return tau, np.zeros((self.num_dof, self.num_dof))
-
-    def forward_dynamics(self, q, v, tau):
-        return np.linalg.solve(self.M0, np.asarray(tau) - self.gravity(q) - self.dissipation(q, v))
-
-
 FITS = ("seed", "smooth")
 
 
@@ -370,64 +332,33 @@ def fit_soft_lgp(train, prior, *, seed=0, fit="seed"):
                             restarts=1, maxiter=100, initial=initial, bounds=bounds)
 
 
-def tracking_reference(amplitude, omega):
-    """``q_d = A (1 - cos(w t))`` per segment (starts at rest at 0) and its derivatives."""
-    A = np.asarray(amplitude, dtype=float)
-
-    def ref(t):
-        t = np.asarray(t, dtype=float)[:, None]
-        return A * (1 - np.cos(omega * t)), A * omega * np.sin(omega * t), A * omega**2 * np.cos(omega * t)
-
-    return ref
-
-
-def step_reference(step):
-    """The logged step response as a reference: ``t -> (q_r, v_r, vdot_r)`` of the chain, linearly
-    interpolated between the 1 ms log samples (held at the last one beyond its end).
-
-    Its exact feedforward is the step itself: ``tau_r = a [1, 1, 1, 1]`` open loop reproduces it.
-    """
-    t_log, x_r, a_r = step["t"], step["x_r"], step["vdot_r"]
-
-    def ref(t):
-        t = np.asarray(t, dtype=float)
-        interp = lambda Y: np.stack([np.interp(t, t_log, Y[:, i]) for i in range(Y.shape[1])], axis=1)
-        return interp(x_r[:, :NUM_SEGMENTS]), interp(x_r[:, NUM_SEGMENTS:]), interp(a_r)
-
-    return ref
-
-
-def _rms(x, axis=None):
-    return np.sqrt(np.mean(np.square(x), axis=axis))
-
-
-def _torque_std(model, q, v, a):
+def _torque_std(model, q, v, vdot):
     """Posterior std of the torque per segment (rows): ``sqrt(diag Cov τ)``.
 
     The diagonal can come out at ``-1e-18`` where the variance is ~0 (round-off of ``k** - kᵀK⁻¹k``);
     such entries are reported as 0, anything more negative than ``-1e-12`` raises.
     """
-    var = np.diagonal(np.atleast_3d(model.torque_variance(q, v, a)), axis1=-2, axis2=-1)
+    var = np.diagonal(np.atleast_3d(model.torque_variance(q, v, vdot)), axis1=-2, axis2=-1)
     if var.min() < -1e-12:
         raise FloatingPointError(f"torque_variance: negative posterior variance {var.min():.3g}")
     return np.sqrt(np.maximum(var, 0.0))
 
 
-def diagnose(model, prior, q, v, a):
-    """Where the L-GP differs from its prior along ``(q, v, a)`` (batches): per-term corrections.
+def diagnose(model, prior, q, v, vdot):
+    """Where the L-GP differs from its prior along ``(q, v, vdot)`` (batches): per-term corrections.
 
-    Returns ``(M̃ q̈, C̃ q̇, g̃, τ̃_f, std)`` with ``X̃ = X_L-GP - X_prior`` the learned corrections of the
+    Returns ``(M̃ v̇, C̃ v, g̃, τ̃_f, std)`` with ``X̃ = X_L-GP - X_prior`` the learned corrections of the
     inverse-dynamics terms and ``std`` the L-GP's posterior torque std, each (batch, 4).
     """
     def terms(m):
-        Ma = np.stack([m.mass_matrix(x) @ y for x, y in zip(q, a)])
+        Ma = np.stack([m.mass_matrix(x) @ y for x, y in zip(q, vdot)])
         Cv = np.stack([m.bias_term(x, y) for x, y in zip(q, v)])
         g = np.stack([m.gravity(x) for x in q])
         f = np.stack([m.dissipation(x, y) for x, y in zip(q, v)])
         return Ma, Cv, g, f
 
     lgp, pri = terms(model), terms(prior)
-    return tuple(x - y for x, y in zip(lgp, pri)) + (_torque_std(model, q, v, a),)
+    return tuple(x - y for x, y in zip(lgp, pri)) + (_torque_std(model, q, v, vdot),)
 
 
 class _NoModel:
@@ -450,153 +381,193 @@ class _NoModel:
         return np.zeros((self.num_dof, self.num_dof))
 
 
-def _track(name, model, reference, duration, keep_from, kp, kd, *, meshcat=None, knot_step=0.005):
-    """Augmented PD on ``model`` tracking ``reference`` on the chain: (log, q_d, figures)."""
+def closed_loop_torque_rms(model, log, t_from, stride=4):
+    """Inverse-dynamics torque error of ``model`` on a closed-loop log of the chain: the chain's reduced
+    ``(q_r, v_r, vdot_r)`` against the reduced torque ``tau_r`` it was driven with (the same kind of
+    ground truth as the training samples), every ``stride``-th 10 ms sample from ``t_from`` on."""
+    k = np.flatnonzero(log["t"] >= t_from)[::stride]
+    x, vdot, tau = log["x_r"][k], log["vdot_r"][k], log["tau_r"][k]
+    q, v = x[:, :NUM_SEGMENTS], x[:, NUM_SEGMENTS:]
+    tau_hat = np.stack([np.asarray(model.inverse_dynamics(*row)[0]) for row in zip(q, v, vdot)])
+    return float(rms(tau_hat - tau))
+
+
+# ------------------------------------------------------------------------------------------
+# Run
+# ------------------------------------------------------------------------------------------
+def track(name, model, reference, duration, kp, kd, *, meshcat=None, knot_step=0.005):
+    """Augmented PD on ``model`` tracking ``reference`` on the chain: ``(log, q_d, seconds)``."""
     from drake_pigp.systems import AugmentedPDController
 
     controller = AugmentedPDController(model, kp, kd)
     with Timer() as t_ctl:
         log = simulate_chain(duration, controller=controller, reference=reference, knot_step=knot_step,
                              meshcat=meshcat, label=f"control {name}")
-    q_d = reference(log["t"])[0]
+    return log, reference(log["t"])[0], t_ctl.seconds
+
+
+@dataclass
+class StudyResults:
+    """What :func:`run` produced; :func:`report` turns it into figures, :func:`plot` into plots."""
+
+    scenario: Scenario
+    step: dict
+    train: dict
+    model: object
+    prior: object
+    linear: object
+    seconds: dict
+    resims: dict = field(default_factory=dict)  # "" (L-GP), "_prior", "_linear": (t, x)
+    heldout: dict | None = None  # the held-out step's reduced log
+    heldout_resims: dict = field(default_factory=dict)  # "lgp", "prior": (t, x)
+    references: dict = field(default_factory=dict)
+    runs: dict = field(default_factory=dict)  # suffix -> law -> (log, q_d, seconds)
+    diagnosis: dict = field(default_factory=dict)
+
+
+def _heldout_inputs(log):
+    """Every 10th logged instant after the first 10 % of a step response: ``(q, v, vdot)``, ``tau``."""
+    held = np.arange(int(0.1 * len(log["t"])), len(log["t"]), 10)
+    inputs = (log["x_r"][held, :NUM_SEGMENTS], log["x_r"][held, NUM_SEGMENTS:], log["vdot_r"][held])
+    return inputs, log["tau_r"][held]
+
+
+def run(scenario: Scenario, meshcat=None):
+    """Simulate the step, fit the L-GP, resimulate, track both references, diagnose."""
+    from drake_pigp.plants.soft_chain import LinearPCCModel, PCCGalerkinModel
+
+    s = scenario
+    progress("simulating the 1 N m step response of the 100-link chain ...")
+    with Timer() as t_step:
+        step, train = step_training_data(s.step_duration, s.num_samples, seed=s.seed)
+    progress(f"fitting the L-GP on {s.num_samples} samples ...")
+    prior = PCCGalerkinModel(NUM_LINKS, NUM_SEGMENTS)
+    linear = LinearPCCModel(NUM_LINKS, NUM_SEGMENTS)
+    with Timer() as t_fit:
+        model = fit_soft_lgp(train, prior, seed=s.seed, fit=s.fit)
+    results = StudyResults(s, step, train, model, prior, linear,
+                           seconds={"step_sim": t_step.seconds, "fit": t_fit.seconds})
+
+    progress("resimulating the step with the learned model and with the prior ...")
+    for name, m in (("", model), ("_prior", prior), ("_linear", linear)):
+        results.resims[name] = resimulate(m, s.step_duration, np.full(NUM_SEGMENTS, STEP))
+
+    progress(f"held-out step ({s.heldout_step:g} a, never trained on): torque error and resimulation ...")
+    results.heldout = simulate_chain(s.step_duration, tau_r=np.full(NUM_SEGMENTS, s.heldout_step * STEP),
+                                     dt=TIME_STEP, label="held-out step")
+    for name, m in (("lgp", model), ("prior", prior)):
+        results.heldout_resims[name] = resimulate(m, s.step_duration, np.full(NUM_SEGMENTS, s.heldout_step * STEP))
+
+    results.references = s.references(step)
+    for suffix, (reference, duration, _, _, knot_step) in results.references.items():
+        results.runs[suffix] = {}
+        for name, ctrl_model in (("lgp", model), ("prior", prior), ("pd", _NoModel(NUM_SEGMENTS))):
+            what = "the step response" if suffix == "" else "the cosine reference (out of the data)"
+            progress(f"tracking {what} on the 100-link chain ({name}) ...")
+            results.runs[suffix][name] = track(name, ctrl_model, reference, duration, s.kp, s.kd,
+                                               knot_step=knot_step,
+                                               meshcat=meshcat if (name == "lgp" and suffix == "") else None)
+
+    progress("diagnosis: the learned corrections of each term, and the posterior std ...")
+    t_ood = np.arange(0.0, s.duration, 0.05)
+    ref_ood = results.references["_ood"][0](t_ood)
+    step_inputs, _ = _heldout_inputs(step)
+    results.diagnosis = {"_step": diagnose(model, prior, *step_inputs), "_ood": diagnose(model, prior, *ref_ood),
+                         "t_ood": t_ood, "reference_ood": ref_ood}
+    # the potential correction at the states the chain reached under the L-GP law (for the plot)
+    log_ood = results.runs["_ood"]["lgp"][0]
+    q_reached = log_ood["x_r"][::5, :NUM_SEGMENTS]
+    results.diagnosis["potential_correction_reached_ood"] = (
+        log_ood["t"][::5], np.asarray(model.gravity(q_reached)) - np.stack([prior.gravity(q) for q in q_reached]))
+    return results
+
+
+# ------------------------------------------------------------------------------------------
+# Report
+# ------------------------------------------------------------------------------------------
+def _resim_error(t_re, x_re, log):
+    truth = np.stack([np.interp(t_re, log["t"], log["x_r"][:, i]) for i in range(NUM_SEGMENTS)], 1)
+    return x_re[:, :NUM_SEGMENTS] - truth
+
+
+def tracking_figures(log, q_d, duration, keep_from, seconds):
+    """``diverged``, ``rms`` / ``max`` of ``q_r - q_d`` for ``t >= keep_from`` (rad), ``torque_rms``, ``sim_time_s``."""
     e = log["x_r"][:, :NUM_SEGMENTS] - q_d
     keep = log["t"] >= keep_from
     diverged = log["t"].size == 0 or log["t"][-1] < duration - 0.05
-    fig = {"diverged": bool(diverged),
-           "rms": float("nan") if diverged else float(_rms(e[keep])),
-           "max": float("nan") if diverged else float(np.abs(e[keep]).max()),
-           "torque_rms": float(_rms(log["tau_r"])), "sim_time_s": t_ctl.seconds}
-    return log, q_d, fig
+    return {"diverged": bool(diverged),
+            "rms": float("nan") if diverged else float(rms(e[keep])),
+            "max": float("nan") if diverged else float(np.abs(e[keep]).max()),
+            "torque_rms": float(rms(log["tau_r"])), "sim_time_s": seconds}
 
 
-def _closed_loop_torque_rms(model, log, t_from, stride=4):
-    """Inverse-dynamics torque error of ``model`` on a closed-loop log of the chain: the chain's reduced
-    ``(q_r, v_r, vdot_r)`` against the reduced torque ``tau_r`` it was driven with (the same kind of
-    ground truth as the training samples), every ``stride``-th 10 ms sample from ``t_from`` on."""
-    k = np.flatnonzero(log["t"] >= t_from)[::stride]
-    x, a, tau = log["x_r"][k], log["vdot_r"][k], log["tau_r"][k]
-    q, v = x[:, :NUM_SEGMENTS], x[:, NUM_SEGMENTS:]
-    tau_hat = np.stack([np.asarray(model.inverse_dynamics(*row)[0]) for row in zip(q, v, a)])
-    return float(_rms(tau_hat - tau))
-
-
-def run(duration=8.0, seed=0, *, step_duration=3.0, num_samples=24, kp=2.0, kd=0.1,
-        amplitude=(1.6, 1.2, 1.0, 0.8), omega=1.5, heldout_step=0.9, fit="seed", meshcat=None):
-    """The study; returns ``(figures, series)``.
-
-    Control: the default experiment tracks the step response itself (``step_duration`` s; the
-    trajectory the 24 samples come from); the ``_ood`` experiment tracks the cosine reference
-    (``amplitude``, ``omega``) for ``duration`` s. ``heldout_step`` (fraction of ``a``): a second
-    step response, never trained on, for the model's torque error and resimulation off the
-    training trajectory.
-    """
-    from drake_pigp.plants.soft_chain import PCCGalerkinModel
-
-    figures = {"duration_s": duration, "seed": seed, "step_duration_s": step_duration,
-               "num_samples": num_samples, "step_torque_Nm": STEP, "torque_noise_Nm": NOISE,
-               "kp": kp, "kd": kd, "heldout_step_torque_Nm": heldout_step * STEP, "fit": fit}
-    progress("simulating the 1 N m step response of the 100-link chain ...")
-    with Timer() as t_step:
-        step, train = step_training_data(step_duration, num_samples, seed=seed)
-    figures["step_sim_time_s"] = t_step.seconds
-    progress(f"fitting the L-GP on {num_samples} samples ...")
-    prior = PCCGalerkinModel(NUM_LINKS, NUM_SEGMENTS)
-    linear = LinearPCCModel()
-    with Timer() as t_fit:
-        model = fit_soft_lgp(train, prior, seed=seed, fit=fit)
-    figures["fit_time_s"] = t_fit.seconds
+def report(results: StudyResults):
+    """The flat figures of the study (module docstring: Report)."""
+    s, step, train, model, prior = results.scenario, results.step, results.train, results.model, results.prior
+    figures = s.settings()
+    figures["step_sim_time_s"] = results.seconds["step_sim"]
+    figures["fit_time_s"] = results.seconds["fit"]
     hp = model.hyperparameters
     figures["fit_noise_tau"] = float(hp["noise_tau"])
     figures["fit_var_G"] = float(hp["var_G"])
     for i, w in enumerate(hp["w_G"]):
         figures[f"fit_len_G{i + 1}"] = float(1.0 / np.sqrt(w))
     tau_fit = model.inverse_dynamics(train["q"], train["v"], train["vdot"])[0]
-    figures["train_torque_rms"] = float(_rms(tau_fit - train["tau_true"]))
+    figures["train_torque_rms"] = float(rms(tau_fit - train["tau_true"]))
     # held out: every 10th logged instant of the step response after its first 10 % (exact torque)
-    held = np.arange(int(0.1 * len(step["t"])), len(step["t"]), 10)
-    args = (step["x_r"][held, :NUM_SEGMENTS], step["x_r"][held, NUM_SEGMENTS:], step["vdot_r"][held])
-    tau_true = step["tau_r"][held]
-    figures["heldout_torque_rms_lgp"] = float(_rms(model.inverse_dynamics(*args)[0] - tau_true))
-    for name, m in (("prior", prior), ("linear", linear)):
-        tau_m = np.stack([m.inverse_dynamics(*row)[0] for row in zip(*args)])
-        figures[f"heldout_torque_rms_{name}"] = float(_rms(tau_m - tau_true))
+    inputs, tau_true = _heldout_inputs(step)
+    figures["heldout_torque_rms_lgp"] = float(rms(model.inverse_dynamics(*inputs)[0] - tau_true))
+    for name, m in (("prior", prior), ("linear", results.linear)):
+        tau_m = np.stack([m.inverse_dynamics(*row)[0] for row in zip(*inputs)])
+        figures[f"heldout_torque_rms_{name}"] = float(rms(tau_m - tau_true))
     # M^ along the whole logged step response (every 10 ms, t = 0 included)
-    eig = np.array([np.linalg.eigvalsh(model.mass_matrix(q)).min() for q in step["x_r"][::10, :NUM_SEGMENTS]])
+    q_step = step["x_r"][::10, :NUM_SEGMENTS]
+    eig = np.array([np.linalg.eigvalsh(model.mass_matrix(q)).min() for q in q_step])
     figures["mass_matrix_pd_fraction"] = float(np.mean(eig > 0))
     figures["mass_matrix_min_eig"] = float(eig.min())
-    figures["prior_mass_matrix_min_eig"] = float(min(np.linalg.eigvalsh(prior.mass_matrix(q)).min()
-                                                     for q in step["x_r"][::10, :NUM_SEGMENTS]))
+    figures["prior_mass_matrix_min_eig"] = float(min(np.linalg.eigvalsh(prior.mass_matrix(q)).min() for q in q_step))
 
-    progress("resimulating the step with the learned model and with the prior ...")
-    resims = {}
-    for name, m in (("", model), ("_prior", prior), ("_linear", linear)):
-        t_re, x_re = resimulate(m, step_duration, np.full(NUM_SEGMENTS, STEP))
-        resims[name] = (t_re, x_re)
-        truth_on_re = np.stack([np.interp(t_re, step["t"], step["x_r"][:, i]) for i in range(NUM_SEGMENTS)], 1)
-        err = x_re[:, :NUM_SEGMENTS] - truth_on_re
+    for name, (t_re, x_re) in results.resims.items():
+        err = _resim_error(t_re, x_re, step)
         figures[f"resim_time_reached_s{name}"] = float(t_re[-1])
-        figures[f"resim_rms{name}"] = float(_rms(err)) if t_re[-1] >= step_duration - 1e-6 else float("nan")
+        figures[f"resim_rms{name}"] = float(rms(err)) if t_re[-1] >= s.step_duration - 1e-6 else float("nan")
         figures[f"resim_max{name}"] = float(np.abs(err).max())
         if name == "":
             for i in range(NUM_SEGMENTS):
-                figures[f"resim_rms_segment{i + 1}"] = float(_rms(err[:, i]))
-    t_re, x_re = resims[""]
+                figures[f"resim_rms_segment{i + 1}"] = float(rms(err[:, i]))
 
-    progress(f"held-out step ({heldout_step:g} a, never trained on): torque error and resimulation ...")
-    other = simulate_chain(step_duration, tau_r=np.full(NUM_SEGMENTS, heldout_step * STEP), dt=TIME_STEP,
-                           label="held-out step")
-    held_o = np.arange(int(0.1 * len(other["t"])), len(other["t"]), 10)
-    args_o = (other["x_r"][held_o, :NUM_SEGMENTS], other["x_r"][held_o, NUM_SEGMENTS:], other["vdot_r"][held_o])
+    inputs_o, tau_o = _heldout_inputs(results.heldout)
     for name, m in (("lgp", model), ("prior", prior)):
-        tau_m = np.stack([np.asarray(m.inverse_dynamics(*row)[0]) for row in zip(*args_o)])
-        figures[f"heldout_step_torque_rms_{name}"] = float(_rms(tau_m - other["tau_r"][held_o]))
+        tau_m = np.stack([np.asarray(m.inverse_dynamics(*row)[0]) for row in zip(*inputs_o)])
+        figures[f"heldout_step_torque_rms_{name}"] = float(rms(tau_m - tau_o))
         if name == "lgp":  # is the posterior as large as the error it makes off its trajectory?
-            figures["heldout_step_torque_std_rms_lgp"] = float(_rms(_torque_std(model, *args_o)))
-        t_o, x_o = resimulate(m, step_duration, np.full(NUM_SEGMENTS, heldout_step * STEP))
-        truth_o = np.stack([np.interp(t_o, other["t"], other["x_r"][:, i]) for i in range(NUM_SEGMENTS)], 1)
-        figures[f"heldout_step_resim_rms_{name}"] = (float(_rms(x_o[:, :NUM_SEGMENTS] - truth_o))
-                                                     if t_o[-1] >= step_duration - 1e-6 else float("nan"))
+            figures["heldout_step_torque_std_rms_lgp"] = float(rms(_torque_std(model, *inputs_o)))
+        t_o, x_o = results.heldout_resims[name]
+        figures[f"heldout_step_resim_rms_{name}"] = (float(rms(_resim_error(t_o, x_o, results.heldout)))
+                                                     if t_o[-1] >= s.step_duration - 1e-6 else float("nan"))
 
-    # (reference, duration, tracking RMS from, closed-loop torque error from, knot step)
-    references = {"": (step_reference(step), step_duration, 0.0, 0.1 * step_duration, TIME_STEP),
-                  "_ood": (tracking_reference(amplitude, omega), duration, min(2.0, 0.25 * duration),
-                           min(2.0, 0.25 * duration), 0.005)}
-    runs = {}
-    for suffix, (reference, dur, keep_from, torque_from, knot_step) in references.items():
-        runs[suffix] = {}
-        for name, ctrl_model in (("lgp", model), ("prior", prior), ("pd", _NoModel(NUM_SEGMENTS))):
-            what = "the step response" if suffix == "" else "the cosine reference (out of the data)"
-            progress(f"tracking {what} on the 100-link chain ({name}) ...")
-            log, q_d, fig = _track(name, ctrl_model, reference, dur, keep_from, kp, kd, knot_step=knot_step,
-                                   meshcat=meshcat if (name == "lgp" and suffix == "") else None)
-            for key, val in fig.items():
+    for suffix, (_, duration, keep_from, torque_from, _) in results.references.items():
+        for name, (log, q_d, seconds) in results.runs[suffix].items():
+            for key, val in tracking_figures(log, q_d, duration, keep_from, seconds).items():
                 figures[f"control_{key}_{name}{suffix}"] = val
-            runs[suffix][name] = (log, q_d)
         # every model's torque error on the chain's samples of the prior-controlled run (near the reference)
         for name, m in (("lgp", model), ("prior", prior)):
-            figures[f"closed_loop_torque_rms_{name}{suffix}"] = _closed_loop_torque_rms(
-                m, runs[suffix]["prior"][0], torque_from)
+            figures[f"closed_loop_torque_rms_{name}{suffix}"] = closed_loop_torque_rms(
+                m, results.runs[suffix]["prior"][0], torque_from)
 
-    progress("diagnosis: the learned corrections of each term, and the posterior std ...")
-    t_ood = np.arange(0.0, duration, 0.05)
-    ref_ood = references["_ood"][0](t_ood)
-    diag = {"_step": diagnose(model, prior, *args), "_ood": diagnose(model, prior, *ref_ood)}
-    # the potential correction at the states the chain reached under the L-GP law (for the plot)
-    log_ood = runs["_ood"]["lgp"][0]
-    q_reached = log_ood["x_r"][::5, :NUM_SEGMENTS]
-    dg_reached = np.asarray(model.gravity(q_reached)) - np.stack([prior.gravity(q) for q in q_reached])
-    for suffix, (dMa, dCv, dg, df, std) in diag.items():
+    for suffix in ("_step", "_ood"):
+        dMa, dCv, dg, df, std = results.diagnosis[suffix]
         for term, val in (("inertia", dMa), ("coriolis", dCv), ("potential", dg), ("dissipation", df)):
-            figures[f"correction_rms_{term}{suffix}"] = float(_rms(val))
+            figures[f"correction_rms_{term}{suffix}"] = float(rms(val))
         figures[f"correction_max_potential{suffix}"] = float(np.abs(dg).max())
-        figures[f"torque_std_rms{suffix}"] = float(_rms(std))
+        figures[f"torque_std_rms{suffix}"] = float(rms(std))
         figures[f"torque_std_max{suffix}"] = float(std.max())
-    return figures, {"step": step, "train": train, "resim": (t_re, x_re), "resim_prior": resims["_prior"],
-                     "resim_linear": resims["_linear"], "control": runs[""], "control_ood": runs["_ood"],
-                     "diagnosis_ood": (t_ood, ref_ood, diag["_ood"]),
-                     "potential_correction_reached_ood": (log_ood["t"][::5], dg_reached)}
+    return figures
 
 
+# ------------------------------------------------------------------------------------------
+# Plot
+# ------------------------------------------------------------------------------------------
 def plot_resimulation(series):
     step, train, (t_re, x_re) = series["step"], series["train"], series["resim"]
     fig, axes = new_figure(NUM_SEGMENTS, 1, figsize=(8, 1.9 * NUM_SEGMENTS), sharex=True)
@@ -659,9 +630,9 @@ def plot_diagnosis(series, kp):
     ax.set_title("where the data are: first two segments", fontsize=9)
     ax.legend(fontsize=7, loc="upper left")
     ood = series["control_ood"]
-    (log_l, qd_l), (log_p, qd_p) = ood["lgp"], ood["prior"]
+    (log_l, q_d_l), (log_p, q_d_p) = ood["lgp"], ood["prior"]
     K = min(len(log_l["t"]), len(log_p["t"]))
-    extra = kp * ((log_l["x_r"][:K, :NUM_SEGMENTS] - qd_l[:K]) - (log_p["x_r"][:K, :NUM_SEGMENTS] - qd_p[:K]))
+    extra = kp * ((log_l["x_r"][:K, :NUM_SEGMENTS] - q_d_l[:K]) - (log_p["x_r"][:K, :NUM_SEGMENTS] - q_d_p[:K]))
     for i in range(3):
         ax = axes[i, 1]
         ax.fill_between(t_ood, dg[:, i] - 2 * std[:, i], dg[:, i] + 2 * std[:, i], color="C1", alpha=0.25,
@@ -679,6 +650,23 @@ def plot_diagnosis(series, kp):
     return fig
 
 
+def plot(results: StudyResults):
+    """``{file stem: figure}``: resimulation, both tracking experiments, the diagnosis."""
+    d = results.diagnosis
+    series = {"step": results.step, "train": results.train, "resim": results.resims[""],
+              "resim_prior": results.resims["_prior"], "resim_linear": results.resims["_linear"],
+              "control": {k: v[:2] for k, v in results.runs[""].items()},
+              "control_ood": {k: v[:2] for k, v in results.runs["_ood"].items()},
+              "diagnosis_ood": (d["t_ood"], d["reference_ood"], d["_ood"]),
+              "potential_correction_reached_ood": d["potential_correction_reached_ood"]}
+    return {"soft_robot_resimulation": plot_resimulation(series),
+            "soft_robot_control": plot_control(
+                series["control"], "tracking the 1 N m step response (the training trajectory) on the 100-link chain"),
+            "soft_robot_control_ood": plot_control(
+                series["control_ood"], "tracking q_d = A (1 - cos w t) (out of the step data) on the 100-link chain"),
+            "soft_robot_diagnosis": plot_diagnosis(series, results.scenario.kp)}
+
+
 def main(argv=None):
     parser = make_parser("soft_robot", default_duration=8.0, description=__doc__)
     parser.add_argument("--step-duration", type=float, default=3.0,
@@ -691,19 +679,13 @@ def main(argv=None):
 
     jax.config.update("jax_enable_x64", True)
     meshcat = start_meshcat() if args.meshcat else None
+    scenario = Scenario(duration=args.duration, seed=args.seed, step_duration=args.step_duration, fit=args.fit)
     t0 = time.perf_counter()
-    figures, series = run(args.duration, args.seed, step_duration=args.step_duration, fit=args.fit,
-                          meshcat=meshcat)
-    figures["wall_time_s"] = time.perf_counter() - t0
-    write_report(args.out, "soft_robot", figures,
-                 plots={"soft_robot_resimulation": plot_resimulation(series),
-                        "soft_robot_control": plot_control(
-                            series["control"], "tracking the 1 N m step response (the training trajectory) "
-                            "on the 100-link chain"),
-                        "soft_robot_control_ood": plot_control(
-                            series["control_ood"], "tracking q_d = A (1 - cos w t) (out of the step data) "
-                            "on the 100-link chain"),
-                        "soft_robot_diagnosis": plot_diagnosis(series, figures["kp"])},
+    results = run(scenario, meshcat=meshcat)
+    wall = time.perf_counter() - t0
+    figures = report(results)
+    figures["wall_time_s"] = wall
+    write_report(args.out, "soft_robot", figures, plots=plot(results),
                  title="soft robot: L-GP on the 4-segment PCC reduction of the 100-link chain")
     return figures
 

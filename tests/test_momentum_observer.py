@@ -46,6 +46,35 @@ def test_fourier_rejects_bad_input():
         FourierTrajectory(np.zeros(2), np.zeros((2, 2)), np.zeros((2, 2)), -1.0)
 
 
+def test_nearby_trajectory_is_the_scaled_offset_series_a_phase_later():
+    from drake_pigp.models.excitation import ShiftedTrajectory, nearby_trajectory
+
+    traj = random_fourier_trajectory(3, num_harmonics=4, base_frequency=0.7, q0=[0.1, 0.2, 0.3], rng=4)
+    near = nearby_trajectory(traj, amplitude_scale=0.9, offset=0.05, phase=0.25)
+    assert isinstance(near, ShiftedTrajectory) and near.shift == pytest.approx(0.25 * traj.period)
+    t = np.array([0.0, 0.4, 3.0])
+    q, v, vdot = traj(t + 0.25 * traj.period)
+    q_n, v_n, vdot_n = near(t)
+    # the series is linear in its coefficients: q - q0 and its derivatives scale by 0.9
+    np.testing.assert_allclose(q_n, 0.9 * (q - traj.q0) + traj.q0 + 0.05, atol=1e-12)
+    np.testing.assert_allclose(v_n, 0.9 * v, atol=1e-12)
+    np.testing.assert_allclose(vdot_n, 0.9 * vdot, atol=1e-12)
+    with pytest.raises(TypeError, match="trajectory"):
+        nearby_trajectory(lambda t: t)
+
+
+def test_contact_pulses_are_seeded_and_refuse_bad_input():
+    from drake_pigp.models.excitation import contact_pulses
+
+    t = np.arange(0.0, 6.0, 1e-3)
+    np.testing.assert_array_equal(contact_pulses(t, [1.0, 2.0], rng=5), contact_pulses(t, [1.0, 2.0], rng=5))
+    assert not np.array_equal(contact_pulses(t, [1.0, 2.0], rng=5), contact_pulses(t, [1.0, 2.0], rng=6))
+    with pytest.raises(ValueError, match="peak"):
+        contact_pulses(t, [[1.0]], rng=0)
+    with pytest.raises(ValueError, match="ramp"):
+        contact_pulses(t, [1.0], rng=0, ramp=0.0)
+
+
 # --- identification ------------------------------------------------------------------------------
 def test_linear_identification_recovers_known_parameters():
     rng = np.random.default_rng(0)

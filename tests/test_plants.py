@@ -293,3 +293,24 @@ def test_model_takes_parameters_from_a_context():
                                    default.mass_matrix_derivative(q, v), atol=1e-12)
     with pytest.raises(ValueError, match="context"):
         MultibodyModel(plant, make_iiwa14_plant().CreateDefaultContext())
+
+
+def test_set_rotor_inertia_adds_the_reflected_inertia_to_the_mass_matrix():
+    from drake_pigp.plants import set_rotor_inertia
+
+    plant = make_iiwa14_plant()
+    context = plant.CreateDefaultContext()
+    q = np.linspace(-0.5, 0.7, 7)
+    plant.SetPositions(context, q)
+    M0 = plant.CalcMassMatrix(context)
+    armature = np.array([0.4, 0.4, 0.2, 0.2, 0.1, 0.05, 0.05])
+    set_rotor_inertia(plant, context, armature)
+    np.testing.assert_allclose(plant.CalcMassMatrix(context) - M0, np.diag(armature), atol=1e-14)
+    # a gear ratio reflects the rotor inertia with its square
+    set_rotor_inertia(plant, context, armature, gear_ratio=2.0)
+    np.testing.assert_allclose(plant.CalcMassMatrix(context) - M0, 4.0 * np.diag(armature), atol=1e-13)
+    # the model takes it from the context
+    np.testing.assert_allclose(MultibodyModel(plant, context).mass_matrix(q) - M0, 4.0 * np.diag(armature),
+                               atol=1e-13)
+    with pytest.raises(ValueError, match="rotor_inertia"):
+        set_rotor_inertia(plant, context, armature[:3])

@@ -142,3 +142,15 @@ def test_galerkin_model_refuses_bad_states(galerkin):
         galerkin.mass_matrix(np.zeros(3))
     with pytest.raises(ValueError, match="q_r"):
         galerkin.mass_matrix(np.array([0.0, np.nan, 0.0, 0.0]))
+
+
+def test_linear_pcc_prior_is_the_straight_arm_model():
+    from drake_pigp.plants.soft_chain import LinearPCCModel
+
+    prior = LinearPCCModel()
+    np.testing.assert_allclose(prior.M0, prior.M0.T, atol=1e-15)
+    assert np.all(np.linalg.eigvalsh(prior.M0) > 0)
+    q = np.array([0.1, -0.2, 0.3, 0.4])
+    np.testing.assert_allclose(prior.gravity(q), 0.4 * q, atol=1e-15)  # K_r = 10/25
+    tau, _ = prior.inverse_dynamics(q, q, q)
+    np.testing.assert_allclose(prior.forward_dynamics(q, q, tau), q, atol=1e-10)

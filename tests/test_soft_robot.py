@@ -27,18 +27,6 @@ def test_step_response_settles_to_the_static_pcc_bend(step_data):
     np.testing.assert_allclose(step["x_r"][-1, :4], 2.5, atol=0.15)
 
 
-def test_linear_pcc_prior_is_the_straight_arm_model():
-    from diagrams import soft_robot as sr
-
-    prior = sr.LinearPCCModel()
-    np.testing.assert_allclose(prior.M0, prior.M0.T, atol=1e-15)
-    assert np.all(np.linalg.eigvalsh(prior.M0) > 0)
-    q = np.array([0.1, -0.2, 0.3, 0.4])
-    np.testing.assert_allclose(prior.gravity(q), 0.4 * q, atol=1e-15)  # K_r = 10/25
-    tau, _ = prior.inverse_dynamics(q, q, q)
-    np.testing.assert_allclose(prior.forward_dynamics(q, q, tau), q, atol=1e-10)
-
-
 def test_step_reference_is_the_logged_step_response(step_data):
     from diagrams import soft_robot as sr
 
@@ -104,9 +92,9 @@ def test_diagram_smoke(tmp_path):
 def test_smooth_fit_sends_the_unexplained_residual_to_the_noise(step_data):
     """``fit="smooth"``: potential length scales >= 3 rad and the torque noise learned.
 
-    The Galerkin prior's residual on the step (~0.15 N m) is no smooth function of the reduced state
-    (the chain's non-PCC shape is a hidden state), so the likelihood puts most of it into the noise:
-    measured 0.14 N m, 14x the seed's 0.01 N m sensor noise, and ``M̂`` stays positive definite.
+    The Galerkin prior's residual on the step is no smooth function of the reduced state (the
+    chain's non-PCC shape is a hidden state), so the likelihood puts most of it into the noise,
+    many times the seed's 0.01 N m sensor noise, and ``M̂`` stays positive definite.
     """
     from diagrams import soft_robot as sr
     from drake_pigp.plants.soft_chain import PCCGalerkinModel
