@@ -2,7 +2,7 @@
 
 Seed ``001_4e261a0bf7300cac.txt``: the augmented PD law
 
-    tau = M^(q) qdd_d + C^(q, qd) qd_d + g^(q) [+ tau^_f(q, qd_d)] - K_p e - K_d edot
+    tau = M^(q) vdot_d + C^(q, v) v_d + g^(q) [+ tau^_f(q, v_d)] - K_p e - K_d edot
 
 with ``K_p = K_d = 10 I`` tracks ``q_d(t) = pi/2 sin t`` on both joints from
 ``x0 = [pi/4, pi/4, 0, 0]`` for 20 s, once with each model:
@@ -18,9 +18,9 @@ joint damping 1 N m s/rad), continuous, simulated by Drake's error-controlled RK
 
 Training data (what a robot logs on its first run): the same task executed once with the
 parametric controller on the true plant; 34 samples equidistant over its first ``4 pi`` s, the
-applied torque ``tau`` with noise ``N(0, 0.1^2)`` and the true acceleration ``qdd`` (from the
-plant) with noise ``N(0, (pi/180)^2)``; ``q`` and ``qd`` exact. The parametric controller leaves the
-reference by ~0.3 rad, so the samples cover a neighbourhood of the task, not the task itself.
+applied torque ``tau`` with noise ``N(0, 0.1^2)`` and the true acceleration ``vdot`` (from the
+plant) with noise ``N(0, (pi/180)^2)``; ``q`` and ``v`` exact. The parametric controller leaves the
+reference, so the samples cover a neighbourhood of the task, not the task itself.
 
 Figures (``--out DIR`` writes ``DIR/lgp_tracking.json``): ``err_l2_*`` = RMS over time of
 ``||[e, edot]||`` for ``t >= 10 s`` (trapezoid over the per-step log), ``err_max_*`` its maximum, ``tau_rms_*``
@@ -29,6 +29,9 @@ the RMS torque norm, ``realtime_factor`` = simulated time / wall time of the L-G
 ``realtime_factor_cpu`` uses the process CPU time instead, robust to a shared machine),
 the fit time and the models' errors against the ground truth along the reference
 (``model_tau_rms_*`` N m, ``mass_rel_err_*`` relative Frobenius, ``gravity_rms_*`` N m).
+
+The script reads as scenario (the reference, the true and the ±50 % plant, :func:`collect_data`),
+:func:`run` (fit, closed loops), :func:`report` (figures) and :func:`plot`.
 
     python -m diagrams.lgp_tracking --out out/lgp_tracking
 """
@@ -40,6 +43,7 @@ import time
 import numpy as np
 
 from diagrams._common import Timer, make_parser, new_figure, progress, start_meshcat, write_report
+from drake_pigp.metrics import time_rms
 
 NAME = "lgp_tracking"
 AMPLITUDE = np.pi / 2
@@ -54,7 +58,7 @@ METRIC_START = 10.0
 
 
 def reference(t):
-    """``(q_d, qd_d, qdd_d)`` of ``q_d = pi/2 sin t`` on both joints; ``t`` scalar or (m,)."""
+    """``(q_d, v_d, vdot_d)`` of ``q_d = pi/2 sin t`` on both joints; ``t`` scalar or (m,)."""
     t = np.asarray(t, dtype=float)
     s, c = np.sin(t)[..., None] * np.ones(2), np.cos(t)[..., None] * np.ones(2)
     return AMPLITUDE * s, AMPLITUDE * c, -AMPLITUDE * s
@@ -64,7 +68,7 @@ def _sine_reference_system():
     from pydrake.systems.framework import LeafSystem
 
     class SineReference(LeafSystem):
-        """Outputs "desired_state" [q_d; qd_d] (4) and "desired_acceleration" qdd_d (2)."""
+        """Outputs "desired_state" [q_d; v_d] (4) and "desired_acceleration" vdot_d (2)."""
 
         def __init__(self):
             super().__init__()
@@ -135,8 +139,8 @@ def closed_loop(model, duration, *, meshcat=None, accuracy=1e-4):
         meshcat.PublishRecording()
     log = x_log.FindLog(context)
     t, x = log.sample_times().copy(), log.data().copy()
-    q_d, qd_d, qdd_d = reference(t)
-    tau = np.stack([ctrl.control_law(x[:, k], np.r_[q_d[k], qd_d[k]], qdd_d[k])
+    q_d, v_d, vdot_d = reference(t)
+    tau = np.stack([ctrl.control_law(x[:, k], np.r_[q_d[k], v_d[k]], vdot_d[k])
                     for k in range(t.size)], axis=1)
     return {"t": t, "x": x, "tau": tau, "wall": wall, "cpu": cpu,
             "steps": integrator.get_num_steps_taken(),
@@ -148,17 +152,17 @@ def collect_data(true_model, prior_model, rng):
     """34 noisy samples of the parametric controller's run on the true plant (module docstring)."""
     run = closed_loop(prior_model, DATA_HORIZON, accuracy=1e-6)
     t_s = np.linspace(0.0, DATA_HORIZON, NUM_SAMPLES, endpoint=False)
-    # Per-step log (steps of a few ms): interpolate the state at the sample times (error
-    # ~1e-5 rad, far below the noise); the applied torque is the controller's law at that state
-    # and qdd the true plant's response to it, so each (q, qd, qdd, tau) is exact physics.
+    # Per-step log (steps of a few ms): interpolate the state at the sample times (an error far
+    # below the noise); the applied torque is the controller's law at that state and vdot the
+    # true plant's response to it, so each (q, v, vdot, tau) is exact physics.
     x = np.stack([np.interp(t_s, run["t"], row) for row in run["x"]], axis=1)
     q, v = x[:, :2], x[:, 2:]
     ctrl_model = prior_model
-    q_d, qd_d, qdd_d = reference(t_s)
+    q_d, v_d, vdot_d = reference(t_s)
     from drake_pigp.systems import AugmentedPDController
 
     law = AugmentedPDController(ctrl_model, KP, KD).control_law
-    tau = np.stack([law(x[k], np.r_[q_d[k], qd_d[k]], qdd_d[k]) for k in range(NUM_SAMPLES)])
+    tau = np.stack([law(x[k], np.r_[q_d[k], v_d[k]], vdot_d[k]) for k in range(NUM_SAMPLES)])
     vdot = true_model.forward_dynamics(q, v, tau)
     return (q, v, vdot + SIGMA_ALPHA * rng.standard_normal(vdot.shape),
             tau + SIGMA_TAU * rng.standard_normal(tau.shape))
@@ -167,15 +171,15 @@ def collect_data(true_model, prior_model, rng):
 def model_errors(model, true_model, num=200):
     """Torque RMS (N m), relative mass-matrix error and gravity RMS along the reference.
 
-    The model torque is ``M q̈ + C q̇ + g + tau_f`` from the protocol pieces (no covariance).
+    The model torque is ``M vdot + C v + g + tau_f`` from the protocol pieces (no covariance).
     """
     t = np.linspace(0.0, 2 * np.pi, num, endpoint=False)
-    q, v, a = reference(t)
-    tau_true = true_model.inverse_dynamics(q, v, a)[0]
+    q, v, vdot = reference(t)
+    tau_true = true_model.inverse_dynamics(q, v, vdot)[0]
     ev = model.compile() if callable(getattr(model, "compile", None)) else model
     M_hat = np.stack([ev.mass_matrix(x) for x in q])
     g_hat = np.stack([ev.gravity(x) for x in q])
-    tau_hat = np.stack([M_hat[k] @ a[k] + ev.bias_term(q[k], v[k]) + g_hat[k]
+    tau_hat = np.stack([M_hat[k] @ vdot[k] + ev.bias_term(q[k], v[k]) + g_hat[k]
                         + ev.dissipation(q[k], v[k]) for k in range(num)])
     M_true = true_model.mass_matrix(q)
     return {
@@ -185,27 +189,21 @@ def model_errors(model, true_model, num=200):
     }
 
 
-def _time_rms(t, y):
-    """RMS over time of samples ``y`` at (non-uniform) times ``t`` (trapezoid rule)."""
-    if t.size < 2:
-        return float(np.sqrt(np.mean(y**2)))
-    return float(np.sqrt(np.trapezoid(y**2, t) / (t[-1] - t[0])))
-
-
 def tracking_metrics(run):
     """``||[e, edot]||`` over time; L2 (time RMS) and max for ``t >= 10 s`` (or the second half)."""
     t, x = run["t"], run["x"]
-    q_d, qd_d, _ = reference(t)
-    err = np.vstack([x[:2] - q_d.T, x[2:] - qd_d.T])
+    q_d, v_d, _ = reference(t)
+    err = np.vstack([x[:2] - q_d.T, x[2:] - v_d.T])
     norm = np.linalg.norm(err, axis=0)
     late = t >= min(METRIC_START, 0.5 * t[-1])
     tau_norm = np.linalg.norm(run["tau"], axis=0)
-    return {"err_norm": norm, "err_l2": _time_rms(t[late], norm[late]),
-            "err_max": float(norm[late].max()), "tau_rms": _time_rms(t[late], tau_norm[late]),
+    return {"err_norm": norm, "err_l2": time_rms(t[late], norm[late]),
+            "err_max": float(norm[late].max()), "tau_rms": time_rms(t[late], tau_norm[late]),
             "tau_max": float(tau_norm.max()), "metric_start": float(t[late][0])}
 
 
-def plots(runs, metrics):
+def plot(runs, metrics):
+    """``{file stem: figure}``: joint angles, tracking-error norm, torques of the three closed loops."""
     colors = {"parametric": "tab:red", "lgp": "tab:blue", "exact": "tab:green"}
     styles = {"parametric": dict(lw=1.2), "lgp": dict(lw=2.2, alpha=0.8),
               "exact": dict(lw=1.0, ls="--")}
@@ -250,11 +248,75 @@ def plots(runs, metrics):
     return {"lgp_tracking_angles": fig_q, "lgp_tracking_error": fig_e, "lgp_tracking_torque": fig_u}
 
 
+def run(duration, seed, *, restarts=3, maxiter=200, accuracy=1e-4, meshcat=None):
+    """Collect the data, fit the L-GP, close the loop with each model; returns a dict of results.
+
+    ``models``: ``{"parametric", "lgp" (compiled), "exact"}``, ``runs``: each closed loop
+    (:func:`closed_loop`), ``fit_time_s``, ``true_model``. With ``meshcat`` the L-GP loop is
+    replayed afterwards as a recording.
+    """
+    from drake_pigp.models import LagrangianGP
+    from drake_pigp.plants import MultibodyModel, make_two_link_plant
+
+    rng = np.random.default_rng(seed)
+    true_model = MultibodyModel(make_two_link_plant())
+    prior_model = MultibodyModel(make_two_link_plant(**PRIOR))
+
+    progress(f"collecting {NUM_SAMPLES} noisy samples from the parametric controller's run")
+    q, v, vdot, tau = collect_data(true_model, prior_model, rng)
+    progress("fitting the L-GP (marginal likelihood, restarts) ...")
+    with Timer() as fit_timer:
+        lgp = LagrangianGP.fit(q, v, vdot, tau, prior=prior_model, dissipation="viscous",
+                               seed=seed, restarts=restarts, maxiter=maxiter)
+    progress(f"fitted in {fit_timer.seconds:.1f} s: {lgp}")
+    models = {"parametric": prior_model, "lgp": lgp.compile(), "exact": true_model}
+    runs = {}
+    for key, model in models.items():
+        progress(f"closed loop with the {key} model for {duration:g} s ...")
+        runs[key] = closed_loop(model, duration, accuracy=accuracy)
+        progress(f"  {key}: wall {runs[key]['wall']:.2f} s, "
+                 f"{runs[key]['derivative_evaluations']} derivative evaluations")
+    if meshcat is not None:
+        progress("replaying the L-GP loop in meshcat (recording) ...")
+        closed_loop(models["lgp"], duration, accuracy=accuracy, meshcat=meshcat)
+        import sys
+
+        if sys.stdin.isatty():
+            input(f"meshcat recording at {meshcat.web_url()} -- press Enter to exit ")
+    return {"duration": duration, "seed": seed, "true_model": true_model, "models": models, "runs": runs,
+            "fit_time_s": fit_timer.seconds, "meshcat": meshcat is not None}
+
+
+def report(results):
+    """The flat figures (module docstring) and the per-run tracking metrics: ``(figures, metrics)``."""
+    duration, runs = results["duration"], results["runs"]
+    figures = {"duration_s": duration, "seed": results["seed"], "num_samples": NUM_SAMPLES,
+               "fit_time_s": results["fit_time_s"]}
+    for key, model in results["models"].items():
+        for name, value in model_errors(model, results["true_model"]).items():
+            figures[f"model_{name}_{key}"] = value
+    metrics = {key: tracking_metrics(run) for key, run in runs.items()}
+    for key in runs:
+        for name in ("err_l2", "err_max", "tau_rms", "tau_max"):
+            figures[f"{name}_{key}"] = metrics[key][name]
+    figures["metric_start_s"] = metrics["exact"]["metric_start"]
+    lgp_run = runs["lgp"]
+    figures["realtime_factor"] = duration / lgp_run["wall"]
+    # CPU-time version: the machine is shared, so wall time includes waiting for a core.
+    figures["realtime_factor_cpu"] = duration / max(lgp_run["cpu"], 1e-9)
+    figures["realtime_factor_parametric"] = duration / runs["parametric"]["wall"]
+    figures["realtime_factor_exact"] = duration / runs["exact"]["wall"]
+    figures["lgp_loop_us_per_derivative"] = 1e6 * lgp_run["wall"] / lgp_run["derivative_evaluations"]
+    figures["err_ratio_lgp_over_parametric"] = metrics["lgp"]["err_l2"] / metrics["parametric"]["err_l2"]
+    figures["meshcat"] = bool(results["meshcat"])
+    figures["nonfinite_inputs"] = sum(run["nonfinite"] for run in runs.values())
+    return figures, metrics
+
+
 def main(argv=None):
     parser = make_parser(NAME, default_duration=20.0, description=__doc__)
     parser.add_argument("--accuracy", type=float, default=1e-4,
-                        help="RK3 target accuracy of the closed loops (default 1e-4: the tracking "
-                             "figures agree with 1e-6 to ~1e-5 relative)")
+                        help="RK3 target accuracy of the closed loops (default 1e-4)")
     parser.add_argument("--restarts", type=int, default=3,
                         help="L-GP marginal-likelihood restarts (default 3)")
     parser.add_argument("--maxiter", type=int, default=200,
@@ -266,58 +328,11 @@ def main(argv=None):
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from drake_pigp.models import LagrangianGP
-    from drake_pigp.plants import MultibodyModel, make_two_link_plant
-
-    rng = np.random.default_rng(args.seed)
-    true_model = MultibodyModel(make_two_link_plant())
-    prior_model = MultibodyModel(make_two_link_plant(**PRIOR))
-
-    progress(f"collecting {NUM_SAMPLES} noisy samples from the parametric controller's run")
-    q, v, vdot, tau = collect_data(true_model, prior_model, rng)
-    progress("fitting the L-GP (marginal likelihood, restarts) ...")
-    with Timer() as fit_timer:
-        lgp = LagrangianGP.fit(q, v, vdot, tau, prior=prior_model, dissipation="viscous",
-                               seed=args.seed, restarts=args.restarts, maxiter=args.maxiter)
-    progress(f"fitted in {fit_timer.seconds:.1f} s: {lgp}")
-    compiled = lgp.compile()
-
-    figures = {"duration_s": args.duration, "seed": args.seed, "num_samples": NUM_SAMPLES,
-               "fit_time_s": fit_timer.seconds}
-    for key, model in (("parametric", prior_model), ("lgp", compiled), ("exact", true_model)):
-        for name, value in model_errors(model, true_model).items():
-            figures[f"model_{name}_{key}"] = value
-
     meshcat = start_meshcat() if args.meshcat else None
-    runs, metrics = {}, {}
-    for key, model in (("parametric", prior_model), ("lgp", compiled), ("exact", true_model)):
-        progress(f"closed loop with the {key} model for {args.duration:g} s ...")
-        runs[key] = closed_loop(model, args.duration, accuracy=args.accuracy)
-        metrics[key] = tracking_metrics(runs[key])
-        progress(f"  {key}: wall {runs[key]['wall']:.2f} s, "
-                 f"{runs[key]['derivative_evaluations']} derivative evaluations")
-    if meshcat is not None:
-        progress("replaying the L-GP loop in meshcat (recording) ...")
-        closed_loop(compiled, args.duration, accuracy=args.accuracy, meshcat=meshcat)
-        import sys
-
-        if sys.stdin.isatty():
-            input(f"meshcat recording at {meshcat.web_url()} -- press Enter to exit ")
-    for key in runs:
-        for name in ("err_l2", "err_max", "tau_rms", "tau_max"):
-            figures[f"{name}_{key}"] = metrics[key][name]
-    figures["metric_start_s"] = metrics["exact"]["metric_start"]
-    lgp_run = runs["lgp"]
-    figures["realtime_factor"] = args.duration / lgp_run["wall"]
-    # CPU-time version: the machine is shared, so wall time includes waiting for a core.
-    figures["realtime_factor_cpu"] = args.duration / max(lgp_run["cpu"], 1e-9)
-    figures["realtime_factor_parametric"] = args.duration / runs["parametric"]["wall"]
-    figures["realtime_factor_exact"] = args.duration / runs["exact"]["wall"]
-    figures["lgp_loop_us_per_derivative"] = 1e6 * lgp_run["wall"] / lgp_run["derivative_evaluations"]
-    figures["err_ratio_lgp_over_parametric"] = metrics["lgp"]["err_l2"] / metrics["parametric"]["err_l2"]
-    figures["meshcat"] = bool(meshcat is not None)
-    figures["nonfinite_inputs"] = sum(run["nonfinite"] for run in runs.values())
-    write_report(args.out, NAME, figures, plots=plots(runs, metrics),
+    results = run(args.duration, args.seed, restarts=args.restarts, maxiter=args.maxiter,
+                  accuracy=args.accuracy, meshcat=meshcat)
+    figures, metrics = report(results)
+    write_report(args.out, NAME, figures, plots=plot(results["runs"], metrics),
                  title="L-GP tracking control (seed 001): augmented PD, two-link")
     return figures
 
