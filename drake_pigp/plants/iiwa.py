@@ -64,7 +64,7 @@ def make_iiwa14_plant(friction=True, scale=None, *, damping=None, gravity=9.81,
     """Build the KUKA iiwa 14 (7 revolute joints, finalized ``MultibodyPlant``).
 
     Args:
-      friction: if True, viscous joint friction ``tau_d = -d qdot`` with ``d`` from ``damping``
+      friction: if True, viscous joint friction ``tau_d = -d v`` with ``d`` from ``damping``
         (default 0.5 N m s/rad per joint, as in Drake's URDF); if False, no joint damping.
       scale: None, a scalar or (7,) per-link factors multiplying each moving link's mass and
         rotational inertia (COMs unchanged) — a "manufacturer model with parameter error".

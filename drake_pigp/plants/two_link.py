@@ -50,7 +50,7 @@ def make_two_link_plant(
       masses: link masses ``(m1, m2)`` in kg (> 0).
       lengths: link lengths ``(l1, l2)`` in m (> 0); COM at ``l/2``, inertia ``m l^2/12``.
       gravity: magnitude of gravity in m/s^2 along world -z (>= 0).
-      damping: viscous joint damping ``(d1, d2)`` in N m s/rad (>= 0), ``tau_d = -d qdot``.
+      damping: viscous joint damping ``(d1, d2)`` in N m s/rad (>= 0), ``tau_d = -d v``.
       builder: optional ``DiagramBuilder``; when given, the plant is added to it with a
         ``SceneGraph`` (``AddMultibodyPlantSceneGraph``) and the links get visual geometry
         (for ``--meshcat``). Otherwise a stand-alone plant is returned.
