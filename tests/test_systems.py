@@ -94,10 +94,10 @@ def test_control_law_closed_form(model):
     ctrl.GetInputPort("state").FixValue(ctx, x)
     ctrl.GetInputPort("desired_state").FixValue(ctx, x_d)
     ctrl.GetInputPort("desired_acceleration").FixValue(ctx, a)
-    q, qd = x[:2], x[2:]
-    expected = (model.mass_matrix(q) @ a + model.coriolis_matrix(q, qd) @ x_d[2:]
+    q, v = x[:2], x[2:]
+    expected = (model.mass_matrix(q) @ a + model.coriolis_matrix(q, v) @ x_d[2:]
                 + model.gravity(q) + model.dissipation(q, x_d[2:])
-                - np.diag([3.0, 4.0]) @ (q - x_d[:2]) - np.diag([5.0, 6.0]) @ (qd - x_d[2:]))
+                - np.diag([3.0, 4.0]) @ (q - x_d[:2]) - np.diag([5.0, 6.0]) @ (v - x_d[2:]))
     tau = ctrl.GetOutputPort("tau").Eval(ctx)
     # Polarization of the bias term equals the Christoffel matrix product (round-off only).
     np.testing.assert_allclose(tau, expected, atol=1e-12)
@@ -118,11 +118,18 @@ def test_controller_feedthrough_sizes_and_nonfinite(model, caplog):
     ctrl.GetInputPort("desired_state").FixValue(ctx, x_d)
     ctrl.GetInputPort("desired_acceleration").FixValue(ctx, a)
     good = ctrl.GetOutputPort("tau").Eval(ctx).copy()
+    # the held torque is Context state, latched by the policy's per-step (here: forced) event
+    np.testing.assert_array_equal(ctrl.GetOutputPort("status").Eval(ctx), [0.0, 0.0])
+    ctrl.ExecuteForcedEvents(ctx)
     with caplog.at_level(logging.WARNING, logger="drake_pigp.systems"):
         ctrl.GetInputPort("state").FixValue(ctx, np.r_[np.nan, 0, 0, 0])
         held = ctrl.GetOutputPort("tau").Eval(ctx)
-    np.testing.assert_array_equal(held, good)
+        np.testing.assert_array_equal(held, good)
+        np.testing.assert_array_equal(ctrl.GetOutputPort("status").Eval(ctx), [1.0, 0.0])  # flag now
+        ctrl.ExecuteForcedEvents(ctx)  # a step starting with the NaN: counted, the held torque kept
+    np.testing.assert_array_equal(ctrl.GetOutputPort("tau").Eval(ctx), good)
     np.testing.assert_array_equal(ctrl.GetOutputPort("status").Eval(ctx), [1.0, 1.0])
+    assert ctrl.nonfinite_count(ctx) == 1
     assert "non-finite" in caplog.text
     with pytest.raises(ValueError, match="kp"):
         AugmentedPDController(model, np.ones(3), 1.0)
@@ -188,9 +195,19 @@ def test_dynamics_feedthrough_size_and_nonfinite(model):
     sys.GetInputPort("tau").FixValue(ctx, np.r_[1.0, 2.0])
     sys.GetInputPort("tau_ext").FixValue(ctx, np.zeros(2))
     good = sys.EvalTimeDerivatives(ctx).CopyToVector().copy()
+    sys.ExecuteForcedEvents(ctx)  # latch the last finite torque (the per-step event in a Simulator)
     sys.GetInputPort("tau").FixValue(ctx, np.r_[np.inf, 2.0])
     np.testing.assert_array_equal(sys.EvalTimeDerivatives(ctx).CopyToVector(), good)
+    sys.ExecuteForcedEvents(ctx)
     np.testing.assert_array_equal(sys.GetOutputPort("status").Eval(ctx), [1.0, 1.0])
+    # without the hold (for Linearize & co.): no discrete state, and a non-finite torque raises
+    bare = LagrangianGPDynamics(model, hold_nonfinite_input=False)
+    assert bare.num_discrete_state_groups() == 0
+    bare_ctx = bare.CreateDefaultContext()
+    bare.GetInputPort("tau").FixValue(bare_ctx, np.r_[np.nan, 0.0])
+    np.testing.assert_array_equal(bare.GetOutputPort("status").Eval(bare_ctx), [1.0, 0.0])
+    with pytest.raises(ValueError, match="tau: expected finite"):
+        bare.EvalTimeDerivatives(bare_ctx)
 
 
 def _fd_jacobians(model, x, u, h=1e-6):
@@ -204,7 +221,7 @@ def _fd_jacobians(model, x, u, h=1e-6):
 
 @pytest.mark.parametrize("x0", [np.r_[np.pi, 0.0, 0.0, 0.0], np.r_[0.4, -0.7, 0.3, 0.2]])
 def test_autodiff_linearize_matches_finite_differences(model, x0):
-    sys = LagrangianGPDynamics(model)
+    sys = LagrangianGPDynamics(model, hold_nonfinite_input=False)  # Linearize: continuous state only
     ctx = sys.CreateDefaultContext()
     ctx.SetContinuousState(x0)
     u0 = np.r_[0.2, -0.1]
@@ -219,7 +236,7 @@ def test_autodiff_linearize_matches_finite_differences(model, x0):
 
 
 def test_lqr_on_learned_dynamics_stabilises_upright(model):
-    sys = LagrangianGPDynamics(model)
+    sys = LagrangianGPDynamics(model, hold_nonfinite_input=False)
     ctx = sys.CreateDefaultContext()
     ctx.SetContinuousState(np.r_[np.pi, 0.0, 0.0, 0.0])  # upright: g(pi, 0) = 0, an equilibrium
     sys.GetInputPort("tau").FixValue(ctx, np.zeros(2))
@@ -248,7 +265,7 @@ class JaxPendulum:
 
 def test_autodiff_uses_jax_jacobian():
     jax.config.update("jax_enable_x64", True)
-    sys = LagrangianGPDynamics(JaxPendulum())
+    sys = LagrangianGPDynamics(JaxPendulum(), hold_nonfinite_input=False)
     ctx = sys.CreateDefaultContext()
     ctx.SetContinuousState(np.r_[0.4, 0.0])
     sys.GetInputPort("tau").FixValue(ctx, np.r_[9.81 * np.sin(0.4)])
@@ -321,9 +338,14 @@ def test_observer_feedthrough_and_nonfinite(model):
     r = obs.GetOutputPort("tau_ext_estimate").Eval(ctx)
     np.testing.assert_allclose(r, np.diag([2.0, 3.0]) @ (p - [0.05, -0.02]), atol=1e-14)
     good = obs.EvalTimeDerivatives(ctx).CopyToVector().copy()
+    obs.ExecuteForcedEvents(ctx)  # latch the last finite inputs and estimate
     obs.GetInputPort("tau").FixValue(ctx, np.r_[np.nan, 0.0])
     np.testing.assert_array_equal(obs.EvalTimeDerivatives(ctx).CopyToVector(), good)
+    obs.ExecuteForcedEvents(ctx)
     np.testing.assert_array_equal(obs.GetOutputPort("status").Eval(ctx), [1.0, 1.0])
+    # a non-finite "state": the estimate holds its last finite value
+    obs.GetInputPort("state").FixValue(ctx, np.r_[np.nan, 0.2, 0.3, 0.4])
+    np.testing.assert_array_equal(obs.GetOutputPort("tau_ext_estimate").Eval(ctx), r)
     with pytest.raises(ValueError, match="gain"):
         MomentumObserver(model, -1.0)
 
@@ -343,23 +365,23 @@ class VarianceModel:
 
 
 class AccelerationVarianceModel(VarianceModel):
-    """Σ_τ = (0.1 + qdd_1^2) I: the posterior grows with the acceleration (filter test)."""
+    """Σ_τ = (0.1 + vdot_1²) I: the variance grows with the acceleration, as an L-GP's does."""
 
     def torque_variance(self, q, v, vdot):
         return (0.1 + vdot[0] ** 2) * np.eye(2)
 
 
 def test_acceleration_time_constant_filters_the_acceleration_of_sigma(model):
-    """``acceleration_time_constant=tau``: Σ_τ at ``a_k = a_{k-1} + alpha (qdd^_k - a_{k-1})``,
-    ``alpha = 1 - exp(-T / tau)``, started at the first update's ``qdd^``. Ground truth: the
+    """``acceleration_time_constant=tau``: Σ_τ at ``a_k = a_{k-1} + alpha (vdot^_k - a_{k-1})``,
+    ``alpha = 1 - exp(-T / tau)``, started at the first update's ``vdot^``. Ground truth: the
     model's forward dynamics and the gain law, by hand."""
     vm = AccelerationVarianceModel(model)
     k0, ref, period, tc = 5.0, 0.5, 0.01, 0.05
     alpha = 1.0 - np.exp(-period / tc)
     x = np.r_[0.7, 0.2, 0.3, 0.4]
     tau1, tau2 = np.r_[0.5, -0.3], np.r_[12.0, 1.0]
-    qdd1, qdd2 = model.forward_dynamics(x[:2], x[2:], tau1), model.forward_dynamics(x[:2], x[2:], tau2)
-    for tcs, expected in ((tc, qdd1 + alpha * (qdd2 - qdd1)), (None, qdd2)):
+    vdot1, vdot2 = model.forward_dynamics(x[:2], x[2:], tau1), model.forward_dynamics(x[:2], x[2:], tau2)
+    for tcs, expected in ((tc, vdot1 + alpha * (vdot2 - vdot1)), (None, vdot2)):
         obs = MomentumObserver(vm, k0, adaptive=True, reference_std=ref, acceleration="model",
                                gain_update_period=period, acceleration_time_constant=tcs)
         ctx = obs.CreateDefaultContext()
@@ -367,12 +389,12 @@ def test_acceleration_time_constant_filters_the_acceleration_of_sigma(model):
         obs.GetInputPort("tau").FixValue(ctx, tau1)
         ctx.SetDiscreteState(obs.EvalUniquePeriodicDiscreteUpdate(ctx))
         np.testing.assert_allclose(obs.GetOutputPort("gain").Eval(ctx),
-                                   k0 / (1 + (0.1 + qdd1[0] ** 2) / ref**2), rtol=1e-12)
+                                   k0 / (1 + (0.1 + vdot1[0] ** 2) / ref**2), rtol=1e-12)
         obs.GetInputPort("tau").FixValue(ctx, tau2)
         ctx.SetDiscreteState(obs.EvalUniquePeriodicDiscreteUpdate(ctx))
         np.testing.assert_allclose(obs.GetOutputPort("gain").Eval(ctx),
                                    k0 / (1 + (0.1 + expected[0] ** 2) / ref**2), rtol=1e-12)
-    assert abs(qdd2[0] - qdd1[0]) > 1.0  # the two differ enough for the test to mean something
+    assert abs(vdot2[0] - vdot1[0]) > 1.0  # the two differ enough for the test to mean something
     with pytest.raises(ValueError, match="acceleration_time_constant: expected a positive"):
         MomentumObserver(vm, k0, adaptive=True, reference_std=ref, acceleration_time_constant=0.0)
 
@@ -417,17 +439,10 @@ def test_adaptive_observer_recovers_constant_torque_under_varying_gain(model):
     np.testing.assert_allclose(r[-1], tau_ext, atol=1e-4)
 
 
-class AccelerationVarianceModel(VarianceModel):
-    """Σ_τ = (0.1 + qdd_1²) I: the variance grows with the acceleration, as an L-GP's does."""
-
-    def torque_variance(self, q, v, vdot):
-        return (0.1 + vdot[0] ** 2) * np.eye(2)
-
-
 @pytest.mark.parametrize("acceleration", ["residual", "model"])
 def test_adaptive_gain_is_evaluated_at_the_static_residuals_acceleration(model, acceleration):
-    """``acceleration="residual"``: Σ_τ at ``FD(q, qd, tau_m + r_0)`` with the static-gain residual
-    ``r_0 = K_0 (p - p^_0)``; ``"model"``: at ``FD(q, qd, tau_m)``."""
+    """``acceleration="residual"``: Σ_τ at ``FD(q, v, tau_m + r_0)`` with the static-gain residual
+    ``r_0 = K_0 (p - p^_0)``; ``"model"``: at ``FD(q, v, tau_m)``."""
     obs = MomentumObserver(AccelerationVarianceModel(model), 5.0, adaptive=True, reference_std=0.5,
                            acceleration=acceleration)
     ctx = obs.CreateDefaultContext()
@@ -438,14 +453,14 @@ def test_adaptive_gain_is_evaluated_at_the_static_residuals_acceleration(model, 
     r0 = np.r_[2.0, -1.0]
     if acceleration == "residual":
         ctx.SetContinuousState(np.r_[p, p - r0 / 5.0])  # r = 0, r_0 = K_0 (p - p^_0) = (2, -1)
-        qdd = model.forward_dynamics(x[:2], x[2:], tau_m + r0)
+        vdot = model.forward_dynamics(x[:2], x[2:], tau_m + r0)
     else:
         assert obs.num_continuous_states() == 2
         ctx.SetContinuousState(p)
-        qdd = model.forward_dynamics(x[:2], x[2:], tau_m)
+        vdot = model.forward_dynamics(x[:2], x[2:], tau_m)
     ctx.SetDiscreteState(obs.EvalUniquePeriodicDiscreteUpdate(ctx))
     np.testing.assert_allclose(obs.GetOutputPort("gain").Eval(ctx),
-                               5.0 / (1 + (0.1 + qdd[0] ** 2) / 0.25) * np.ones(2), rtol=1e-12)
+                               5.0 / (1 + (0.1 + vdot[0] ** 2) / 0.25) * np.ones(2), rtol=1e-12)
     # the estimate output is the adaptive residual only (r = 0 here: p^ = p)
     np.testing.assert_allclose(obs.GetOutputPort("tau_ext_estimate").Eval(ctx), 0.0, atol=1e-14)
     with pytest.raises(ValueError, match="acceleration"):
@@ -483,7 +498,7 @@ def test_direct_collocation_on_learned_dynamics(model):
     from pydrake.planning import DirectCollocation
     from pydrake.solvers import Solve
 
-    sys = LagrangianGPDynamics(model)
+    sys = LagrangianGPDynamics(model, hold_nonfinite_input=False)
     dc = DirectCollocation(sys, sys.CreateDefaultContext(), num_time_samples=11,
                            minimum_time_step=0.05, maximum_time_step=0.05,
                            input_port_index=sys.GetInputPort("tau").get_index())
@@ -525,7 +540,7 @@ def lgp(model):
 
 
 def test_lgp_dynamics_autodiff_matches_finite_differences(lgp):
-    sys = LagrangianGPDynamics(lgp)
+    sys = LagrangianGPDynamics(lgp, hold_nonfinite_input=False)
     ctx = sys.CreateDefaultContext()
     x0, u0 = np.r_[0.3, -0.4, 0.5, 0.2], np.r_[1.0, -0.5]
     ctx.SetContinuousState(x0)
@@ -560,8 +575,8 @@ def test_lgp_controller_and_adaptive_observer(lgp):
     K = obs.gain_matrix(x, np.r_[1.0, 0.5])
     np.testing.assert_allclose(gain, np.diag(K), rtol=1e-12)
     # ("auto" is tested in test_adaptive_auto_reference_is_the_median_prior_std_...)
-    qdd = lgp.forward_dynamics(x[:2], x[2:], np.r_[1.0, 0.5])
-    sigma = lgp.torque_variance(x[:2], x[2:], qdd)
+    vdot = lgp.forward_dynamics(x[:2], x[2:], np.r_[1.0, 0.5])
+    sigma = lgp.torque_variance(x[:2], x[2:], vdot)
     np.testing.assert_allclose(K, 5.0 * np.linalg.inv(np.eye(2) + sigma / 0.01), rtol=1e-10)
 
 

@@ -16,8 +16,13 @@ It is a ``TemplateSystem`` over ``float`` and ``AutoDiffXd`` so that Drake's ``L
 ``forward_dynamics_jacobian``, or its public ``inverse_dynamics_jacobian`` through the implicit
 function theorem, or JAX ``jacfwd`` of a JAX ``forward_dynamics_jax``.
 
-A non-finite ``tau``/``tau_ext`` does not stop a simulation: the last finite input is held, a
-warning is logged once and ``"status"`` reads ``[1, count]`` (``[0, count]`` when finite).
+Non-finite inputs follow the package's policy (:mod:`drake_pigp.systems._protocol`): while
+``tau + tau_ext`` is non-finite, the derivatives are evaluated at the last finite total torque (a
+discrete-state group ``"tau"`` of the Context, refreshed at every simulator step, with
+``nonfinite_count``) and ``"status"`` reads ``[1, count]`` (``[0, count]`` when finite). Drake's
+``Linearize``, ``LinearQuadraticRegulator`` and ``DirectCollocation`` accept only systems whose
+state is continuous: build the block with ``hold_nonfinite_input=False`` for them (no discrete
+state; a non-finite input then raises ``ValueError`` and ``status[1]`` stays 0).
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ from pydrake.autodiffutils import AutoDiffXd, ExtractGradient, ExtractValue, Ini
 from pydrake.systems.framework import ContinuousStateIndex, LeafSystem_
 from pydrake.systems.scalar_conversion import TemplateSystem
 
-from ._protocol import NonFiniteGuard, resolve_model
+from ._protocol import NonFinitePolicy, all_finite, resolve_model
 
 __all__ = ["LagrangianGPDynamics", "LagrangianGPDynamics_", "forward_dynamics_jacobian_fn"]
 
@@ -103,45 +108,52 @@ def LagrangianGPDynamics_(T):
             ``LagrangianGP``, a ``MultibodyModel``, ...); compiled with ``model.compile()`` if
             it has one.
           external_torque: declare the extra input ``"tau_ext"`` (added to ``"tau"``).
+          hold_nonfinite_input: hold the last finite torque in the Context (default True, the
+            package's non-finite-input policy); False declares no discrete state, as Drake's
+            ``Linearize``, ``LinearQuadraticRegulator`` and ``DirectCollocation`` require.
         """
 
-        def _construct(self, model, external_torque=False, converter=None, _shared=None):
+        def _construct(self, model, external_torque=False, hold_nonfinite_input=True, converter=None,
+                       _shared=None):
             LeafSystem_[T].__init__(self, converter)
             if _shared is None:
                 evaluator, n = resolve_model(model, required=("forward_dynamics",))
                 _shared = {"model": model, "evaluator": evaluator, "n": n, "jacobian": None,
-                           "external_torque": bool(external_torque)}
+                           "external_torque": bool(external_torque),
+                           "hold_nonfinite_input": bool(hold_nonfinite_input)}
             self._shared = _shared
-            self._model = _shared["model"]
+            self.model = _shared["model"]
+            self.external_torque = _shared["external_torque"]
+            self.hold_nonfinite_input = _shared["hold_nonfinite_input"]
             self._evaluator = _shared["evaluator"]
             n = self._n = _shared["n"]
-            self._guard = NonFiniteGuard("LagrangianGPDynamics")
-            self._last_tau = np.zeros(n)
             self.DeclareContinuousState(n, n, 0)
             self._tau_port = self.DeclareVectorInputPort("tau", n)
             self._ext_port = (self.DeclareVectorInputPort("tau_ext", n)
-                              if _shared["external_torque"] else None)
+                              if self.external_torque else None)
             self.DeclareStateOutputPort("state", ContinuousStateIndex(0))
-            inputs = [self.input_port_ticket(self._tau_port.get_index())]
-            if self._ext_port is not None:
-                inputs.append(self.input_port_ticket(self._ext_port.get_index()))
-            self.DeclareVectorOutputPort("status", 2, self._calc_status,
-                                         prerequisites_of_calc=set(inputs))
+            inputs = [self._tau_port] + ([self._ext_port] if self._ext_port is not None else [])
+            self._policy = self._tau = None
+            if self.hold_nonfinite_input:
+                self._policy = NonFinitePolicy(self, inputs)
+                self._tau = self._policy.hold("tau", n, self._total_torque)
+                self._policy.declare_status_port()
+            else:
+                self.DeclareVectorOutputPort(
+                    "status", 2, self._calc_memoryless_status,
+                    prerequisites_of_calc={self.input_port_ticket(p.get_index()) for p in inputs})
 
         def _construct_copy(self, other, converter=None):
             Impl._construct(self, None, converter=converter, _shared=other._shared)
 
         @property
-        def model(self):
-            return self._model
-
-        @property
         def num_dof(self):
             return self._n
 
-        @property
-        def nonfinite_count(self):
-            return self._guard.count
+        def nonfinite_count(self, context):
+            """The steps with a non-finite input so far in this system's ``context`` (0 without
+            the hold)."""
+            return 0 if self._policy is None else self._policy.count(context)
 
         def _total_torque(self, context):
             tau = self._tau_port.Eval(context)
@@ -149,42 +161,42 @@ def LagrangianGPDynamics_(T):
                 tau = tau + self._ext_port.Eval(context)
             return tau
 
-        def _finite_torque(self, tau):
-            if self._guard.check(tau=tau):
-                self._last_tau = np.array(tau, dtype=float)
-            return self._last_tau
-
-        def _calc_status(self, context, output):
+        def _torque(self, context):
+            """The total torque the derivatives use: held while non-finite (or raise, memoryless)."""
+            if self._tau is not None:
+                return self._tau.value(context)
             tau = self._total_torque(context)
-            values = tau if T == float else _value_and_gradient(tau)[0]
-            flag = 0.0 if np.all(np.isfinite(values)) else 1.0
-            output.SetFromVector(np.array([flag, float(self._guard.count)], dtype=float)
-                                 if T == float else
-                                 np.array([AutoDiffXd(flag), AutoDiffXd(float(self._guard.count))]))
+            if not all_finite(tau):
+                raise ValueError(f"tau: expected finite values (LagrangianGPDynamics with "
+                                 f"hold_nonfinite_input=False), found {_value_and_gradient(tau)[0]}")
+            return tau
+
+        def _calc_memoryless_status(self, context, output):
+            flag = 0.0 if all_finite(self._total_torque(context)) else 1.0
+            output.SetFromVector(np.array([flag, 0.0]) if T == float else
+                                 np.array([AutoDiffXd(flag), AutoDiffXd(0.0)]))
 
         def DoCalcTimeDerivatives(self, context, derivatives):
             n = self._n
             x = context.get_continuous_state_vector().CopyToVector()
-            tau = self._total_torque(context)
+            tau = self._torque(context)
             if T == float:
-                tau = self._finite_torque(tau)
                 vdot = self._evaluator.forward_dynamics(x[:n], x[n:], tau)
                 derivatives.get_mutable_vector().SetFromVector(np.concatenate([x[n:], vdot]))
                 return
             # AutoDiffXd: chain rule through the model's Jacobians.
             x_val, x_grad = _value_and_gradient(x)
             tau_val, tau_grad = _value_and_gradient(tau)
-            tau_val = self._finite_torque(tau_val)
             nd = max(x_grad.shape[1], tau_grad.shape[1])
             x_grad, tau_grad = _pad(x_grad, nd), _pad(tau_grad, nd)
             q, v = x_val[:n], x_val[n:]
             vdot = np.asarray(self._evaluator.forward_dynamics(q, v, tau_val), dtype=float)
             if self._shared["jacobian"] is None:
-                jac = forward_dynamics_jacobian_fn(self._model)
+                jac = forward_dynamics_jacobian_fn(self.model)
                 if jac is None:
                     raise TypeError(
                         "LagrangianGPDynamics: AutoDiffXd needs the Jacobian of the forward "
-                        f"dynamics; {type(self._model).__name__} has neither "
+                        f"dynamics; {type(self.model).__name__} has neither "
                         "`forward_dynamics_jacobian` nor a JAX-traceable forward dynamics")
                 self._shared["jacobian"] = jac
             Jq, Jv, Jt = self._shared["jacobian"](q, v, tau_val)

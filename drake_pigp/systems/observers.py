@@ -1,18 +1,19 @@
 """``MomentumObserver``: generalized-momentum observer of external joint torques (static or Σ-adaptive).
 
 Seed ``001_4e261a0bf7300cac.txt``, "L-GP-based Momentum Observers" (Evangelisti & Hirche,
-IEEE T-RO 40, 2024): with the model's momentum ``p = M^(q) qd``::
+IEEE T-RO 40, 2024): with the model's momentum ``p = M^(q) v``::
 
-    dp^/dt = tau_m - g^(q) + C^(q, qd)^T qd - tau^_f(q, qd) + r,
+    dp^/dt = tau_m - g^(q) + C^(q, v)^T v - tau^_f(q, v) + r,
     r      = K_O (p - p^),                       p^(0) = p(0),
 
-i.e. ``r = K_O [p - p(0) - ∫ (tau_m + C^T qd - g - tau_f + r) dt]``. The continuous state is
-``p^`` (N; with the adaptive gain also ``p^_0`` of the static residual, see below). With an exact model, ``dp/dt = tau_m + tau_ext - g + C^T qd - tau_f`` so
-``dr/dt = K_O (tau_ext - r)``: a first-order low pass of the external torque with bandwidth
-``K_O``, e.g. ``r(t) = (1 - exp(-K_O t)) tau_ext`` after a step at ``t = 0`` (tested).
+i.e. ``r = K_O [p - p(0) - ∫ (tau_m + C^T v - g - tau_f + r) dt]``. The continuous state is
+``p^`` (N; with the adaptive gain also ``p^_0`` of the static residual, see below). With an exact
+model, ``dp/dt = tau_m + tau_ext - g + C^T v - tau_f`` so ``dr/dt = K_O (tau_ext - r)``: a
+first-order low pass of the external torque with bandwidth ``K_O``, e.g.
+``r(t) = (1 - exp(-K_O t)) tau_ext`` after a step at ``t = 0`` (tested).
 
 **Σ-adaptive gain** (``adaptive=True``). Where the L-GP posterior covariance of the torque
-``Σ_τ = model.torque_variance(q, qd, qdd^)`` is large, the model error that leaks into ``r``
+``Σ_τ = model.torque_variance(q, v, vdot^)`` is large, the model error that leaks into ``r``
 is large too, so the gain is lowered there::
 
     K_O(Σ_τ) = K_0 (I + D^-1 Σ_τ D^-1)^-1,   D = diag(σ_ref)
@@ -22,34 +23,34 @@ about halved). ``σ_ref`` (``reference_std``) is a number or (N,) in N m, or ``"
 per joint, the median *prior* torque std ``sqrt(k_τ,jj)`` of the GP (``torque_prior_variance``,
 before any data) over (up to 64 evenly spaced of) the model's training inputs -- the gain is
 halved where the posterior is as unsure as the GP was before it saw data, i.e. where the data no
-longer inform the model, and it stays near ``K_0`` where they do. (An earlier ``"auto"``, the
-median *posterior* std at the training inputs, 0.01-0.09 N m on the iiwa study, made the gain
-collapse to 0.003 ``K_0`` anywhere off the training samples.) The strength of the adaptation is
-a trade-off, not a free gain: ``diagrams.momentum_observer --sweep`` measures it. A model
-without ``torque_variance`` (a parametric ``MultibodyModel``) falls back to the static gain.
+longer inform the model, and it stays near ``K_0`` where they do. (The median *posterior* std at
+the training inputs, an earlier choice, is far smaller than the posterior std anywhere off the
+training samples, so the gain collapsed there.) The strength of the adaptation is a trade-off,
+not a free gain: ``diagrams.momentum_observer --sweep`` measures it. A model without
+``torque_variance`` (a parametric ``MultibodyModel``) falls back to the static gain.
 
-*The acceleration at which* ``Σ_τ(q, qd, qdd)`` *is evaluated* (``acceleration=``; the slide
-leaves it open, and the observer measures no ``qdd``): ``"residual"`` (default) is
-``qdd^ = forward_dynamics(q, qd, tau_m + r_0)``, where ``r_0 = K_0 (p - p^_0)`` is a static-gain
+*The acceleration at which* ``Σ_τ(q, v, vdot)`` *is evaluated* (``acceleration=``; the slide
+leaves it open, and the observer measures no ``vdot``): ``"residual"`` (default) is
+``vdot^ = forward_dynamics(q, v, tau_m + r_0)``, where ``r_0 = K_0 (p - p^_0)`` is a static-gain
 residual integrated alongside (N more states): it estimates ``tau_ext`` without the adaptive
-gain. ``"model"`` is ``forward_dynamics(q, qd, tau_m)``: during a contact the controller's
-reaction in ``tau_m`` then reads as a phantom acceleration ``~ M^-1 tau_ext`` (tens of rad/s^2
-on the distal iiwa joints) and ``Σ_τ``, which grows with ``qdd^2`` through ``M^``'s uncertainty,
-lowers the gain exactly during contacts. Using the adaptive ``r`` itself would close a loop (a low
-gain holds a wrong ``r``, which keeps ``qdd^`` and ``Σ_τ`` high); ``r_0`` does not depend on the
-adaptive gain. ``qdd^`` carries the measurement noise of ``tau_m`` and ``r_0`` through ``M^^-1``
-(on the distal iiwa joints the gain then chatters from one update to the next); with
+gain. ``"model"`` is ``forward_dynamics(q, v, tau_m)``: during a contact the controller's
+reaction in ``tau_m`` then reads as a phantom acceleration ``~ M^-1 tau_ext`` (large on light
+distal links) and ``Σ_τ``, which grows with ``vdot^2`` through ``M^``'s uncertainty, lowers the
+gain exactly during contacts. Using the adaptive ``r`` itself would close a loop (a low gain holds
+a wrong ``r``, which keeps ``vdot^`` and ``Σ_τ`` high); ``r_0`` does not depend on the adaptive
+gain. ``vdot^`` carries the measurement noise of ``tau_m`` and ``r_0`` through ``M^^-1`` (on
+light distal links the gain then chatters from one update to the next); with
 ``acceleration_time_constant=tau`` (s) ``Σ_τ`` is evaluated at the first-order filtered
-``a_k = a_{k-1} + (1 - exp(-T / tau)) (qdd^_k - a_{k-1})`` (a discrete state, started at the first
-update's ``qdd^``; None, the default: ``qdd^`` itself).
+``a_k = a_{k-1} + (1 - exp(-T / tau)) (vdot^_k - a_{k-1})`` (a discrete state, started at the
+first update's ``vdot^``; None, the default: ``vdot^`` itself).
 
 **Contact test** (``residual_covariance=C_0``, with ``adaptive=True``). Lowering the gain where
 ``Σ_τ`` is high also delays the response to a contact, which pushes the arm to high-``Σ_τ`` states
 (large accelerations, off the data). With ``C_0``, the spread of the static residual ``r_0`` on
 contact-free motion (calibrated on a contact-free record, N m^2; a diagonal mean square, bias
 included, is the robust choice: a full sample covariance of a short, autocorrelated record has
-ill-determined small eigenvalues, see ``diagrams.momentum_observer.residual_covariance``), every
-gain update tests whether ``r_0`` is explained by the model's uncertainty::
+ill-determined small eigenvalues), every gain update tests whether ``r_0`` is explained by the
+model's uncertainty::
 
     d^2 = r_0^T (Σ_τ + C_0)^-1 r_0 > chi2_N(contact_confidence)    (default 0.999)
 
@@ -81,10 +82,18 @@ exactly the slide's law integrated with a piecewise-constant ``K_O``. (The algeb
 discrete states, so the outputs have no direct feedthrough from ``"tau"``; with an exact model
 ``dr/dt = K (tau_ext - r)`` still holds between updates, so a constant ``tau_ext`` is recovered.
 
-Ports: inputs ``"state"`` ``[q; qd]`` (2N), ``"tau"`` motor torque (N); outputs
+**Context.** Continuous state ``[p^; p^_0]`` (``p^_0`` only with the static residual); discrete-state
+groups, each one quantity: with the adaptive gain ``"gain"`` ``vec(K_k)`` (N*N), ``"offset"`` ``o``
+(N), ``"contact"`` (1), ``"filtered_acceleration"`` ``a_k`` (N) and ``"filter_started"`` (1), all
+written by the periodic gain update; and the non-finite-input policy's held values (below).
+
+Ports: inputs ``"state"`` ``[q; v]`` (2N), ``"tau"`` motor torque (N); outputs
 ``"tau_ext_estimate"`` ``r`` (N), ``"gain"`` (the N diagonal entries of ``K_O`` in use),
-``"status"`` ``[nonfinite_flag, count]`` and, with the contact test, ``"contact"`` (1). A
-non-finite input is reported and the last finite input held. Call :meth:`set_initial_state` to start ``p^(0) = p(0)`` when the arm is not at rest.
+``"status"`` ``[nonfinite, count]`` and, with the contact test, ``"contact"`` (1). Non-finite
+inputs follow the package's policy (:mod:`drake_pigp.systems._protocol`): ``"tau_ext_estimate"``
+holds its last finite value; the momentum integration runs on the last finite ``"state"`` and
+``"tau"`` (held in the Context, like a sample-and-hold of the measurement); the gain update is
+skipped. Call :meth:`set_initial_state` to start ``p^(0) = p(0)`` when the arm is not at rest.
 """
 
 from __future__ import annotations
@@ -92,9 +101,9 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
-from pydrake.systems.framework import LeafSystem
+from pydrake.systems.framework import EventStatus, LeafSystem
 
-from ._protocol import NonFiniteGuard, gain_matrix, resolve_model
+from ._protocol import NonFinitePolicy, all_finite, gain_matrix, resolve_model
 
 __all__ = ["MomentumObserver"]
 
@@ -119,10 +128,11 @@ class MomentumObserver(LeafSystem):
     Args:
       model: model protocol with ``mass_matrix``, ``gravity``, ``coriolis_matrix`` (and
         optionally ``dissipation``, ``torque_variance``, ``compile``).
-      gain: ``K_0``, a scalar, (N,) diagonal or (N, N) matrix (1/s).
+      gain: ``K_0``, a scalar, (N,) diagonal or (N, N) matrix (1/s); kept as the (N, N) ``gain``.
       adaptive: use the Σ-adaptive gain when the model has ``torque_variance``.
       reference_std: ``σ_ref`` in N m for the adaptive gain: ``"auto"`` (default, the median
-        prior torque std over the model's training inputs), a positive number or (N,) array.
+        prior torque std over the model's training inputs), ``"residual"``, a positive number or
+        (N,) array; kept as the (N,) ``reference_std`` (None without the adaptive gain).
       gain_update_period: the adaptive gain's sample-and-hold period in s (default 0.01).
       acceleration: where ``Σ_τ`` is evaluated: ``"residual"`` (default) or ``"model"`` (module
         docstring).
@@ -143,12 +153,12 @@ class MomentumObserver(LeafSystem):
         super().__init__()
         self._evaluator, n = resolve_model(model, required=("mass_matrix", "gravity",
                                                             "coriolis_matrix"))
-        self._model = model
+        self.model = model
         self._n = n
-        self._k0 = gain_matrix(gain, n, "gain")
-        if not np.all(np.linalg.eigvals(self._k0).real > 0):
+        self.gain = gain_matrix(gain, n, "gain")
+        if not np.all(np.linalg.eigvals(self.gain).real > 0):
             raise ValueError(f"gain: expected a positive definite K_O, found eigenvalues "
-                             f"{np.linalg.eigvals(self._k0)}")
+                             f"{np.linalg.eigvals(self.gain)}")
         self._variance = getattr(self._evaluator, "torque_variance", None)
         if self._variance is None:
             self._variance = getattr(model, "torque_variance", None)
@@ -157,6 +167,7 @@ class MomentumObserver(LeafSystem):
                           "adaptive=True falls back to the static gain", stacklevel=2)
         self.adaptive = bool(adaptive) and self._variance is not None
         self.residual_covariance = None
+        self.contact_confidence, self.release_confidence = float(contact_confidence), float(release_confidence)
         if residual_covariance is not None:
             if not self.adaptive:
                 raise ValueError("residual_covariance: the contact test needs adaptive=True and a model "
@@ -170,7 +181,7 @@ class MomentumObserver(LeafSystem):
             from scipy.stats import chi2
             self.contact_threshold = float(chi2.ppf(contact_confidence, n))
             self.release_threshold = float(chi2.ppf(release_confidence, n))
-        self.contact_gain = self._k0  # the gain while the contact test holds
+        self.contact_gain = self.gain  # the gain while the contact test holds
         if contact_gain is not None:
             if self.residual_covariance is None:
                 raise ValueError("contact_gain: the gain during a detected contact needs the contact test "
@@ -184,9 +195,6 @@ class MomentumObserver(LeafSystem):
             self.reference_std = self._reference_std(model, reference_std)
             self._inv_ref = 1.0 / self.reference_std
         self._dissipation = getattr(self._evaluator, "dissipation", None)
-        self._guard = NonFiniteGuard("MomentumObserver")
-        self._last_x = np.zeros(2 * n)
-        self._last_tau = np.zeros(n)
         if acceleration not in ("residual", "model"):
             raise ValueError(f"acceleration: expected 'residual' or 'model', found {acceleration!r}")
         # the static-gain residual r_0 for the acceleration estimate: states p^_0 after p^
@@ -197,36 +205,45 @@ class MomentumObserver(LeafSystem):
             raise ValueError(f"acceleration_time_constant: expected a positive time constant (s) or None, "
                              f"found {tc}")
         self.acceleration_time_constant = None if tc is None else float(tc)
+        self.gain_update_period = None
 
         self.DeclareContinuousState(2 * n if self._with_r0 else n)
         self._state_port = self.DeclareVectorInputPort("state", 2 * n)
         self._tau_port = self.DeclareVectorInputPort("tau", n)
-        prereq = {self.xc_ticket(), self.input_port_ticket(self._state_port.get_index())}
-        self._periodic = None
+        self._gain_groups = None  # (gain, offset) discrete-state indices, with the adaptive gain
         if self.adaptive:
             period = float(gain_update_period) if gain_update_period is not None else float("nan")
             if not (np.isfinite(period) and period > 0):
                 raise ValueError(f"gain_update_period: expected a positive period (s), found {gain_update_period}")
             self.gain_update_period = period
-            # smoothing of qdd^ between updates: a <- a + alpha (qdd^ - a), alpha = 1 - exp(-T / tau)
+            # smoothing of vdot^ between updates: a <- a + alpha (vdot^ - a), alpha = 1 - exp(-T / tau)
             self._alpha = 1.0 if self.acceleration_time_constant is None else \
                 float(1.0 - np.exp(-period / self.acceleration_time_constant))
-            # discrete state: [vec(K_k) (N*N); offset o (N); contact flag (1); smoothed qdd^ (N); its
-            # "started" flag (1)]
-            self._periodic = self.DeclareDiscreteState(np.r_[self._k0.reshape(-1), np.zeros(n), 0.0,
-                                                             np.zeros(n), 0.0])
+            self._gain_index = self.DeclareDiscreteState(self.gain.reshape(-1))     # vec(K_k)
+            self._offset_index = self.DeclareDiscreteState(np.zeros(n))            # o
+            self._contact_index = self.DeclareDiscreteState(np.zeros(1))           # the test's verdict
+            self._filtered_index = self.DeclareDiscreteState(np.zeros(n))          # a_k
+            self._started_index = self.DeclareDiscreteState(np.zeros(1))           # a_k started
+            self._gain_groups = (self._gain_index, self._offset_index)
             self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update_gain)
-            prereq.add(self.xd_ticket())
+        gain_tickets = ({self.discrete_state_ticket(i) for i in self._gain_groups}
+                        if self._gain_groups else set())
+
+        # the non-finite-input policy: the last finite inputs (for the derivatives) and estimate
+        self._policy = NonFinitePolicy(self, [self._state_port, self._tau_port])
+        self._held_state = self._policy.hold("state", 2 * n, self._state_port.Eval, inputs=[self._state_port])
+        self._held_tau = self._policy.hold("tau", n, self._tau_port.Eval, inputs=[self._tau_port])
+        self._estimate = self._policy.hold(
+            "tau_ext_estimate", n, lambda context: self._residual(context, self._state_port.Eval(context)),
+            inputs=[self._state_port], prerequisites={self.xc_ticket()} | gain_tickets)
         self.DeclareVectorOutputPort("tau_ext_estimate", n, self._calc_estimate,
-                                     prerequisites_of_calc=prereq)
-        self.DeclareVectorOutputPort("gain", n, self._calc_gain, prerequisites_of_calc=prereq)
+                                     prerequisites_of_calc=self._estimate.tickets)
+        self.DeclareVectorOutputPort("gain", n, self._calc_gain,
+                                     prerequisites_of_calc=gain_tickets or {self.nothing_ticket()})
         if self.residual_covariance is not None:
             self.DeclareVectorOutputPort("contact", 1, self._calc_contact,
-                                         prerequisites_of_calc={self.xd_ticket()})
-        self.DeclareVectorOutputPort(
-            "status", 2, self._calc_status,
-            prerequisites_of_calc={self.input_port_ticket(self._state_port.get_index()),
-                                   self.input_port_ticket(self._tau_port.get_index())})
+                                         prerequisites_of_calc={self.discrete_state_ticket(self._contact_index)})
+        self._policy.declare_status_port()
 
     def _covariance(self, value):
         n = self._n
@@ -256,9 +273,9 @@ class MomentumObserver(LeafSystem):
                 raise ValueError(f"reference_std='auto': {type(model).__name__} exposes no training inputs "
                                  "(training_inputs() or a LagrangianGP) or no torque_prior_variance; "
                                  "pass a number in N m")
-            q, v, a = (np.asarray(x, dtype=float).reshape(-1, n) for x in data)
+            q, v, vdot = (np.asarray(x, dtype=float).reshape(-1, n) for x in data)
             idx = np.unique(np.linspace(0, len(q) - 1, min(64, len(q))).round().astype(int))
-            sigma = np.stack([np.asarray(prior(q[i], v[i], a[i]), dtype=float).reshape(n, n) for i in idx])
+            sigma = np.stack([np.asarray(prior(q[i], v[i], vdot[i]), dtype=float).reshape(n, n) for i in idx])
             std = np.median(np.sqrt(np.clip(np.diagonal(sigma, axis1=1, axis2=2), 0.0, None)), axis=0)
             if not np.all(np.isfinite(std) & (std > 0)):
                 raise ValueError(f"reference_std='auto': the model's prior torque std at its training inputs is "
@@ -275,12 +292,12 @@ class MomentumObserver(LeafSystem):
     def num_dof(self):
         return self._n
 
-    @property
-    def nonfinite_count(self):
-        return self._guard.count
+    def nonfinite_count(self, context):
+        """The steps with a non-finite input so far in this system's ``context``."""
+        return self._policy.count(context)
 
     def set_initial_state(self, context, x0):
-        """Set ``p^(0) = M^(q0) qd0`` in this observer's ``context`` (so ``r(0) = 0``)."""
+        """Set ``p^(0) = M^(q0) v0`` in this observer's ``context`` (so ``r(0) = 0``)."""
         x0 = np.asarray(x0, dtype=float)
         if x0.shape != (2 * self._n,) or not np.all(np.isfinite(x0)):
             raise ValueError(f"x0: expected finite shape ({2 * self._n},), found {x0.shape}")
@@ -290,51 +307,40 @@ class MomentumObserver(LeafSystem):
     # --- the observer --------------------------------------------------------------------
     def gain_matrix(self, x, tau_m, tau_ext_estimate=None):
         """``K_O`` (N, N) at state ``x`` and motor torque ``tau_m`` (``K_0`` when not adaptive);
-        ``Σ_τ`` at ``qdd^ = forward_dynamics(q, qd, tau_m + tau_ext_estimate)`` (default 0)."""
+        ``Σ_τ`` at ``vdot^ = forward_dynamics(q, v, tau_m + tau_ext_estimate)`` (default 0)."""
         if not self.adaptive:
-            return self._k0
+            return self.gain
         return self._adaptive_gain(self._torque_covariance(x, tau_m, tau_ext_estimate))
 
     def _acceleration(self, x, tau_m, tau_ext_estimate=None):
-        """``qdd^ = forward_dynamics(q, qd, tau_m + tau_ext_estimate)``."""
+        """``vdot^ = forward_dynamics(q, v, tau_m + tau_ext_estimate)``."""
         n = self._n
         tau = tau_m if tau_ext_estimate is None else tau_m + tau_ext_estimate
         return np.asarray(self._evaluator.forward_dynamics(x[:n], x[n:], tau), dtype=float)
 
-    def _torque_covariance(self, x, tau_m, tau_ext_estimate=None, qdd=None):
-        """``Σ_τ(q, qd, qdd^)`` at ``qdd`` or, if None, at :meth:`_acceleration`."""
+    def _torque_covariance(self, x, tau_m, tau_ext_estimate=None, vdot=None):
+        """``Σ_τ(q, v, vdot^)`` at ``vdot`` or, if None, at :meth:`_acceleration`."""
         n = self._n
-        if qdd is None:
-            qdd = self._acceleration(x, tau_m, tau_ext_estimate)
-        return np.asarray(self._variance(x[:n], x[n:], qdd), dtype=float).reshape(n, n)
+        if vdot is None:
+            vdot = self._acceleration(x, tau_m, tau_ext_estimate)
+        return np.asarray(self._variance(x[:n], x[n:], vdot), dtype=float).reshape(n, n)
 
     def _adaptive_gain(self, sigma):
         """``K_0 (I + D^-1 Σ_τ D^-1)^-1``."""
         scaled = self._inv_ref[:, None] * sigma * self._inv_ref[None, :]
-        return self._k0 @ np.linalg.inv(np.eye(self._n) + scaled)
+        return self.gain @ np.linalg.inv(np.eye(self._n) + scaled)
 
     def contact_statistic(self, sigma, static_residual):
         """``d^2 = r_0^T (Σ_τ + C_0)^-1 r_0`` of the contact test."""
         return float(static_residual @ np.linalg.solve(sigma + self.residual_covariance, static_residual))
 
-    def _inputs(self, context):
-        x = self._state_port.Eval(context)
-        tau = self._tau_port.Eval(context)
-        if self._guard.check(state=x, tau=tau):
-            self._last_x, self._last_tau = np.array(x), np.array(tau)
-        return self._last_x, self._last_tau
-
-    def _state_input(self, context):
-        x = self._state_port.Eval(context)
-        return x if np.all(np.isfinite(x)) else self._last_x
-
     def _held(self, context):
         """``(K_O, offset)`` in use: ``(K_0, 0)``, or the held adaptive gain and its offset."""
         if not self.adaptive:
-            return self._k0, 0.0
-        z = context.get_discrete_state(self._periodic).get_value()
+            return self.gain, 0.0
         n = self._n
-        return z[:n * n].reshape(n, n), z[n * n:n * n + n]
+        return (context.get_discrete_state(self._gain_index).get_value().reshape(n, n),
+                context.get_discrete_state(self._offset_index).get_value())
 
     def _momentum_errors(self, context, x):
         """``p - p^`` and, with the static residual, ``p - p^_0`` (else None)."""
@@ -343,24 +349,26 @@ class MomentumObserver(LeafSystem):
         p = self._evaluator.mass_matrix(x[:n]) @ x[n:]
         return p - z[:n], (p - z[n:] if self._with_r0 else None)
 
-    def _momentum_error(self, context, x):
-        return self._momentum_errors(context, x)[0]
-
     def _residual(self, context, x):
         K, offset = self._held(context)
-        return K @ self._momentum_error(context, x) - offset
+        return K @ self._momentum_errors(context, x)[0] - offset
+
+    def _in_contact(self, context):
+        """The contact test's last verdict (a discrete state)."""
+        return context.get_discrete_state(self._contact_index).get_value()[0] > 0.5
 
     def _update_gain(self, context, discrete_state):
-        x, tau = self._inputs(context)
+        x, tau = self._state_port.Eval(context), self._tau_port.Eval(context)
+        if not all_finite(x, tau):  # the non-finite-input policy: the gain and its states hold
+            return EventStatus.DidNothing()
         K_old, offset = self._held(context)
         error, error0 = self._momentum_errors(context, x)
-        r0 = None if error0 is None else self._k0 @ error0
-        n = self._n
-        z = context.get_discrete_state(self._periodic).get_value()
-        qdd = self._acceleration(x, tau, r0 if self.acceleration == "residual" else None)
-        if z[-1] > 0.5 and self._alpha < 1.0:  # the first-order filter of qdd^, once started
-            qdd = z[-1 - n:-1] + self._alpha * (qdd - z[-1 - n:-1])
-        sigma = self._torque_covariance(x, tau, qdd=qdd)
+        r0 = None if error0 is None else self.gain @ error0
+        vdot = self._acceleration(x, tau, r0 if self.acceleration == "residual" else None)
+        if context.get_discrete_state(self._started_index).get_value()[0] > 0.5 and self._alpha < 1.0:
+            a = context.get_discrete_state(self._filtered_index).get_value()  # the filter of vdot^
+            vdot = a + self._alpha * (vdot - a)
+        sigma = self._torque_covariance(x, tau, vdot=vdot)
         contact = was_contact = False
         if self.residual_covariance is not None:
             was_contact = self._in_contact(context)
@@ -371,15 +379,14 @@ class MomentumObserver(LeafSystem):
             offset = K_new @ error - r0
         else:  # r = K (p - p^) - o stays continuous: o absorbs the jump (K_new - K_old)(p - p^)
             offset = offset + (K_new - K_old) @ error
-        discrete_state.get_mutable_vector(self._periodic).SetFromVector(
-            np.r_[K_new.reshape(-1), offset, float(contact), qdd, 1.0])
+        for index, value in ((self._gain_index, K_new.reshape(-1)), (self._offset_index, offset),
+                             (self._contact_index, [float(contact)]), (self._filtered_index, vdot),
+                             (self._started_index, [1.0])):
+            discrete_state.get_mutable_vector(index).SetFromVector(value)
+        return EventStatus.Succeeded()
 
     def _calc_estimate(self, context, output):
-        output.SetFromVector(self._residual(context, self._state_input(context)))
-
-    def _in_contact(self, context):
-        """The contact test's last verdict (a discrete state)."""
-        return context.get_discrete_state(self._periodic).get_value()[self._n * self._n + self._n] > 0.5
+        output.SetFromVector(self._estimate.value(context))
 
     def _calc_contact(self, context, output):
         output.SetFromVector([float(self._in_contact(context))])
@@ -387,21 +394,16 @@ class MomentumObserver(LeafSystem):
     def _calc_gain(self, context, output):
         output.SetFromVector(np.diag(self._held(context)[0]).copy())
 
-    def _calc_status(self, context, output):
-        x, tau = self._state_port.Eval(context), self._tau_port.Eval(context)
-        finite = bool(np.all(np.isfinite(x)) and np.all(np.isfinite(tau)))
-        output.SetFromVector([0.0 if finite else 1.0, float(self._guard.count)])
-
     def DoCalcTimeDerivatives(self, context, derivatives):
         n, ev = self._n, self._evaluator
-        x, tau = self._inputs(context)
-        q, qd = x[:n], x[n:]
+        x, tau = self._held_state.value(context), self._held_tau.value(context)
+        q, v = x[:n], x[n:]
         K, offset = self._held(context)
         error, error0 = self._momentum_errors(context, x)
-        known = tau - ev.gravity(q) + ev.coriolis_matrix(q, qd).T @ qd
+        known = tau - ev.gravity(q) + ev.coriolis_matrix(q, v).T @ v
         if self._dissipation is not None:
-            known = known - self._dissipation(q, qd)
+            known = known - self._dissipation(q, v)
         dp_hat = known + K @ error - offset
         if error0 is not None:  # the static-gain residual r_0 = K_0 (p - p^_0)
-            dp_hat = np.r_[dp_hat, known + self._k0 @ error0]
+            dp_hat = np.r_[dp_hat, known + self.gain @ error0]
         derivatives.get_mutable_vector().SetFromVector(dp_hat)
