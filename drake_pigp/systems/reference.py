@@ -22,9 +22,12 @@ import jax.numpy as jnp
 import numpy as np
 from pydrake.autodiffutils import AutoDiffXd, ExtractGradient, ExtractValue, InitializeAutoDiff
 from pydrake.solvers import IpoptSolver, MathematicalProgram, SnoptSolver, SolverOptions
-from pydrake.systems.framework import BasicVector, LeafSystem
+from pydrake.common.value import Value
+from pydrake.systems.framework import EventStatus, LeafSystem, ValueProducer
 
 from drake_pigp.models.reference import FlatnessMap, ReferenceLearningProblem
+
+from ._protocol import NonFinitePolicy, all_finite
 
 jax.config.update("jax_enable_x64", True)
 
@@ -202,6 +205,13 @@ class GPReferenceGenerator(LeafSystem):
         an update is accepted only if the updated reference satisfies them on that grid;
         otherwise the window is left unchanged and the rejection is counted.
 
+    Context: the data window as discrete-state groups ``"window_times"`` ``χ`` (W),
+    ``"window_outputs"`` ``γ`` (W n_y, output-major), ``"weights"`` ``α`` (n_y W) and
+    ``"data_updates"`` ``[accepted, rejected]``; with ``update_period`` also the non-finite-input
+    policy's ``nonfinite_count`` (:mod:`drake_pigp.systems._protocol`): an update whose
+    measurement is non-finite is skipped (the window holds) and the steps with a non-finite
+    measurement are counted.
+
     Ports (all outputs depend on time and the data window only):
       ``"reference"``: ``((N+1) n_y,)`` stage-major ``y_r(t), y_r(t+h), …, y_r(t+Nh)`` — the MPC's
         ``"reference"`` port layout.
@@ -211,10 +221,11 @@ class GPReferenceGenerator(LeafSystem):
       ``"input_reference"``: ``(N n_u,)`` stage-major ``Ψ`` at ``i = 0..N−1`` (the MPC's
         ``"input_reference"`` layout).
       ``"data_status"``: ``[accepted_updates, rejected_updates]``.
+      ``"status"`` (with ``update_period``): ``[nonfinite, count]`` of the ``"measurement"`` input.
 
     Per evaluation: one jitted call (closed-form derivative cross-covariances of the kernel,
-    ``∂^k_t k(t, χ) α``), compiled once in the constructor; results are memoised per
-    (time, window) so the ports share one evaluation.
+    ``∂^k_t k(t, χ) α``), compiled once in the constructor; it is a cache entry of the Context
+    (prerequisites: time and the window), so the ports share one evaluation.
     """
 
     def __init__(self, gps, times, outputs, *, horizon: int, period: float, order: int | None = None,
@@ -264,6 +275,8 @@ class GPReferenceGenerator(LeafSystem):
         self.gps, self.flatness, self.num_outputs = gps, flatness, ny
         self.horizon, self.period, self.order, self.window = int(horizon), float(period), int(order), int(window)
         self.angle_states = angle_states
+        self.update_period, self.update_offset = update_period, float(update_offset)
+        self.safe_bounds, self.safe_grid = safe_bounds, safe_grid
         N, W = self.horizon, self.window
         self._offsets = self.period * np.arange(N + 1)
 
@@ -298,14 +311,21 @@ class GPReferenceGenerator(LeafSystem):
                 raise ValueError(f"safe_grid: expected a finite (m,) array, found shape {grid.shape}")
             self._safe = (boxes, grid)
 
-        # --- the data window as discrete state: [χ (W), γ (W n_y), α (W n_y), accepted, rejected]
+        # --- the data window: one discrete-state group per quantity
         X0, Y0 = times[-W:], outputs[-W:]
-        self._layout = (W, W + W * ny, W + 2 * W * ny)
-        x0 = np.concatenate([X0, Y0.T.reshape(-1), self._alphas(X0, Y0).reshape(-1), [0.0, 0.0]])
-        self._state_index = self.DeclareDiscreteState(BasicVector(x0))
-        self._memo = (None, None)
+        alpha0 = self._alphas(X0, Y0)
+        self._times_index = self.DeclareDiscreteState(X0)                      # χ (W)
+        self._outputs_index = self.DeclareDiscreteState(Y0.T.reshape(-1))      # γ (W n_y), output-major
+        self._weights_index = self.DeclareDiscreteState(alpha0.reshape(-1))    # α (n_y W)
+        self._updates_index = self.DeclareDiscreteState(np.zeros(2))           # [accepted, rejected]
+        self._groups = (self._times_index, self._outputs_index, self._weights_index, self._updates_index)
+        window = {self.discrete_state_ticket(i) for i in (self._times_index, self._weights_index)}
+        self._evaluation = self.DeclareCacheEntry(
+            "reference evaluation (D, x_ref, u_ref)",
+            ValueProducer(allocate=lambda: Value[object](None), calc=self._calc_evaluation),
+            {self.time_ticket()} | window)
 
-        deps = {self.time_ticket(), self.xd_ticket()}
+        deps = {self._evaluation.ticket()}
         self.DeclareVectorOutputPort("reference", (N + 1) * ny, self._calc_reference, prerequisites_of_calc=deps)
         self.DeclareVectorOutputPort("reference_derivatives", (self.order + 1) * (N + 1) * ny,
                                      self._calc_derivatives, prerequisites_of_calc=deps)
@@ -315,39 +335,41 @@ class GPReferenceGenerator(LeafSystem):
             self.DeclareVectorOutputPort("input_reference", N * flatness.num_inputs,
                                          self._calc_input_reference, prerequisites_of_calc=deps)
         self.DeclareVectorOutputPort("data_status", 2, self._calc_data_status,
-                                     prerequisites_of_calc={self.xd_ticket()})
-        self._measurement_port = None
+                                     prerequisites_of_calc={self.discrete_state_ticket(self._updates_index)})
+        self._measurement_port = self._policy = None
         if update_period is not None:
             if not (np.isscalar(update_period) and np.isfinite(update_period) and update_period > 0):
                 raise ValueError(f"update_period: expected a positive number of seconds, found {update_period!r}")
             self._measurement_port = self.DeclareVectorInputPort("measurement", ny)
             self.DeclarePeriodicDiscreteUpdateEvent(float(update_period), float(update_offset), self._on_update)
+            self._policy = NonFinitePolicy(self, [self._measurement_port])
+            self._policy.declare_status_port()
         # compile once here, not in the first simulation step
-        self._evaluate(jnp.asarray(self._offsets), jnp.asarray(X0), jnp.asarray(x0[self._layout[1]:self._layout[2]]
-                                                                                 .reshape(ny, W)))
+        self._evaluate(jnp.asarray(self._offsets), jnp.asarray(X0), jnp.asarray(alpha0))
 
     # --- data window ---------------------------------------------------------------------------
     def _alphas(self, X, Y):
         """``α_j = (K_j + σ_j² I)⁻¹ (γ_j − m_j(χ))`` with the FIXED hyperparameters, (n_y, W)."""
         return np.stack([np.asarray(gp.condition(X, Y[:, j]).alpha) for j, gp in enumerate(self.gps)])
 
-    def _unpack(self, xd):
-        W, a, b = self._layout
-        ny = self.num_outputs
-        return xd[:W], xd[W:a].reshape(ny, W).T, xd[a:b].reshape(ny, W), xd[b:]
+    def _window(self, context):
+        """``(χ (W,), γ (W, n_y), α (n_y, W), [accepted, rejected])`` of ``context`` (views)."""
+        ny, W = self.num_outputs, self.window
+        X, Y, alpha, updates = (context.get_discrete_state(i).get_value() for i in self._groups)
+        return X, Y.reshape(ny, W).T, alpha.reshape(ny, W), updates
 
     def window_data(self, context):
         """``(χ (W,), γ (W, n_y))`` in the context's data window."""
-        X, Y, _, _ = self._unpack(context.get_discrete_state(self._state_index).get_value())
+        X, Y, _, _ = self._window(context)
         return X.copy(), Y.copy()
 
     def weights(self, context):
         """``α`` (n_y, W) of the context's data window (fixed hyperparameters)."""
-        return self._unpack(context.get_discrete_state(self._state_index).get_value())[2].copy()
+        return self._window(context)[2].copy()
 
-    def _candidate(self, xd, t, y):
-        """The state after appending ``(t, y)``, or None if the safety check rejects it."""
-        X, Y, alpha, counts = self._unpack(xd)
+    def _candidate(self, context, t, y):
+        """The window ``(χ, γ, α)`` after appending ``(t, y)``, or None if the safety check rejects it."""
+        X, Y, _, _ = self._window(context)
         y = np.asarray(y, dtype=np.float64).reshape(-1)
         if y.shape != (self.num_outputs,) or not np.all(np.isfinite(y)):
             raise ValueError(f"y: expected {self.num_outputs} finite outputs, found {y}")
@@ -362,32 +384,33 @@ class GPReferenceGenerator(LeafSystem):
             ys = np.asarray(D)[0]
             if max(yb.violation(ys), xb.violation(np.asarray(xs)), ub.violation(np.asarray(us))) > 0.0:
                 return None
-        return np.concatenate([Xn, Yn.T.reshape(-1), alpha_n.reshape(-1), counts])
+        return Xn, Yn.T.reshape(-1), alpha_n.reshape(-1)
+
+    def _apply(self, context, candidate, vectors):
+        """Write ``candidate`` (or count its rejection) into ``vectors(index) -> BasicVector``."""
+        updates = self._window(context)[3].copy()
+        if candidate is None:
+            updates[1] += 1.0
+        else:
+            updates[0] += 1.0
+            for index, value in zip(self._groups, candidate):
+                vectors(index).SetFromVector(value)
+        vectors(self._updates_index).SetFromVector(updates)
+        return candidate is not None
 
     def add_data(self, context, t: float, y) -> bool:
         """Safe data update on ``context``: append ``(t, y)`` to the window (the oldest drops out),
         recompute ``α`` with the fixed hyperparameters. Returns False (window unchanged) when the
-        ``safe_bounds`` check rejects the update."""
-        state = context.get_mutable_discrete_state(self._state_index)
-        xd = state.get_value().copy()
-        new = self._candidate(xd, float(t), y)
-        if new is None:
-            xd[-1] += 1.0
-            state.set_value(xd)
-            return False
-        new[-2] += 1.0
-        state.set_value(new)
-        return True
+        ``safe_bounds`` check rejects the update. A non-finite ``y`` or ``t`` raises ``ValueError``."""
+        candidate = self._candidate(context, float(t), y)
+        return self._apply(context, candidate, context.get_mutable_discrete_state)
 
     def _on_update(self, context, discrete_state):
-        xd = context.get_discrete_state(self._state_index).get_value()
-        new = self._candidate(xd, context.get_time(), self._measurement_port.Eval(context))
-        if new is None:
-            new = xd.copy()
-            new[-1] += 1.0
-        else:
-            new[-2] += 1.0
-        discrete_state.get_mutable_vector(self._state_index).set_value(new)
+        y = self._measurement_port.Eval(context)
+        if not all_finite(y):  # the non-finite-input policy: the window holds (counted per step)
+            return EventStatus.DidNothing()
+        self._apply(context, self._candidate(context, context.get_time(), y), discrete_state.get_mutable_vector)
+        return EventStatus.Succeeded()
 
     # --- evaluation ------------------------------------------------------------------------------
     def evaluate(self, t: float, X, alpha):
@@ -401,14 +424,12 @@ class GPReferenceGenerator(LeafSystem):
             xs[:, i] = np.unwrap(xs[:, i])
         return D, xs, np.asarray(us)[: self.horizon]
 
+    def _calc_evaluation(self, context, abstract):
+        X, _, alpha, _ = self._window(context)
+        abstract.set_value(self.evaluate(context.get_time(), X, alpha))
+
     def _evaluated(self, context):
-        t = context.get_time()
-        xd = context.get_discrete_state(self._state_index).get_value()
-        key = (t, xd.tobytes())
-        if self._memo[0] != key:
-            X, _, alpha, _ = self._unpack(xd)
-            self._memo = (key, self.evaluate(t, X, alpha))
-        return self._memo[1]
+        return self._evaluation.Eval(context)
 
     def _calc_reference(self, context, output):
         output.SetFromVector(self._evaluated(context)[0][0].reshape(-1))
@@ -423,4 +444,4 @@ class GPReferenceGenerator(LeafSystem):
         output.SetFromVector(self._evaluated(context)[2].reshape(-1))
 
     def _calc_data_status(self, context, output):
-        output.SetFromVector(self._unpack(context.get_discrete_state(self._state_index).get_value())[3])
+        output.SetFromVector(self._window(context)[3])
