@@ -8,11 +8,14 @@ a rejected trial step of an error-controlled integrator changes nothing, and a M
 that reuses a diagram gives the results of freshly built ones.
 
 **Non-finite-input policy** (every system of this package; the MPC reports it in its own
-``MpcStatus`` layout). A system never raises on a non-finite input (NaN or inf) during a
-simulation:
+``MpcStatus`` layout, with the code ``NON_FINITE_INPUT`` and a final ``NON_FINITE_COUNT``). A
+system never raises on a non-finite input (NaN or inf) during a simulation:
 
-* it *holds* a value while an input it reads is non-finite: a controller or an observer its last
-  finite output, a dynamics block its last finite input (its time derivatives are evaluated at it);
+* it *holds* a value while an input it reads is non-finite: a controller its last finite output;
+  a dynamics block its last finite input (its time derivatives are evaluated at it); an observer,
+  which does both, its last finite output on its output port and its last finite inputs for its
+  integration; a system updated periodically (an adaptive gain, a reference's data window) skips
+  the update and keeps its state;
 * the held value is a discrete-state group of its Context, refreshed by a per-step discrete-update
   event (``DeclarePerStepDiscreteUpdateEvent``) at the start of every simulator step whose inputs
   are finite: it is the value at the start of the last such step (zero before the first one);
@@ -23,16 +26,17 @@ simulation:
 
 Because only the per-step event writes, what an integrator's trial stages (accepted or rejected)
 see is a function of the Context at the step start and of the stage's own inputs: the trajectory
-does not depend on how the integrator chose its steps. Periodic updates of a system (an adaptive
-gain) are skipped while their inputs are non-finite. The same handler is also a forced
+does not depend on how the integrator chose its steps. The same handler is also a forced
 discrete-update event, so ``system.ExecuteForcedEvents(context)`` latches the held values of a
 context outside a ``Simulator`` (unit tests). A system built without memory on purpose
 (``LagrangianGPDynamics(..., hold_nonfinite_input=False)``: Drake's ``Linearize``,
 ``LinearQuadraticRegulator`` and ``DirectCollocation`` take continuous-state-only systems) raises a
 ``ValueError`` naming the input instead.
 
-A system declares the policy with :class:`NonFinitePolicy` (its watched inputs, its status port)
-and one :meth:`NonFinitePolicy.hold` per held quantity; see ``AugmentedPDController``.
+A system declares the policy with :class:`NonFinitePolicy` (its watched inputs, whose last finite
+values it stores, and its status port), plus :meth:`NonFinitePolicy.hold_law` for a static law of
+the inputs (a controller's output) or :meth:`NonFinitePolicy.hold` for an output that also depends
+on the system's state (an observer's estimate); see ``AugmentedPDController``.
 """
 
 from __future__ import annotations
@@ -113,7 +117,10 @@ def _values(a):
 
 def all_finite(*arrays):
     """True when every entry of every array (float or ``AutoDiffXd``) is finite."""
-    return all(np.all(np.isfinite(_values(a))) for a in arrays)
+    for a in arrays:  # (runs in every callback: no generator, no np.all wrapper)
+        if not np.isfinite(_values(a)).all():
+            return False
+    return True
 
 
 def _scalar(system):
@@ -122,12 +129,12 @@ def _scalar(system):
 
 
 class HeldValue:
-    """One quantity a system holds under the non-finite-input policy (module docstring).
+    """An output a system holds at its last finite value (module docstring): the observer's estimate.
 
-    Made by :meth:`NonFinitePolicy.hold`. ``value(context)`` is ``calc(context)`` when its watched
-    inputs and the result are finite, else the held value of ``context``. ``calc`` runs once per
-    change of its prerequisites (a cache entry), so the output port, the status port and the
-    per-step event share one evaluation.
+    Made by :meth:`NonFinitePolicy.hold`. ``value(context)`` is ``calc(context, *inputs)`` (the
+    values of its watched inputs) when those and the result are finite, else the value the
+    per-step event stored at the start of the last step where they were. ``calc`` is a cache
+    entry, so the output port, the status port and the event share one evaluation.
     """
 
     def __init__(self, system, name, size, calc, inputs, prerequisites):
@@ -143,74 +150,139 @@ class HeldValue:
 
     def _calc_candidate(self, context, abstract):
         value = None
-        if all_finite(*(p.Eval(context) for p in self._inputs)):
-            value = np.asarray(self._calc(context)).reshape(-1)
-            if value.shape != (self.size,):
-                raise ValueError(f"{self.name}: expected {self.size} values, found shape {value.shape}")
+        inputs = [p.Eval(context) for p in self._inputs]
+        if all_finite(*inputs):
+            value = np.asarray(self._calc(context, *inputs)).reshape(-1)
             if not all_finite(value):
                 value = None
         abstract.set_value(value)
 
     def candidate(self, context):
-        """``calc(context)``, or None while a watched input or the result is non-finite."""
+        """``calc(context, *inputs)``, or None while a watched input or the result is non-finite."""
         return self._cache.Eval(context)
 
     def held(self, context):
         """The held value in ``context`` (the last finite one at a step start; zeros before)."""
-        return context.get_discrete_state(self.index).get_value()
+        return context.get_discrete_state(self.index).CopyToVector()
 
     def value(self, context):
-        """What the system uses now: the candidate when finite, else the held value."""
+        """What the system outputs now: the candidate when finite, else the held value."""
         value = self.candidate(context)
         return self.held(context) if value is None else value
+
+
+class HeldLaw:
+    """A static law of the inputs (a controller's torque) held at its last finite output.
+
+    Made by :meth:`NonFinitePolicy.hold_law`. ``value(context)`` is ``law(*inputs)`` at the live
+    inputs while they and the result are finite; else ``law`` at the last finite inputs the
+    per-step event stored, which *is* the last finite output of a static law (so the event stores
+    inputs and evaluates no model); zeros if that is not finite either. A cache entry.
+    """
+
+    def __init__(self, policy, name, size, law):
+        self.name, self.size, self._law, self._policy = name, int(size), law, policy
+        system = policy._system
+        self._cache = system.DeclareCacheEntry(
+            f"{name} (value, holding)",
+            ValueProducer(allocate=lambda: Value[object](None), calc=self._calc),
+            policy.input_tickets())
+        self.tickets = {self._cache.ticket()}
+
+    def _calc(self, context, abstract):
+        live = [p.Eval(context) for p in self._policy.inputs_ports]
+        if all_finite(*live):
+            value = np.asarray(self._law(*live)).reshape(-1)
+            if all_finite(value):
+                abstract.set_value((value, False))
+                return
+        value = np.asarray(self._law(*self._policy.held_inputs(context))).reshape(-1)
+        abstract.set_value((value if all_finite(value) else np.zeros(self.size), True))
+
+    def value(self, context):
+        """The output now (module docstring)."""
+        return self._cache.Eval(context)[0]
+
+    def holding(self, context):
+        """True while the output is held (a non-finite input or law result)."""
+        return self._cache.Eval(context)[1]
 
 
 class NonFinitePolicy:
     """The non-finite-input policy of one system (module docstring), declared in its constructor::
 
-        self._policy = NonFinitePolicy(self, inputs=[state_port, desired_port])
-        self._tau = self._policy.hold("tau", n, self._law)   # then self._tau.value(context)
+        self._policy = NonFinitePolicy(self, [state_port, desired_port, accel_port])
+        self._tau = self._policy.hold_law("tau", n, self.control_law)   # then self._tau.value(context)
         self._policy.declare_status_port()
 
-    Declares the discrete-state group ``nonfinite_count`` and the per-step (and forced)
-    discrete-update event that refreshes every :class:`HeldValue` and counts the steps with a
-    non-finite input.
+    Declares, as discrete-state groups, the last finite value of each watched input (named after
+    the port; with ``hold_inputs``) and ``nonfinite_count``, and the per-step (and forced)
+    discrete-update event that stores them: at the start of a step whose watched inputs are all
+    finite it stores them (and every :class:`HeldValue`), else it counts the step. A dynamics
+    block evaluates its derivatives at :meth:`inputs`.
     """
 
-    def __init__(self, system, inputs):
+    def __init__(self, system, inputs, *, hold_inputs=True):
         self._system = system
-        self._name = type(system).__name__
-        self._inputs = tuple(inputs)
+        self._name = type(system).__name__.split("_")[0]  # LagrangianGPDynamics_[T] -> LagrangianGPDynamics
+        self.inputs_ports = tuple(inputs)
         self._held = []
+        self._laws = []
         self._scalar = _scalar(system)
+        self._input_indices = [system.DeclareDiscreteState(p.size()) for p in self.inputs_ports] \
+            if hold_inputs else None
         self.count_index = system.DeclareDiscreteState(1)
         system.DeclarePerStepDiscreteUpdateEvent(self._on_step)
         system.DeclareForcedDiscreteUpdateEvent(self._on_step)
 
+    def input_tickets(self):
+        """The dependency tickets of :meth:`inputs`: the watched inputs and their held values."""
+        s = self._system
+        tickets = {s.input_port_ticket(p.get_index()) for p in self.inputs_ports}
+        return tickets | {s.discrete_state_ticket(i) for i in (self._input_indices or ())}
+
+    def held_inputs(self, context):
+        """The last finite values of the watched inputs stored in ``context`` (zeros before any)."""
+        return [context.get_discrete_state(i).CopyToVector() for i in self._input_indices]
+
+    def inputs(self, context):
+        """The watched inputs' values: live while all are finite, else :meth:`held_inputs`."""
+        live = [p.Eval(context) for p in self.inputs_ports]
+        return live if all_finite(*live) else self.held_inputs(context)
+
     def hold(self, name, size, calc, *, inputs=None, prerequisites=()):
-        """Declare a held quantity: ``calc(context) -> (size,)``, evaluated only while ``inputs``
-        (default: all watched inputs) are finite; ``prerequisites``: further dependency tickets
-        of ``calc`` (states, ...). Returns the :class:`HeldValue`."""
+        """Declare an output held at its last finite value, stored by the per-step event:
+        ``calc(context, *values) -> (size,)``, called with the values of ``inputs`` (default: all
+        watched inputs) while they are finite; ``prerequisites``: further dependency tickets of
+        ``calc`` (states, ...). Returns the :class:`HeldValue`."""
         held = HeldValue(self._system, name, size, calc,
-                         self._inputs if inputs is None else inputs, prerequisites)
+                         self.inputs_ports if inputs is None else inputs, prerequisites)
         self._held.append(held)
+        return held
+
+    def hold_law(self, name, size, law):
+        """Declare a static law ``law(*inputs) -> (size,)`` of the watched inputs held at its last
+        finite output (needs ``hold_inputs``). Returns the :class:`HeldLaw`."""
+        held = HeldLaw(self, name, size, law)
+        self._laws.append(held)
         return held
 
     def count(self, context):
         """The number of steps that started with a non-finite input, in ``context``."""
-        return int(_values(context.get_discrete_state(self.count_index).get_value())[0])
+        return int(_values(context.get_discrete_state(self.count_index).CopyToVector())[0])
 
     def nonfinite_now(self, context):
         """True while a watched input, or a held quantity's result, is non-finite."""
-        return (not all_finite(*(p.Eval(context) for p in self._inputs))
-                or any(h.candidate(context) is None for h in self._held))
+        return (not all_finite(*(p.Eval(context) for p in self.inputs_ports))
+                or any(h.candidate(context) is None for h in self._held)
+                or any(law.holding(context) for law in self._laws))
 
     def declare_status_port(self, name="status"):
         """The ``"status"`` port ``[nonfinite_now, count]`` (direct feedthrough from the inputs)."""
         s = self._system
-        tickets = {s.input_port_ticket(p.get_index()) for p in self._inputs}
-        tickets |= {h._cache.ticket() for h in self._held}
-        tickets.add(s.discrete_state_ticket(self.count_index))
+        tickets = self.input_tickets() | {s.discrete_state_ticket(self.count_index)}
+        for held in self._held + self._laws:
+            tickets |= held.tickets
         return s.DeclareVectorOutputPort(name, 2, self._calc_status, prerequisites_of_calc=tickets)
 
     def _calc_status(self, context, output):
@@ -219,7 +291,11 @@ class NonFinitePolicy:
                              if self._scalar is not float else np.array(values))
 
     def _on_step(self, context, discrete_state):
-        bad = not all_finite(*(p.Eval(context) for p in self._inputs))
+        live = [p.Eval(context) for p in self.inputs_ports]
+        bad = not all_finite(*live)
+        if not bad and self._input_indices is not None:
+            for index, value in zip(self._input_indices, live):
+                discrete_state.get_mutable_vector(index).SetFromVector(value)
         for held in self._held:
             value = held.candidate(context)
             if value is None:
@@ -230,7 +306,8 @@ class NonFinitePolicy:
             count = self.count(context)
             if count == 0:
                 _log.warning("%s: non-finite input at t = %g s; holding the last finite values "
-                             "(reported on the 'status' port)", self._name, float(_values(np.array([context.get_time()]))[0]))
+                             "(reported on the 'status' port)", self._name,
+                             float(_values(np.array([context.get_time()]))[0]))
             new = float(count + 1)
             discrete_state.get_mutable_vector(self.count_index).SetFromVector(
                 np.array([self._scalar(new)], dtype=object) if self._scalar is not float else [new])

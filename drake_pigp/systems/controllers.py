@@ -23,8 +23,8 @@ and ``g`` from one shared kernel evaluation). A model with ``control_terms(q, v,
 Ports: inputs ``"state"`` ``[q; v]`` (2N), ``"desired_state"`` ``[q_d; v_d]`` (2N),
 ``"desired_acceleration"`` ``vdot_d`` (N); outputs ``"tau"`` (N, direct feedthrough from all three
 inputs — a static law) and ``"status"`` ``[nonfinite, count]``. Non-finite inputs follow the
-package's policy (:mod:`drake_pigp.systems._protocol`): the last finite torque is held (a
-discrete-state group of the Context, refreshed at every simulator step) and reported.
+package's policy (:mod:`drake_pigp.systems._protocol`): the last finite torque is held (the law
+at the last finite inputs, stored in the Context at every simulator step) and reported.
 """
 
 from __future__ import annotations
@@ -49,8 +49,9 @@ class AugmentedPDController(LeafSystem):
       dissipation_at: ``"desired"`` (``tau_f(q, v_d)``) or ``"measured"`` (``tau_f(q, v)``).
       coriolis: ``"polarization"`` (two bias-term calls) or ``"matrix"`` (``coriolis_matrix``).
 
-    Context: the held torque ``"tau"`` (N) and ``nonfinite_count`` (1), both discrete-state
-    groups updated by the per-step event of the non-finite-input policy.
+    Context: the last finite inputs (discrete-state groups named like the input ports, the torque
+    held while an input is non-finite is the law at them) and ``nonfinite_count``, updated by the
+    per-step event of the non-finite-input policy.
     """
 
     def __init__(self, model, kp, kd, *, use_dissipation=True, dissipation_at="desired",
@@ -81,7 +82,7 @@ class AugmentedPDController(LeafSystem):
         self._desired_port = self.DeclareVectorInputPort("desired_state", 2 * n)
         self._accel_port = self.DeclareVectorInputPort("desired_acceleration", n)
         self._policy = NonFinitePolicy(self, [self._state_port, self._desired_port, self._accel_port])
-        self._tau = self._policy.hold("tau", n, self._law_from_context)
+        self._tau = self._policy.hold_law("tau", n, self.control_law)
         self.DeclareVectorOutputPort("tau", n, self._calc_tau, prerequisites_of_calc=self._tau.tickets)
         self._policy.declare_status_port()
 
@@ -116,10 +117,6 @@ class AugmentedPDController(LeafSystem):
         if self._dissipation is not None:
             tau = tau + self._dissipation(q, v_d if self.dissipation_at == "desired" else v)
         return tau - self.kp @ (q - q_d) - self.kd @ (v - v_d)
-
-    def _law_from_context(self, context):
-        return self.control_law(self._state_port.Eval(context), self._desired_port.Eval(context),
-                                self._accel_port.Eval(context))
 
     def _calc_tau(self, context, output):
         output.SetFromVector(self._tau.value(context))

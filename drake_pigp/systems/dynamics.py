@@ -17,9 +17,8 @@ It is a ``TemplateSystem`` over ``float`` and ``AutoDiffXd`` so that Drake's ``L
 function theorem, or JAX ``jacfwd`` of a JAX ``forward_dynamics_jax``.
 
 Non-finite inputs follow the package's policy (:mod:`drake_pigp.systems._protocol`): while
-``tau + tau_ext`` is non-finite, the derivatives are evaluated at the last finite total torque (a
-discrete-state group ``"tau"`` of the Context, refreshed at every simulator step, with
-``nonfinite_count``) and ``"status"`` reads ``[1, count]`` (``[0, count]`` when finite). Drake's
+an input is non-finite, the derivatives are evaluated at the last finite ``tau`` and ``tau_ext``
+(discrete-state groups of the Context, stored at every simulator step, with ``nonfinite_count``) and ``"status"`` reads ``[1, count]`` (``[0, count]`` when finite). Drake's
 ``Linearize``, ``LinearQuadraticRegulator`` and ``DirectCollocation`` accept only systems whose
 state is continuous: build the block with ``hold_nonfinite_input=False`` for them (no discrete
 state; a non-finite input then raises ``ValueError`` and ``status[1]`` stays 0).
@@ -133,10 +132,9 @@ def LagrangianGPDynamics_(T):
                               if self.external_torque else None)
             self.DeclareStateOutputPort("state", ContinuousStateIndex(0))
             inputs = [self._tau_port] + ([self._ext_port] if self._ext_port is not None else [])
-            self._policy = self._tau = None
+            self._policy = None
             if self.hold_nonfinite_input:
                 self._policy = NonFinitePolicy(self, inputs)
-                self._tau = self._policy.hold("tau", n, self._total_torque)
                 self._policy.declare_status_port()
             else:
                 self.DeclareVectorOutputPort(
@@ -163,8 +161,9 @@ def LagrangianGPDynamics_(T):
 
         def _torque(self, context):
             """The total torque the derivatives use: held while non-finite (or raise, memoryless)."""
-            if self._tau is not None:
-                return self._tau.value(context)
+            if self._policy is not None:
+                tau, *tau_ext = self._policy.inputs(context)
+                return tau + tau_ext[0] if tau_ext else tau
             tau = self._total_torque(context)
             if not all_finite(tau):
                 raise ValueError(f"tau: expected finite values (LagrangianGPDynamics with "

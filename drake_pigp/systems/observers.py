@@ -231,11 +231,8 @@ class MomentumObserver(LeafSystem):
 
         # the non-finite-input policy: the last finite inputs (for the derivatives) and estimate
         self._policy = NonFinitePolicy(self, [self._state_port, self._tau_port])
-        self._held_state = self._policy.hold("state", 2 * n, self._state_port.Eval, inputs=[self._state_port])
-        self._held_tau = self._policy.hold("tau", n, self._tau_port.Eval, inputs=[self._tau_port])
-        self._estimate = self._policy.hold(
-            "tau_ext_estimate", n, lambda context: self._residual(context, self._state_port.Eval(context)),
-            inputs=[self._state_port], prerequisites={self.xc_ticket()} | gain_tickets)
+        self._estimate = self._policy.hold("tau_ext_estimate", n, self._residual, inputs=[self._state_port],
+                                           prerequisites={self.xc_ticket()} | gain_tickets)
         self.DeclareVectorOutputPort("tau_ext_estimate", n, self._calc_estimate,
                                      prerequisites_of_calc=self._estimate.tickets)
         self.DeclareVectorOutputPort("gain", n, self._calc_gain,
@@ -396,7 +393,7 @@ class MomentumObserver(LeafSystem):
 
     def DoCalcTimeDerivatives(self, context, derivatives):
         n, ev = self._n, self._evaluator
-        x, tau = self._held_state.value(context), self._held_tau.value(context)
+        x, tau = self._policy.inputs(context)
         q, v = x[:n], x[n:]
         K, offset = self._held(context)
         error, error0 = self._momentum_errors(context, x)

@@ -91,14 +91,13 @@ def learn_constrained_hyperparameters(problem: ReferenceLearningProblem, *, thet
       problem: the :class:`~drake_pigp.models.reference.ReferenceLearningProblem`.
       theta0: initial unconstrained vector (default ``problem.theta0``; the plain ML optimum is a
         good start even when it is infeasible).
-      solver: ``"snopt"`` (default) or ``"ipopt"``. Measured (9 hyperparameters, ~730 constraint
-        rows, 2 loaded cores): SNOPT converges (``kSolutionFound``) in 5-15 s, and its optimum is
-        feasible on a 10x denser grid (tests). IPOPT gets no Hessian from Drake (limited-memory
-        BFGS; we set ``mu_strategy adaptive``, ``mu_init 1e-3``) and hits its 300 iterations
-        (``kIterationLimit``, 30-50 s): on ``diagrams/unicycle_sync``'s data it stopped at a feasible
-        point slightly better than SNOPT's (``−log p = −68.2`` vs ``−64.5``; non-convex problem), on
-        the test data at an unusable one (``−log p ≈ 1e6``, feasible on the grid but with a
-        near-zero speed between grid points). Check ``success`` and ``dense_violations``.
+      solver: ``"snopt"`` (default) or ``"ipopt"``. SNOPT (SQP with quasi-Newton Hessian) is the
+        reliable choice here: its optimum is feasible on a 10x denser grid (tests). IPOPT gets no
+        Hessian from Drake (limited-memory BFGS; we set ``mu_strategy adaptive``, ``mu_init
+        1e-3``) and may stop at its iteration limit (``kIterationLimit``), at a feasible point or,
+        on a non-convex problem, at an unusable one (feasible on the grid but with a near-zero
+        speed between grid points). Check ``success`` and ``dense_violations``; the README
+        quotes measured solve times.
       max_iterations, tolerance: solver limits (IPOPT ``max_iter``/``tol``/``constr_viol_tol``,
         SNOPT ``Major iterations limit``/``Major optimality``/``Major feasibility tolerance``).
       print_level: IPOPT print level (0 silent).
@@ -342,7 +341,7 @@ class GPReferenceGenerator(LeafSystem):
                 raise ValueError(f"update_period: expected a positive number of seconds, found {update_period!r}")
             self._measurement_port = self.DeclareVectorInputPort("measurement", ny)
             self.DeclarePeriodicDiscreteUpdateEvent(float(update_period), float(update_offset), self._on_update)
-            self._policy = NonFinitePolicy(self, [self._measurement_port])
+            self._policy = NonFinitePolicy(self, [self._measurement_port], hold_inputs=False)
             self._policy.declare_status_port()
         # compile once here, not in the first simulation step
         self._evaluate(jnp.asarray(self._offsets), jnp.asarray(X0), jnp.asarray(alpha0))
