@@ -2,7 +2,11 @@
 ``pydrake.systems``.
 
 * :class:`LagrangianGPDynamics` -- a model's forward dynamics as a continuous plant (float and
-  AutoDiffXd, so ``Linearize``/LQR/``DirectCollocation`` work on it).
+  AutoDiffXd, so ``Linearize``/LQR/``DirectCollocation`` work on it, built with
+  ``hold_nonfinite_input=False``).
+
+Every system keeps its memory in its Context and follows one non-finite-input policy, stated in
+:mod:`drake_pigp.systems._protocol`.
 * :class:`AugmentedPDController` -- the seed's augmented PD tracking law.
 * :class:`MomentumObserver` -- generalized-momentum observer, static or Σ-adaptive gain.
 * :class:`ModelPredictiveController` -- MPC built once, updated in place (QP / RTI / NLP).

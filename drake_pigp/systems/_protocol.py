@@ -2,10 +2,11 @@
 
 **State lives in the Context.** A system of this package keeps nothing between evaluations on the
 Python object. Every value it remembers (a held output or input, a counter, a filter state, an
-adaptive gain) is a named discrete-state group of its Context (one ``DeclareDiscreteState`` per
-quantity), written only by declared events. Two contexts of one system are therefore independent,
-a rejected trial step of an error-controlled integrator changes nothing, and a Monte-Carlo run
-that reuses a diagram gives the results of freshly built ones.
+adaptive gain) is a discrete-state group of its Context of its own (one ``DeclareDiscreteState``
+per quantity, its index kept under the quantity's name), written only by declared events. Two
+contexts of one system are therefore independent, a rejected trial step of an error-controlled
+integrator changes nothing, and a Monte-Carlo run that reuses a diagram gives the results of
+freshly built ones.
 
 **Non-finite-input policy** (every system of this package; the MPC reports it in its own
 ``MpcStatus`` layout, with the code ``NON_FINITE_INPUT`` and a final ``NON_FINITE_COUNT``). A
@@ -16,13 +17,16 @@ system never raises on a non-finite input (NaN or inf) during a simulation:
   which does both, its last finite output on its output port and its last finite inputs for its
   integration; a system updated periodically (an adaptive gain, a reference's data window) skips
   the update and keeps its state;
-* the held value is a discrete-state group of its Context, refreshed by a per-step discrete-update
-  event (``DeclarePerStepDiscreteUpdateEvent``) at the start of every simulator step whose inputs
-  are finite: it is the value at the start of the last such step (zero before the first one);
-* the same event counts, in a discrete-state group ``nonfinite_count``, the steps that start with a
-  non-finite input (or whose model output is non-finite), and logs one warning per context;
+* what it holds lives in its Context, stored by a per-step discrete-update event
+  (``DeclarePerStepDiscreteUpdateEvent``) at the start of every simulator step whose inputs are
+  finite: the inputs themselves (one group per input port; a controller's held torque is its
+  static law at them, i.e. its last finite output, so the event evaluates no model) and any
+  output that also depends on the system's state (an observer's estimate). The held values are
+  those at the start of the last such step (zero before the first one);
+* the same event counts, in a discrete-state group ``nonfinite_count``, the steps that start with
+  a non-finite input, and logs one warning per context;
 * the ``"status"`` output port reads ``[nonfinite, count]``: ``status[0]`` is 1 while an input (or
-  the model's result) is non-finite *now*, else 0; ``status[1]`` is the count.
+  the model's result from finite inputs) is non-finite *now*, else 0; ``status[1]`` is the count.
 
 Because only the per-step event writes, what an integrator's trial stages (accepted or rejected)
 see is a function of the Context at the step start and of the stage's own inputs: the trajectory
@@ -177,7 +181,8 @@ class HeldLaw:
     Made by :meth:`NonFinitePolicy.hold_law`. ``value(context)`` is ``law(*inputs)`` at the live
     inputs while they and the result are finite; else ``law`` at the last finite inputs the
     per-step event stored, which *is* the last finite output of a static law (so the event stores
-    inputs and evaluates no model); zeros if that is not finite either. A cache entry.
+    inputs and evaluates no model); zeros before the first finite step or if that is not finite
+    either. A cache entry.
     """
 
     def __init__(self, policy, name, size, law):
@@ -196,8 +201,11 @@ class HeldLaw:
             if all_finite(value):
                 abstract.set_value((value, False))
                 return
-        value = np.asarray(self._law(*self._policy.held_inputs(context))).reshape(-1)
-        abstract.set_value((value if all_finite(value) else np.zeros(self.size), True))
+        value = np.zeros(self.size)  # before the first finite step, or if the law fails there too
+        if self._policy.has_held_inputs(context):
+            held = np.asarray(self._law(*self._policy.held_inputs(context))).reshape(-1)
+            value = held if all_finite(held) else value
+        abstract.set_value((value, True))
 
     def value(self, context):
         """The output now (module docstring)."""
@@ -215,8 +223,9 @@ class NonFinitePolicy:
         self._tau = self._policy.hold_law("tau", n, self.control_law)   # then self._tau.value(context)
         self._policy.declare_status_port()
 
-    Declares, as discrete-state groups, the last finite value of each watched input (named after
-    the port; with ``hold_inputs``) and ``nonfinite_count``, and the per-step (and forced)
+    Declares, as discrete-state groups, the last finite value of each watched input (one group
+    per input, and a flag that they were stored; with ``hold_inputs``) and ``nonfinite_count``
+    (one group), and the per-step (and forced)
     discrete-update event that stores them: at the start of a step whose watched inputs are all
     finite it stores them (and every :class:`HeldValue`), else it counts the step. A dynamics
     block evaluates its derivatives at :meth:`inputs`.
@@ -229,8 +238,10 @@ class NonFinitePolicy:
         self._held = []
         self._laws = []
         self._scalar = _scalar(system)
-        self._input_indices = [system.DeclareDiscreteState(p.size()) for p in self.inputs_ports] \
-            if hold_inputs else None
+        self._input_indices = self._stored_index = None
+        if hold_inputs:  # one group per watched input, and whether they were ever stored
+            self._input_indices = [system.DeclareDiscreteState(p.size()) for p in self.inputs_ports]
+            self._stored_index = system.DeclareDiscreteState(1)
         self.count_index = system.DeclareDiscreteState(1)
         system.DeclarePerStepDiscreteUpdateEvent(self._on_step)
         system.DeclareForcedDiscreteUpdateEvent(self._on_step)
@@ -239,7 +250,12 @@ class NonFinitePolicy:
         """The dependency tickets of :meth:`inputs`: the watched inputs and their held values."""
         s = self._system
         tickets = {s.input_port_ticket(p.get_index()) for p in self.inputs_ports}
-        return tickets | {s.discrete_state_ticket(i) for i in (self._input_indices or ())}
+        held = (self._input_indices or []) + ([self._stored_index] if self._stored_index is not None else [])
+        return tickets | {s.discrete_state_ticket(i) for i in held}
+
+    def has_held_inputs(self, context):
+        """True once the per-step event has stored finite inputs in ``context``."""
+        return _values(context.get_discrete_state(self._stored_index).CopyToVector())[0] > 0.5
 
     def held_inputs(self, context):
         """The last finite values of the watched inputs stored in ``context`` (zeros before any)."""
@@ -296,6 +312,8 @@ class NonFinitePolicy:
         if not bad and self._input_indices is not None:
             for index, value in zip(self._input_indices, live):
                 discrete_state.get_mutable_vector(index).SetFromVector(value)
+            discrete_state.get_mutable_vector(self._stored_index).SetFromVector(
+                np.array([self._scalar(1.0)], dtype=object) if self._scalar is not float else [1.0])
         for held in self._held:
             value = held.candidate(context)
             if value is None:

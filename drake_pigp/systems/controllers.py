@@ -29,7 +29,6 @@ at the last finite inputs, stored in the Context at every simulator step) and re
 
 from __future__ import annotations
 
-import numpy as np
 from pydrake.systems.framework import LeafSystem
 
 from ._protocol import NonFinitePolicy, gain_matrix, renamed_keywords, resolve_model

@@ -16,12 +16,13 @@ It is a ``TemplateSystem`` over ``float`` and ``AutoDiffXd`` so that Drake's ``L
 ``forward_dynamics_jacobian``, or its public ``inverse_dynamics_jacobian`` through the implicit
 function theorem, or JAX ``jacfwd`` of a JAX ``forward_dynamics_jax``.
 
-Non-finite inputs follow the package's policy (:mod:`drake_pigp.systems._protocol`): while
-an input is non-finite, the derivatives are evaluated at the last finite ``tau`` and ``tau_ext``
-(discrete-state groups of the Context, stored at every simulator step, with ``nonfinite_count``) and ``"status"`` reads ``[1, count]`` (``[0, count]`` when finite). Drake's
-``Linearize``, ``LinearQuadraticRegulator`` and ``DirectCollocation`` accept only systems whose
-state is continuous: build the block with ``hold_nonfinite_input=False`` for them (no discrete
-state; a non-finite input then raises ``ValueError`` and ``status[1]`` stays 0).
+Non-finite inputs follow the package's policy (:mod:`drake_pigp.systems._protocol`): while an input
+is non-finite, the derivatives are evaluated at the last finite ``tau`` and ``tau_ext``
+(discrete-state groups of the Context, stored at every simulator step, with ``nonfinite_count``)
+and ``"status"`` reads ``[1, count]`` (``[0, count]`` when finite). Drake's ``Linearize``,
+``LinearQuadraticRegulator`` and ``DirectCollocation`` accept only systems whose state is
+continuous: build the block with ``hold_nonfinite_input=False`` for them (no discrete state; a
+non-finite input then raises ``ValueError`` and ``status[1]`` stays 0).
 """
 
 from __future__ import annotations

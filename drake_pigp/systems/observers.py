@@ -85,7 +85,8 @@ discrete states, so the outputs have no direct feedthrough from ``"tau"``; with 
 **Context.** Continuous state ``[p^; p^_0]`` (``p^_0`` only with the static residual); discrete-state
 groups, each one quantity: with the adaptive gain ``"gain"`` ``vec(K_k)`` (N*N), ``"offset"`` ``o``
 (N), ``"contact"`` (1), ``"filtered_acceleration"`` ``a_k`` (N) and ``"filter_started"`` (1), all
-written by the periodic gain update; and the non-finite-input policy's held values (below).
+written by the periodic gain update; and the non-finite-input policy's groups (the last finite
+``"state"`` and ``"tau"``, the held estimate, ``nonfinite_count``), written by its per-step event.
 
 Ports: inputs ``"state"`` ``[q; v]`` (2N), ``"tau"`` motor torque (N); outputs
 ``"tau_ext_estimate"`` ``r`` (N), ``"gain"`` (the N diagonal entries of ``K_O`` in use),
