@@ -96,8 +96,7 @@ def learn_constrained_hyperparameters(problem: ReferenceLearningProblem, *, thet
         Hessian from Drake (limited-memory BFGS; we set ``mu_strategy adaptive``, ``mu_init
         1e-3``) and may stop at its iteration limit (``kIterationLimit``), at a feasible point or,
         on a non-convex problem, at an unusable one (feasible on the grid but with a near-zero
-        speed between grid points). Check ``success`` and ``dense_violations``; the README
-        quotes measured solve times.
+        speed between grid points). Check ``success`` and ``dense_violations``.
       max_iterations, tolerance: solver limits (IPOPT ``max_iter``/``tol``/``constr_viol_tol``,
         SNOPT ``Major iterations limit``/``Major optimality``/``Major feasibility tolerance``).
       print_level: IPOPT print level (0 silent).
