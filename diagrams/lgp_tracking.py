@@ -145,7 +145,7 @@ def closed_loop(model, duration, *, meshcat=None, accuracy=1e-4):
     return {"t": t, "x": x, "tau": tau, "wall": wall, "cpu": cpu,
             "steps": integrator.get_num_steps_taken(),
             "derivative_evaluations": integrator.get_num_derivative_evaluations(),
-            "nonfinite": ctrl.nonfinite_count}
+            "nonfinite": ctrl.nonfinite_count(ctrl.GetMyContextFromRoot(context))}
 
 
 def collect_data(true_model, prior_model, rng):
