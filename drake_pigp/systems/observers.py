@@ -49,7 +49,9 @@ first update's ``vdot^``; None, the default: ``vdot^`` itself).
 (large accelerations, off the data). With ``C_0``, the spread of the static residual ``r_0`` on
 contact-free motion (calibrated on a contact-free record, N m^2; a diagonal mean square, bias
 included, is the robust choice: a full sample covariance of a short, autocorrelated record has
-ill-determined small eigenvalues), every gain update tests whether ``r_0`` is explained by the
+ill-determined small eigenvalues; :func:`drake_pigp.models.observer_calibration.contact_free_second_moment`
+computes it and :func:`drake_pigp.systems.replay.contact_free_residual_covariance` calibrates it on a
+record), every gain update tests whether ``r_0`` is explained by the
 model's uncertainty::
 
     d^2 = r_0^T (Σ_τ + C_0)^-1 r_0 > chi2_N(contact_confidence)    (default 0.999)
