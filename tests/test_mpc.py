@@ -10,6 +10,7 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, LinearSystem, LogVectorOutput
 
+from drake_pigp.control import CondensedQP, FullNLP, RealTimeIteration, SparseQP
 from drake_pigp.systems.mpc import ModelPredictiveController, MpcStatus
 
 H = 0.1
@@ -26,12 +27,18 @@ def unicycle(x, u):
     return jnp.array([u[0] * jnp.sin(x[2]), u[0] * jnp.cos(x[2]), u[1]])
 
 
+def kind(mpc):
+    """The strategy a controller runs, by the name of the old ``formulation``/``method``."""
+    return {CondensedQP: "condensed", SparseQP: "sparse", RealTimeIteration: "rti",
+            FullNLP: "nlp"}[type(mpc.strategy)]
+
+
 def first_update(mpc, x, ref=None, uref=None, context=None):
     """Run the periodic update once from a context with fixed inputs; return the new state."""
     ctx = mpc.CreateDefaultContext() if context is None else context
     mpc.get_input_port(0).FixValue(ctx, x)
     if ref is None:
-        ref = np.zeros((mpc.N + 1) * mpc.ny)
+        ref = np.zeros((mpc.ocp.horizon + 1) * mpc.ocp.num_outputs)
     mpc.GetInputPort("reference").FixValue(ctx, np.ravel(ref))
     if uref is not None:
         mpc.GetInputPort("input_reference").FixValue(ctx, np.ravel(uref))
@@ -52,9 +59,9 @@ def dlqr_gain(A, B, Q, R):
        solver=st.sampled_from(["osqp", "clarabel"]), unconstrained_first=st.booleans())
 def test_unconstrained_first_input_is_the_lqr_law(p0, v0, r, solver, unconstrained_first):
     Q, R = np.diag([1.0, 0.1]), np.array([[r]])
-    mpc = ModelPredictiveController(double_integrator, 2, 1, 15, H, Q, R, solver=solver,
+    mpc = ModelPredictiveController.from_dynamics(double_integrator, 2, 1, 15, H, Q, R, solver=solver,
                                     unconstrained_first=unconstrained_first)
-    assert mpc.method == "qp"
+    assert kind(mpc) in ("condensed", "sparse")
     x = np.array([p0, v0])
     _, values = first_update(mpc, x)
     u = values.get_vector(0).value()
@@ -66,8 +73,8 @@ def test_output_tracking_terminal_weight_is_state_dare():
     """Tracking y = p only: P = DARE(A, B, C'QC, R) on the state; still the LQR law about r."""
     C = np.array([[1.0, 0.0]])
     Q, R = np.array([[2.0]]), np.array([[0.05]])
-    mpc = ModelPredictiveController(double_integrator, 2, 1, 10, H, Q, R, output_map=C)
-    assert mpc.P_on_state and mpc.P.shape == (2, 2)
+    mpc = ModelPredictiveController.from_dynamics(double_integrator, 2, 1, 10, H, Q, R, output_map=C)
+    assert mpc.ocp.P_on_state and mpc.ocp.P.shape == (2, 2)
     r = 0.7
     x = np.array([0.2, -0.3])
     _, values = first_update(mpc, x, ref=np.full(11, r))
@@ -79,7 +86,7 @@ def test_output_tracking_terminal_weight_is_state_dare():
 def build_closed_loop(x0, vmax=0.5, umax=1.0, N=20, duration=6.0, **kw):
     builder = DiagramBuilder()
     plant = builder.AddSystem(LinearSystem(A_DI, B_DI, np.eye(2), np.zeros((2, 1)), H))
-    mpc = builder.AddSystem(ModelPredictiveController(
+    mpc = builder.AddSystem(ModelPredictiveController.from_dynamics(
         double_integrator, 2, 1, N, H, np.diag([1.0, 0.1]), [[0.01]],
         x_bounds=([-np.inf, -vmax], [np.inf, vmax]), u_bounds=(-umax, umax),
         delay_compensation=True, **kw))
@@ -105,7 +112,7 @@ def test_constraints_hold_on_every_closed_loop_step(solver, formulation):
     vmax, umax = 0.5, 1.0
     mpc, log = build_closed_loop([3.0, 0.0], vmax, umax, duration=12.0, solver=solver,
                                  formulation=formulation)
-    assert mpc.formulation == formulation
+    assert kind(mpc) == formulation
     v, u, status = log["x"][1], log["u"][0], log["status"]
     # Done-means bound: violations <= 1e-6 (states), inputs exactly inside (projected).
     assert np.max(np.abs(v)) - vmax <= 1e-6
@@ -123,25 +130,25 @@ def test_unconstrained_first_is_exact_and_skips_the_qp_solver_only_when_nothing_
     OSQP exactly on the OCPs whose optimal plan touches a bound: the transient from p = 3
     (velocity and input boxes active), not the tail."""
     mpc, log = build_closed_loop([3.0, 0.0], duration=12.0)
-    assert mpc.formulation == "condensed" and mpc.unconstrained_first
-    tight = ModelPredictiveController(
-        double_integrator, 2, 1, mpc.N, H, np.diag([1.0, 0.1]), [[0.01]],
+    assert kind(mpc) == "condensed" and mpc.strategy.unconstrained_first
+    tight = ModelPredictiveController.from_dynamics(
+        double_integrator, 2, 1, mpc.ocp.horizon, H, np.diag([1.0, 0.1]), [[0.01]],
         x_bounds=([-np.inf, -0.5], [np.inf, 0.5]), u_bounds=(-1.0, 1.0), solver="clarabel",
         unconstrained_first=False,
         solver_options={"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12})
-    ref = np.zeros((mpc.N + 1, 2))
+    ref = np.zeros((mpc.ocp.horizon + 1, 2))
     qp_solves, touches = [], []
     for x in log["x"].T:
-        ok, _, X, U, iters = mpc.solve(x, ref)
-        ok_t, _, X_t, U_t, _ = tight.solve(x, ref)
-        assert ok and ok_t
+        sol, sol_t = mpc.strategy.solve(x, ref), tight.strategy.solve(x, ref)
+        assert sol.success and sol_t.success
+        U, U_t, X_t = sol.inputs, sol_t.inputs, sol_t.states
         # Clarabel at 1e-12 is the optimum to ~1e-10: the shortcut's linear solve matches it to
         # 1e-9; where OSQP ran (eps 1e-6, ADMM residuals ~1e-6 in these O(1) units) 1e-5, ten
         # times under the issue's 1e-4 bar
-        qp_solves.append(mpc._qp_solves)
-        np.testing.assert_allclose(U[0], U_t[0], atol=1e-5 if mpc._qp_solves else 1e-9)
-        if mpc._qp_solves == 0:
-            assert iters == 0
+        qp_solves.append(sol.qp_solves)
+        np.testing.assert_allclose(U[0], U_t[0], atol=1e-5 if sol.qp_solves else 1e-9)
+        if sol.qp_solves == 0:
+            assert sol.iterations == 0
         touches.append(np.any(np.abs(X_t[1:, 1]) > 0.5 - 1e-7) or np.any(np.abs(U_t) > 1 - 1e-7))
     qp_solves, touches = np.array(qp_solves), np.array(touches)
     # a plan that touches a bound cannot be the unconstrained minimiser (generically), and a
@@ -157,7 +164,7 @@ def test_delay_compensation_makes_the_plant_follow_the_plan():
     """With a discrete plant the input computed at t_k acts from t_{k+1}; the controller plans
     from f(x_k, u_applied), so plan stage 0 is exactly the plant's next state."""
     mpc, log = build_closed_loop([1.0, 0.2], duration=2.0)
-    plans = log["plan"].reshape(mpc.N + 1, 2, -1)  # (stage, nx, time)
+    plans = log["plan"].reshape(mpc.ocp.horizon + 1, 2, -1)  # (stage, nx, time)
     x = log["x"]
     # loggers publish after the discrete updates of an instant, so the log at t_k holds the plant
     # state x_{k+1} and the plan made at t_k, which starts from f(x_k, u_applied) = x_{k+1}
@@ -168,9 +175,9 @@ def test_delay_compensation_makes_the_plant_follow_the_plan():
 
 def test_first_input_matches_a_tight_solve_in_a_constrained_transient():
     kw = dict(x_bounds=([-np.inf, -0.5], [np.inf, 0.5]), u_bounds=(-1.0, 1.0))
-    fast = ModelPredictiveController(double_integrator, 2, 1, 20, H, np.diag([1, 0.1]), [[0.01]],
+    fast = ModelPredictiveController.from_dynamics(double_integrator, 2, 1, 20, H, np.diag([1, 0.1]), [[0.01]],
                                      **kw)
-    tight = ModelPredictiveController(double_integrator, 2, 1, 20, H, np.diag([1, 0.1]),
+    tight = ModelPredictiveController.from_dynamics(double_integrator, 2, 1, 20, H, np.diag([1, 0.1]),
                                       [[0.01]], solver="clarabel",
                                       solver_options={"tol_gap_abs": 1e-11, "tol_gap_rel": 1e-11,
                                                       "tol_feas": 1e-11}, **kw)
@@ -185,7 +192,7 @@ def test_first_input_matches_a_tight_solve_in_a_constrained_transient():
 def test_infeasible_start_gives_fallback_and_status_not_an_exception():
     kw = dict(x_bounds=([-np.inf, -1.0], [np.inf, 1.0]), u_bounds=(-1.0, 1.0),
               safe_input=[5.0])
-    mpc = ModelPredictiveController(double_integrator, 2, 1, 10, H, np.diag([1, 0.1]), [[0.01]],
+    mpc = ModelPredictiveController.from_dynamics(double_integrator, 2, 1, 10, H, np.diag([1, 0.1]), [[0.01]],
                                     **kw)
     np.testing.assert_allclose(mpc.safe_input, [1.0])  # saturated to the input box
     # v0 = 10 with |v| <= 1 and |u| <= 1: no input sequence reaches the box in 10 steps
@@ -197,7 +204,7 @@ def test_infeasible_start_gives_fallback_and_status_not_an_exception():
 
     # with a plan from a feasible step, the next failure replays the shifted plan
     ctx, values = first_update(mpc, np.array([0.0, 0.5]))
-    plan = values.get_vector(3).value()[:mpc.N]
+    plan = values.get_vector(3).value()[:mpc.ocp.horizon]
     ctx.SetDiscreteState(values)
     mpc.get_input_port(0).FixValue(ctx, np.array([0.0, 10.0]))
     values2 = mpc.EvalUniquePeriodicDiscreteUpdate(ctx)
@@ -221,20 +228,22 @@ def test_rti_converges_to_the_nlp_solution_and_tracks():
     kw = dict(output_map=lambda x: x[:2], u_bounds=([0.0, -2.0], [2.0, 2.0]), continuous=True,
               rk4_substeps=2)
     N, h = 10, 0.1
-    rti = ModelPredictiveController(unicycle, 3, 2, N, h, np.eye(2) * 10, np.eye(2) * 0.01, **kw)
-    assert rti.method == "rti"
+    rti = ModelPredictiveController.from_dynamics(unicycle, 3, 2, N, h, np.eye(2) * 10, np.eye(2) * 0.01, **kw)
+    assert kind(rti) == "rti"
     x0 = np.array([0.0, 0.0, 0.3])
     t = np.arange(N + 1) * h
     ref = np.stack([np.sin(t), 1 - np.cos(t)], 1) + np.array([0.2, 0.0])
     guess = None
     for _ in range(15):
-        ok, _, X, U, _ = rti.solve(x0, ref, None, guess)
-        assert ok
+        sol = rti.strategy.solve(x0, ref, None, guess)
+        assert sol.success
+        X, U = sol.states, sol.inputs
         guess = (X, U)
-    nlp = ModelPredictiveController(unicycle, 3, 2, N, h, np.eye(2) * 10, np.eye(2) * 0.01,
+    nlp = ModelPredictiveController.from_dynamics(unicycle, 3, 2, N, h, np.eye(2) * 10, np.eye(2) * 0.01,
                                     method="nlp", **kw)
-    ok, _, Xn, Un, _ = nlp.solve(x0, ref, None, (X + 0.01, U))
-    assert ok
+    sol_n = nlp.strategy.solve(x0, ref, None, (X + 0.01, U))
+    assert sol_n.success
+    Un = sol_n.inputs
     # both solve the same NLP to ~1e-8 (IPOPT tol 1e-8, OSQP polished): first inputs agree
     np.testing.assert_allclose(U[0], Un[0], atol=1e-5)
 
@@ -259,24 +268,24 @@ def test_rti_converges_to_the_nlp_solution_and_tracks():
 
 def test_terminal_sets_hold():
     x0 = np.array([2.0, 0.0])
-    box = ModelPredictiveController(double_integrator, 2, 1, 20, H, np.diag([1, 0.1]), [[1.0]],
+    box = ModelPredictiveController.from_dynamics(double_integrator, 2, 1, 20, H, np.diag([1, 0.1]), [[1.0]],
                                     terminal_set=("box", [-0.1, -0.1], [0.1, 0.1]))
     _, values = first_update(box, x0)
     xN = values.get_vector(2).value().reshape(21, 2)[-1]
     assert np.all(np.abs(xN) <= 0.1 + 1e-6) and np.abs(xN).max() > 0.1 - 1e-4  # active
-    ell = ModelPredictiveController(double_integrator, 2, 1, 20, H, np.diag([1, 0.1]), [[1.0]],
+    ell = ModelPredictiveController.from_dynamics(double_integrator, 2, 1, 20, H, np.diag([1, 0.1]), [[1.0]],
                                     terminal_set=("ellipsoid", np.eye(2), np.zeros(2), 0.1),
                                     solver="clarabel")
     _, values = first_update(ell, x0)
     xN = values.get_vector(2).value().reshape(21, 2)[-1]
     assert xN @ xN <= 0.1 ** 2 + 1e-6 and xN @ xN > 0.09 ** 2
     with pytest.raises(ValueError, match="clarabel"):
-        ModelPredictiveController(double_integrator, 2, 1, 5, H, np.eye(2), [[1.0]],
+        ModelPredictiveController.from_dynamics(double_integrator, 2, 1, 5, H, np.eye(2), [[1.0]],
                                   terminal_set=("ellipsoid", np.eye(2), np.zeros(2), 0.1))
 
 
 def test_ports_and_no_direct_feedthrough():
-    mpc = ModelPredictiveController(double_integrator, 2, 1, 7, H, np.eye(2), [[1.0]],
+    mpc = ModelPredictiveController.from_dynamics(double_integrator, 2, 1, 7, H, np.eye(2), [[1.0]],
                                     input_reference=True)
     assert mpc.GetInputPort("state").size() == 2
     assert mpc.GetInputPort("reference").size() == 8 * 2
@@ -292,22 +301,92 @@ def test_ports_and_no_direct_feedthrough():
 
 def test_bad_arguments_give_clear_errors():
     with pytest.raises(ValueError, match=r"Q: expected shape \(2, 2\)"):
-        ModelPredictiveController(double_integrator, 2, 1, 5, H, np.eye(3), [[1.0]])
+        ModelPredictiveController.from_dynamics(double_integrator, 2, 1, 5, H, np.eye(3), [[1.0]])
     with pytest.raises(ValueError, match=r"dynamics\(x, u\) failed for x of shape \(3,\)"):
-        ModelPredictiveController(double_integrator, 3, 1, 5, H, np.eye(3), [[1.0]])
+        ModelPredictiveController.from_dynamics(double_integrator, 3, 1, 5, H, np.eye(3), [[1.0]])
     with pytest.raises(ValueError, match=r"dynamics\(x, u\) must return shape \(2,\)"):
-        ModelPredictiveController(lambda x, u: x[:1], 2, 1, 5, H, np.eye(2), [[1.0]])
+        ModelPredictiveController.from_dynamics(lambda x, u: x[:1], 2, 1, 5, H, np.eye(2), [[1.0]])
     with pytest.raises(ValueError, match="u_bounds"):
-        ModelPredictiveController(double_integrator, 2, 1, 5, H, np.eye(2), [[1.0]],
+        ModelPredictiveController.from_dynamics(double_integrator, 2, 1, 5, H, np.eye(2), [[1.0]],
                                   u_bounds=([1.0], [-1.0]))
     with pytest.raises(ValueError, match="method='qp' needs affine"):
-        ModelPredictiveController(unicycle, 3, 2, 5, H, np.eye(3), np.eye(2), method="qp")
-    mpc = ModelPredictiveController(double_integrator, 2, 1, 5, H, np.eye(2), [[1.0]])
+        ModelPredictiveController.from_dynamics(unicycle, 3, 2, 5, H, np.eye(3), np.eye(2), method="qp")
+    mpc = ModelPredictiveController.from_dynamics(double_integrator, 2, 1, 5, H, np.eye(2), [[1.0]])
     ctx = mpc.CreateDefaultContext()
     with pytest.raises(Exception, match="size"):  # Drake names the port's size mismatch
         mpc.GetInputPort("reference").FixValue(ctx, np.zeros(5))
-    with pytest.raises(ValueError, match="'state' holds non-finite"):
-        first_update(mpc, np.array([np.nan, 0.0]))
+    # a non-finite state is no longer an error (the project's non-finite policy holds the
+    # previous input instead): test_non_finite_input_holds_the_input_and_contexts_stay_independent
+    with pytest.raises(TypeError, match="strategy: expected"):
+        ModelPredictiveController(mpc.ocp, "osqp")
+    with pytest.raises(ValueError, match="strategy: expected a strategy built on this ocp"):
+        ModelPredictiveController(mpc.ocp.replace(horizon=6), mpc.strategy)
+
+
+def run_steps(mpc, context, states):
+    """Periodic updates of one context fed ``states`` in turn; (u, status, plan) per step, the
+    plan the predicted states and the input plan with its [steps since made, valid] entries."""
+    out = []
+    ref = np.zeros((mpc.ocp.horizon + 1) * 2)
+    mpc.GetInputPort("reference").FixValue(context, ref)
+    for x in states:
+        mpc.get_input_port(0).FixValue(context, x)
+        values = mpc.EvalUniquePeriodicDiscreteUpdate(context)
+        context.SetDiscreteState(values)
+        out.append((values.get_vector(0).value().copy(), values.get_vector(1).value().copy(),
+                    np.concatenate([values.get_vector(2).value(), values.get_vector(3).value()])))
+    return out
+
+
+def test_non_finite_input_holds_the_input_and_contexts_stay_independent():
+    """Two contexts of one controller, updated in turn (one fed a NaN state), give exactly what
+    each gives alone on a fresh controller: the plan, warm start and counters live in the
+    Context, the strategy's program is rebuilt identically and fully updated on every solve."""
+    kw = dict(x_bounds=([-np.inf, -0.5], [np.inf, 0.5]), u_bounds=(-1.0, 1.0))
+
+    def make():
+        return ModelPredictiveController.from_dynamics(double_integrator, 2, 1, 20, H,
+                                                       np.diag([1.0, 0.1]), [[0.01]], **kw)
+
+    # a constrained transient (OSQP warm-started from the shifted plan) and a quiet one
+    xa = [np.array([3.0, 0.0]), np.array([2.9, -0.4]), np.array([2.8, -0.5]),
+          np.array([2.7, -0.5]), np.array([2.6, -0.5])]
+    xb = [np.array([-0.2, 0.1]), np.array([-0.19, 0.1]), np.array([np.nan, 0.1]),
+          np.array([-0.17, 0.09]), np.array([-0.16, 0.08])]
+    fresh_a, fresh_b = make(), make()
+    alone_a = run_steps(fresh_a, fresh_a.CreateDefaultContext(), xa)
+    alone_b = run_steps(fresh_b, fresh_b.CreateDefaultContext(), xb)
+    mpc = make()
+    ctx_a, ctx_b = mpc.CreateDefaultContext(), mpc.CreateDefaultContext()
+    both_a, both_b = [], []
+    for k in range(len(xa)):
+        both_a += run_steps(mpc, ctx_a, xa[k:k + 1])
+        both_b += run_steps(mpc, ctx_b, xb[k:k + 1])
+    for alone, both in ((alone_a, both_a), (alone_b, both_b)):
+        for (u1, st1, plan1), (u2, st2, plan2) in zip(alone, both):
+            np.testing.assert_array_equal(u1, u2)
+            np.testing.assert_array_equal(plan1, plan2)
+            keep = np.arange(MpcStatus.SIZE) != MpcStatus.SOLVE_TIME
+            np.testing.assert_array_equal(st1[keep], st2[keep])
+    # the NaN step held the previous input and plan, said so, and counted once
+    (u1, _, plan1), (u2, st2, plan2), (_, st3, _) = both_b[1:4]
+    np.testing.assert_array_equal(u2, u1)
+    np.testing.assert_array_equal(plan2[:-2], plan1[:-2])
+    assert plan2[-2] == plan1[-2] + 1 and plan2[-1] == 1  # one step older, still valid
+    assert st2[MpcStatus.CODE] == MpcStatus.NON_FINITE_INPUT
+    assert st2[MpcStatus.FALLBACK] == MpcStatus.HELD_INPUT
+    assert st2[MpcStatus.NON_FINITE_COUNT] == 1 and st2[MpcStatus.QP_SOLVES] == 0
+    assert st3[MpcStatus.CODE] == 0 and st3[MpcStatus.NON_FINITE_COUNT] == 1  # solving again
+    assert all(st[MpcStatus.NON_FINITE_COUNT] == 0 for _, st, _ in both_a)
+    # not vacuous: context a's transient needed OSQP (a bound active) on its first steps
+    assert both_a[0][1][MpcStatus.QP_SOLVES] == 1
+    # a non-finite reference is held the same way
+    ctx = mpc.CreateDefaultContext()
+    mpc.get_input_port(0).FixValue(ctx, np.zeros(2))
+    mpc.GetInputPort("reference").FixValue(ctx, np.full(42, np.inf))
+    values = mpc.EvalUniquePeriodicDiscreteUpdate(ctx)
+    assert values.get_vector(1).value()[MpcStatus.CODE] == MpcStatus.NON_FINITE_INPUT
+    np.testing.assert_array_equal(values.get_vector(0).value(), mpc.initial_input)
 
 
 # --------------------------------------------------------------------------- condensed fast path
@@ -345,40 +424,40 @@ def test_condensed_equals_the_sparse_program(case):
         starts = [[0.8, 0.5], [0.5, -0.6], [-0.8, -0.2]]
         ref = np.linspace(0.5, 0.0, 21)
     args = (dyn, nx, nu, 20, H, Q, R)
-    fast = ModelPredictiveController(*args, **kw)
-    tight = ModelPredictiveController(*args, solver="clarabel", formulation="sparse",
+    fast = ModelPredictiveController.from_dynamics(*args, **kw)
+    tight = ModelPredictiveController.from_dynamics(*args, solver="clarabel", formulation="sparse",
                                       solver_options={"tol_gap_abs": 1e-11, "tol_gap_rel": 1e-11,
                                                       "tol_feas": 1e-11}, **kw)
-    assert fast.formulation == "condensed" and len(fast._blocks) == blocks
-    assert tight.formulation == "sparse"
+    assert kind(fast) == "condensed" and len(fast.strategy.blocks) == blocks
+    assert kind(tight) == "sparse"
     active = False
     for x0 in starts:
         x0 = np.array(x0)
-        ok_f, _, Xf, Uf, _ = fast.solve(x0, ref)
-        ok_t, _, Xt, Ut, _ = tight.solve(x0, ref)
-        assert ok_f and ok_t
+        sol_f, sol_t = fast.strategy.solve(x0, ref), tight.strategy.solve(x0, ref)
+        assert sol_f.success and sol_t.success
+        Xf, Uf, Ut = sol_f.states, sol_f.inputs, sol_t.inputs
         # the issue's bar on the first input; the whole plan to the same figure
         np.testing.assert_allclose(Uf, Ut, atol=1e-4)
         # the predicted states are the model's rollout of the plan, within the boxes
         np.testing.assert_allclose(Xf[0], x0)
         for i in range(20):
             np.testing.assert_allclose(Xf[i + 1], np.asarray(dyn(Xf[i], Uf[i])), atol=1e-12)
-        lo, hi = fast.x_lo, fast.x_hi
+        lo, hi = fast.ocp.x_bounds.lower, fast.ocp.x_bounds.upper
         assert np.all(Xf[1:] >= lo - 1e-6) and np.all(Xf[1:] <= hi + 1e-6)
-        active |= bool(np.any(np.isclose(np.abs(Uf), fast.u_hi, atol=1e-6)))
+        active |= bool(np.any(np.isclose(np.abs(Uf), fast.ocp.u_bounds.upper, atol=1e-6)))
         if case != "two_axis":
             assert np.all(np.abs(Xf[1:, 0]) <= 1.0 + 1e-6) and np.all(np.abs(Xf[-1]) <= 0.3 + 1e-6)
     assert active  # not vacuous: an input box is active somewhere
 
 
 def test_decouple_false_and_unstable_models_choose_their_formulation():
-    mpc = ModelPredictiveController(two_axis, 4, 2, 10, H, np.eye(4), np.eye(2), decouple=False)
-    assert mpc.formulation == "condensed" and len(mpc._blocks) == 1
-    unstable = ModelPredictiveController(lambda x, u: 1.2 * x + u, 1, 1, 10, H, [[1.0]], [[1.0]])
-    assert unstable.formulation == "sparse"  # condensing would be ill-conditioned
+    mpc = ModelPredictiveController.from_dynamics(two_axis, 4, 2, 10, H, np.eye(4), np.eye(2), decouple=False)
+    assert kind(mpc) == "condensed" and len(mpc.strategy.blocks) == 1
+    unstable = ModelPredictiveController.from_dynamics(lambda x, u: 1.2 * x + u, 1, 1, 10, H, [[1.0]], [[1.0]])
+    assert kind(unstable) == "sparse"  # condensing would be ill-conditioned
     with pytest.raises(ValueError, match="formulation"):
-        ModelPredictiveController(double_integrator, 2, 1, 5, H, np.eye(2), [[1.0]],
+        ModelPredictiveController.from_dynamics(double_integrator, 2, 1, 5, H, np.eye(2), [[1.0]],
                                   formulation="dense")
     with pytest.raises(ValueError, match="condensed"):
-        ModelPredictiveController(unicycle, 3, 2, 5, H, np.eye(3), np.eye(2),
+        ModelPredictiveController.from_dynamics(unicycle, 3, 2, 5, H, np.eye(3), np.eye(2),
                                   formulation="condensed")

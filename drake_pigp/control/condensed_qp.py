@@ -1,0 +1,256 @@
+"""Condensed QP: the states eliminated, one input-only QP per decoupled block, and the
+unconstrained minimiser first.
+
+For affine dynamics ``x_{i+1} = A x_i + B u_i + c`` the stacked states are
+``X = [x_1; ...; x_N] = Phi x_0 + Gam U + w``, so the OCP is the QP in the inputs ``U`` alone:
+cost ``1/2 U' H U + f' U`` with the FIXED Hessian ``H = 2 (Gam' Qbar Gam + Rbar)`` and
+``f = F_x x_0 + F_r r + F_u u_ref + f_w`` (one matrix-vector product per step); the state,
+output and terminal-box rows are ``Gam U`` with bounds shifted by ``Phi x_0 + w``. Condensing
+stays well conditioned for (marginally) stable models, spectral radius of ``A`` <= 1, which is
+when :func:`~drake_pigp.control.choose_strategy` picks it.
+
+* ``decouple=True``: the connected components of the coupling graph of ``A, B, C, Q, R, P``
+  become separate programs (six decoupled axes: six small QPs instead of one large one), each
+  built once with a fixed ``QuadraticCost``, a ``LinearCost`` (``UpdateCoefficients`` per step),
+  one ``LinearConstraint`` (``set_bounds`` per step) and the fixed input box; warm-started from
+  ``guess`` (Drake's OSQP wrapper passes the primal guess on to OSQP).
+* ``unconstrained_first=True``: each block's ``H`` is positive definite and fixed, so before
+  calling the QP solver each step minimises the block's cost without its inequality rows -- the
+  same cost bindings in a second program with no constraints, solved by Drake's
+  ``EqualityConstrainedQPSolver`` (one linear solve). If that minimiser satisfies every row and
+  input bound (to ``feasibility_tolerance``), it satisfies the KKT conditions of the constrained
+  QP with zero multipliers, so it *is* the optimum of the convex QP, exactly, and the QP solver
+  is not called for that block (``qp_solves`` counts the blocks that needed it). It is the first
+  step of a primal active-set method with an empty working set: a tracking MPC spends most steps
+  with no active constraint on most axes.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse
+from pydrake.solvers import ChooseBestSolver, MakeSolver, MathematicalProgram
+from scipy.sparse.csgraph import connected_components
+
+from .ocp import Ellipsoid
+from .strategy import Strategy, failure_code, iterations_of
+
+__all__ = ["CondensedQP"]
+
+
+class CondensedQP(Strategy):
+    """Input-only QPs per decoupled block, each tried unconstrained first (module docstring).
+
+    Args:
+        ocp: an OCP with affine dynamics, a linear output map and no ellipsoidal terminal set.
+        solver, solver_options: ``"osqp"`` (default) or ``"clarabel"``, options over the defaults.
+        decouple: one program per decoupled block (``True``) or one for all inputs.
+        unconstrained_first: try each block's unconstrained minimiser before the QP solver.
+        feasibility_tolerance: absolute slack (in the rows' units) of that test.
+        record_profile: fill :attr:`OcpSolution.profile` (a few microseconds per step).
+
+    ``blocks`` lists the blocks (``inputs``: their input indices).
+    """
+
+    solvers = ("osqp", "clarabel")
+
+    def __init__(self, ocp, solver=None, solver_options=None, *, decouple=True,
+                 unconstrained_first=True, feasibility_tolerance=1e-9, record_profile=False):
+        super().__init__(ocp, solver, solver_options)
+        if not ocp.is_linear_quadratic or isinstance(ocp.terminal_set, Ellipsoid):
+            raise ValueError("ocp: CondensedQP needs affine dynamics, a linear output map and "
+                             "no ellipsoidal terminal set (formulation='condensed' needs "
+                             "method='qp'); use SparseQP, RealTimeIteration or FullNLP")
+        if not (np.isfinite(feasibility_tolerance) and feasibility_tolerance >= 0):
+            raise ValueError(f"feasibility_tolerance: expected a finite number >= 0, found "
+                             f"{feasibility_tolerance}")
+        self.decouple = bool(decouple)
+        self.unconstrained_first = bool(unconstrained_first)
+        self.feasibility_tolerance = float(feasibility_tolerance)
+        self.record_profile = bool(record_profile)
+        self._condense()
+        self._build_blocks()
+
+    # ------------------------------------------------------------------ construction
+    def _condense(self):
+        ocp = self.ocp
+        nx, nu, ny, N = ocp.num_states, ocp.num_inputs, ocp.num_outputs, ocp.horizon
+        A, B, c = (np.asarray(a) for a in ocp.dynamics.affine)
+        C, Q, R, P = (np.asarray(a) for a in (ocp.output_map.matrix, ocp.Q, ocp.R, ocp.P))
+        Phi = np.zeros((N * nx, nx))
+        Gam = np.zeros((N * nx, N * nu))
+        w = np.zeros(N * nx)
+        Ak, wk = np.eye(nx), np.zeros(nx)
+        AkB = [B]
+        for i in range(1, N):
+            AkB.append(A @ AkB[-1])
+        for i in range(N):
+            Ak = A @ Ak
+            wk = A @ wk + c
+            Phi[i * nx:(i + 1) * nx] = Ak
+            w[i * nx:(i + 1) * nx] = wk
+            for j in range(i + 1):
+                Gam[i * nx:(i + 1) * nx, j * nu:(j + 1) * nu] = AkB[i - j]
+        H_stage = C.T @ Q @ C
+        H_term = P if ocp.P_on_state else C.T @ P @ C
+        Qbar = scipy.linalg.block_diag(*([H_stage] * (N - 1) + [H_term]))
+        H = 2.0 * (Gam.T @ Qbar @ Gam + np.kron(np.eye(N), R))
+        self._H = 0.5 * (H + H.T)
+        # linear term: g_x(r) for stages 1..N (stage 0's state cost is constant in U)
+        G_ref = np.zeros((N * nx, (N + 1) * ny))
+        for i in range(1, N):
+            G_ref[(i - 1) * nx:i * nx, i * ny:(i + 1) * ny] = -2.0 * C.T @ Q
+        G_ref[(N - 1) * nx:, N * ny:] = (-2.0 * P @ np.linalg.pinv(C) if ocp.P_on_state
+                                         else -2.0 * C.T @ P)
+        self._F_x = 2.0 * Gam.T @ Qbar @ Phi
+        self._F_r = Gam.T @ G_ref
+        self._F_u = -2.0 * np.kron(np.eye(N), R)
+        self._f_w = 2.0 * Gam.T @ Qbar @ w
+        self._Phi, self._Gam, self._w = Phi, Gam, w
+        # inequality rows: x_{1..N} boxes, y_{1..N} boxes, terminal box; node = graph vertex
+        rows_M, rows_lo, rows_hi, rows_node = [], [], [], []
+
+        def add_rows(M_state, lo, hi, nodes):  # M_state: rows acting on X (N nx)
+            keep = np.isfinite(lo) | np.isfinite(hi)
+            rows_M.append(M_state[keep]), rows_lo.append(lo[keep]), rows_hi.append(hi[keep])
+            rows_node.append(nodes[keep])
+
+        I_X = np.eye(N * nx)
+        add_rows(I_X, np.tile(ocp.x_bounds.lower, N), np.tile(ocp.x_bounds.upper, N),
+                 np.tile(np.arange(nx), N))
+        if ocp.y_bounds.is_bounded:
+            add_rows(np.kron(np.eye(N), C), np.tile(ocp.y_bounds.lower, N),
+                     np.tile(ocp.y_bounds.upper, N), np.tile(nx + nu + np.arange(ny), N))
+        if ocp.terminal_set is not None:
+            add_rows(I_X[(N - 1) * nx:], np.asarray(ocp.terminal_set.lower),
+                     np.asarray(ocp.terminal_set.upper), np.arange(nx))
+        M_rows = np.vstack(rows_M)
+        self._row_G = M_rows @ Gam                      # rows acting on U
+        self._row_off = (M_rows @ Phi, M_rows @ w)      # offset O x0 + o
+        self._row_lo, self._row_hi = np.concatenate(rows_lo), np.concatenate(rows_hi)
+        self._row_node = np.concatenate(rows_node).astype(int)
+        self._coupling = (A, B, C, Q, R, P, H_stage, H_term)
+
+    def _components(self):
+        """Connected components of the coupling graph over states, inputs and outputs."""
+        ocp = self.ocp
+        nx, nu = ocp.num_states, ocp.num_inputs
+        A, B, C, Q, R, P, H_stage, H_term = self._coupling
+        n_nodes = nx + nu + ocp.num_outputs
+        if not self.decouple:
+            return np.zeros(n_nodes, int)
+        adj = np.zeros((n_nodes, n_nodes), dtype=bool)
+        sx, su, sy = slice(0, nx), slice(nx, nx + nu), slice(nx + nu, n_nodes)
+        adj[sx, sx] |= (A != 0) | (H_stage != 0) | (H_term != 0)
+        adj[sx, su] |= B != 0
+        adj[sy, sx] |= C != 0
+        adj[sy, sy] |= (Q != 0) | ((P != 0) if not ocp.P_on_state else False)
+        adj[su, su] |= R != 0
+        _, label = connected_components(scipy.sparse.csr_matrix(adj | adj.T), directed=False)
+        with_input = set(label[nx:nx + nu])
+        if any(lab not in with_input for lab in label[:nx]):
+            return np.zeros(n_nodes, int)  # an uncontrolled part: keep one block
+        return label
+
+    def _build_blocks(self):
+        ocp = self.ocp
+        nx, nu, N = ocp.num_states, ocp.num_inputs, ocp.horizon
+        label = self._components()
+        self.blocks = []
+        self._free_solver = None
+        for b in sorted(set(label[nx:nx + nu])):
+            inputs = np.flatnonzero(label[nx:nx + nu] == b)
+            cols = (np.arange(N)[:, None] * nu + inputs[None, :]).ravel()  # stage-major
+            rows = np.flatnonzero(label[self._row_node] == b)
+            G_b = self._row_G[np.ix_(rows, cols)]
+            prog = MathematicalProgram()
+            Ub = prog.NewContinuousVariables(len(cols), f"u_block{b}")
+            quad = prog.AddQuadraticCost(self._H[np.ix_(cols, cols)], np.zeros(len(cols)), 0.0,
+                                         Ub, is_convex=True)
+            lin = prog.AddLinearCost(np.zeros(len(cols)), 0.0, Ub)
+            # the same cost bindings without the inequality rows: its minimiser, when feasible,
+            # is the block's optimum (the costs are shared: one UpdateCoefficients serves both)
+            free = MathematicalProgram()
+            free.AddDecisionVariables(Ub)
+            free.AddCost(quad)
+            free.AddCost(lin)
+            con = None
+            if len(rows):
+                con = prog.AddLinearConstraint(G_b, self._row_lo[rows], self._row_hi[rows], Ub)
+            lo_u = np.tile(ocp.u_bounds.lower, N)[cols]
+            hi_u = np.tile(ocp.u_bounds.upper, N)[cols]
+            if np.any(np.isfinite(lo_u)) or np.any(np.isfinite(hi_u)):
+                prog.AddBoundingBoxConstraint(lo_u, hi_u, Ub)
+            if self.unconstrained_first and self._free_solver is None:
+                self._free_solver = MakeSolver(ChooseBestSolver(free))  # equality-constrained QP
+            self.blocks.append(dict(prog=prog, free=free, U=Ub, cols=cols, rows=rows, G=G_b,
+                                    lin=lin, con=con, lo_u=lo_u, hi_u=hi_u, inputs=inputs))
+        # the blocks must not couple through the rows (true by construction; checked)
+        covered = np.zeros(self._row_G.shape, bool)
+        for blk in self.blocks:
+            covered[np.ix_(blk["rows"], blk["cols"])] = True
+        if np.any(self._row_G[~covered] != 0):
+            raise AssertionError("condensed blocks couple through constraint rows")
+
+    # ------------------------------------------------------------------ the step
+    def _timed_solve(self, solver, prog, guess, options, profile):
+        if profile is None:
+            return solver.Solve(prog, guess, options)
+        t0 = time.perf_counter()
+        result = solver.Solve(prog, guess, options)
+        wall = time.perf_counter() - t0
+        try:
+            details = result.get_solver_details()
+        except RuntimeError:  # solvers without details (the equality-constrained QP solver)
+            details = None
+        profile["solve_wall_s"] += wall
+        profile["solver_own_s"] += getattr(details, "run_time", getattr(details, "solve_time", wall))
+        profile["solver_setup_s"] += getattr(details, "setup_time", 0.0)
+        return result
+
+    def _solve(self, x0, reference, input_reference, guess):
+        ocp = self.ocp
+        nx, nu, N = ocp.num_states, ocp.num_inputs, ocp.horizon
+        profile = (dict(solve_wall_s=0.0, solver_own_s=0.0, solver_setup_s=0.0)
+                   if self.record_profile else None)
+        f = (self._F_x @ x0 + self._F_r @ reference.ravel() + self._F_u @ input_reference.ravel()
+             + self._f_w)
+        off = self._row_off[0] @ x0 + self._row_off[1]
+        lo, hi = self._row_lo - off, self._row_hi - off
+        U_guess = None if guess is None else guess[1].ravel()
+        U = np.empty(N * nu)
+        code, iterations, qp_solves = 0, 0, 0
+        tol = self.feasibility_tolerance
+        for blk in self.blocks:
+            cols, rows = blk["cols"], blk["rows"]
+            blk["lin"].evaluator().UpdateCoefficients(f[cols], 0.0)
+            if self._free_solver is not None:
+                # the exact minimiser without the inequality rows; feasible => optimal (KKT
+                # with zero multipliers), so the QP solver is not needed for this block
+                free = self._timed_solve(self._free_solver, blk["free"], None, None, profile)
+                Ub = free.GetSolution(blk["U"])
+                if free.is_success() and np.all(Ub >= blk["lo_u"] - tol) and \
+                        np.all(Ub <= blk["hi_u"] + tol):
+                    GU = blk["G"] @ Ub
+                    if np.all(GU >= lo[rows] - tol) and np.all(GU <= hi[rows] + tol):
+                        U[cols] = Ub
+                        continue
+            if blk["con"] is not None:
+                blk["con"].evaluator().set_bounds(lo[rows], hi[rows])
+            result = self._timed_solve(self._solver, blk["prog"],
+                                       None if U_guess is None else U_guess[cols],
+                                       self._options, profile)
+            qp_solves += 1
+            iterations += iterations_of(result)
+            Ub = result.GetSolution()
+            if not result.is_success() or not np.all(np.isfinite(Ub)):
+                if code == 0:
+                    code = failure_code(result)
+                Ub = np.zeros(len(cols)) if not np.all(np.isfinite(Ub)) else Ub
+            U[cols] = Ub
+        X = self._Phi @ x0 + self._Gam @ U + self._w
+        states = np.vstack([x0[None, :], X.reshape(N, nx)])
+        return code, states, U.reshape(N, nu), iterations, qp_solves, profile
