@@ -39,6 +39,7 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 
 from drake_pigp.models.breathing import DEFAULT_PATIENT, lujan, lujan_derivative  # noqa: E402
+from drake_pigp.control import CondensedQP  # noqa: E402
 from drake_pigp.systems.mpc import MpcStatus  # noqa: E402
 from diagrams.breathing_compensation import (  # noqa: E402
     A_MAX, HORIZON, P_BOX, PERIOD, V_MAX, make_breathing_mpc, task_space_model)
@@ -76,6 +77,12 @@ def solve_floor_ms(repeats=300):
         solver.Solve(prog, None, options)
         times.append(time.perf_counter() - t0)
     return float(np.median(times) * 1e3)
+
+
+def shifted(sol):
+    """A solution's plan shifted by one stage (last stage repeated): the next step's guess."""
+    return (np.vstack([sol.states[1:], sol.states[-1:]]),
+            np.vstack([sol.inputs[1:], sol.inputs[-1:]]))
 
 
 def stats(ms):
@@ -123,9 +130,9 @@ def casadi_breathing(run, subset, warm=True):
     import casadi as ca
 
     A, B = task_space_model()
-    mpc = make_breathing_mpc()
+    ocp = make_breathing_mpc().ocp
     N, nx, nu = HORIZON, 12, 6
-    Qd, Rd, P = np.diag(mpc.Q), np.diag(mpc.R), mpc.P
+    Qd, Rd, P = np.diag(ocp.Q), np.diag(ocp.R), np.asarray(ocp.P)
     x_lo, x_hi = np.concatenate([-P_BOX, -V_MAX]), np.concatenate([P_BOX, V_MAX])
     out = {}
 
@@ -287,7 +294,7 @@ def unicycle_path(t):
 def run_unicycle(steps, N=20, h=0.05):
     from drake_pigp.systems.mpc import ModelPredictiveController
 
-    mpc = ModelPredictiveController(
+    mpc = ModelPredictiveController.from_dynamics(
         unicycle, 3, 2, N, h, np.eye(2) * 10.0, np.eye(2) * 0.05, output_map=lambda x: x[:2],
         u_bounds=([0.0, -2.0], [1.5, 2.0]), continuous=True, rk4_substeps=1)
     ctx = mpc.CreateDefaultContext()
@@ -373,7 +380,8 @@ def main(argv=None):
 
     run_ours(make_breathing_mpc(), 20, x0)  # JIT/first-solve warm-up outside the timed run
     mpc = make_breathing_mpc()
-    say(f"breathing MPC ({mpc.formulation}, {len(mpc._blocks)} blocks, {mpc.solver_name}, the "
+    say(f"breathing MPC ({type(mpc.strategy).__name__}, {len(mpc.strategy.blocks)} blocks, "
+        f"{mpc.strategy.solver}, the "
         f"default), {args.steps} steps ...")
     run = run_ours(mpc, args.steps, x0)
     say(f"breathing MPC, OSQP on every block (unconstrained_first=False), {args.steps} steps ...")
@@ -385,13 +393,16 @@ def main(argv=None):
                           args.sparse_steps, x0)
     # profile of the same steps (a separate pass, so that the timed run carries no probes):
     # where one step's time goes
-    prof_mpc = make_breathing_mpc()
-    prof_mpc.record_profile = True
-    prof = []
+    strategy = mpc.strategy
+    prof_strategy = CondensedQP(strategy.ocp, strategy.solver, strategy.solver_options,
+                                record_profile=True)
+    prof, guess = [], None
     for k in range(min(300, args.steps)):
         t0 = time.perf_counter()
-        prof_mpc.solve(run["x"][k], run["ref"][k])
-        prof.append(np.concatenate([[time.perf_counter() - t0], prof_mpc.profile]))
+        sol = prof_strategy.solve(run["x"][k], run["ref"][k], guess=guess)
+        prof.append([time.perf_counter() - t0, sol.profile["solve_wall_s"],
+                     sol.profile["solver_own_s"], sol.profile["solver_setup_s"]])
+        guess = shifted(sol)  # the warm start the controller passes
     prof = np.median(np.array(prof), 0) * 1e3  # [step, Solve wall, solver own, solver setup]
     sv, iv = violations(run["x"], run["u"])
     med, p99, mx = stats(run["ms"])
@@ -403,28 +414,39 @@ def main(argv=None):
     tight = make_breathing_mpc(solver="clarabel", solver_options=TIGHT, formulation="sparse")
     u_tight, t_clar = [], []  # noqa: F841
     for k in subset:
-        ok, code, X, U, _ = tight.solve(run["x"][k], run["ref"][k])
-        assert ok, f"tight solve failed at step {k}: {code}"
-        u_tight.append(U[0])
+        sol = tight.strategy.solve(run["x"][k], run["ref"][k])
+        assert sol.success, f"tight solve failed at step {k}: {sol.code}"
+        u_tight.append(sol.inputs[0])
     u_tight = np.array(u_tight)
     u0_err = float(np.abs(run["u"][subset] - u_tight).max())
     # the sparse program's first inputs on the OCPs its own loop visited, against the tight solve
-    u_tight_sparse = np.array([tight.solve(run_sparse["x"][k], run_sparse["ref"][k])[3][0]
+    u_tight_sparse = np.array([tight.strategy.solve(run_sparse["x"][k],
+                                                     run_sparse["ref"][k]).inputs[0]
                                for k in sparse_subset])
     sparse_u0_err = float(np.abs(run_sparse["u"][sparse_subset] - u_tight_sparse).max())
     del t_clar
-    say("CasADi: IPOPT, qpOASES (condensed), OSQP (sparse) on the same OCPs ...")
+    try:
+        import casadi  # noqa: F401
+        have_casadi = True
+    except ImportError:
+        have_casadi = False
     cas_idx = np.linspace(0, len(subset) - 1, min(args.casadi_steps, len(subset))).astype(int)
     cas_subset = subset[cas_idx]
-    peers = casadi_breathing(run, cas_subset)
+    if have_casadi:
+        say("CasADi: IPOPT, qpOASES (condensed), OSQP (sparse) on the same OCPs ...")
+        peers = casadi_breathing(run, cas_subset)
+    else:
+        say("CasADi is not installed: the casadi_* figures are skipped")
+        peers = {}
     figures = {
         "breathing_median_ms": med, "breathing_p99_ms": p99, "breathing_max_ms": mx,
         "breathing_steps": int(args.steps), "breathing_period_ms": PERIOD * 1e3,
         "breathing_u0_err": u0_err,
         "breathing_state_violation": sv, "breathing_input_violation": iv,
         "breathing_fallback_steps": int(np.sum(run["fallbacks"] > 0)),
-        "breathing_solver": mpc.solver_name, "breathing_formulation": mpc.formulation,
-        "breathing_blocks": len(mpc._blocks),
+        "breathing_solver": mpc.strategy.solver,
+        "breathing_formulation": type(mpc.strategy).__name__,
+        "breathing_blocks": len(mpc.strategy.blocks),
         "breathing_iterations_median": float(np.median(run["iters"])),
         # steps where some axis had an active constraint (its QP went to OSQP), and the
         # per-step number of such axes
@@ -458,25 +480,30 @@ def main(argv=None):
         if name != "ipopt" and accurate and (qp_best is None
                                              or np.median(ms) < np.median(peers[qp_best][0])):
             qp_best = name
-    ours_sub = np.median(run["ms"][cas_subset])
-    figures["casadi_over_ours"] = float(np.median(peers["ipopt"][0]) / ours_sub)
-    figures["casadi_qp_best"] = qp_best
-    figures["casadi_qp_over_ours"] = float(np.median(peers[qp_best][0]) / ours_sub)
+    if have_casadi:
+        ours_sub = np.median(run["ms"][cas_subset])
+        figures["casadi_over_ours"] = float(np.median(peers["ipopt"][0]) / ours_sub)
+        figures["casadi_qp_best"] = qp_best
+        figures["casadi_qp_over_ours"] = float(np.median(peers[qp_best][0]) / ours_sub)
 
     say(f"unicycle RTI, {args.unicycle_steps} steps, and CasADi + IPOPT ...")
     run_unicycle(3)  # warm-up (JIT)
     uni = run_unicycle(args.unicycle_steps)
     umed, up99, umax = stats(uni["ms"])
-    ipopt_uni = casadi_unicycle(uni, np.arange(1, min(args.unicycle_steps, 60)))
+    ipopt_uni = (casadi_unicycle(uni, np.arange(1, min(args.unicycle_steps, 60)))
+                 if have_casadi else None)
     figures.update({
         "unicycle_median_ms": umed, "unicycle_p99_ms": up99, "unicycle_max_ms": umax,
         "unicycle_period_ms": uni["h"] * 1e3, "unicycle_horizon": uni["N"],
         "unicycle_tracking_err_final_m": float(np.mean(uni["err"][-50:])),
         "unicycle_fallback_steps": int(np.sum(uni["fallbacks"] > 0)),
-        "unicycle_casadi_ipopt_median_ms": float(np.median(ipopt_uni)),
-        "unicycle_casadi_over_ours": float(np.median(ipopt_uni) / umed),
         "wall_s": time.perf_counter() - t_start,
     })
+    if have_casadi:
+        figures.update({
+            "unicycle_casadi_ipopt_median_ms": float(np.median(ipopt_uni)),
+            "unicycle_casadi_over_ours": float(np.median(ipopt_uni) / umed),
+        })
     width = max(len(k) for k in figures)
     print("\nbenchmarks.mpc")
     print("-" * (width + 16))

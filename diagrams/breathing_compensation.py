@@ -61,36 +61,30 @@ def task_space_model(period=PERIOD):
 
 
 def make_breathing_mpc(center=None, solver="osqp", solver_options=None, period=PERIOD,
-                       horizon=HORIZON, **kw):
+                       horizon=HORIZON, **strategy_options):
     """The breathing MPC: track ``[p_ref; v_ref]`` with box constraints around ``center``.
 
-    Formulation and solver (``benchmarks/mpc.py`` times them in one run): the controller
-    detects that the six axes decouple and condenses each into its own 30-input QP (built once;
-    ``LinearCost.UpdateCoefficients`` and ``LinearConstraint.set_bounds`` per step), solved by
-    OSQP (settings below) warm-started from the shifted previous plan, called only for the axes
-    whose unconstrained minimiser leaves a box (``unconstrained_first``). That was 0.48 ms median
-    per step on 2 cores (1.38 ms with OSQP on every axis every step), against 3.7 ms for the
-    sparse (x, u) program with Clarabel and ~20 ms for the sparse program with OSQP (its ADMM needs hundreds to thousands of
-    iterations on this badly scaled sparse form: mm positions, DARE terminal weight ~1e5).
-    Pass ``formulation="sparse"`` (and ``solver="clarabel"``) for the general program.
+    The OCP (:class:`~drake_pigp.control.OptimalControlProblem`): six double integrators
+    (:func:`task_space_model`), boxes on positions, velocities and accelerations.
+    :func:`~drake_pigp.control.choose_strategy` finds the six axes decoupled and picks
+    :class:`~drake_pigp.control.CondensedQP`: one 30-input QP per axis, each tried
+    unconstrained first and otherwise solved by OSQP warm-started from the shifted previous
+    plan. ``strategy_options`` go to ``choose_strategy`` (``formulation="sparse"`` with
+    ``solver="clarabel"`` for the general program, ``unconstrained_first=False``, ...);
+    ``benchmarks/mpc.py`` times the alternatives in one run (README, "MPC").
 
-    OSQP's solution polishing is off here (``solver_options`` overrides): on this OCP it changed
-    neither the first input's error against the tight solve (2.1e-5 both) nor the constraints
-    beyond 3.6e-8 (closed-loop state violation, against the issue's 1e-6), and with it on OSQP
-    prints "Polishing not needed" to stdout on every solve without active constraints. Five
-    Ruiz scaling passes instead of OSQP's ten (a cheaper ``osqp_setup``, which Drake's wrapper
-    re-runs on every solve) with eps 3e-7 instead of 1e-6: 1.34-1.43 against 1.48-1.56 ms per
-    step in three interleaved A/B runs of 400 steps, first-input error 2.3e-5 against 2.1e-5,
-    closed-loop state excess 1.6e-7 against 3.6e-8 (scaling 5 at eps 1e-6 gave 8e-5 and 6e-7:
-    too close to the bars).
+    OSQP settings here (``solver_options`` overrides): solution polishing off (on this OCP it
+    changed neither the first input's error against a tight solve nor the closed-loop state
+    excess beyond the bars, and with it on OSQP prints "Polishing not needed" on every solve
+    without active constraints); five Ruiz scaling passes instead of ten (a cheaper
+    ``osqp_setup``, which Drake's wrapper re-runs on every solve) with eps 3e-7 instead of 1e-6,
+    which keeps the first-input error and the state excess well inside the 1e-4 and 1e-6 bars
+    (``breathing_u0_err``, ``breathing_state_violation`` in ``mpc.json``).
     """
-    import jax.numpy as jnp
-
+    from drake_pigp.control import LinearDynamics, OptimalControlProblem, choose_strategy
     from drake_pigp.systems.mpc import ModelPredictiveController
 
     center = np.zeros(6) if center is None else np.asarray(center, float)
-    A, B = task_space_model(period)
-    Aj, Bj = jnp.asarray(A), jnp.asarray(B)
     # weights: 1 mm (or 1 mrad) of error costs 1e-2 per stage, like 1 m/s^2 of acceleration
     Q = np.concatenate([np.full(6, 1e4), np.full(6, 1.0)])
     R = np.full(6, 1e-2)
@@ -99,10 +93,10 @@ def make_breathing_mpc(center=None, solver="osqp", solver_options=None, period=P
     options.update(solver_options or {})
     x_lo = np.concatenate([center - P_BOX, -V_MAX])
     x_hi = np.concatenate([center + P_BOX, V_MAX])
-    return ModelPredictiveController(
-        lambda x, u: Aj @ x + Bj @ u, 12, 6, horizon, period, Q, R,
-        x_bounds=(x_lo, x_hi), u_bounds=(-A_MAX, A_MAX), solver=solver,
-        solver_options=options, **kw)
+    ocp = OptimalControlProblem(LinearDynamics(*task_space_model(period)), horizon, period, Q, R,
+                                x_bounds=(x_lo, x_hi), u_bounds=(-A_MAX, A_MAX))
+    strategy = choose_strategy(ocp, solver=solver, solver_options=options, **strategy_options)
+    return ModelPredictiveController(ocp, strategy)
 
 
 

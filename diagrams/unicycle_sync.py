@@ -39,7 +39,9 @@ from diagrams._common import Timer, make_parser, new_figure, progress, write_rep
 from drake_pigp.gp import GaussianProcess, Periodic  # noqa: E402
 from drake_pigp.models.reference import ReferenceLearningProblem, unicycle_flatness  # noqa: E402
 from drake_pigp.models.unicycle import unicycle_dynamics  # noqa: E402
+from drake_pigp.control import OptimalControlProblem, RealTimeIteration, discretize_dynamics  # noqa: E402
 from drake_pigp.systems import ModelPredictiveController  # noqa: E402
+from drake_pigp.systems.mpc import MpcStatus  # noqa: E402
 from drake_pigp.systems.reference import GPReferenceGenerator, learn_constrained_hyperparameters  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
@@ -165,10 +167,12 @@ def closed_loop(gps, data, duration, seed, safe_bounds, label):
     x_ego0 = np.array([p0[0] + 0.4, p0[1], heading0 + 0.3])
     ego = builder.AddSystem(EgoUnicycle())
     align = builder.AddSystem(HeadingAligner(HORIZON))
-    mpc = builder.AddSystem(ModelPredictiveController(
-        unicycle_dynamics, 3, 2, HORIZON, MPC_PERIOD, Q=[20.0, 20.0, 2.0], R=[1.0, 1.0],
-        x_bounds=([-ARENA, -ARENA, -np.inf], [ARENA, ARENA, np.inf]), u_bounds=([0.0, -W_MAX], [V_MAX, W_MAX]),
-        continuous=True, method="rti", input_reference=True, offset=t0, rk4_substeps=2))
+    ocp = OptimalControlProblem(
+        discretize_dynamics(unicycle_dynamics, 3, 2, MPC_PERIOD, rk4_substeps=2), HORIZON, MPC_PERIOD,
+        Q=[20.0, 20.0, 2.0], R=[1.0, 1.0], x_bounds=([-ARENA, -ARENA, -np.inf], [ARENA, ARENA, np.inf]),
+        u_bounds=([0.0, -W_MAX], [V_MAX, W_MAX]))
+    mpc = builder.AddSystem(ModelPredictiveController(ocp, RealTimeIteration(ocp), input_reference=True,
+                                                      offset=t0))
     builder.Connect(target.GetOutputPort("measurement"), gen.GetInputPort("measurement"))
     builder.Connect(gen.GetOutputPort("state_reference"), align.GetInputPort("state_reference"))
     builder.Connect(ego.GetOutputPort("state"), align.GetInputPort("state"))
@@ -230,7 +234,7 @@ def summarise(log, label):
     u_exc = np.maximum(np.maximum(u_lo - u, u - u_hi), 0.0).max(axis=1)
     x_exc = np.maximum(np.abs(x[:, :2]) - ARENA, 0.0).max(axis=1)
     tol = 1e-6
-    ran = status[:, 0] != 1.0  # NOT_RUN before the first update
+    ran = status[:, MpcStatus.CODE] != MpcStatus.NOT_RUN
     timed = np.flatnonzero(ran)[1:]  # solve-time statistics skip the first update (JAX compiles there)
     late = t >= t[0] + 0.5 * (t[-1] - t[0])
     return {
@@ -242,9 +246,9 @@ def summarise(log, label):
         f"violations_{label}": int(np.sum((u_exc > tol) | (x_exc > tol))),
         f"max_input_excess_{label}": float(u_exc.max()),
         f"max_state_excess_{label}": float(x_exc.max()),
-        f"mpc_fallbacks_{label}": int(np.sum(status[ran, 3] > 0)),
-        f"mpc_solve_median_ms_{label}": float(np.median(status[timed, 1]) * 1e3) if timed.size else None,
-        f"mpc_solve_p99_ms_{label}": float(np.percentile(status[timed, 1], 99) * 1e3) if timed.size else None,
+        f"mpc_fallbacks_{label}": int(np.sum(status[ran, MpcStatus.FALLBACK] > 0)),
+        f"mpc_solve_median_ms_{label}": float(np.median(status[timed, MpcStatus.SOLVE_TIME]) * 1e3) if timed.size else None,
+        f"mpc_solve_p99_ms_{label}": float(np.percentile(status[timed, MpcStatus.SOLVE_TIME], 99) * 1e3) if timed.size else None,
         f"saturated_fraction_{label}": float(np.mean((np.abs(u[:, 1]) >= W_MAX - 1e-6) | (u[:, 0] >= V_MAX - 1e-6))),
         f"data_updates_accepted_{label}": int(log["data"][1][-1, 0]),
         f"data_updates_rejected_{label}": int(log["data"][1][-1, 1]),

@@ -5,15 +5,16 @@
   AutoDiffXd, so ``Linearize``/LQR/``DirectCollocation`` work on it).
 * :class:`AugmentedPDController` -- the seed's augmented PD tracking law.
 * :class:`MomentumObserver` -- generalized-momentum observer, static or Σ-adaptive gain.
-* :class:`ModelPredictiveController` -- MPC built once, updated in place (QP / RTI / NLP).
+* :class:`ModelPredictiveController` -- a :mod:`drake_pigp.control` OCP and solver strategy as a
+  periodic discrete-update system (status layout :class:`MpcStatus`).
 * :class:`GPReferenceGenerator` -- GP reference and its flat-output derivatives over a horizon.
 """
 
 from .controllers import AugmentedPDController
 from .dynamics import LagrangianGPDynamics, LagrangianGPDynamics_
-from .mpc import ModelPredictiveController
+from .mpc import ModelPredictiveController, MpcStatus
 from .observers import MomentumObserver
 from .reference import GPReferenceGenerator
 
 __all__ = ["AugmentedPDController", "GPReferenceGenerator", "LagrangianGPDynamics",
-           "LagrangianGPDynamics_", "ModelPredictiveController", "MomentumObserver"]
+           "LagrangianGPDynamics_", "ModelPredictiveController", "MomentumObserver", "MpcStatus"]
