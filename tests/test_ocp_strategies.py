@@ -1,0 +1,254 @@
+"""The OCP as data and its solver strategies, without Drake's systems framework."""
+
+import subprocess
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg
+
+from drake_pigp.control import (
+    Box,
+    CondensedQP,
+    Ellipsoid,
+    FullNLP,
+    LinearDynamics,
+    NonlinearDynamics,
+    OptimalControlProblem,
+    RealTimeIteration,
+    SparseQP,
+    choose_strategy,
+    discretize_dynamics,
+)
+
+H = 0.1
+A_DI = np.array([[1.0, H], [0.0, 1.0]])
+B_DI = np.array([[0.5 * H * H], [H]])
+TIGHT_CLARABEL = {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12}
+
+
+def constrained_double_integrator(**kw):
+    return OptimalControlProblem(LinearDynamics(A_DI, B_DI), 20, H, np.diag([1.0, 0.1]), [[0.01]],
+                                 x_bounds=([-np.inf, -0.5], [np.inf, 0.5]), u_bounds=(-1.0, 1.0),
+                                 **kw)
+
+
+def unicycle(x, u):
+    """Seed "Physics-Informed MPC for Mobile Robots": x1' = u1 sin x3, x2' = u1 cos x3, x3' = u2."""
+    return jnp.array([u[0] * jnp.sin(x[2]), u[0] * jnp.cos(x[2]), u[1]])
+
+
+def unicycle_ocp(dynamics=None):
+    dyn = dynamics or discretize_dynamics(unicycle, 3, 2, H, rk4_substeps=2)
+    return OptimalControlProblem(dyn, 10, H, np.eye(2) * 10, np.eye(2) * 0.01,
+                                 output_map=lambda x: x[:2], u_bounds=([0.0, -2.0], [2.0, 2.0]))
+
+
+def reachable_reference(ocp):
+    """Positions of the model driven at u = (1, 0.5) from (0, 0, 0.3): trackable without
+    saturation, so that the tracking residual is small at the optimum."""
+    xs = [np.array([0.0, 0.0, 0.3])]
+    for _ in range(ocp.horizon):
+        xs.append(ocp.dynamics.step(xs[-1], np.array([1.0, 0.5])))
+    return np.array(xs)[:, :2]
+
+
+# --------------------------------------------------------------------------- the problem as data
+def test_problem_is_validated_immutable_data():
+    ocp = constrained_double_integrator()
+    assert (ocp.num_states, ocp.num_inputs, ocp.num_outputs, ocp.horizon) == (2, 1, 2, 20)
+    assert isinstance(ocp.x_bounds, Box) and ocp.is_linear_quadratic
+    # P defaults to the DARE solution of the model and weights
+    P = scipy.linalg.solve_discrete_are(A_DI, B_DI, np.diag([1.0, 0.1]), [[0.01]])
+    np.testing.assert_allclose(ocp.P, P, rtol=1e-10)
+    with pytest.raises(AttributeError, match="immutable"):
+        ocp.horizon = 5
+    with pytest.raises(ValueError, match="read-only"):
+        ocp.Q[0, 0] = 2.0
+    with pytest.raises(AttributeError, match="immutable"):
+        ocp.dynamics.A = np.eye(2)
+    shorter = ocp.replace(horizon=5)
+    assert shorter.horizon == 5 and ocp.horizon == 20
+    cases = [
+        (dict(horizon=0), r"horizon: expected an integer >= 1, found 0"),
+        (dict(period=-0.1), r"period: expected a finite number > 0, found -0.1"),
+        (dict(Q=np.eye(3)), r"Q: expected shape \(2, 2\).*found \(3, 3\)"),
+        (dict(R=[[-1.0]]), r"R: expected a positive semidefinite matrix"),
+        (dict(x_bounds=([0.0, 1.0], [0.0, 0.0])), r"x_bounds: expected lower <= upper.*\[1\]"),
+        (dict(u_bounds=([0.0, 1.0], [1.0, 2.0])), r"u_bounds: expected lower and upper of shape \(1,\)"),
+        (dict(terminal_set=("cube", 1.0)), r"terminal_set: expected None, a Box"),
+        (dict(dynamics=(A_DI, np.ones((3, 1)))), r"B: expected shape \(2, nu\), found \(3, 1\)"),
+        (dict(dynamics="A"), r"dynamics: expected a function"),
+        (dict(num_states=3), r"num_states: expected 2 \(the dynamics'\), found 3"),
+    ]
+    for change, message in cases:
+        with pytest.raises((ValueError, TypeError), match=message):
+            ocp.replace(**change)
+    with pytest.raises(TypeError, match="replace: expected arguments among"):
+        ocp.replace(horizn=5)
+
+
+def test_a_function_plugs_in_as_dynamics_and_affine_ones_are_recognised():
+    """A JAX function of an affine map is the same problem as its (A, B, c); a nonlinear one is
+    not affine. What a learned prediction model has to be to plug in: a map (x, u) -> x_next."""
+    c = np.array([0.0, 0.01])
+    fn = NonlinearDynamics(lambda x, u: jnp.asarray(A_DI) @ x + jnp.asarray(B_DI) @ u + c, 2, 1)
+    A, B, c_found = fn.affine
+    np.testing.assert_allclose(A, A_DI, atol=1e-15)
+    np.testing.assert_allclose(B, B_DI, atol=1e-15)
+    np.testing.assert_allclose(c_found, c, atol=1e-15)
+    assert discretize_dynamics(unicycle, 3, 2, H).affine is None
+    x0, ref = np.array([0.4, -0.2]), np.zeros((21, 2))
+    sols = [CondensedQP(OptimalControlProblem(d, 20, H, [1.0, 0.1], [[0.01]],
+                                              u_bounds=(-1.0, 1.0))).solve(x0, ref)
+            for d in (fn, LinearDynamics(A_DI, B_DI, c))]
+    np.testing.assert_allclose(sols[0].inputs, sols[1].inputs, atol=1e-12)
+
+
+def test_solve_arguments_are_checked():
+    strategy = CondensedQP(constrained_double_integrator())
+    with pytest.raises(ValueError, match=r"reference: expected shape \(21, 2\) \(or 42 values\)"):
+        strategy.solve(np.zeros(2), np.zeros(5))
+    with pytest.raises(ValueError, match=r"x0: expected finite values"):
+        strategy.solve(np.array([np.nan, 0.0]), np.zeros(42))
+    with pytest.raises(ValueError, match=r"guess: expected None or a pair"):
+        strategy.solve(np.zeros(2), np.zeros(42), guess=np.zeros(3))
+    with pytest.raises(ValueError, match=r"solver: expected one of \('osqp', 'clarabel'\)"):
+        CondensedQP(constrained_double_integrator(), solver="ipopt")
+    with pytest.raises(ValueError, match="CondensedQP needs affine dynamics"):
+        CondensedQP(unicycle_ocp())
+    with pytest.raises(ValueError, match="SparseQP needs affine dynamics"):
+        SparseQP(unicycle_ocp())
+    ellipse = constrained_double_integrator(terminal_set=Ellipsoid(np.eye(2), np.zeros(2), 0.1))
+    with pytest.raises(ValueError, match="use solver='clarabel'"):
+        SparseQP(ellipse)
+    assert isinstance(choose_strategy(ellipse, solver="clarabel"), SparseQP)
+
+
+# --------------------------------------------------------------------------- the QP strategies
+# Clarabel at 1e-12 solves each QP to ~1e-10 in these O(1) units: the two formulations of one
+# OCP then agree to 1e-8 on the whole plan.
+@pytest.mark.parametrize("x0", [[1.2, 0.0], [1.0, 0.45], [-1.0, 0.5]])
+def test_condensed_and_sparse_give_the_same_plan_on_a_constrained_ocp(x0):
+    ocp = constrained_double_integrator(terminal_set=Box([-0.6, -0.3], [0.6, 0.3]))
+    condensed = CondensedQP(ocp, "clarabel", TIGHT_CLARABEL, unconstrained_first=False)
+    sparse = SparseQP(ocp, "clarabel", TIGHT_CLARABEL)
+    ref = np.zeros((21, 2))
+    a, b = condensed.solve(np.array(x0), ref), sparse.solve(np.array(x0), ref)
+    assert a.success and b.success
+    np.testing.assert_allclose(a.inputs, b.inputs, atol=1e-8)
+    np.testing.assert_allclose(a.states, b.states, atol=1e-8)
+    # not vacuous: a bound is active in the plan (input box, velocity box or terminal box)
+    active = [np.abs(a.inputs).max() - 1.0, np.abs(a.states[1:, 1]).max() - 0.5,
+              *(np.abs(a.states[-1]) - [0.6, 0.3])]
+    assert np.isclose(max(active), 0.0, atol=1e-8), active
+
+
+def test_unconstrained_first_equals_osqp_when_no_constraint_is_active():
+    """From a state where no bound is touched, the shortcut's one linear solve skips OSQP and is
+    OSQP's answer (at tight tolerances: its ADMM stops at eps), a tight Clarabel solve's, and the
+    LQR law (DARE terminal weight)."""
+    ocp = constrained_double_integrator()
+    shortcut = CondensedQP(ocp, unconstrained_first=True)
+    osqp = CondensedQP(ocp, solver_options={"eps_abs": 1e-10, "eps_rel": 1e-10},
+                       unconstrained_first=False)
+    clarabel = CondensedQP(ocp, "clarabel", TIGHT_CLARABEL, unconstrained_first=False)
+    x0, ref = np.array([0.05, 0.0]), np.zeros((21, 2))
+    a, b, c = (s.solve(x0, ref) for s in (shortcut, osqp, clarabel))
+    assert (a.qp_solves, a.iterations) == (0, 0) and b.qp_solves == 1 and b.iterations > 0
+    assert np.abs(a.states[1:, 1]).max() < 0.5 and np.abs(a.inputs).max() < 1.0
+    np.testing.assert_allclose(a.inputs, b.inputs, atol=1e-7)
+    np.testing.assert_allclose(a.inputs, c.inputs, atol=1e-9)
+    P = scipy.linalg.solve_discrete_are(A_DI, B_DI, np.diag([1.0, 0.1]), [[0.01]])
+    K = np.linalg.solve(0.01 + B_DI.T @ P @ B_DI, B_DI.T @ P @ A_DI)
+    np.testing.assert_allclose(a.inputs[0], -K @ x0, rtol=1e-9)
+
+
+def test_a_strategy_keeps_no_step_to_step_state():
+    """The same arguments give the same solution whatever was solved before (the warm start
+    comes in through ``guess`` only)."""
+    ocp = constrained_double_integrator()
+    ref = np.zeros((21, 2))
+    used, fresh = CondensedQP(ocp), CondensedQP(ocp)
+    guess = None
+    for x in ([3.0, 0.0], [2.9, -0.3], [-1.0, 0.5]):
+        sol = used.solve(np.array(x), ref, guess=guess)
+        guess = (sol.states, sol.inputs)
+    x0 = np.array([2.0, 0.2])
+    a, b = used.solve(x0, ref), fresh.solve(x0, ref)
+    np.testing.assert_array_equal(a.inputs, b.inputs)
+    assert a.qp_solves == 1  # constrained: OSQP ran, from the same (cold) start in both
+
+
+# --------------------------------------------------------------------------- RTI and the NLP
+def test_rti_converges_to_the_full_nlp_solution_in_a_few_iterations():
+    """RTI's iterates, each the previous one's solution as the guess, are Gauss-Newton SQP
+    steps: from a cold start (u = 0) they reach the NLP's solution (IPOPT) in a few
+    iterations on a small-residual tracking problem, with at least tenfold gains per step."""
+    ocp = unicycle_ocp()
+    x0, ref = np.array([0.03, -0.03, 0.4]), reachable_reference(ocp)
+    nlp = FullNLP(ocp).solve(x0, ref)
+    assert nlp.success
+    rti = RealTimeIteration(ocp, initial_iterations=1)
+    guess, errors = None, []
+    for _ in range(8):
+        sol = rti.solve(x0, ref, guess=guess)
+        assert sol.success and sol.qp_solves == 1
+        errors.append(np.abs(sol.inputs - nlp.inputs).max())
+        guess = (sol.states, sol.inputs)
+    # both stop at ~1e-8 (IPOPT tol 1e-8, OSQP polished): 1e-6 after eight iterations
+    assert errors[-1] < 1e-6, errors
+    assert errors[1] < 0.1 * errors[0] and errors[5] < 1e-3 * errors[1], errors
+    # without a guess, RTI runs its initial iterations in one call and lands there too
+    sol = RealTimeIteration(ocp, initial_iterations=8).solve(x0, ref)
+    assert sol.qp_solves == 8
+    np.testing.assert_allclose(sol.inputs, nlp.inputs, atol=1e-6)
+
+
+def test_a_numpy_model_with_its_jacobian_plugs_in_like_a_jax_one():
+    """A prediction model that is not JAX (a compiled NumPy evaluator, say) plugs in with its
+    Jacobian: RTI and the NLP give the JAX model's solution."""
+    def f(x, u):  # explicit Euler unicycle, NumPy
+        return x + H * np.array([u[0] * np.sin(x[2]), u[0] * np.cos(x[2]), u[1]])
+
+    def jacobian(x, u):
+        A = np.eye(3)
+        A[0, 2] += H * u[0] * np.cos(x[2])
+        A[1, 2] -= H * u[0] * np.sin(x[2])
+        B = H * np.array([[np.sin(x[2]), 0.0], [np.cos(x[2]), 0.0], [0.0, 1.0]])
+        return A, B
+
+    numpy_model = NonlinearDynamics(f, 3, 2, jacobian=jacobian)
+    jax_model = NonlinearDynamics(lambda x, u: x + H * unicycle(x, u), 3, 2)
+    assert numpy_model.affine is None
+    x0 = np.array([0.03, -0.03, 0.4])
+    ref = reachable_reference(unicycle_ocp(jax_model))
+    for make in (lambda o: RealTimeIteration(o, "clarabel", initial_iterations=8),
+                 lambda o: FullNLP(o, solver_options={"tol": 1e-12, "acceptable_iter": 0})):
+        a = make(unicycle_ocp(numpy_model)).solve(x0, ref)
+        b = make(unicycle_ocp(jax_model)).solve(x0, ref)
+        assert a.success and b.success
+        # the same problem up to rounding, solved tightly (Clarabel's 1e-8 per QP; IPOPT at 1e-12
+        # without its "acceptable" early stop, which otherwise leaves ~2e-7 here)
+        np.testing.assert_allclose(a.inputs, b.inputs, atol=1e-7)
+
+
+def test_choose_strategy_follows_the_auto_rules():
+    lin = constrained_double_integrator()
+    assert isinstance(choose_strategy(lin), CondensedQP)
+    assert isinstance(choose_strategy(lin, formulation="sparse"), SparseQP)
+    assert isinstance(choose_strategy(unicycle_ocp()), RealTimeIteration)
+    assert isinstance(choose_strategy(unicycle_ocp(), method="nlp"), FullNLP)
+    unstable = OptimalControlProblem(LinearDynamics([[1.2]], [[1.0]]), 10, H, [[1.0]], [[1.0]])
+    assert isinstance(choose_strategy(unstable), SparseQP)
+    with pytest.raises(ValueError, match="method: expected 'auto', 'qp', 'rti' or 'nlp'"):
+        choose_strategy(lin, method="ddp")
+
+
+def test_the_control_package_does_not_import_the_systems_framework():
+    code = ("import sys, drake_pigp.control\n"
+            "print(sorted(m for m in sys.modules if m.startswith('pydrake.systems')))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]", out.stdout
