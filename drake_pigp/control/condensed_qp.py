@@ -232,10 +232,10 @@ class CondensedQP(Strategy):
                 # with zero multipliers), so the QP solver is not needed for this block
                 free = self._timed_solve(self._free_solver, blk["free"], None, None, profile)
                 Ub = free.GetSolution(blk["U"])
-                if free.is_success() and np.all(Ub >= blk["lo_u"] - tol) and \
-                        np.all(Ub <= blk["hi_u"] + tol):
+                if free.is_success() and (Ub >= blk["lo_u"] - tol).all() and \
+                        (Ub <= blk["hi_u"] + tol).all():
                     GU = blk["G"] @ Ub
-                    if np.all(GU >= lo[rows] - tol) and np.all(GU <= hi[rows] + tol):
+                    if (GU >= lo[rows] - tol).all() and (GU <= hi[rows] + tol).all():
                         U[cols] = Ub
                         continue
             if blk["con"] is not None:
@@ -246,10 +246,11 @@ class CondensedQP(Strategy):
             qp_solves += 1
             iterations += iterations_of(result)
             Ub = result.GetSolution()
-            if not result.is_success() or not np.all(np.isfinite(Ub)):
+            finite = np.isfinite(Ub).all()
+            if not result.is_success() or not finite:
                 if code == 0:
                     code = failure_code(result)
-                Ub = np.zeros(len(cols)) if not np.all(np.isfinite(Ub)) else Ub
+                Ub = Ub if finite else np.zeros(len(cols))
             U[cols] = Ub
         X = self._Phi @ x0 + self._Gam @ U + self._w
         states = np.vstack([x0[None, :], X.reshape(N, nx)])

@@ -153,7 +153,7 @@ class Strategy(abc.ABC):
             guess = (_vector("guess states", Xg, (N + 1, nx)),
                      _vector("guess inputs", Ug, (N, nu)))
         code, X, U, iterations, qp_solves, profile = self._solve(x0, reference, uref, guess)
-        if code == 0 and not (np.all(np.isfinite(X)) and np.all(np.isfinite(U))):
+        if code == 0 and not (np.isfinite(X).all() and np.isfinite(U).all()):
             code = NON_FINITE_SOLUTION
         return OcpSolution(inputs=U, states=X, code=int(code),
                            solve_time=time.perf_counter() - t0, iterations=int(iterations),
@@ -169,10 +169,12 @@ class Strategy(abc.ABC):
 
 def _vector(name, value, shape):
     arr = np.asarray(value, dtype=float)
-    if arr.size != int(np.prod(shape)):
-        raise ValueError(f"{name}: expected shape {shape} (or {int(np.prod(shape))} values), "
-                         f"found shape {arr.shape}")
-    arr = arr.reshape(shape)
-    if not np.all(np.isfinite(arr)):
+    if arr.shape != shape:
+        size = shape[0] * (shape[1] if len(shape) > 1 else 1)
+        if arr.size != size:
+            raise ValueError(f"{name}: expected shape {shape} (or {size} values), found shape "
+                             f"{arr.shape}")
+        arr = arr.reshape(shape)
+    if not np.isfinite(arr).all():
         raise ValueError(f"{name}: expected finite values, found {arr.ravel()[:6]}...")
     return arr

@@ -180,8 +180,7 @@ class ModelPredictiveController(LeafSystem):
         U_prev = meta[:-2].reshape(N, nu)
         X_prev = np.asarray(context.get_discrete_state(self._g_xplan).value()).reshape(N + 1, nx)
 
-        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(ref))
-                and np.all(np.isfinite(uref))):
+        if not (np.isfinite(x).all() and np.isfinite(ref).all() and np.isfinite(uref).all()):
             if count == 0:
                 _log.warning("ModelPredictiveController: non-finite input on 'state', "
                              "'reference' or 'input_reference'; holding the previous input "
