@@ -48,6 +48,17 @@ def _jax():
     return jax
 
 
+class _Frozen:
+    """Attributes set in ``__init__`` only (then ``_frozen``): the problem's parts are data."""
+
+    _frozen = False
+
+    def __setattr__(self, name, value):
+        if self._frozen:
+            raise AttributeError(f"{type(self).__name__} is immutable")
+        object.__setattr__(self, name, value)
+
+
 def _readonly(arr):
     arr = np.array(arr, dtype=float)
     arr.flags.writeable = False
@@ -263,7 +274,7 @@ class LinearDynamics:
                 X @ self.A.T + U @ self.B.T + self.c)
 
 
-class NonlinearDynamics:
+class NonlinearDynamics(_Frozen):
     """Discrete-time dynamics ``x_{i+1} = f(x_i, u_i)`` from a function.
 
     ``f`` is a JAX function (its Jacobians come from ``jax.jacfwd``, batched with ``vmap`` and
@@ -301,6 +312,7 @@ class NonlinearDynamics:
         else:
             self._step, self._jac, self._lin = f, jacobian, None
         self.affine = _affine_part(self.step, self._jac, out, nx, nu)
+        self._frozen = True
 
     def __call__(self, x, u):
         return self.f(x, u)
@@ -369,7 +381,7 @@ def as_dynamics(dynamics, num_states=None, num_inputs=None):
 
 
 # --------------------------------------------------------------------------------- outputs
-class OutputMap:
+class OutputMap(_Frozen):
     """The tracked output ``y = h(x)``: the state itself (``None``), ``C x`` or a JAX function.
 
     ``matrix`` is ``C`` when ``h`` is linear (``h(0) = 0``), else ``None``; ``tracks_state``
@@ -378,6 +390,7 @@ class OutputMap:
 
     def __init__(self, output_map, num_states):
         nx = int(num_states)
+        self.num_states = nx
         self.tracks_state = output_map is None
         if output_map is None:
             self.matrix = _readonly(np.eye(nx))
@@ -404,6 +417,7 @@ class OutputMap:
             self.matrix = _readonly(C)
             self.fn = self._linear_fn
         self.num_outputs = int(np.asarray(self.fn(np.zeros(nx))).shape[0])
+        self._frozen = True
 
     def _linear_fn(self, x):
         if isinstance(x, np.ndarray):
@@ -465,6 +479,9 @@ class OptimalControlProblem:
         dyn = as_dynamics(dynamics, num_states, num_inputs)
         nx, nu, N = dyn.num_states, dyn.num_inputs, int(horizon)
         out = output_map if isinstance(output_map, OutputMap) else OutputMap(output_map, nx)
+        if out.num_states != nx:
+            raise ValueError(f"output_map: expected an OutputMap of {nx} states, found one of "
+                             f"{out.num_states}")
         ny = out.num_outputs
         set_("dynamics", dyn), set_("horizon", N), set_("period", float(period))
         set_("output_map", out)
