@@ -1,8 +1,9 @@
 """Model predictive control without Drake's systems framework: the problem and its solvers.
 
 * :mod:`.ocp` -- :class:`OptimalControlProblem`, the OCP as validated, immutable data
-  (dynamics, horizon, period, weights ``Q, R, P``, the sets, the output map), and the dynamics
-  it accepts: :class:`LinearDynamics` ``(A, B, c)`` or :class:`NonlinearDynamics` ``f(x, u)``.
+  (dynamics, horizon, period, weights ``Q, R, P``, the sets, the output map).
+* :mod:`.dynamics` -- the prediction models it accepts: :class:`LinearDynamics` ``(A, B, c)`` or
+  :class:`NonlinearDynamics` ``f(x, u)`` (JAX, or NumPy with its Jacobian).
 * strategies, one interface ``solve(x0, reference, input_reference=None, guess=None) ->``
   :class:`OcpSolution`, each building its ``MathematicalProgram`` once and updating it in place:
   :class:`SparseQP`, :class:`CondensedQP` (per decoupled block, unconstrained minimiser first),
@@ -20,17 +21,14 @@ import numpy as np
 
 from .condensed_qp import CondensedQP
 from .nlp import FullNLP
-from .ocp import (
-    Box,
-    Ellipsoid,
+from .dynamics import (
     LinearDynamics,
     NonlinearDynamics,
-    OptimalControlProblem,
-    OutputMap,
     as_dynamics,
     discretize,
     discretize_dynamics,
 )
+from .ocp import Box, Ellipsoid, OptimalControlProblem, OutputMap
 from .rti import RealTimeIteration
 from .sparse_qp import SparseQP
 from .strategy import DEFAULT_SOLVER_OPTIONS, OcpSolution, Strategy

@@ -35,7 +35,7 @@ import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem
 
 from ..control import OptimalControlProblem, Strategy, choose_strategy, discretize
-from ..control.ocp import as_dynamics, discretize_dynamics
+from ..control.dynamics import as_dynamics, discretize_dynamics
 
 __all__ = ["ModelPredictiveController", "MpcStatus", "discretize"]
 
