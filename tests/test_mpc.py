@@ -13,6 +13,8 @@ from pydrake.systems.primitives import ConstantVectorSource, LinearSystem, LogVe
 from drake_pigp.control import CondensedQP, FullNLP, RealTimeIteration, SparseQP
 from drake_pigp.systems.mpc import ModelPredictiveController, MpcStatus
 
+from_dynamics = ModelPredictiveController.from_dynamics  # OCP + strategy + system in one call
+
 H = 0.1
 A_DI = np.array([[1.0, H], [0.0, 1.0]])
 B_DI = np.array([[0.5 * H * H], [H]])
@@ -59,8 +61,8 @@ def dlqr_gain(A, B, Q, R):
        solver=st.sampled_from(["osqp", "clarabel"]), unconstrained_first=st.booleans())
 def test_unconstrained_first_input_is_the_lqr_law(p0, v0, r, solver, unconstrained_first):
     Q, R = np.diag([1.0, 0.1]), np.array([[r]])
-    mpc = ModelPredictiveController.from_dynamics(double_integrator, 2, 1, 15, H, Q, R, solver=solver,
-                                    unconstrained_first=unconstrained_first)
+    mpc = from_dynamics(double_integrator, 2, 1, 15, H, Q, R, solver=solver,
+                        unconstrained_first=unconstrained_first)
     assert kind(mpc) in ("condensed", "sparse")
     x = np.array([p0, v0])
     _, values = first_update(mpc, x)
@@ -73,7 +75,7 @@ def test_output_tracking_terminal_weight_is_state_dare():
     """Tracking y = p only: P = DARE(A, B, C'QC, R) on the state; still the LQR law about r."""
     C = np.array([[1.0, 0.0]])
     Q, R = np.array([[2.0]]), np.array([[0.05]])
-    mpc = ModelPredictiveController.from_dynamics(double_integrator, 2, 1, 10, H, Q, R, output_map=C)
+    mpc = from_dynamics(double_integrator, 2, 1, 10, H, Q, R, output_map=C)
     assert mpc.ocp.P_on_state and mpc.ocp.P.shape == (2, 2)
     r = 0.7
     x = np.array([0.2, -0.3])
@@ -86,7 +88,7 @@ def test_output_tracking_terminal_weight_is_state_dare():
 def build_closed_loop(x0, vmax=0.5, umax=1.0, N=20, duration=6.0, **kw):
     builder = DiagramBuilder()
     plant = builder.AddSystem(LinearSystem(A_DI, B_DI, np.eye(2), np.zeros((2, 1)), H))
-    mpc = builder.AddSystem(ModelPredictiveController.from_dynamics(
+    mpc = builder.AddSystem(from_dynamics(
         double_integrator, 2, 1, N, H, np.diag([1.0, 0.1]), [[0.01]],
         x_bounds=([-np.inf, -vmax], [np.inf, vmax]), u_bounds=(-umax, umax),
         delay_compensation=True, **kw))
@@ -131,7 +133,7 @@ def test_unconstrained_first_is_exact_and_skips_the_qp_solver_only_when_nothing_
     (velocity and input boxes active), not the tail."""
     mpc, log = build_closed_loop([3.0, 0.0], duration=12.0)
     assert kind(mpc) == "condensed" and mpc.strategy.unconstrained_first
-    tight = ModelPredictiveController.from_dynamics(
+    tight = from_dynamics(
         double_integrator, 2, 1, mpc.ocp.horizon, H, np.diag([1.0, 0.1]), [[0.01]],
         x_bounds=([-np.inf, -0.5], [np.inf, 0.5]), u_bounds=(-1.0, 1.0), solver="clarabel",
         unconstrained_first=False,
@@ -175,12 +177,12 @@ def test_delay_compensation_makes_the_plant_follow_the_plan():
 
 def test_first_input_matches_a_tight_solve_in_a_constrained_transient():
     kw = dict(x_bounds=([-np.inf, -0.5], [np.inf, 0.5]), u_bounds=(-1.0, 1.0))
-    fast = ModelPredictiveController.from_dynamics(double_integrator, 2, 1, 20, H, np.diag([1, 0.1]), [[0.01]],
-                                     **kw)
-    tight = ModelPredictiveController.from_dynamics(double_integrator, 2, 1, 20, H, np.diag([1, 0.1]),
-                                      [[0.01]], solver="clarabel",
-                                      solver_options={"tol_gap_abs": 1e-11, "tol_gap_rel": 1e-11,
-                                                      "tol_feas": 1e-11}, **kw)
+    fast = from_dynamics(double_integrator, 2, 1, 20, H, np.diag([1, 0.1]), [[0.01]],
+                         **kw)
+    tight = from_dynamics(double_integrator, 2, 1, 20, H, np.diag([1, 0.1]),
+                          [[0.01]], solver="clarabel",
+                          solver_options={"tol_gap_abs": 1e-11, "tol_gap_rel": 1e-11,
+                                          "tol_feas": 1e-11}, **kw)
     worst = 0.0
     for x in ([3.0, 0.0], [1.0, 0.45], [-2.0, 0.5], [0.5, -0.49]):
         u_fast = first_update(fast, np.array(x))[1].get_vector(0).value()
@@ -192,8 +194,8 @@ def test_first_input_matches_a_tight_solve_in_a_constrained_transient():
 def test_infeasible_start_gives_fallback_and_status_not_an_exception():
     kw = dict(x_bounds=([-np.inf, -1.0], [np.inf, 1.0]), u_bounds=(-1.0, 1.0),
               safe_input=[5.0])
-    mpc = ModelPredictiveController.from_dynamics(double_integrator, 2, 1, 10, H, np.diag([1, 0.1]), [[0.01]],
-                                    **kw)
+    mpc = from_dynamics(double_integrator, 2, 1, 10, H, np.diag([1, 0.1]), [[0.01]],
+                        **kw)
     np.testing.assert_allclose(mpc.safe_input, [1.0])  # saturated to the input box
     # v0 = 10 with |v| <= 1 and |u| <= 1: no input sequence reaches the box in 10 steps
     _, values = first_update(mpc, np.array([0.0, 10.0]))
@@ -228,7 +230,7 @@ def test_rti_converges_to_the_nlp_solution_and_tracks():
     kw = dict(output_map=lambda x: x[:2], u_bounds=([0.0, -2.0], [2.0, 2.0]), continuous=True,
               rk4_substeps=2)
     N, h = 10, 0.1
-    rti = ModelPredictiveController.from_dynamics(unicycle, 3, 2, N, h, np.eye(2) * 10, np.eye(2) * 0.01, **kw)
+    rti = from_dynamics(unicycle, 3, 2, N, h, np.eye(2) * 10, np.eye(2) * 0.01, **kw)
     assert kind(rti) == "rti"
     x0 = np.array([0.0, 0.0, 0.3])
     t = np.arange(N + 1) * h
@@ -239,8 +241,8 @@ def test_rti_converges_to_the_nlp_solution_and_tracks():
         assert sol.success
         X, U = sol.states, sol.inputs
         guess = (X, U)
-    nlp = ModelPredictiveController.from_dynamics(unicycle, 3, 2, N, h, np.eye(2) * 10, np.eye(2) * 0.01,
-                                    method="nlp", **kw)
+    nlp = from_dynamics(unicycle, 3, 2, N, h, np.eye(2) * 10, np.eye(2) * 0.01,
+                        method="nlp", **kw)
     sol_n = nlp.strategy.solve(x0, ref, None, (X + 0.01, U))
     assert sol_n.success
     Un = sol_n.inputs
@@ -268,25 +270,25 @@ def test_rti_converges_to_the_nlp_solution_and_tracks():
 
 def test_terminal_sets_hold():
     x0 = np.array([2.0, 0.0])
-    box = ModelPredictiveController.from_dynamics(double_integrator, 2, 1, 20, H, np.diag([1, 0.1]), [[1.0]],
-                                    terminal_set=("box", [-0.1, -0.1], [0.1, 0.1]))
+    box = from_dynamics(double_integrator, 2, 1, 20, H, np.diag([1, 0.1]), [[1.0]],
+                        terminal_set=("box", [-0.1, -0.1], [0.1, 0.1]))
     _, values = first_update(box, x0)
     xN = values.get_vector(2).value().reshape(21, 2)[-1]
     assert np.all(np.abs(xN) <= 0.1 + 1e-6) and np.abs(xN).max() > 0.1 - 1e-4  # active
-    ell = ModelPredictiveController.from_dynamics(double_integrator, 2, 1, 20, H, np.diag([1, 0.1]), [[1.0]],
-                                    terminal_set=("ellipsoid", np.eye(2), np.zeros(2), 0.1),
-                                    solver="clarabel")
+    ell = from_dynamics(double_integrator, 2, 1, 20, H, np.diag([1, 0.1]), [[1.0]],
+                        terminal_set=("ellipsoid", np.eye(2), np.zeros(2), 0.1),
+                        solver="clarabel")
     _, values = first_update(ell, x0)
     xN = values.get_vector(2).value().reshape(21, 2)[-1]
     assert xN @ xN <= 0.1 ** 2 + 1e-6 and xN @ xN > 0.09 ** 2
     with pytest.raises(ValueError, match="clarabel"):
-        ModelPredictiveController.from_dynamics(double_integrator, 2, 1, 5, H, np.eye(2), [[1.0]],
-                                  terminal_set=("ellipsoid", np.eye(2), np.zeros(2), 0.1))
+        from_dynamics(double_integrator, 2, 1, 5, H, np.eye(2), [[1.0]],
+                      terminal_set=("ellipsoid", np.eye(2), np.zeros(2), 0.1))
 
 
 def test_ports_and_no_direct_feedthrough():
-    mpc = ModelPredictiveController.from_dynamics(double_integrator, 2, 1, 7, H, np.eye(2), [[1.0]],
-                                    input_reference=True)
+    mpc = from_dynamics(double_integrator, 2, 1, 7, H, np.eye(2), [[1.0]],
+                        input_reference=True)
     assert mpc.GetInputPort("state").size() == 2
     assert mpc.GetInputPort("reference").size() == 8 * 2
     assert mpc.GetInputPort("input_reference").size() == 7
@@ -301,17 +303,17 @@ def test_ports_and_no_direct_feedthrough():
 
 def test_bad_arguments_give_clear_errors():
     with pytest.raises(ValueError, match=r"Q: expected shape \(2, 2\)"):
-        ModelPredictiveController.from_dynamics(double_integrator, 2, 1, 5, H, np.eye(3), [[1.0]])
+        from_dynamics(double_integrator, 2, 1, 5, H, np.eye(3), [[1.0]])
     with pytest.raises(ValueError, match=r"dynamics\(x, u\) failed for x of shape \(3,\)"):
-        ModelPredictiveController.from_dynamics(double_integrator, 3, 1, 5, H, np.eye(3), [[1.0]])
+        from_dynamics(double_integrator, 3, 1, 5, H, np.eye(3), [[1.0]])
     with pytest.raises(ValueError, match=r"dynamics\(x, u\) must return shape \(2,\)"):
-        ModelPredictiveController.from_dynamics(lambda x, u: x[:1], 2, 1, 5, H, np.eye(2), [[1.0]])
+        from_dynamics(lambda x, u: x[:1], 2, 1, 5, H, np.eye(2), [[1.0]])
     with pytest.raises(ValueError, match="u_bounds"):
-        ModelPredictiveController.from_dynamics(double_integrator, 2, 1, 5, H, np.eye(2), [[1.0]],
-                                  u_bounds=([1.0], [-1.0]))
+        from_dynamics(double_integrator, 2, 1, 5, H, np.eye(2), [[1.0]],
+                      u_bounds=([1.0], [-1.0]))
     with pytest.raises(ValueError, match="method='qp' needs affine"):
-        ModelPredictiveController.from_dynamics(unicycle, 3, 2, 5, H, np.eye(3), np.eye(2), method="qp")
-    mpc = ModelPredictiveController.from_dynamics(double_integrator, 2, 1, 5, H, np.eye(2), [[1.0]])
+        from_dynamics(unicycle, 3, 2, 5, H, np.eye(3), np.eye(2), method="qp")
+    mpc = from_dynamics(double_integrator, 2, 1, 5, H, np.eye(2), [[1.0]])
     ctx = mpc.CreateDefaultContext()
     with pytest.raises(Exception, match="size"):  # Drake names the port's size mismatch
         mpc.GetInputPort("reference").FixValue(ctx, np.zeros(5))
@@ -345,8 +347,7 @@ def test_non_finite_input_holds_the_input_and_contexts_stay_independent():
     kw = dict(x_bounds=([-np.inf, -0.5], [np.inf, 0.5]), u_bounds=(-1.0, 1.0))
 
     def make():
-        return ModelPredictiveController.from_dynamics(double_integrator, 2, 1, 20, H,
-                                                       np.diag([1.0, 0.1]), [[0.01]], **kw)
+        return from_dynamics(double_integrator, 2, 1, 20, H, np.diag([1.0, 0.1]), [[0.01]], **kw)
 
     # a constrained transient (OSQP warm-started from the shifted plan) and a quiet one
     xa = [np.array([3.0, 0.0]), np.array([2.9, -0.4]), np.array([2.8, -0.5]),
@@ -424,10 +425,10 @@ def test_condensed_equals_the_sparse_program(case):
         starts = [[0.8, 0.5], [0.5, -0.6], [-0.8, -0.2]]
         ref = np.linspace(0.5, 0.0, 21)
     args = (dyn, nx, nu, 20, H, Q, R)
-    fast = ModelPredictiveController.from_dynamics(*args, **kw)
-    tight = ModelPredictiveController.from_dynamics(*args, solver="clarabel", formulation="sparse",
-                                      solver_options={"tol_gap_abs": 1e-11, "tol_gap_rel": 1e-11,
-                                                      "tol_feas": 1e-11}, **kw)
+    fast = from_dynamics(*args, **kw)
+    tight = from_dynamics(*args, solver="clarabel", formulation="sparse",
+                          solver_options={"tol_gap_abs": 1e-11, "tol_gap_rel": 1e-11,
+                                          "tol_feas": 1e-11}, **kw)
     assert kind(fast) == "condensed" and len(fast.strategy.blocks) == blocks
     assert kind(tight) == "sparse"
     active = False
@@ -451,13 +452,13 @@ def test_condensed_equals_the_sparse_program(case):
 
 
 def test_decouple_false_and_unstable_models_choose_their_formulation():
-    mpc = ModelPredictiveController.from_dynamics(two_axis, 4, 2, 10, H, np.eye(4), np.eye(2), decouple=False)
+    mpc = from_dynamics(two_axis, 4, 2, 10, H, np.eye(4), np.eye(2), decouple=False)
     assert kind(mpc) == "condensed" and len(mpc.strategy.blocks) == 1
-    unstable = ModelPredictiveController.from_dynamics(lambda x, u: 1.2 * x + u, 1, 1, 10, H, [[1.0]], [[1.0]])
+    unstable = from_dynamics(lambda x, u: 1.2 * x + u, 1, 1, 10, H, [[1.0]], [[1.0]])
     assert kind(unstable) == "sparse"  # condensing would be ill-conditioned
     with pytest.raises(ValueError, match="formulation"):
-        ModelPredictiveController.from_dynamics(double_integrator, 2, 1, 5, H, np.eye(2), [[1.0]],
-                                  formulation="dense")
+        from_dynamics(double_integrator, 2, 1, 5, H, np.eye(2), [[1.0]],
+                      formulation="dense")
     with pytest.raises(ValueError, match="condensed"):
-        ModelPredictiveController.from_dynamics(unicycle, 3, 2, 5, H, np.eye(3), np.eye(2),
-                                  formulation="condensed")
+        from_dynamics(unicycle, 3, 2, 5, H, np.eye(3), np.eye(2),
+                      formulation="condensed")

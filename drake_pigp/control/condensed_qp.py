@@ -207,7 +207,8 @@ class CondensedQP(Strategy):
         except RuntimeError:  # solvers without details (the equality-constrained QP solver)
             details = None
         profile["solve_wall_s"] += wall
-        profile["solver_own_s"] += getattr(details, "run_time", getattr(details, "solve_time", wall))
+        profile["solver_own_s"] += getattr(details, "run_time",
+                                           getattr(details, "solve_time", wall))
         profile["solver_setup_s"] += getattr(details, "setup_time", 0.0)
         return result
 

@@ -9,10 +9,10 @@ sampling instant ``t_k`` the controller measures ``x_k`` and solves
 
 with the quadratic tracking stage cost ``F = |y_i - r_i|_Q^2 + |u_i - u_i^ref|_R^2`` and the
 terminal cost ``V_f = |y_N - r_N|_P^2``. :class:`OptimalControlProblem` holds ``f`` (a
-:class:`~.dynamics.LinearDynamics` or :class:`~.dynamics.NonlinearDynamics`), ``N``, the period, ``Q, R, P``, the sets
-``X, U, Y`` (:class:`Box`) and ``E`` (:class:`Box` or :class:`Ellipsoid`) and ``h``
-(:class:`OutputMap`); the solver strategies (``sparse_qp``, ``condensed_qp``, ``rti``, ``nlp``)
-read it and never change it.
+:class:`~.dynamics.LinearDynamics` or :class:`~.dynamics.NonlinearDynamics`), ``N``, the
+period, ``Q, R, P``, the sets ``X, U, Y`` (:class:`Box`) and ``E`` (:class:`Box` or
+:class:`Ellipsoid`) and ``h`` (:class:`OutputMap`); the solver strategies (``sparse_qp``,
+``condensed_qp``, ``rti``, ``nlp``) read it and never change it.
 
 Readings taken where the slide is silent (they change the numbers, so they are stated):
 
@@ -225,7 +225,8 @@ class OptimalControlProblem:
         P: terminal weight (module docstring); default DARE for affine dynamics and a linear
             output map, ``Q`` otherwise.
         output_map: ``None`` (track the state), an ``(ny, nx)`` matrix, or a JAX function ``h(x)``.
-        x_bounds, u_bounds, y_bounds: ``None``, a :class:`Box` or ``(lower, upper)``; ``inf`` allowed.
+        x_bounds, u_bounds, y_bounds: ``None``, a :class:`Box` or ``(lower, upper)``, ``inf``
+            allowed.
         terminal_set: ``None``, a :class:`Box`/:class:`Ellipsoid`, ``("box", lo, hi)`` or
             ``("ellipsoid", P_E, center, radius)``.
         num_states, num_inputs: ``nx``, ``nu`` (needed for a function, checked otherwise).
