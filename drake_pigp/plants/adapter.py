@@ -2,7 +2,8 @@
 
 The model protocol is what every model of the project (parametric, learned, this adapter)
 offers and every system consumes: ``num_dof``, ``mass_matrix(q)``, ``bias_term(q, v)``,
-``gravity(q)``, ``dissipation(q, v)``, ``coriolis_matrix(q, v)``, ``inverse_dynamics(q, v, vdot)``
+``gravity(q)``, ``dissipation(q, v)``, ``coriolis_matrix(q, v)``, ``potential_energy(q)``,
+``kinetic_energy(q, v)``, ``inverse_dynamics(q, v, vdot)``
 returning ``(tau, cov)`` (``cov`` zeros for a parametric model), ``forward_dynamics(q, v, tau)``
 and optionally ``compile()`` (a cheap evaluator for Drake callbacks). It uses the convention of
 the seed and of Drake::
@@ -189,6 +190,18 @@ class MultibodyModel:
         self._set(q)
         return -self.plant.CalcGravityGeneralizedForces(self._context) - self._force_elements()
 
+    @_batched("q")
+    def potential_energy(self, q):
+        """``V(q)`` [J] (``CalcPotentialEnergy``: gravity and conservative force elements), ``dV/dq = gravity(q)``."""
+        self._set(q)
+        return float(self.plant.CalcPotentialEnergy(self._context))
+
+    @_batched("q", "v")
+    def kinetic_energy(self, q, v):
+        """``T(q, v) = 1/2 vᵀ M(q) v`` [J] (``CalcKineticEnergy``)."""
+        self._set(q, v)
+        return float(self.plant.CalcKineticEnergy(self._context))
+
     @_batched("q", "v")
     def dissipation(self, q, v):
         """``tau_f(q, v)`` (N,): torque spent on joint damping, ``tau_f = D v`` (adds to tau)."""
@@ -342,6 +355,15 @@ class _CompiledMultibodyModel:
             return -self.plant.CalcGravityGeneralizedForces(self._context)
         self.plant.SetVelocities(self._context, self._zero)
         return -self.plant.CalcGravityGeneralizedForces(self._context) - self._elements()
+
+    def potential_energy(self, q):
+        self.plant.SetPositions(self._context, q)
+        return float(self.plant.CalcPotentialEnergy(self._context))
+
+    def kinetic_energy(self, q, v):
+        self.plant.SetPositions(self._context, q)
+        self.plant.SetVelocities(self._context, v)
+        return float(self.plant.CalcKineticEnergy(self._context))
 
     def dissipation(self, q, v):
         if self._simple:
