@@ -59,8 +59,10 @@ ACCURACY = 1e-4
 
 
 def draw_starts(num, seed):
-    """``num`` starts near the bottom: ``q0 ~ U[-0.3, 0.3]²``, ``v0 ~ U[-0.5, 0.5]²``, (num, 4)."""
-    rng = np.random.default_rng(seed)
+    """``num`` starts near the bottom: ``q0 ~ U[-0.3, 0.3]²``, ``v0 ~ U[-0.5, 0.5]²``, (num, 4).
+
+    Drawn from the stream ``(seed, 1)``, independent of the training data's stream ``seed``."""
+    rng = np.random.default_rng((seed, 1))
     return np.hstack([rng.uniform(-0.3, 0.3, (num, 2)), rng.uniform(-0.5, 0.5, (num, 2))])
 
 
@@ -241,9 +243,9 @@ def plot(results):
 
 def main(argv=None):
     parser = make_parser(NAME, 15.0, __doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true", help="3 starts, 40 samples, one restart (tests)")
+    parser.add_argument("--quick", action="store_true", help="2 starts, 30 samples, one short restart (tests)")
     args = parser.parse_args(argv)
-    kwargs = dict(num_starts=3, num_samples=40, restarts=1, maxiter=100) if args.quick else {}
+    kwargs = dict(num_starts=2, num_samples=30, restarts=1, maxiter=50) if args.quick else {}
     results = run(seed=args.seed, duration=args.duration, **kwargs)
     figures = report(results)
     figures["quick"] = bool(args.quick)
