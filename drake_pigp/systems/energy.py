@@ -28,7 +28,7 @@ model reaches its *own* ``Ê*``; the true energy error there is what its ``T̂``
 **Balance phase**: the LQR ``τ = τ₀ - K x̃`` of the model's linearisation at ``(q*, 0)``, with
 ``x̃ = [wrap(q - q*); v]`` (angles wrapped to (-π, π]) and ``τ₀ = ĝ(q*)`` the model's holding
 torque. ``K`` and the cost-to-go ``S`` come from Drake's ``LinearQuadraticRegulator`` on the
-``Linearize`` d model (:func:`upright_lqr`: the model wrapped in ``LagrangianGPDynamics``, whose
+model linearised by ``Linearize`` (:func:`upright_lqr`: the model wrapped in ``LagrangianGPDynamics``, whose
 ``AutoDiffXd`` derivatives are the model's own Jacobians).
 
 **Hybrid switch in the Context**: a discrete-state group ``mode`` (0 swing, 1 balance), written
