@@ -12,13 +12,25 @@ Every system keeps its memory in its Context and follows one non-finite-input po
 * :class:`ModelPredictiveController` -- a :mod:`drake_pigp.control` OCP and solver strategy as a
   periodic discrete-update system (status layout :class:`MpcStatus`).
 * :class:`GPReferenceGenerator` -- GP reference and its flat-output derivatives over a horizon.
+* :class:`EnergyShapingController` -- energy-shaping swing-up on a model's own energies, latching
+  to the LQR of :func:`upright_lqr`.
+* :class:`JointFriction` -- a friction law (:mod:`drake_pigp.plants.friction`) as a joint torque.
+
+Helpers: :class:`MemoizingEvaluator` and :class:`FrozenVariance` wrap a model for replays
+(:func:`replay_observers`, :func:`contact_free_residual_covariance`).
 """
 
 from .controllers import AugmentedPDController
 from .dynamics import LagrangianGPDynamics, LagrangianGPDynamics_
+from .energy import EnergyShapingController, upright_lqr
+from .evaluators import FrozenVariance, MemoizingEvaluator
+from .friction import JointFriction
 from .mpc import ModelPredictiveController, MpcStatus
 from .observers import MomentumObserver
 from .reference import GPReferenceGenerator
+from .replay import contact_free_residual_covariance, replay_observers
 
-__all__ = ["AugmentedPDController", "GPReferenceGenerator", "LagrangianGPDynamics",
-           "LagrangianGPDynamics_", "ModelPredictiveController", "MomentumObserver", "MpcStatus"]
+__all__ = ["AugmentedPDController", "EnergyShapingController", "FrozenVariance", "GPReferenceGenerator",
+           "JointFriction", "LagrangianGPDynamics", "LagrangianGPDynamics_", "MemoizingEvaluator",
+           "ModelPredictiveController", "MomentumObserver", "MpcStatus", "contact_free_residual_covariance",
+           "replay_observers", "upright_lqr"]
