@@ -15,12 +15,26 @@ from typing import Callable, Sequence
 import numpy as np
 import scipy.optimize
 
-__all__ = ["RestartResult", "minimize_restarts"]
+__all__ = ["OptimizationRun", "RestartResult", "minimize_restarts"]
+
+
+@dataclass(frozen=True)
+class OptimizationRun:
+    """One L-BFGS-B run: its final point and loss (``fun`` is ``penalty`` if it ended non-finite)."""
+
+    x: np.ndarray
+    fun: float
+    success: bool
+    message: str
+    nit: int
+    finite: bool
 
 
 @dataclass(frozen=True)
 class RestartResult:
-    """Best point over restarts, with every run's final loss for inspection."""
+    """Best point over restarts, with every run's final loss for inspection (and every run, in
+    the order of the initial points, in ``runs``: selecting among them otherwise -- e.g. by a
+    validation error -- is the caller's choice)."""
 
     x: np.ndarray
     fun: float
@@ -28,6 +42,7 @@ class RestartResult:
     message: str
     all_fun: tuple[float, ...]
     nit: int
+    runs: tuple[OptimizationRun, ...] = ()
 
 
 def minimize_restarts(
@@ -61,7 +76,7 @@ def minimize_restarts(
         return value, grad
 
     best = None
-    all_fun = []
+    all_fun, runs = [], []
     for x0 in initial_points:
         x0 = np.asarray(x0, dtype=np.float64).ravel()
         res = scipy.optimize.minimize(
@@ -69,6 +84,8 @@ def minimize_restarts(
             options={"maxiter": maxiter, "gtol": gtol},
         )
         all_fun.append(float(res.fun))
+        runs.append(OptimizationRun(x=np.asarray(res.x), fun=float(res.fun), success=bool(res.success),
+                                    message=str(res.message), nit=int(res.nit), finite=bool(res.fun < penalty)))
         if best is None or res.fun < best.fun:
             best = res
     if best.fun >= penalty:
@@ -78,5 +95,5 @@ def minimize_restarts(
         )
     return RestartResult(
         x=np.asarray(best.x), fun=float(best.fun), success=bool(best.success),
-        message=str(best.message), all_fun=tuple(all_fun), nit=int(best.nit),
+        message=str(best.message), all_fun=tuple(all_fun), nit=int(best.nit), runs=tuple(runs),
     )

@@ -20,6 +20,7 @@ unconstrained vector :meth:`GaussianProcess.to_vector` with L-BFGS-B and seeded 
 from __future__ import annotations
 
 import fnmatch
+from dataclasses import replace
 from functools import partial
 
 import jax
@@ -35,7 +36,8 @@ from drake_pigp.gp.optimize import minimize_restarts
 
 jax.config.update("jax_enable_x64", True)
 
-__all__ = ["GaussianProcess", "Posterior", "fit_hyperparameters"]
+__all__ = ["GaussianProcess", "Posterior", "fit_hyperparameters", "train_hyperparameters", "free_indices",
+           "unconstrained_bounds", "vector_transforms"]
 
 _NOISY_NAME = "K(X, X) + noise² I"
 
@@ -189,58 +191,147 @@ def fit_hyperparameters(model, X, y, *, restarts=5, seed=0, fixed=(), bounds=Non
                         return_result=False):
     """Maximum-likelihood hyperparameters of any model with ``to_vector``/``from_vector``/
     ``vector_names``/``parameter_specs``/``log_marginal_likelihood(X, y)`` (the scalar and the
-    multi-output GP); see :meth:`GaussianProcess.fit` for the arguments."""
+    multi-output GP); see :meth:`GaussianProcess.fit` for the arguments.
+
+    The objective is ``-log p / n``; the restarts are drawn here (``θ₀ + N(0, 1)`` in log space,
+    real parameters scaled by ``std(y)``) and trained by :func:`train_hyperparameters`."""
     if not isinstance(restarts, (int, np.integer)) or restarts < 1:
         raise ValueError(f"restarts: expected a positive integer, found {restarts!r}")
-    names = model.vector_names()
+    free = free_indices(model, fixed)
+    theta0 = np.asarray(model.to_vector(), dtype=np.float64)
+    if free.size == 0:
+        return (model, None) if return_result else model
+    transforms = vector_transforms(model)
+    rng = np.random.default_rng(seed)
+    y_scale = float(np.std(np.asarray(y))) or 1.0
+    scales = np.array([1.0 if transforms[i] == POSITIVE else y_scale for i in free])
+    starts = [theta0]
+    for _ in range(restarts - 1):
+        theta = theta0.copy()
+        theta[free] = theta0[free] + scales * rng.standard_normal(free.size)
+        starts.append(theta)
+    result = train_hyperparameters(model, _scaled_negative_log_likelihood, (X, y), initial_points=starts,
+                                   fixed=fixed, bounds=bounds, maxiter=maxiter)
+    trained = model.from_vector(jnp.asarray(result.x))
+    return (trained, result) if return_result else trained
+
+
+def vector_transforms(model) -> list[str]:
+    """The transform (``POSITIVE`` or ``REAL``) of each entry of ``model.to_vector()``."""
     transforms = []
-    for name, transform, shape in model.parameter_specs():
+    for _, transform, shape in model.parameter_specs():
         transforms += [transform] * int(np.prod(shape))
+    return transforms
+
+
+def free_indices(model, fixed=()) -> np.ndarray:
+    """Indices of the entries of ``model.to_vector()`` not matched by the globs ``fixed``.
+
+    A pattern matches a :meth:`~drake_pigp.gp.base.Module.vector_names` entry exactly, as a glob
+    (``"kernel.*"``), or as the base name of a vector (``"lengthscale"`` ~ ``"lengthscale[0]"``);
+    a pattern that matches nothing is a ``ValueError``.
+    """
+    names = model.vector_names()
     fixed = (fixed,) if isinstance(fixed, str) else tuple(fixed)
     for pattern in fixed:
         if not any(_name_matches(n, pattern) for n in names):
             raise ValueError(f"fixed: {pattern!r} matches no hyperparameter; expected one of {names}")
-    free = np.array([i for i, n in enumerate(names) if not any(_name_matches(n, p) for p in fixed)], dtype=int)
+    return np.array([i for i, n in enumerate(names) if not any(_name_matches(n, p) for p in fixed)], dtype=int)
+
+
+def unconstrained_bounds(model, bounds, free) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(lo, hi)`` over ``model.to_vector()``'s entries from ``{glob: (low, high)}`` in natural units.
+
+    ``low``/``high`` are ``None`` (open), a number, or an array with one value per entry the glob
+    matches (e.g. per joint of a vector lengthscale); positive parameters are bounded in log space.
+    Only free entries (``free``, see :func:`free_indices`) may be bounded. ``None`` without bounds.
+    """
+    if not bounds:
+        return None
+    if not isinstance(bounds, dict):
+        raise TypeError(f"bounds: expected a dict of (low, high) pairs, found {type(bounds).__name__}")
+    names, transforms = model.vector_names(), vector_transforms(model)
+    lo = np.full(len(names), -np.inf)
+    hi = np.full(len(names), np.inf)
+    for pattern, pair in bounds.items():
+        if not (isinstance(pair, (tuple, list)) and len(pair) == 2):
+            raise ValueError(f"bounds[{pattern!r}]: expected a (low, high) pair, found {pair!r}")
+        hits = [i for i in free if _name_matches(names[i], pattern)]
+        if not hits:
+            raise ValueError(f"bounds: {pattern!r} matches no free hyperparameter; expected one of "
+                             f"{[names[i] for i in free]}")
+        sides = []
+        for side in pair:
+            if side is not None and np.ndim(side) > 0:
+                side = np.asarray(side, dtype=float)
+                if side.size != len(hits):
+                    raise ValueError(f"bounds[{pattern!r}]: expected a number or {len(hits)} values (one per "
+                                     f"matched entry), found shape {side.shape}")
+                sides.append(side.ravel())
+            else:
+                sides.append([side] * len(hits))
+        for j, i in enumerate(hits):
+            b_lo, b_hi = _to_unconstrained_bounds(names[i], sides[0][j], sides[1][j], transforms[i])
+            lo[i] = -np.inf if b_lo is None else b_lo
+            hi[i] = np.inf if b_hi is None else b_hi
+            if lo[i] > hi[i]:
+                raise ValueError(f"bounds[{pattern!r}]: expected low <= high for {names[i]}, found {pair!r}")
+    return lo, hi
+
+
+def train_hyperparameters(model, objective, data, *, initial_points, fixed=(), bounds=None, maxiter=500,
+                          gtol=1e-6):
+    """Minimise ``objective(model.from_vector(θ), data)`` over the free entries of ``θ`` by L-BFGS-B,
+    once from each of ``initial_points``: the trainer every :class:`~drake_pigp.gp.base.Module` shares.
+
+    Args:
+      model: the hyperparameter tree (its fixed entries are held at their values in each point).
+      objective: ``(module, data) -> scalar`` in JAX (e.g. a negative log marginal likelihood); a
+        module-level function, so that the jitted ``value_and_grad`` compiles once per shape.
+      data: a pytree of arrays, passed to ``objective`` as an argument (never constant-folded).
+      initial_points: full unconstrained vectors (``model.to_vector()`` layout), one per restart.
+      fixed: globs over :meth:`~drake_pigp.gp.base.Module.vector_names` held fixed (:func:`free_indices`).
+      bounds: ``{glob: (low, high)}`` in natural units (:func:`unconstrained_bounds`); each starting
+        point is moved into the box.
+      maxiter, gtol: L-BFGS-B iterations per restart and projected-gradient tolerance.
+
+    Returns:
+      a :class:`~drake_pigp.gp.optimize.RestartResult` whose ``x`` (the best run) and ``runs[i].x``
+      (every run, in the order of ``initial_points``) are *full* vectors: ``model.from_vector(run.x)``
+      is that run's module. Choosing a run by another criterion is the caller's choice.
+    """
+    free = free_indices(model, fixed)
     theta0 = np.asarray(model.to_vector(), dtype=np.float64)
-    if free.size == 0:
-        return (model, None) if return_result else model
-
+    box = unconstrained_bounds(model, bounds, free)
     lbfgs_bounds = None
-    if bounds:
-        lbfgs_bounds = [(None, None)] * free.size
-        for pattern, (lo, hi) in bounds.items():
-            hit = False
-            for j, i in enumerate(free):
-                if _name_matches(names[i], pattern):
-                    hit = True
-                    lbfgs_bounds[j] = _to_unconstrained_bounds(names[i], lo, hi, transforms[i])
-            if not hit:
-                raise ValueError(f"bounds: {pattern!r} matches no free hyperparameter; expected one of "
-                                 f"{[names[i] for i in free]}")
-
-    rng = np.random.default_rng(seed)
-    y_scale = float(np.std(np.asarray(y))) or 1.0
-    scales = np.array([1.0 if transforms[i] == POSITIVE else y_scale for i in free])
-    starts = [theta0[free]]
-    for _ in range(restarts - 1):
-        starts.append(theta0[free] + scales * rng.standard_normal(free.size))
-    if lbfgs_bounds is not None:
-        lo = np.array([-np.inf if b[0] is None else b[0] for b in lbfgs_bounds])
-        hi = np.array([np.inf if b[1] is None else b[1] for b in lbfgs_bounds])
+    starts = [np.asarray(x, dtype=np.float64)[free] for x in initial_points]
+    if box is not None:
+        lo, hi = box[0][free], box[1][free]
+        lbfgs_bounds = [(None if not np.isfinite(a) else float(a), None if not np.isfinite(b) else float(b))
+                        for a, b in zip(lo, hi)]
         starts = [np.clip(s, lo, hi) for s in starts]  # starting points only, inside the user's box
-
     theta_base = jnp.asarray(theta0)
     free_index = jnp.asarray(free)
 
     def value_and_grad(theta_free):
-        v, g = _neg_lml_value_and_grad(jnp.asarray(theta_free), theta_base, free_index, model, X, y)
+        v, g = _objective_value_and_grad(jnp.asarray(theta_free), theta_base, free_index, model, data, objective)
         return float(v), np.asarray(g)
 
-    result = minimize_restarts(value_and_grad, starts, bounds=lbfgs_bounds, maxiter=maxiter)
-    theta = theta0.copy()
-    theta[free] = result.x
-    trained = model.from_vector(jnp.asarray(theta))
-    return (trained, result) if return_result else trained
+    result = minimize_restarts(value_and_grad, starts, bounds=lbfgs_bounds, maxiter=maxiter, gtol=gtol)
+
+    def full(x):
+        theta = theta0.copy()
+        theta[free] = x
+        return theta
+
+    runs = tuple(replace(r, x=full(r.x)) for r in result.runs)
+    return replace(result, x=full(result.x), runs=runs)
+
+
+def _scaled_negative_log_likelihood(gp, data):
+    """``-log p(y | X) / n``: scaled so that L-BFGS-B's tolerances do not depend on ``n``."""
+    X, y = data
+    return -gp.log_marginal_likelihood(X, y) / X.shape[0]
 
 
 def _noisy_gram_and_residual(gp, X, y):
@@ -284,16 +375,16 @@ def _to_unconstrained_bounds(name, lo, hi, transform):
     return (None if lo is None else float(np.log(lo)), None if hi is None else float(np.log(hi)))
 
 
-@jax.jit
-def _neg_lml_value_and_grad(theta_free, theta_base, free_index, gp, X, y):
-    """``-log p / n`` and its gradient in the free coordinates (data passed as arguments, so
+@partial(jax.jit, static_argnames=("objective",))
+def _objective_value_and_grad(theta_free, theta_base, free_index, model, data, objective):
+    """``objective`` and its gradient in the free coordinates (data passed as arguments, so
     nothing is constant-folded and one compilation serves every call with these shapes)."""
 
-    def objective(tf):
+    def f(tf):
         theta = theta_base.at[free_index].set(tf)
-        return -gp.from_vector(theta).log_marginal_likelihood(X, y) / X.shape[0]
+        return objective(model.from_vector(theta), data)
 
-    return jax.value_and_grad(objective)(theta_free)
+    return jax.value_and_grad(f)(theta_free)
 
 
 def _draw(mean, cov, num_samples, seed, jitter, name):

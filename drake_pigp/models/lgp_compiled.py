@@ -1,6 +1,7 @@
-"""NumPy evaluator of a trained :class:`~drake_pigp.models.LagrangianGP` for Drake callbacks.
+"""NumPy evaluator of a :class:`~drake_pigp.models.lgp_posterior.LagrangianGPPosterior` for Drake callbacks.
 
-A Drake callback runs at every integrator step and a jitted JAX dispatch costs ~30 µs, so the
+A Drake callback runs at every integrator step and a jitted JAX dispatch costs more than a
+Python call, so the
 hot path (``mass_matrix``, ``bias_term``, ``gravity``, ``dissipation`` and their combinations) is plain
 NumPy over precomputed weights, vectorised over the training set (a handful of ``(n, N)``
 elementwise products and ``(N, n) @ (n, N)`` matmuls per call). The formulas are those of
@@ -19,7 +20,9 @@ Per call at one state: a ``(r+1, N) @ (N, 3n)`` product for ``k_i, s_i, t_i`` an
 derivatives, one ``(r+1, 3n) @ (3n, N(N+1)/2)`` product against the packed per-sample tensor
 (``sym(α_i q̈_iᵀ), sym(α_i q̇_iᵀ), -1/2 q̇_i q̇_iᵀ``, upper triangles) for ``M̃`` and its derivatives, one
 matvec with the same tensor for the bilinear form, and one ``(2n, N)`` matvec each way for ``g̃``.
-Everything is tested against the JAX model (which uses ``jax.jacfwd`` for ``∂M̃``).
+There is one NumPy path per quantity, each tested against the JAX model (which uses ``jax.jacfwd``
+for ``∂M̃``). The torque covariance of the elastic energy and of the Rayleigh and black-box
+dissipation kernels goes through the JAX model.
 Single states ``(N,)`` are the fast path; a leading batch axis is accepted and looped over.
 """
 
@@ -30,83 +33,83 @@ import math
 import numpy as np
 
 from drake_pigp.gp.linalg import posterior_covariance
+from drake_pigp.models.lgp_posterior import LagrangianGPPosterior, has_prior_dissipation, prior_potential
 
 __all__ = ["CompiledLagrangianGP"]
 
 
 class CompiledLagrangianGP:
-    """Same protocol as :class:`LagrangianGP` (``mass_matrix``, ``bias_term``, ``gravity``, ...), NumPy."""
+    """Same protocol as :class:`~drake_pigp.models.LagrangianGP` (``mass_matrix``, ``bias_term``,
+    ``gravity``, ...), in NumPy, from precomputed weights of a posterior.
 
-    def __init__(self, model):
-        p = model.hyperparameters
-        tr = model._train_np
-        self.model = model
-        self.num_dof = model.num_dof
-        self.prior = model.prior.compile() if callable(getattr(model.prior, "compile", None)) else model.prior
-        self.dissipation_kind = model.dissipation_kind
-        self._Q = np.ascontiguousarray(tr["q"])
-        self._V = np.ascontiguousarray(tr["v"])
-        self._A = np.ascontiguousarray(tr["a"])
-        self._Al = np.ascontiguousarray(model._alpha)
-        self._Sigma = p["Sigma_T"]
-        self._wT = p["w_T"]
-        self._wG = p["w_G"]
-        self._varG = float(p["var_G"])
-        self._m0I = float(p["m0"]) * np.eye(self.num_dof)
-        self._anchor = model._anchor.copy()
-        self._ae = model._alpha_anchor.copy()
-        self._eq = model.equilibrium
-        self._p = p
+    Args:
+      posterior: a :class:`.LagrangianGPPosterior` (or a ``LagrangianGP``, whose posterior is taken).
+    """
+
+    def __init__(self, posterior):
+        if not isinstance(posterior, LagrangianGPPosterior):
+            posterior = getattr(posterior, "posterior", posterior)
+        if not isinstance(posterior, LagrangianGPPosterior):
+            raise TypeError(f"posterior: expected a LagrangianGPPosterior, found {type(posterior).__name__}")
+        self.posterior = post = posterior
+        hp = post.hyperparameters
+        self.num_dof = N = post.num_dof
+        self.prior = post.prior.compile() if callable(getattr(post.prior, "compile", None)) else post.prior
+        self.dissipation_kind = post.dissipation_kind
+        self._jax_model = None  # the LagrangianGP of the posterior, for the covariances NumPy lacks (on first use)
+        self._solve_L = None  # whitening by the Cholesky factor of the joint Gram (built on first use)
+        self._Q, self._V, self._A, self._Al = (np.ascontiguousarray(x) for x in (post.q, post.v, post.vdot, post.alpha))
+        n = self._n = post.num_samples
+        self._N = N
+        self._Sigma = np.asarray(hp.kinetic.sigma)
+        self._wT = np.asarray(hp.kinetic.weights)
+        self._wG = np.asarray(hp.potential.weights)
+        self._varG = float(hp.potential.variance)
+        self._m0I = None if hp.m0 is None else float(hp.m0) * np.eye(N)
+        self._anchor = post.anchor
+        self._ae = post.alpha_anchor
+        self._eq = post.equilibrium
+        self._SU = None if hp.elastic is None else np.asarray(hp.elastic.sigma)
+        self._wU = None if hp.elastic is None else np.asarray(hp.elastic.weights)
         # precomputed for squared distances: |q - q_i|²_w = qᵀWq - 2 (Wq)·q_i + q_iᵀWq_i
-        self._QwQ_T = np.sum(self._Q * self._Q * self._wT, axis=1)
-        self._QwQ_G = np.sum(self._Q * self._Q * self._wG, axis=1)
-        self._sumVAl = np.sum(self._V * self._Al, axis=0)
-        # the Coulomb feature φ: sign, or tanh(q̇/ε) with a fixed coulomb_width (lgp_kernels.coulomb_feature)
-        width = float(p["coulomb_width"]) if "coulomb_width" in p else None
-        self._coulomb = np.sign if width is None else (lambda v: np.tanh(v / width))
-        self._sumSignAl = np.sum(self._coulomb(self._V) * self._Al, axis=0)
-        self._VAl = self._V * self._Al
-        self._N = self.num_dof
-        self._SU = p.get("Sigma_U")
-        self._wU = p.get("w_U")
         self._QW = self._Q * self._wT
         self._QWG = self._Q * self._wG
-        self._VAl_stack = np.ascontiguousarray(np.stack([self._V, self._Al]))
-        n, N = self._Q.shape
-        self._VAlw = np.ascontiguousarray(np.vstack([self._V * self._wT, self._Al * self._wT]))
-        self._cs = np.sum(self._V * self._QW, axis=1)
-        self._ct = np.sum(self._Al * self._QW, axis=1)
-        self._AlwG = np.ascontiguousarray(self._Al * self._wG)
+        self._QwQ_G = np.sum(self._Q * self._Q * self._wG, axis=1)
+        self._hQwQ_T = -0.5 * np.sum(self._Q * self._Q * self._wT, axis=1)
+        self._hQwQ_G = -0.5 * self._QwQ_G
+        # P = [W q_i; W q̇_i; W α_i] (3n, N), stored transposed; c = [s; t] offsets q_i·W q̇_i, q_i·W α_i
+        P = np.vstack([self._QW, self._V * self._wT, self._Al * self._wT])
+        self._PT = np.ascontiguousarray(P.T)
+        self._cst = np.stack([np.sum(self._V * self._QW, axis=1), np.sum(self._Al * self._QW, axis=1)])
+        self._PGT = np.ascontiguousarray(np.vstack([self._QWG, self._Al * self._wG]).T)  # [W_G q_i; W_G α_i]ᵀ (N, 2n)
         self._ctG = np.sum(self._Al * self._QWG, axis=1)
-        # T = [α_i q̈_iᵀ; α_i q̇_iᵀ; -1/2 q̇_i q̇_iᵀ] (3n, N²): M̃ = Σ ∘ sym([k, k s, k t] · T)
+        # T = [α_i q̈_iᵀ; α_i q̇_iᵀ; -1/2 q̇_i q̇_iᵀ] (3n, N, N): M̃ = Σ ∘ sym([k, k s, k t] · T). Only sym(T_i)
+        # matters (M̃ is symmetrised, and e pairs T_i with a symmetric matrix): its packed upper triangle.
         T = np.concatenate([np.einsum("ib,ic->ibc", self._Al, self._A), np.einsum("ib,ic->ibc", self._Al, self._V),
-                            -0.5 * np.einsum("ib,ic->ibc", self._V, self._V)]).reshape(3 * n, N * N)
-        # Only sym(T_i) matters (M̃ is symmetrised, and e pairs T_i with a symmetric matrix): store its
-        # upper triangle, (3n, N(N+1)/2) — 43 % less memory traffic at N = 7 than (3n, N²).
+                            -0.5 * np.einsum("ib,ic->ibc", self._V, self._V)])
         iu = np.triu_indices(N)
         self._iu_flat = np.ravel_multi_index(iu, (N, N))
-        T3 = T.reshape(3 * n, N, N)
-        self._T = np.ascontiguousarray((0.5 * (T3 + T3.transpose(0, 2, 1)))[:, iu[0], iu[1]])
+        self._T = np.ascontiguousarray((0.5 * (T + T.transpose(0, 2, 1)))[:, iu[0], iu[1]])
         packed = np.empty((N, N), dtype=np.intp)
         packed[iu] = np.arange(iu[0].size)
         packed[iu[1], iu[0]] = np.arange(iu[0].size)
         self._packed_index = packed  # (N, N) -> position in the packed upper triangle
         self._halfSigma_packed = 0.5 * self._Sigma * np.where(np.eye(N, dtype=bool), 1.0, 2.0)
-        self._cst = np.concatenate([self._cs, self._ct]).reshape(2, n)
-        self._hQwQ_T = -0.5 * self._QwQ_T
-        self._hQwQ_G = -0.5 * self._QwQ_G
-        # fast dissipation paths: the prior's (bound method or None) and the viscous GP coefficient
-        self._prior_dissipation = (self.prior.dissipation if self.prior is not None and self.dissipation_kind is not None
-                                   and callable(getattr(self.prior, "dissipation", None)) else None)
-        self._solve_L = None  # whitening by the Cholesky factor of K + Σ_n (built on first use)
-        self._viscous = (np.asarray(p["var_viscous"], dtype=float) * self._sumVAl if self.dissipation_kind == "viscous"
-                         else None)
-        self._n = n
-        self._halfSigma = np.ascontiguousarray(0.5 * self._Sigma)
-        self._P = np.ascontiguousarray(np.vstack([self._QW, self._VAlw]))  # [W q_i; W q̇_i; W α_i] (3n, N)
-        self._PT = np.ascontiguousarray(self._P.T)
-        self._PGT = np.ascontiguousarray(np.vstack([self._QWG, self._AlwG]).T)  # [W_G q_i; W_G α_i]ᵀ (N, 2n)
-
+        # dissipation: the GP's weights (viscous: one coefficient vector) and the prior's term
+        d = hp.dissipation
+        self._dissipation = d
+        if self.dissipation_kind == "viscous":
+            self._viscous = np.asarray(d.variance) * np.sum(self._V * self._Al, axis=0)
+        elif self.dissipation_kind == "viscous_coulomb":
+            width = d.coulomb_width  # φ: sign, or tanh(q̇/ε) (ViscousCoulombDissipation.coulomb_feature)
+            self._coulomb = np.sign if width is None else (lambda v: np.tanh(v / width))
+            self._viscous = np.asarray(d.viscous_variance) * np.sum(self._V * self._Al, axis=0)
+            self._coulomb_weights = np.asarray(d.coulomb_variance) * np.sum(self._coulomb(self._V) * self._Al, axis=0)
+        elif self.dissipation_kind in ("rayleigh", "black_box"):
+            self._dSigma, self._dw = np.asarray(d.sigma), np.asarray(d.weights)
+            self._VAl = self._V * self._Al
+        self._prior_dissipation = self.prior.dissipation if has_prior_dissipation(self.prior, self.dissipation_kind) \
+            else None
 
     # --- helpers --------------------------------------------------------------------------------
     def _check(self, name, x):
@@ -130,144 +133,28 @@ class CompiledLagrangianGP:
             return tuple(np.stack(o) for o in zip(*outs))
         return np.stack(outs)
 
-    def _kin(self, q):
-        """``k_i, u_i, s_i, t_i`` of the kinetic kernel at ``q``."""
-        wq = self._wT * q
-        d2 = q @ wq - 2.0 * (self._Q @ wq) + self._QwQ_T
-        k = np.exp(-0.5 * d2)
-        U = wq - self._Q * self._wT
-        s = np.einsum("ij,ij->i", self._V, U)
-        t = np.einsum("ij,ij->i", self._Al, U)
-        return k, U, s, t
+    def _model(self):
+        if self._jax_model is None:
+            from drake_pigp.models.lgp import LagrangianGP
 
-    def _mass_gp(self, k, s, t):
-        Alk = self._Al * k[:, None]
-        A = Alk.T @ (self._A + self._V * s[:, None])
-        B = (self._V * (k * t)[:, None]).T @ self._V
-        M = self._Sigma * (0.5 * (A + A.T) - 0.5 * B)
-        return 0.5 * (M + M.T)
+            self._jax_model = LagrangianGP(self.posterior)
+        return self._jax_model
 
-    def _bias_gp(self, v, k, U, s, t):
-        """``C̃(q, v) v`` = ``Ṁ̃ v - 1/2 ∇_q (vᵀ M̃ v)``."""
-        w = self._wT
-        wv = w * v
-        dk = -k * (U @ v)
-        ds = self._V @ wv
-        dt = self._Al @ wv
-        dA = (self._Al * dk[:, None]).T @ self._A + (self._Al * (dk * s + k * ds)[:, None]).T @ self._V
-        dB = (self._V * (dk * t + k * dt)[:, None]).T @ self._V
-        Mdot = self._Sigma * (0.5 * (dA + dA.T) - 0.5 * dB)
-        Vv = self._V * v
-        P = (self._Al * v) @ self._Sigma
-        e1 = np.einsum("ij,ij->i", P, self._A * v)
-        e2 = np.einsum("ij,ij->i", P, Vv)
-        e3 = np.einsum("ij,ij->i", Vv @ self._Sigma, Vv)
-        c = k * (e1 + s * e2 - 0.5 * t * e3)
-        grad = -(U.T @ c) + w * (self._V.T @ (k * e2) - 0.5 * (self._Al.T @ (k * e3)))
-        return Mdot @ v - 0.5 * grad
+    # --- GP parts at one state (the one NumPy path of each quantity) ------------------------------
+    def _kinetic(self, q, v=None, w=None):
+        """``M̃(q)``, and with ``v`` also ``C̃(q, q̇) w`` (``w = q̇`` when None), in a few BLAS calls.
 
-    def _gravity_gp(self, q):
-        w = self._wG
-        wq = w * q
-        d2 = q @ wq - 2.0 * (self._Q @ wq) + self._QwQ_G
-        k = np.exp(-0.5 * d2)
-        U = wq - self._QWG
-        t = np.einsum("ij,ij->i", self._Al, U)
-        g = w * (self._Al.T @ k) - U.T @ (k * t)
-        ue = w * (q - self._anchor)
-        ke = np.exp(-0.5 * ue @ (q - self._anchor))
-        ge = -ue * self._ae[0]
-        if self._eq:
-            ge = ge + w * self._ae[1:] - ue * (ue @ self._ae[1:])
-        return self._varG * (g + ke * ge) + self._elastic(q)[1]
+        One ``X Pᵀ`` product with ``X = [q; q̇; w]`` gives ``k_i`` and ``s_i, t_i`` with their
+        directional derivatives (they are affine in the state); one ``coef @ T`` product gives
+        ``M̃ = Σ ∘ sym(c · T)`` together with ``∂_q̇ M̃`` and ``∂_w M̃`` (``c`` and its directional
+        derivatives). ``C̃(q, q̇) w`` is the Christoffel form, bilinear and symmetric in ``(q̇, w)``::
 
-    def _elastic(self, q):
-        """``(Û, ∇Û)`` of the elastic energy ``Û = 1/2 Σ_i k_i h_i``,
-        ``h_i = (q∘α_i)ᵀΣ_U(q∘q_i) + 1/2 t_i (q∘q_i)ᵀΣ_U(q∘q_i)``."""
-        if self._SU is None:
-            return 0.0, 0.0
-        w, S, Al, Q = self._wU, self._SU, self._Al, self._Q
-        d = q - Q
-        U = d * w
-        k = np.exp(-0.5 * np.einsum("ij,ij->i", d, U))
-        t = np.einsum("ij,ij->i", Al, U)
-        A = Al * q
-        B = Q * q
-        SA = A @ S
-        SB = B @ S
-        bSb = np.einsum("ij,ij->i", B, SB)
-        h = np.einsum("ij,ij->i", A, SB) + 0.5 * t * bSb
-        grad_h = Al * SB + Q * SA + 0.5 * (Al * w) * bSb[:, None] + t[:, None] * (Q * SB)
-        val = 0.5 * (k @ h)
-        grad = 0.5 * (k @ grad_h - (k * h) @ U)
-        return val, grad
-
-    def _potential_gp(self, q):
-        w = self._wG
-        wq = w * q
-        d2 = q @ wq - 2.0 * (self._Q @ wq) + self._QwQ_G
-        k = np.exp(-0.5 * d2)
-        U = wq - self._Q * w
-        t = np.einsum("ij,ij->i", self._Al, U)
-        ue = w * (q - self._anchor)
-        ke = np.exp(-0.5 * ue @ (q - self._anchor))
-        val = k @ t + ke * self._ae[0]
-        if self._eq:
-            val = val + ke * (ue @ self._ae[1:])
-        return self._varG * val + self._elastic(q)[0]
-
-    def _dissipation_gp(self, q, v):
-        kind, p = self.dissipation_kind, self._p
-        if kind is None:
-            return np.zeros(self.num_dof)
-        if kind in ("viscous", "viscous_coulomb"):
-            out = p["var_viscous"] * v * self._sumVAl
-            if kind == "viscous_coulomb":
-                out = out + p["var_coulomb"] * self._coulomb(v) * self._sumSignAl
-            return out
-        if kind == "rayleigh":
-            d = q - self._Q
-            k = np.exp(-0.5 * np.sum(d * d * p["w_D"], axis=1))
-            A = (self._Al * k[:, None]).T @ self._V
-            return (p["Sigma_D"] * 0.5 * (A + A.T)) @ v
-        d = v - self._V  # black_box
-        k = np.exp(-0.5 * np.sum(d * d * p["w_F"], axis=1))
-        return v * (p["B"] @ (k @ self._VAl))
-
-    # --- prior pieces ---------------------------------------------------------------------------
-    def _M0(self, q):
-        return self._m0I if self.prior is None else np.asarray(self.prior.mass_matrix(q), dtype=float)
-
-    def _Cv0(self, q, v):
-        return 0.0 if self.prior is None else np.asarray(self.prior.bias_term(q, v), dtype=float)
-
-    def _g0(self, q):
-        return 0.0 if self.prior is None else np.asarray(self.prior.gravity(q), dtype=float)
-
-    def _f0(self, q, v):
-        if self.prior is None or self.dissipation_kind is None or not callable(getattr(self.prior, "dissipation", None)):
-            return 0.0
-        return np.asarray(self.prior.dissipation(q, v), dtype=float)
-
-    # --- single-state kernels ---------------------------------------------------------------------
-    def _one_terms(self, q, v, w=None):
-        """``(M̂, Ĉ(q, q̇) w, ĝ)`` (``w = q̇`` when None) fused into a few BLAS calls.
-
-        Per-sample tensors are precomputed: ``T = [α_i q̈_iᵀ; α_i q̇_iᵀ; q̇_i q̇_iᵀ]`` (3n, N²) and
-        ``P = [W q_i; W q̇_i; W α_i]`` (3n, N). One ``X Pᵀ`` product with ``X = [q; q̇; w]`` gives
-        ``k_i`` and ``s_i, t_i`` with their directional derivatives (they are affine in the state);
-        one ``coef @ T`` product gives ``M̃ = Σ ∘ sym(c · T)`` together with ``∂_q̇ M̃`` and ``∂_w M̃``
-        (``c`` and its directional derivatives). ``Ĉ(q, q̇) w`` is the Christoffel form, bilinear
-        and symmetric in ``(q̇, w)``::
-
-            Ĉ(q, q̇) w = 1/2 [(∂_q̇ M̂) w + (∂_w M̂) q̇ - ∇_q (q̇ᵀ M̂ w)],
+            C̃(q, q̇) w = 1/2 [(∂_q̇ M̃) w + (∂_w M̃) q̇ - ∇_q (q̇ᵀ M̃ w)],
 
         whose last term is ``∇_q Σ_i k_i (e1 + s e2 - 1/2 t e3)`` with ``e = T vec(Σ ∘ sym(q̇ wᵀ))``.
-        The prior's ``Ĉ0(q, q̇) w`` is the polarization ``[b0(q, q̇ + w) - b0(q, q̇ - w)] / 4``
-        (exact for a Christoffel quadratic form ``b0``).
         """
-        n, N = self._n, self._N
-        X = np.array((q, v) if w is None else (q, v, w))  # (r + 1, N)
+        n = self._n
+        X = np.array((q,) if v is None else (q, v) if w is None else (q, v, w))  # (r + 1, N)
         r1 = X.shape[0]
         wq = self._wT * q
         Y = (X @ self._PT).reshape(r1, 3, n)  # x·(W q_i), x·(W q̇_i), x·(W α_i)
@@ -282,25 +169,19 @@ class CompiledLagrangianGP:
         coef[:, 1:] += k * Y[:, 1:]
         R = coef.reshape(r1, 3 * n) @ self._T  # packed upper triangles of sym(c · T)
         S = R[:, self._packed_index] * self._Sigma  # [M̃, ∂_v M̃, ∂_w M̃] (r1, N, N), bitwise symmetric
+        if v is None:
+            return S[0]
         ww = v if w is None else w
         o = np.outer(v, ww)
         y = ((o + o.T) * self._halfSigma_packed).take(self._iu_flat)  # Σ ∘ sym(v wᵀ), packed
         ke = (self._T @ y).reshape(3, n) * k  # k ∘ [e1; e2; -e3/2]
         ke[0] += st[0] * ke[1] + st[1] * ke[2]  # c = k (e1 + s e2 - t e3 / 2)
         grad = self._PT @ ke.reshape(-1) - wq * ke[0].sum()  # ∇_q (vᵀ M̃ w)
-        Cw = 0.5 * (S[1] @ ww + S[-1] @ v - grad)
-        g = self._gravity_fast(q)
-        if self.prior is None:
-            return S[0] + self._m0I, Cw, g
-        pr = self.prior
-        if w is None:
-            Cw0 = pr.bias_term(q, v)
-        else:
-            Cw0 = 0.25 * (np.asarray(pr.bias_term(q, v + w)) - np.asarray(pr.bias_term(q, v - w)))
-        return S[0] + pr.mass_matrix(q), Cw + Cw0, g + pr.gravity(q)
+        return S[0], 0.5 * (S[1] @ ww + S[-1] @ v - grad)
 
-    def _gravity_fast(self, q):
-        """GP part of ``ĝ(q)``: one ``(2n, N)`` matvec each way (``[W_G q_i; W_G α_i]`` stacked)."""
+    def _gravity_gp(self, q):
+        """``g̃(q) = ∇Ṽ``: one ``(2n, N)`` matvec each way (``[W_G q_i; W_G α_i]`` stacked), the
+        anchor's virtual observations, and the elastic energy's gradient."""
         n, wG = self._n, self._wG
         wGq = wG * q
         a = q @ self._PGT
@@ -320,28 +201,97 @@ class CompiledLagrangianGP:
             g = g + self._elastic(q)[1]
         return g
 
-    def _one_dynamics_terms(self, q, v):
-        return self._one_terms(q, v)
+    def _potential_gp(self, q):
+        """``Ṽ(q)``: the data term ``σ_G² Σ_i k_i t_i``, the anchor's virtual observations, the elastic energy."""
+        w = self._wG
+        wq = w * q
+        d2 = q @ wq - 2.0 * (self._Q @ wq) + self._QwQ_G
+        k = np.exp(-0.5 * d2)
+        U = wq - self._QWG
+        t = np.einsum("ij,ij->i", self._Al, U)
+        ue = w * (q - self._anchor)
+        ke = np.exp(-0.5 * ue @ (q - self._anchor))
+        val = k @ t + ke * self._ae[0]
+        if self._eq:
+            val = val + ke * (ue @ self._ae[1:])
+        return self._varG * val + (self._elastic(q)[0] if self._SU is not None else 0.0)
+
+    def _elastic(self, q):
+        """``(Û, ∇Û)`` of the elastic energy ``Û = 1/2 Σ_i k_i h_i``,
+        ``h_i = (q∘α_i)ᵀΣ_U(q∘q_i) + 1/2 t_i (q∘q_i)ᵀΣ_U(q∘q_i)``."""
+        w, S, Al, Q = self._wU, self._SU, self._Al, self._Q
+        d = q - Q
+        U = d * w
+        k = np.exp(-0.5 * np.einsum("ij,ij->i", d, U))
+        t = np.einsum("ij,ij->i", Al, U)
+        A = Al * q
+        B = Q * q
+        SA = A @ S
+        SB = B @ S
+        bSb = np.einsum("ij,ij->i", B, SB)
+        h = np.einsum("ij,ij->i", A, SB) + 0.5 * t * bSb
+        grad_h = Al * SB + Q * SA + 0.5 * (Al * w) * bSb[:, None] + t[:, None] * (Q * SB)
+        return 0.5 * (k @ h), 0.5 * (k @ grad_h - (k * h) @ U)
+
+    def _dissipation_gp(self, q, v):
+        """``τ̃_f(q, q̇)`` of the dissipation model."""
+        kind = self.dissipation_kind
+        if kind is None:
+            return np.zeros(self._N)
+        if kind == "viscous":
+            return self._viscous * v
+        if kind == "viscous_coulomb":
+            return self._viscous * v + self._coulomb_weights * self._coulomb(v)
+        if kind == "rayleigh":
+            d = q - self._Q
+            k = np.exp(-0.5 * np.sum(d * d * self._dw, axis=1))
+            A = (self._Al * k[:, None]).T @ self._V
+            return (self._dSigma * 0.5 * (A + A.T)) @ v
+        d = v - self._V  # black_box
+        k = np.exp(-0.5 * np.sum(d * d * self._dw, axis=1))
+        return v * (self._dSigma @ (k @ self._VAl))
+
+    # --- with the prior's parts --------------------------------------------------------------------
+    def _one_mass(self, q):
+        M = self._kinetic(q)
+        return M + (self._m0I if self.prior is None else self.prior.mass_matrix(q))
+
+    def _one_bias(self, q, v, w=None):
+        """``Ĉ(q, q̇) w``. The prior's ``Ĉ0(q, q̇) w`` is the polarization ``[b0(q, q̇ + w) - b0(q, q̇ - w)] / 4``
+        of its bias term (exact for a Christoffel quadratic form ``b0``)."""
+        M, Cw = self._kinetic(q, v, w)
+        return M, Cw + self._prior_bias(q, v, w)
+
+    def _prior_bias(self, q, v, w):
+        if self.prior is None:
+            return 0.0
+        if w is None:
+            return np.asarray(self.prior.bias_term(q, v))
+        return 0.25 * (np.asarray(self.prior.bias_term(q, v + w)) - np.asarray(self.prior.bias_term(q, v - w)))
+
+    def _one_gravity(self, q):
+        g = self._gravity_gp(q)
+        return g if self.prior is None else g + self.prior.gravity(q)
+
+    def _one_terms(self, q, v, w=None):
+        """``(M̂, Ĉ(q, q̇) w, ĝ)`` (``w = q̇`` when None) from one kinetic-kernel evaluation."""
+        M, Cw = self._kinetic(q, v, w)
+        M = M + (self._m0I if self.prior is None else self.prior.mass_matrix(q))
+        return M, Cw + self._prior_bias(q, v, w), self._one_gravity(q)
+
+    def _one_dissipation(self, q, v):
+        f = self._dissipation_gp(q, v)
+        return f if self._prior_dissipation is None else f + np.asarray(self._prior_dissipation(q, v))
 
     # --- the protocol -----------------------------------------------------------------------------
     def mass_matrix(self, q):
-        def one(q):
-            k, _, s, t = self._kin(q)
-            return self._M0(q) + self._mass_gp(k, s, t)
-        return self._batch(one, ("q",), q)
+        return self._batch(self._one_mass, ("q",), q)
 
     def bias_term(self, q, v):
-        def one(q, v):
-            k, U, s, t = self._kin(q)
-            return self._Cv0(q, v) + self._bias_gp(v, k, U, s, t)
-        return self._batch(one, ("q", "v"), q, v)
+        return self._batch(lambda q, v: self._one_bias(q, v)[1], ("q", "v"), q, v)
 
     def gravity(self, q):
-        return self._batch(lambda q: self._g0(q) + self._gravity_gp(q), ("q",), q)
-
-    def _one_dissipation(self, q, v):
-        f = self._viscous * v if self._viscous is not None else self._dissipation_gp(q, v)
-        return f if self._prior_dissipation is None else f + np.asarray(self._prior_dissipation(q, v))
+        return self._batch(self._one_gravity, ("q",), q)
 
     def dissipation(self, q, v):
         return self._batch(self._one_dissipation, ("q", "v"), q, v)
@@ -354,28 +304,19 @@ class CompiledLagrangianGP:
         """``(M̂(q), Ĉ(q, q̇) w, ĝ(q))`` in one pass: the augmented-PD feedforward's pieces.
 
         ``Ĉ(q, q̇) w`` (e.g. ``w = q̇_d``) comes from the same kernel evaluation as ``M̂`` (the
-        Christoffel form is bilinear in ``(q̇, w)``, see :meth:`_one_terms`); no ``∂M̂`` tensor.
+        Christoffel form is bilinear in ``(q̇, w)``, see :meth:`_kinetic`); no ``∂M̂`` tensor.
         """
         return self._batch(self._one_terms, ("q", "v", "w"), q, v, w)
 
     def coriolis_matrix(self, q, v):
-        """``Ĉ(q, q̇)`` (N, N): Christoffel form from directional derivatives of ``M̃`` along each axis."""
+        """``Ĉ(q, q̇)`` (N, N): Christoffel form from the directional derivatives of ``M̃`` along each axis."""
         def one(q, v):
             N = self.num_dof
-            k, U, s, t = self._kin(q)
-            w = self._wT
-            dM = np.empty((N, N, N))
+            C = np.empty((N, N))
             for j in range(N):
                 e = np.zeros(N)
                 e[j] = 1.0
-                we = w * e
-                dk = -k * U[:, j]
-                ds = self._V @ we
-                dt = self._Al @ we
-                dA = (self._Al * dk[:, None]).T @ self._A + (self._Al * (dk * s + k * ds)[:, None]).T @ self._V
-                dB = (self._V * (dk * t + k * dt)[:, None]).T @ self._V
-                dM[:, :, j] = self._Sigma * (0.5 * (dA + dA.T) - 0.5 * dB)
-            C = 0.5 * (dM @ v + np.einsum("ikj,k->ij", dM, v) - np.einsum("jki,k->ij", dM, v))
+                C[:, j] = self._kinetic(q, v, e)[1]  # Ĉ(q, q̇) e_j: the j-th column
             if self.prior is not None:
                 C = C + np.asarray(self.prior.coriolis_matrix(q, v), dtype=float)
             return C
@@ -383,16 +324,15 @@ class CompiledLagrangianGP:
 
     def potential_energy(self, q):
         q = self._check("q", q)
-        return self.model._prior_potential(np.atleast_2d(q)).reshape(q.shape[:-1]) + (
+        return prior_potential(self.prior, self._anchor, np.atleast_2d(q)).reshape(q.shape[:-1]) + (
             self._batch(lambda x: np.float64(self._potential_gp(x)), ("q",), q))
 
     def kinetic_energy(self, q, v):
-        return self._batch(lambda q, v: 0.5 * v @ self.mass_matrix(q) @ v, ("q", "v"), q, v)
+        return self._batch(lambda q, v: 0.5 * v @ self._one_mass(q) @ v, ("q", "v"), q, v)
 
     def inverse_dynamics(self, q, v, vdot):
-        """``(τ̂, Cov τ)``; the mean is NumPy, the covariance goes through the JAX model (not hot path)."""
-        tau = self.torque_mean(q, v, vdot)
-        return tau, self.model.torque_variance(q, v, vdot)
+        """``(τ̂, Cov τ)``: :meth:`torque_mean` and :meth:`torque_variance`."""
+        return self.torque_mean(q, v, vdot), self.torque_variance(q, v, vdot)
 
     def torque_mean(self, q, v, vdot):
         """``τ̂ = M̂ q̈ + Ĉ q̇ + ĝ + τ̂_f`` only (NumPy)."""
@@ -405,7 +345,7 @@ class CompiledLagrangianGP:
         """``Cov(τ(q, v, a), τ(x2_j))`` as (n2, N, N) ``[j, a, b]``: NumPy port, for one query state,
         of :func:`.lgp_kernels.torque_gram` (kinetic + potential + viscous/Coulomb parts; the
         variable names follow ``kinetic_torque_gram``)."""
-        p, S, w = self._p, self._Sigma, self._wT
+        S, w = self._Sigma, self._wT
         d = q - Q2
         u = d * w
         k = np.exp(-0.5 * np.einsum("jk,jk->j", d, u))
@@ -429,10 +369,12 @@ class CompiledLagrangianGP:
         kG = np.exp(-0.5 * np.einsum("jk,jk->j", q - Q2, uG))
         K = K + self._varG * kG[:, None, None] * (np.diag(self._wG) - uG[:, :, None] * uG[:, None, :])
         kind = self.dissipation_kind
-        if kind in ("viscous", "viscous_coulomb"):
-            dg = np.asarray(p["var_viscous"]) * v * V2
-            if kind == "viscous_coulomb":
-                dg = dg + np.asarray(p["var_coulomb"]) * self._coulomb(v) * self._coulomb(V2)
+        diss = self._dissipation
+        if kind == "viscous":
+            K = K + (np.asarray(diss.variance) * v * V2)[:, :, None] * np.eye(self._N)
+        elif kind == "viscous_coulomb":
+            dg = np.asarray(diss.viscous_variance) * v * V2
+            dg = dg + np.asarray(diss.coulomb_variance) * self._coulomb(v) * self._coulomb(V2)
             K = K + dg[:, :, None] * np.eye(self._N)
         return K
 
@@ -455,7 +397,7 @@ class CompiledLagrangianGP:
         ratio of the two diagonals, in [0, 1], says how much of the prior uncertainty the data left.
         """
         if self._SU is not None or self.dissipation_kind not in (None, "viscous", "viscous_coulomb"):
-            return self.model.torque_prior_variance(q, v, vdot)
+            return self._model().torque_prior_variance(q, v, vdot)
         one = lambda q, v, a: self._torque_blocks(q, v, a, q[None], v[None], a[None])[0]  # noqa: E731
         return self._batch(one, ("q", "v", "vdot"), q, v, vdot)
 
@@ -468,11 +410,11 @@ class CompiledLagrangianGP:
         elastic energy go through the JAX model.
         """
         if self._SU is not None or self.dissipation_kind not in (None, "viscous", "viscous_coulomb"):
-            return self.model.torque_variance(q, v, vdot)
+            return self._model().torque_variance(q, v, vdot)
         if self._solve_L is None:
             from scipy.linalg.blas import dtrsm
 
-            L = np.asfortranarray(self.model._cholesky())  # BLAS trsm: L⁻¹ B, B (n_tot, N) Fortran-ordered
+            L = np.asfortranarray(self.posterior.cholesky)  # BLAS trsm: L⁻¹ B, B (n_tot, N) Fortran-ordered
             self._solve_L = lambda B: dtrsm(1.0, L, B, lower=1)
         return self._batch(self._one_torque_variance, ("q", "v", "vdot"), q, v, vdot)
 
@@ -483,4 +425,5 @@ class CompiledLagrangianGP:
         return self._batch(one, ("q", "v", "tau"), q, v, tau)
 
     def __repr__(self):
-        return f"CompiledLagrangianGP({self.model!r})"
+        return (f"CompiledLagrangianGP(num_dof={self.num_dof}, num_samples={self._n}, "
+                f"dissipation={self.dissipation_kind!r}, prior={type(self.posterior.prior).__name__ if self.prior else None})")

@@ -39,11 +39,16 @@ Dissipation kernels (seed "L-GP: Dissipative Extension"), added to the torque ke
 
 * ``"viscous"``: ``τ_f = D_v q̇``, ``D_v = diag(d)``, ``d ~ N(d_0, diag(s_v))`` → ``δ_aa' s_v,a q̇_a q̇'_a``;
 * ``"viscous_coulomb"``: plus ``D_c φ(q̇)`` → ``+ δ_aa' s_c,a φ(q̇_a) φ(q̇'_a)``, with
-  ``φ = sign``, or ``φ(q̇) = tanh(q̇ / ε)`` when the hyperparameters hold a fixed
-  ``coulomb_width`` ε (the smooth Coulomb law of drive-friction models, see :func:`coulomb_feature`);
+  ``φ = sign``, or ``φ(q̇) = tanh(q̇ / ε)`` with a fixed ``coulomb_width`` ε (the smooth Coulomb
+  law of drive-friction models, :meth:`.ViscousCoulombDissipation.coulomb_feature`);
 * ``"rayleigh"``: ``R = 1/2 q̇ᵀ D(q) q̇``, ``τ_f = ∂R/∂q̇ = D(q) q̇``, ``D`` a symmetric matrix GP like ``M``
   (``Σ_D``, ``w_D``) → ``(1/2 δ_aa' (Σ_D(q̇∘q̇'))_a + 1/2 Σ_D,aa' q̇_a' q̇'_a) k_D(q, q')``;
 * ``"black_box"``: ``(B) ∘ (q̇ q̇'ᵀ) k_SE(q̇, q̇'; w_F)``, ``B = L Lᵀ``, so ``τ_f(q̇ = 0) = 0``.
+
+Every function takes the hyperparameters as the :class:`.LagrangianGPHyperparameters` tree (or one
+of its children). :func:`se` is this module's own SE, not :class:`drake_pigp.gp.SquaredExponential`:
+every closed form here needs the kernel value *and* the scaled differences ``u = W (q - q')`` of
+the same pairs, which it returns from one pass.
 """
 
 from __future__ import annotations
@@ -163,54 +168,50 @@ def elastic_torque_gram(Sigma, w, q1, q2):
     return k[..., None, None] * K
 
 
-def coulomb_feature(v, params):
-    """``φ(q̇)`` of the Coulomb term ``D_c φ(q̇)``: ``tanh(q̇ / ε)`` if ``params`` has a fixed
-    ``coulomb_width`` ε > 0 (``LagrangianGP.fit(coulomb_width=...)``), else ``sign(q̇)``."""
-    if "coulomb_width" in params:
-        return jnp.tanh(v / params["coulomb_width"])
-    return jnp.sign(v)
-
-
-def dissipation_torque_gram(kind, params, q1, v1, q2, v2):
-    """Dissipation part of the torque kernel (n1, n2, N, N); zeros for ``kind=None``."""
+def dissipation_torque_gram(dissipation, q1, v1, q2, v2):
+    """Dissipation part of the torque kernel (n1, n2, N, N) for a dissipation model of
+    :mod:`.lgp_hyperparameters` (zeros for ``None``)."""
     n1, N = v1.shape
     n2 = v2.shape[0]
     eye = jnp.eye(N)
+    kind = None if dissipation is None else dissipation.kind
     if kind is None:
         return jnp.zeros((n1, n2, N, N))
-    if kind in ("viscous", "viscous_coulomb"):
-        diag = params["var_viscous"] * v1[:, None, :] * v2[None, :, :]
-        if kind == "viscous_coulomb":
-            diag = diag + (params["var_coulomb"] * coulomb_feature(v1, params)[:, None, :]
-                           * coulomb_feature(v2, params)[None, :, :])
+    if kind == "viscous":
+        diag = dissipation.variance * v1[:, None, :] * v2[None, :, :]
+        return diag[..., :, None] * eye
+    if kind == "viscous_coulomb":
+        phi = dissipation.coulomb_feature
+        diag = dissipation.viscous_variance * v1[:, None, :] * v2[None, :, :]
+        diag = diag + dissipation.coulomb_variance * phi(v1)[:, None, :] * phi(v2)[None, :, :]
         return diag[..., :, None] * eye
     if kind == "rayleigh":
-        S = params["Sigma_D"]
-        k, _ = se(q1, q2, params["w_D"])
+        S = dissipation.sigma
+        k, _ = se(q1, q2, dissipation.weights)
         Svv = _sigma_prod(S, v1, v2)
         K = 0.5 * Svv[..., :, None] * eye + 0.5 * S * (v2[None, :, :, None] * v1[:, None, None, :])
         return k[..., None, None] * K
     if kind == "black_box":
-        k, _ = se(v1, v2, params["w_F"])
-        return k[..., None, None] * params["B"] * (v1[:, None, :, None] * v2[None, :, None, :])
+        k, _ = se(v1, v2, dissipation.weights)
+        return k[..., None, None] * dissipation.sigma * (v1[:, None, :, None] * v2[None, :, None, :])
     raise ValueError(f"dissipation: expected one of {DISSIPATIONS}, found {kind!r}")
 
 
-def torque_gram(params, dissipation, X1, X2):
+def torque_gram(hyperparameters, X1, X2):
     """Full torque kernel ``k_τ(X1, X2)`` as an (n1 N, n2 N) matrix (sample-major, joint-minor).
 
-    ``X = (q, v, vdot)``, each (n, N). ``params`` holds ``Sigma_T, w_T, var_G, w_G`` and the
-    dissipation's entries.
+    ``X = (q, v, vdot)``, each (n, N); ``hyperparameters`` a :class:`.LagrangianGPHyperparameters`.
     """
+    hp = hyperparameters
     q1, v1, a1 = X1
     q2, v2, a2 = X2
-    K = kinetic_torque_gram(params["Sigma_T"], params["w_T"], q1, v1, a1, q2, v2, a2)
-    K = K + potential_torque_gram(params["var_G"], params["w_G"], q1, q2)
+    K = kinetic_torque_gram(hp.kinetic.sigma, hp.kinetic.weights, q1, v1, a1, q2, v2, a2)
+    K = K + potential_torque_gram(hp.potential.variance, hp.potential.weights, q1, q2)
     extra = None  # the rarer parts are written pair-major (n1, n2, N, N) and transposed once
-    if "Sigma_U" in params:
-        extra = elastic_torque_gram(params["Sigma_U"], params["w_U"], q1, q2)
-    if dissipation is not None:
-        f = dissipation_torque_gram(dissipation, params, q1, v1, q2, v2)
+    if hp.elastic is not None:
+        extra = elastic_torque_gram(hp.elastic.sigma, hp.elastic.weights, q1, q2)
+    if hp.dissipation is not None:
+        f = dissipation_torque_gram(hp.dissipation, q1, v1, q2, v2)
         extra = f if extra is None else extra + f
     if extra is not None:
         K = K + jnp.transpose(extra, (0, 2, 1, 3))
@@ -218,13 +219,13 @@ def torque_gram(params, dissipation, X1, X2):
     return K.reshape(n1 * N, n2 * N)
 
 
-def anchor_cross(params, q1, anchor, with_gradient):
+def anchor_cross(potential, q1, anchor, with_gradient):
     """``Cov(τ(x1_i), [G(q_e), ∇G(q_e)])`` (n1 N, 1 + N) — only the potential part correlates.
 
     ``Cov(∂_a G(q), G(q_e)) = -σ² u_a k``, ``Cov(∂_a G(q), ∂_b G(q_e)) = σ² (W_ab - u_a u_b) k``,
-    ``u = W (q - q_e)``.
+    ``u = W (q - q_e)``; ``potential`` a :class:`.PotentialEnergyKernel`.
     """
-    var, w = params["var_G"], params["w_G"]
+    var, w = potential.variance, potential.weights
     k, u = se(q1, anchor[None, :], w)
     k, u = k[:, 0], u[:, 0]
     n1, N = q1.shape
@@ -235,9 +236,9 @@ def anchor_cross(params, q1, anchor, with_gradient):
     return jnp.concatenate([col0, grad.reshape(n1 * N, N)], axis=1)
 
 
-def anchor_gram(params, num_dof, with_gradient):
+def anchor_gram(potential, with_gradient):
     """Covariance of the virtual observations ``[G(q_e), ∇G(q_e)]``: ``σ² diag(1, w_G)``."""
-    var, w = params["var_G"], params["w_G"]
+    var, w = potential.variance, potential.weights
     if not with_gradient:
         return var * jnp.ones((1, 1))
     return var * jnp.diag(jnp.concatenate([jnp.ones(1), w]))
@@ -246,25 +247,26 @@ def anchor_gram(params, num_dof, with_gradient):
 # ---------------------------------------------------------------------------------------------
 # Autodiff reference
 # ---------------------------------------------------------------------------------------------
-def energy_kernel(params, q, v, q2, v2):
+def energy_kernel(hyperparameters, q, v, q2, v2):
     """Scalar Lagrangian kernel ``k_L = k_T + k_V`` (seed: ``k_T = 1/4 (q̇∘q̇')ᵀ Θ (q̇∘q̇')``)."""
+    hp = hyperparameters
     dq = q - q2
-    kT = jnp.exp(-0.5 * jnp.sum(params["w_T"] * dq * dq))
+    kT = jnp.exp(-0.5 * jnp.sum(hp.kinetic.weights * dq * dq))
     z = v * v2
-    kin = 0.25 * kT * z @ params["Sigma_T"] @ z
-    pot = params["var_G"] * jnp.exp(-0.5 * jnp.sum(params["w_G"] * dq * dq))
-    if "Sigma_U" in params:  # k_U = 1/4 (q∘q')ᵀ Θ_U (q∘q'), the seed's elastic kernel
+    kin = 0.25 * kT * z @ hp.kinetic.sigma @ z
+    pot = hp.potential.variance * jnp.exp(-0.5 * jnp.sum(hp.potential.weights * dq * dq))
+    if hp.elastic is not None:  # k_U = 1/4 (q∘q')ᵀ Θ_U (q∘q'), the seed's elastic kernel
         zq = q * q2
-        pot = pot + 0.25 * jnp.exp(-0.5 * jnp.sum(params["w_U"] * dq * dq)) * zq @ params["Sigma_U"] @ zq
+        pot = pot + 0.25 * jnp.exp(-0.5 * jnp.sum(hp.elastic.weights * dq * dq)) * zq @ hp.elastic.sigma @ zq
     return kin + pot
 
 
-def _rayleigh_kernel(params, q, v, q2, v2):
+def _rayleigh_kernel(rayleigh, q, v, q2, v2):
     """``k_R = 1/4 (q̇∘q̇')ᵀ Σ_D (q̇∘q̇') k_D(q, q')``: the Rayleigh potential's kernel."""
     dq = q - q2
-    kD = jnp.exp(-0.5 * jnp.sum(params["w_D"] * dq * dq))
+    kD = jnp.exp(-0.5 * jnp.sum(rayleigh.weights * dq * dq))
     z = v * v2
-    return 0.25 * kD * z @ params["Sigma_D"] @ z
+    return 0.25 * kD * z @ rayleigh.sigma @ z
 
 
 def _lagrange_op(f, q, v, a):
@@ -274,28 +276,28 @@ def _lagrange_op(f, q, v, a):
     return dgrad - jax.grad(f, argnums=0)(q, v)
 
 
-def _autodiff_block(params, dissipation, x1, x2):
+def _autodiff_block(hp, x1, x2):
     q1, v1, a1 = x1
     q2, v2, a2 = x2
     N = q1.shape[0]
 
     def right(q, v):  # 𝓛' applied to the second argument: (N,) function of (q, v)
-        return _lagrange_op(lambda qq, vv: energy_kernel(params, q, v, qq, vv), q2, v2, a2)
+        return _lagrange_op(lambda qq, vv: energy_kernel(hp, q, v, qq, vv), q2, v2, a2)
 
     def row(e):  # e · 𝓛 𝓛'ᵀ k_L, one row index a' at a time (vmap over unit vectors)
         return _lagrange_op(lambda q, v: right(q, v) @ e, q1, v1, a1)
 
     K = jax.vmap(row)(jnp.eye(N)).T  # [a, a']
-    if dissipation == "rayleigh":
+    if hp.dissipation_kind == "rayleigh":
         # τ_f = ∂R/∂q̇: Cov = ∂_q̇ ∂_q̇'ᵀ k_R
-        g2 = lambda v: jax.grad(_rayleigh_kernel, argnums=4)(params, q1, v, q2, v2)
+        g2 = lambda v: jax.grad(_rayleigh_kernel, argnums=4)(hp.dissipation, q1, v, q2, v2)
         K = K + jax.jacfwd(g2)(v1).T
-    elif dissipation is not None:
-        K = K + dissipation_torque_gram(dissipation, params, q1[None], v1[None], q2[None], v2[None])[0, 0]
+    elif hp.dissipation is not None:
+        K = K + dissipation_torque_gram(hp.dissipation, q1[None], v1[None], q2[None], v2[None])[0, 0]
     return K
 
 
-def autodiff_torque_gram(params, dissipation, X1, X2, chunk=256):
+def autodiff_torque_gram(hyperparameters, X1, X2, chunk=256):
     """Reference ``k_τ = 𝓛_q 𝓛_q'ᵀ k_L`` (+ dissipation) by JAX autodiff, (n1 N, n2 N).
 
     Pairs are processed by ``lax.map`` over chunks of ``chunk`` pairs, each chunk ``vmap`` ped, so
@@ -312,7 +314,7 @@ def autodiff_torque_gram(params, dissipation, X1, X2, chunk=256):
     I = jnp.concatenate([I, jnp.zeros(pad, I.dtype)]).reshape(-1, chunk)
     J = jnp.concatenate([J, jnp.zeros(pad, J.dtype)]).reshape(-1, chunk)
 
-    block = jax.vmap(lambda i, j: _autodiff_block(params, dissipation, (q1[i], v1[i], a1[i]),
+    block = jax.vmap(lambda i, j: _autodiff_block(hyperparameters, (q1[i], v1[i], a1[i]),
                                                   (q2[j], v2[j], a2[j])))
     blocks = jax.lax.map(lambda ij: block(*ij), (I, J)).reshape(-1, N, N)[:P]
     K = blocks.reshape(n1, n2, N, N)

@@ -1,0 +1,237 @@
+"""Training a Lagrangian GP: the objective, the restarts, the shared trainer, and selection.
+
+Seed 001 ("L-GP Modeling Framework"). The steps :meth:`.LagrangianGP.fit` runs, each callable on
+its own::
+
+    hp0 = initial_hyperparameters(q, v, vdot, residual, M0=..., dissipation=...)   # lgp_hyperparameters
+    runs = train(hp0, q, v, vdot, tau, prior=prior, fixed=..., bounds=..., restarts=3, seed=0)
+    best = min(runs, key=lambda r: r.nlml)              # or select_by_validation(...)
+    model = LagrangianGP.condition(best.hyperparameters, q, v, vdot, tau, prior=prior)
+
+:func:`train` maximises the log marginal likelihood of the torques and the virtual observations
+(:func:`negative_log_marginal_likelihood`, the joint Gram of :func:`.joint_covariance`) with
+:func:`drake_pigp.gp.regression.train_hyperparameters` — the trainer of every GP of the library —
+from the restarts of :func:`restart_points`, and returns *every* restart.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from drake_pigp.gp.regression import free_indices, train_hyperparameters, unconstrained_bounds
+from drake_pigp.models.lgp_hyperparameters import (
+    BlackBoxDissipation, ElasticEnergyKernel, KineticEnergyKernel, LagrangianGPHyperparameters,
+    PotentialEnergyKernel, RayleighDissipation, ViscousCoulombDissipation, ViscousDissipation, factor_bounds,
+    structural_zeros,
+)
+from drake_pigp.models.lgp_posterior import (
+    joint_covariance, prior_mass_matrices, prior_torque_mean, torque_residual, virtual_observations,
+)
+
+jax.config.update("jax_enable_x64", True)
+
+__all__ = ["Restart", "negative_log_marginal_likelihood", "fit_subsample", "restart_points", "train",
+           "select_by_validation", "legacy_initial", "legacy_bounds", "RESTART_SCALE"]
+
+#: Standard deviation of the restarts' perturbation of the initial point (unconstrained space).
+RESTART_SCALE = 0.7
+
+
+@dataclass(frozen=True)
+class Restart:
+    """One L-BFGS-B run of :func:`train`: its hyperparameters and final negative log marginal likelihood."""
+
+    hyperparameters: LagrangianGPHyperparameters
+    nlml: float
+    success: bool
+    message: str
+    nit: int
+
+
+def negative_log_marginal_likelihood(hyperparameters, data):
+    """``-log p(τ, virtual observations | θ)`` (JAX, traceable): ``1/2 yᵀK⁻¹y + log|L| + n/2 log 2π``.
+
+    ``data = (q, v, vdot, tau, mtau, M0, anchor, y_anchor)``: the samples, the prior's torque mean
+    and masses at them (``M0 = m0 I`` is taken from the tree without a prior), the anchor and the
+    targets of the virtual observations (``1 + N`` of them with ``equilibrium``).
+    """
+    q, v, vdot, tau, mtau, M0, anchor, y_anchor = data
+    hp = hyperparameters
+    if hp.m0 is not None:  # no prior: M0 = m0 I
+        M0 = hp.m0 * jnp.broadcast_to(jnp.eye(q.shape[1]), M0.shape)
+    K = joint_covariance(hp, q, v, vdot, M0, anchor, y_anchor.shape[0] > 1)
+    y = jnp.concatenate([torque_residual(hp, tau, vdot, mtau).reshape(-1), y_anchor])
+    L = jnp.linalg.cholesky(K)
+    z = jax.scipy.linalg.solve_triangular(L, y, lower=True)
+    return 0.5 * z @ z + jnp.sum(jnp.log(jnp.diag(L))) + 0.5 * y.shape[0] * math.log(2 * math.pi)
+
+
+def fit_subsample(num_samples, max_fit_samples, rng):
+    """Sorted indices of a seeded random subsample of ``max_fit_samples`` (all samples if fewer)."""
+    if num_samples > max_fit_samples:
+        return np.sort(rng.choice(num_samples, size=max_fit_samples, replace=False))
+    return np.arange(num_samples)
+
+
+# The restarts' draws are assigned to the free entries in the order of the format-1 names of the
+# hyperparameters (alphabetical), so that a seed gives the starting points -- hence the fits -- of
+# earlier versions. The order is all this table is used for.
+_DRAW_ORDER = {"kinetic.factor": "chol_T", "kinetic.lengthscale": "log_len_T", "potential.variance": "log_var_G",
+               "potential.lengthscale": "log_len_G", "elastic.factor": "chol_U", "elastic.lengthscale": "log_len_U",
+               "dissipation.variance": "log_var_viscous", "dissipation.viscous_variance": "log_var_viscous",
+               "dissipation.coulomb_variance": "log_var_coulomb", "dissipation.factor": "chol_D",
+               "dissipation.lengthscale": "log_len_D", "noise_tau": "log_noise_tau", "noise_acc": "log_noise_acc",
+               "m0": "log_m0"}
+
+
+def restart_points(hyperparameters, restarts, rng, *, fixed=(), bounds=None, scale=RESTART_SCALE):
+    """Starting points (unconstrained vectors) of :func:`train`: the initial point, moved into the
+    box of ``bounds``, then ``restarts - 1`` perturbations of it by ``N(0, scale²)`` on every free
+    entry except the structural zeros of squared-entry factors (:func:`.structural_zeros`: a
+    perturbed restart would search another model class)."""
+    if int(restarts) < 1:
+        raise ValueError(f"restarts: expected at least 1, found {restarts}")
+    theta0 = np.asarray(hyperparameters.to_vector(), dtype=float)
+    free = free_indices(hyperparameters, fixed)
+    box = unconstrained_bounds(hyperparameters, bounds, free)
+    if box is not None:
+        theta0 = np.clip(theta0, box[0], box[1])
+    specs = [(name, int(np.prod(shape))) for name, _, shape in hyperparameters.parameter_specs()]
+    entry_leaf = np.concatenate([[i] * size for i, (_, size) in enumerate(specs)]).astype(int)
+    order = sorted(free, key=lambda i: (_DRAW_ORDER.get(specs[entry_leaf[i]][0], specs[entry_leaf[i]][0]), i))
+    perturb = ~structural_zeros(hyperparameters)
+    starts = [theta0]
+    for _ in range(int(restarts) - 1):
+        z = rng.normal(0.0, scale, len(order))
+        x = theta0.copy()
+        x[order] += perturb[order] * z
+        starts.append(x if box is None else np.clip(x, box[0], box[1]))
+    return starts
+
+
+def train(hyperparameters, q, v, vdot, tau, *, prior=None, anchor=None, equilibrium=True, fixed=(), bounds=None,
+          restarts=3, seed=0, maxiter=200, rng=None, initial_points=None):
+    """Maximum-likelihood hyperparameters by the shared trainer, from every restart.
+
+    Args:
+      hyperparameters: the initial point (e.g. :func:`.initial_hyperparameters`); its structure (which
+        energies, which dissipation, which noises) is the model's.
+      q, v, vdot, tau: the (n, N) samples to train on.
+      prior, anchor, equilibrium: as for :func:`.condition`.
+      fixed: globs over ``hyperparameters.vector_names()`` held at their initial values.
+      bounds: ``{glob: (low, high)}`` in natural units (e.g. ``{"kinetic.lengthscale": (0.5, None)}``;
+        :func:`.factor_bounds` bounds ``diag Σ`` through a squared-entry factor).
+      restarts, seed, rng: the starting points of :func:`restart_points` (``rng`` overrides ``seed``).
+      maxiter: L-BFGS-B iterations per restart.
+      initial_points: explicit starting points (unconstrained vectors) instead of ``restarts``.
+
+    Returns:
+      a tuple of :class:`Restart`, one per starting point that ended at a finite likelihood, in the
+      order of the starting points. The caller picks one (lowest ``nlml``, or :func:`select_by_validation`).
+    """
+    hp = hyperparameters
+    q, v, vdot, tau = (np.asarray(x, dtype=float) for x in (q, v, vdot, tau))
+    N = q.shape[1]
+    anchor = np.zeros(N) if anchor is None else np.asarray(anchor, dtype=float)
+    if initial_points is None:
+        rng = np.random.default_rng(seed) if rng is None else rng
+        initial_points = restart_points(hp, restarts, rng, fixed=fixed, bounds=bounds)
+    mtau = prior_torque_mean(prior, q, v, vdot, hp.dissipation_kind)
+    M0 = np.asarray(prior_mass_matrices(prior, q, 1.0))
+    y_anchor = virtual_observations(prior, anchor, equilibrium)
+    data = tuple(jnp.asarray(x) for x in (q, v, vdot, tau, mtau, M0, anchor, y_anchor))
+    try:
+        result = train_hyperparameters(hp, negative_log_marginal_likelihood, data, initial_points=initial_points,
+                                       fixed=fixed, bounds=bounds, maxiter=maxiter)
+    except RuntimeError:
+        raise RuntimeError("LagrangianGP training: every restart ended at a non-finite marginal likelihood; "
+                           "check the data's units and the initial hyperparameters") from None
+    return tuple(Restart(hp.from_vector(jnp.asarray(r.x)), r.fun, r.success, r.message, r.nit)
+                 for r in result.runs if r.finite)
+
+
+def select_by_validation(models, validation):
+    """The model with the lowest torque RMS on ``validation = (q, v, vdot, tau)``, and that RMS.
+
+    ``models``: conditioned models (one per restart, say) with ``inverse_dynamics(q, v, vdot)``.
+    """
+    qv, vv, av, tv = validation
+    best, best_rms = None, np.inf
+    for model in models:
+        rms = float(np.sqrt(np.mean((model.inverse_dynamics(qv, vv, av)[0] - tv) ** 2)))
+        if rms < best_rms:
+            best, best_rms = model, rms
+    return best, best_rms
+
+
+# ---------------------------------------------------------------------------------------------
+# the names of format 1, still accepted by LagrangianGP.fit(initial=dict, bounds=...)
+# ---------------------------------------------------------------------------------------------
+_LEGACY_BOUNDS = {"len_T": "kinetic.lengthscale", "len_G": "potential.lengthscale", "var_G": "potential.variance",
+                  "noise_tau": "noise_tau", "noise_acc": "noise_acc", "m0": "m0", "len_U": "elastic.lengthscale",
+                  "var_coulomb": "dissipation.coulomb_variance", "len_D": "dissipation.lengthscale",
+                  "len_F": "dissipation.lengthscale"}
+_LEGACY_SIGMA = {"Sigma_T": "kinetic.factor", "Sigma_U": "elastic.factor", "Sigma_D": "dissipation.factor"}
+
+
+def legacy_bounds(bounds, hyperparameters):
+    """``bounds`` with the format-1 keys (``len_T``, ``Sigma_T`` ...) translated to globs over
+    ``hyperparameters.vector_names()``; other keys pass through. ``Sigma_*: (None, hi)`` becomes the
+    factor box of :func:`.factor_bounds`."""
+    if bounds is None:
+        return None
+    if not isinstance(bounds, dict):
+        raise TypeError(f"bounds: expected a dict of (low, high) pairs, found {type(bounds).__name__}")
+    out = {}
+    for key, pair in bounds.items():
+        if key in _LEGACY_SIGMA:
+            if not (isinstance(pair, (tuple, list)) and len(pair) == 2) or pair[0] is not None:
+                raise ValueError(f"bounds[{key!r}]: only an upper bound on diag {key} is supported, "
+                                 f"expected (None, hi), found {pair!r}")
+            out[_LEGACY_SIGMA[key]] = factor_bounds(pair[1], hyperparameters.num_dof)
+        elif key == "var_viscous":
+            kind = hyperparameters.dissipation_kind
+            out["dissipation.viscous_variance" if kind == "viscous_coulomb" else "dissipation.variance"] = pair
+        else:
+            out[_LEGACY_BOUNDS.get(key, key)] = pair
+    return out
+
+
+def legacy_initial(initial, hyperparameters):
+    """``hyperparameters`` with the constrained values of a format-1 ``initial`` dict
+    (``Sigma_T, len_T, len_G, var_G, noise_tau, noise_acc, m0, var_viscous, var_coulomb, Sigma_D,
+    len_D, B, len_F, Sigma_U, len_U``); keys for parts the model lacks are ignored."""
+    known = {"Sigma_T", "len_T", "len_G", "var_G", "noise_tau", "noise_acc", "m0", "var_viscous", "var_coulomb",
+             "Sigma_D", "len_D", "B", "len_F", "Sigma_U", "len_U"}
+    unknown = set(initial) - known
+    if unknown:
+        raise ValueError(f"initial: unknown keys {sorted(unknown)}; expected some of {sorted(known)}")
+    hp = hyperparameters
+    get = lambda key, default: np.asarray(initial[key], dtype=float) if key in initial else default  # noqa: E731
+    kin = KineticEnergyKernel(
+        KineticEnergyKernel.from_sigma(initial["Sigma_T"], hp.kinetic.lengthscale).factor if "Sigma_T" in initial
+        else hp.kinetic.factor, get("len_T", hp.kinetic.lengthscale))
+    pot = PotentialEnergyKernel(get("var_G", hp.potential.variance), get("len_G", hp.potential.lengthscale))
+    el = hp.elastic
+    if el is not None:
+        el = ElasticEnergyKernel(ElasticEnergyKernel.from_sigma(initial["Sigma_U"], el.lengthscale).factor
+                                 if "Sigma_U" in initial else el.factor, get("len_U", el.lengthscale))
+    d = hp.dissipation
+    if isinstance(d, ViscousDissipation):
+        d = ViscousDissipation(get("var_viscous", d.variance))
+    elif isinstance(d, ViscousCoulombDissipation):
+        d = ViscousCoulombDissipation(get("var_viscous", d.viscous_variance), get("var_coulomb", d.coulomb_variance),
+                                      d.coulomb_width)
+    elif isinstance(d, RayleighDissipation):
+        d = RayleighDissipation(RayleighDissipation.from_sigma(initial["Sigma_D"], d.lengthscale).factor
+                                if "Sigma_D" in initial else d.factor, get("len_D", d.lengthscale))
+    elif isinstance(d, BlackBoxDissipation):
+        d = BlackBoxDissipation(BlackBoxDissipation.from_sigma(initial["B"], d.lengthscale).factor
+                                if "B" in initial else d.factor, get("len_F", d.lengthscale))
+    noise = {k: (get(k, getattr(hp, k)) if getattr(hp, k) is not None else None) for k in ("noise_tau", "noise_acc", "m0")}
+    return LagrangianGPHyperparameters(kin, pot, elastic=el, dissipation=d, **noise)
