@@ -18,6 +18,8 @@ from scipy.integrate import solve_ivp
 from drake_pigp.models import LagrangianGP
 from drake_pigp.models import lgp as lgp_mod
 from drake_pigp.models.error_bound import beta, uniform_error_bound
+from drake_pigp.models import lgp_fit
+from drake_pigp.models import lgp_hyperparameters as hyp
 from drake_pigp.models.lgp_kernels import autodiff_torque_gram, torque_gram
 
 jax.config.update("jax_enable_x64", True)
@@ -63,16 +65,19 @@ def test_closed_form_gram_equals_autodiff(dissipation, elastic):
     X2 = [rng.standard_normal((5, N)) for _ in range(3)]
     L = np.tril(rng.uniform(0.2, 1.0, (N, N)))
     S = (L * L) @ (L * L).T
-    p = dict(Sigma_T=S, w_T=rng.uniform(0.3, 2, N), var_G=1.7, w_G=rng.uniform(0.3, 2, N),
-             Sigma_D=0.3 * S, w_D=rng.uniform(0.3, 2, N), var_viscous=rng.uniform(0.5, 1, N),
-             var_coulomb=rng.uniform(0.5, 1, N), B=S, w_F=rng.uniform(0.3, 2, N))
-    if elastic:
-        p.update(Sigma_U=0.5 * S, w_U=rng.uniform(0.3, 2, N))
-    K = np.asarray(torque_gram(p, dissipation, X1, X2))
-    Ka = np.asarray(autodiff_torque_gram(p, dissipation, X1, X2, chunk=8))
+    ell = lambda: 1.0 / np.sqrt(rng.uniform(0.3, 2, N))  # noqa: E731  (weights w = 1/ℓ² in [0.3, 2])
+    kinetic, potential = hyp.KineticEnergyKernel.from_sigma(S, ell()), hyp.PotentialEnergyKernel(1.7, ell())
+    models = {None: None, "rayleigh": hyp.RayleighDissipation.from_sigma(0.3 * S, ell()),
+              "viscous_coulomb": hyp.ViscousCoulombDissipation(rng.uniform(0.5, 1, N), rng.uniform(0.5, 1, N)),
+              "black_box": hyp.BlackBoxDissipation.from_sigma(S, ell())}
+    p = hyp.LagrangianGPHyperparameters(
+        kinetic, potential, dissipation=models[dissipation],
+        elastic=hyp.ElasticEnergyKernel.from_sigma(0.5 * S, ell()) if elastic else None)
+    K = np.asarray(torque_gram(p, X1, X2))
+    Ka = np.asarray(autodiff_torque_gram(p, X1, X2, chunk=8))
     # entries are O(1-10); both are exact formulas evaluated in float64
     assert np.max(np.abs(K - Ka)) < 1e-10
-    Kself = np.asarray(torque_gram(p, dissipation, X1, X1))
+    Kself = np.asarray(torque_gram(p, X1, X1))
     assert np.max(np.abs(Kself - Kself.T)) < 1e-12
     assert np.linalg.eigvalsh(Kself).min() > -1e-10
 
@@ -106,7 +111,7 @@ def test_mass_matrix_symmetric_and_christoffel_skew(which, request):
         M = model.mass_matrix(q)
         assert np.array_equal(M, M.T)
         # dM̂/dt: the GP part by a JVP of the closed-form posterior mean; the prior part by C0 + C0ᵀ
-        _, Mdot = jax.jvp(lambda x: lgp_mod._mass_gp(model._p, model._tr, x), (jnp.asarray(q),), (jnp.asarray(v),))
+        _, Mdot = jax.jvp(lambda x: lgp_mod._mass_gp(model.hyperparameters, model._tr, x), (jnp.asarray(q),), (jnp.asarray(v),))
         Mdot = np.asarray(Mdot)
         if model.prior is not None:
             Mdot = Mdot + model.prior.mass_matrix_derivative(q, v)
@@ -140,8 +145,8 @@ def test_energy_conservation_and_passivity(conservative):
     assert drifts[1] < 1e-6 and drifts[1] < 1e-2 * drifts[0], drifts
 
     # dÊ/dt = q̇ᵀτ along the learned dynamics driven by τ, Ê from the JAX posterior means
-    p, tr = model._p, model._tr
-    m0 = float(model.hyperparameters["m0"])
+    p, tr = model.hyperparameters, model._tr
+    m0 = float(model.hyperparameters.m0)
 
     def E(q, v):
         M = m0 * jnp.eye(2) + lgp_mod._mass_gp(p, tr, q)
@@ -276,27 +281,26 @@ def test_error_bound_coverage_on_prior_samples():
     rng = np.random.default_rng(21)
     N, n, m, draws, delta = 2, 12, 40, 200, 0.05
     L = np.array([[1.0, 0.0], [0.7, 0.6]])
-    p = {"Sigma_T": (L * L) @ (L * L).T, "w_T": np.array([1.0, 1.0]), "var_G": 4.0, "w_G": np.array([0.8, 0.8]),
-         "noise_tau": 0.05, "noise_acc": 0.0, "m0": 1.0}
+    p = hyp.LagrangianGPHyperparameters(hyp.KineticEnergyKernel(L[np.tril_indices(N)], np.ones(N)),
+                                        hyp.PotentialEnergyKernel(4.0, np.full(N, 1.0 / np.sqrt(0.8))),
+                                        noise_tau=0.05, m0=1.0)
     Xtr = [rng.uniform(-1, 1, (n, N)) for _ in range(3)]
     Xte = [rng.uniform(-1, 1, (m, N)) for _ in range(3)]
     X = [np.vstack([a, b]) for a, b in zip(Xtr, Xte)]
-    K = np.asarray(torque_gram(p, None, X, X))
+    K = np.asarray(torque_gram(p, X, X))
     # the model's joint Gram includes the virtual observations V(0) = 0, ∇V(0) = 0
     from drake_pigp.models.lgp_kernels import anchor_cross, anchor_gram
 
-    Kx = np.asarray(anchor_cross(p, X[0], np.zeros(N), True))
-    Ke = np.asarray(anchor_gram(p, N, True))
+    Kx = np.asarray(anchor_cross(p.potential, X[0], np.zeros(N), True))
+    Ke = np.asarray(anchor_gram(p.potential, True))
     # condition the function draw on V(0)=0, ∇V(0)=0 (the model's assumption)
     Kc = K - Kx @ np.linalg.solve(Ke, Kx.T)
     Lc = np.linalg.cholesky(Kc + 1e-10 * np.eye(len(Kc)))
     covered, pointwise = 0, []
     for d in range(draws):
         f = (Lc @ rng.standard_normal(len(Kc))).reshape(n + m, N) + X[2]  # + m0 q̈ prior mean
-        y = f[:n] + p["noise_tau"] * rng.standard_normal((n, N))
-        model = LagrangianGP._condition(
-            dict(p), Xtr[0], Xtr[1], Xtr[2], y, np.zeros((n, N)), np.broadcast_to(np.eye(N), (n, N, N)),
-            np.zeros(N), np.zeros(N + 1), True, None, None, {})
+        y = f[:n] + 0.05 * rng.standard_normal((n, N))
+        model = LagrangianGP.condition(p, Xtr[0], Xtr[1], Xtr[2], y)
         if d == 0:
             bound = model.torque_error_bound(*Xte, delta=delta)  # covariance does not depend on y
         err = np.linalg.norm(model.compile().torque_mean(*Xte) - f[n:], axis=1)
@@ -317,8 +321,14 @@ def test_save_load_round_trip(tmp_path, conservative, dissipative):
     assert np.array_equal(back.inverse_dynamics(q, v, a)[0], model.inverse_dynamics(q, v, a)[0])
     assert np.array_equal(back.mass_matrix(q), model.mass_matrix(q))
     np.testing.assert_allclose(back.torque_variance(q, v, a), model.torque_variance(q, v, a), atol=1e-14)
-    for k, val in model.hyperparameters.items():
-        assert np.array_equal(back.hyperparameters[k], val)
+    # the stored object is the posterior: every array and hyperparameter comes back bit for bit
+    assert back.hyperparameters.vector_names() == model.hyperparameters.vector_names()
+    for x, y in zip(jax.tree_util.tree_leaves(back.hyperparameters), jax.tree_util.tree_leaves(model.hyperparameters)):
+        assert np.array_equal(np.asarray(x), np.asarray(y))
+    for name in ("q", "v", "vdot", "tau", "alpha", "anchor", "alpha_anchor", "cholesky"):
+        assert np.array_equal(getattr(back.posterior, name), getattr(model.posterior, name)), name
+    assert back.equilibrium == model.equilibrium and back.info == model.info
+    assert np.array_equal(back.compile().torque_variance(q, v, a), model.compile().torque_variance(q, v, a))
 
     dmodel, _ = dissipative
     dmodel.save(tmp_path / "d.npz")
@@ -338,6 +348,21 @@ def test_save_load_round_trip(tmp_path, conservative, dissipative):
     np.savez(tmp_path / "trunc.npz", **raw)
     with pytest.raises(ValueError, match="alpha"):
         LagrangianGP.load(tmp_path / "trunc.npz")
+    # a file of format version 1 (a dict of constrained hyperparameters) is refused by name
+    import json
+
+    header = json.loads(str(raw["header"]))
+    header["version"] = 1
+    raw["header"] = np.array(json.dumps(header))
+    np.savez(tmp_path / "v1.npz", **raw)
+    with pytest.raises(ValueError, match="format version 1"):
+        LagrangianGP.load(tmp_path / "v1.npz")
+    # a corrupt array (a factor of the wrong shape) is a clear error too
+    raw = dict(np.load(tmp_path / "m.npz"))
+    raw["cholesky"] = raw["cholesky"][:-1]
+    np.savez(tmp_path / "bad.npz", **raw)
+    with pytest.raises(ValueError, match="cholesky"):
+        LagrangianGP.load(tmp_path / "bad.npz")
 
 
 # --- bad input -------------------------------------------------------------------------------------
@@ -391,11 +416,23 @@ def test_fit_from_dataset_and_validation_selection(conservative):
 
     _, (q, v, a, tau) = conservative
     ds = Dataset(q[:20], v[:20], a[:20], tau[:20])
-    model = LagrangianGP.fit(ds, seed=1, restarts=2, maxiter=15, validation=(q[20:], v[20:], a[20:], tau[20:]))
-    assert model.info["selection"] == "validation"
-    rms = np.sqrt(np.mean((model.inverse_dynamics(q[20:], v[20:], a[20:])[0] - tau[20:]) ** 2))
-    assert abs(rms - model.info["validation_rms"]) < 1e-12
+    assert LagrangianGP.fit(ds, seed=1, restarts=1, maxiter=2).num_samples == 20
+    # the steps under fit: initial point, training (every restart), conditioning, then a selection
+    # of the caller's choosing -- here the validation torque RMS instead of the likelihood
+    train = ds.arrays()
+    hp0 = LagrangianGP.initial_hyperparameters(*train)
+    runs = lgp_fit.train(hp0, *train, restarts=2, seed=1, maxiter=15)
+    assert len(runs) == 2 and all(np.isfinite(r.nlml) for r in runs)
+    models = [LagrangianGP.condition(r.hyperparameters, *train) for r in runs]
+    model, rms_sel = lgp_fit.select_by_validation(models, (q[20:], v[20:], a[20:], tau[20:]))
+    rms = [np.sqrt(np.mean((m.inverse_dynamics(q[20:], v[20:], a[20:])[0] - tau[20:]) ** 2)) for m in models]
+    assert abs(rms_sel - min(rms)) < 1e-12 and model is models[int(np.argmin(rms))]
     assert model.num_samples == 20
+    # fit is those steps with the likelihood's choice
+    fitted = LagrangianGP.fit(ds, seed=1, restarts=2, maxiter=15)
+    assert fitted.info["restart_nlml"] == [r.nlml for r in runs]
+    best = runs[int(np.argmin([r.nlml for r in runs]))]
+    assert np.array_equal(fitted.hyperparameters.to_vector(), best.hyperparameters.to_vector())
 
 
 def test_elastic_energy(truth):

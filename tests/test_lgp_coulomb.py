@@ -25,23 +25,21 @@ def test_coulomb_kernel_is_the_tanh_feature_covariance():
     """The dissipation part of the torque kernel: δ_aa' (s_v q̇_a q̇'_a + s_c φ(q̇_a) φ(q̇'_a))."""
     import jax.numpy as jnp
 
+    from drake_pigp.models.lgp_hyperparameters import ViscousCoulombDissipation
     from drake_pigp.models.lgp_kernels import dissipation_torque_gram
 
     rng = np.random.default_rng(1)
     v1, v2 = rng.normal(size=(3, 2)) * 0.1, rng.normal(size=(4, 2)) * 0.1
-    params = {"var_viscous": jnp.array([0.5, 2.0]), "var_coulomb": jnp.array([1.5, 0.7]),
-              "coulomb_width": jnp.asarray(EPS)}
-    K = np.asarray(dissipation_torque_gram("viscous_coulomb", params, None, jnp.asarray(v1), None, jnp.asarray(v2)))
+    s_v, s_c = np.array([0.5, 2.0]), np.array([1.5, 0.7])
+    model = ViscousCoulombDissipation(s_v, s_c, coulomb_width=EPS)
+    K = np.asarray(dissipation_torque_gram(model, None, jnp.asarray(v1), None, jnp.asarray(v2)))
     for i in range(3):
         for j in range(4):
-            expected = np.diag(params["var_viscous"] * v1[i] * v2[j]
-                               + params["var_coulomb"] * np.tanh(v1[i] / EPS) * np.tanh(v2[j] / EPS))
+            expected = np.diag(s_v * v1[i] * v2[j] + s_c * np.tanh(v1[i] / EPS) * np.tanh(v2[j] / EPS))
             np.testing.assert_allclose(K[i, j], expected, rtol=1e-13, atol=1e-15)
-    del params["coulomb_width"]  # without a width: the sign feature
-    K = np.asarray(dissipation_torque_gram("viscous_coulomb", params, None, jnp.asarray(v1), None, jnp.asarray(v2)))
-    np.testing.assert_allclose(K[0, 0], np.diag(np.asarray(params["var_viscous"]) * v1[0] * v2[0]
-                                                + np.asarray(params["var_coulomb"]) * np.sign(v1[0] * v2[0])),
-                               rtol=1e-13)
+    model = ViscousCoulombDissipation(s_v, s_c)  # without a width: the sign feature
+    K = np.asarray(dissipation_torque_gram(model, None, jnp.asarray(v1), None, jnp.asarray(v2)))
+    np.testing.assert_allclose(K[0, 0], np.diag(s_v * v1[0] * v2[0] + s_c * np.sign(v1[0] * v2[0])), rtol=1e-13)
 
 
 @pytest.fixture(scope="module")
@@ -56,8 +54,9 @@ def fitted():
 
 def test_smooth_coulomb_learns_the_drive_friction_better_than_sign(fitted):
     smooth, sign = fitted
-    assert float(smooth.hyperparameters["coulomb_width"]) == EPS
-    assert "coulomb_width" not in sign.hyperparameters
+    assert smooth.hyperparameters.dissipation.coulomb_width == EPS
+    assert sign.hyperparameters.dissipation.coulomb_width is None
+    assert not any("coulomb_width" in n for n in smooth.hyperparameters.vector_names())  # a shape, not learned
     v = np.linspace(-4 * EPS, 4 * EPS, 41)[:, None]  # the low-velocity band, off the samples
     q = np.zeros_like(v)
     err = {name: np.sqrt(np.mean((m.dissipation(q, v) - _truth_friction(v)) ** 2))
@@ -82,7 +81,7 @@ def test_compiled_and_saved_models_keep_the_smooth_feature(fitted, tmp_path):
     path = tmp_path / "smooth.npz"
     smooth.save(path)
     loaded = LagrangianGP.load(path)
-    assert float(loaded.hyperparameters["coulomb_width"]) == EPS
+    assert loaded.hyperparameters.dissipation.coulomb_width == EPS
     v = np.linspace(-0.2, 0.2, 9)[:, None]
     np.testing.assert_array_equal(loaded.dissipation(np.zeros_like(v), v), smooth.dissipation(np.zeros_like(v), v))
 

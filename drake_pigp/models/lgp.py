@@ -339,6 +339,9 @@ class LagrangianGP:
                 raise ValueError(f"{name}: expected a finite non-negative std, found {val}")
 
         hp = initial
+        if isinstance(hp, LagrangianGPHyperparameters) and options:
+            raise TypeError(f"fit: {sorted(options)} shape the default initial point; with initial=<tree> set them in "
+                            "the tree (LagrangianGP.initial_hyperparameters) and pass fixed=(...)")
         if not isinstance(hp, LagrangianGPHyperparameters):
             hp = cls.initial_hyperparameters(q, v, vdot, tau, prior, dissipation, **options)
             if initial:
