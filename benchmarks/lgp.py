@@ -39,6 +39,9 @@ jax.config.update("jax_enable_x64", True)
 from drake_pigp.data import load_delan_character  # noqa: E402
 from drake_pigp.models import LagrangianGP  # noqa: E402
 from drake_pigp.models.lgp_kernels import autodiff_torque_gram, torque_gram  # noqa: E402
+from drake_pigp.models.lgp_hyperparameters import (  # noqa: E402
+    KineticEnergyKernel, LagrangianGPHyperparameters, PotentialEnergyKernel,
+)
 
 DELAN_PATH = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" / "delan_character.npz"
 DELAN_REFERENCE_RMS = 0.0033  # per-element test torque RMS of structured DeLaN (its stored 10-seed results)
@@ -84,8 +87,9 @@ def gram_speed(N=7, n=500, autodiff_n=500, seed=0):
     rng = np.random.default_rng(seed)
     X = tuple(jnp.asarray(rng.uniform(-1, 1, (n, N))) for _ in range(3))
     L = np.tril(rng.uniform(0.2, 1.0, (N, N)))
-    p = {"Sigma_T": jnp.asarray((L * L) @ (L * L).T), "w_T": jnp.full(N, 0.5), "var_G": 2.0, "w_G": jnp.full(N, 0.5)}
-    gram = jax.jit(lambda p, X: torque_gram(p, None, X, X))
+    ell = np.full(N, 1.0 / np.sqrt(0.5))  # w = 1/ℓ² = 0.5
+    p = LagrangianGPHyperparameters(KineticEnergyKernel(L[np.tril_indices(N)], ell), PotentialEnergyKernel(2.0, ell))
+    gram = jax.jit(lambda p, X: torque_gram(p, X, X))
     K = gram(p, X).block_until_ready()
     t_gram = _best_time(lambda: gram(p, X).block_until_ready(), repeats=5)
     cpu_gram = _best_time(lambda: gram(p, X).block_until_ready(), repeats=3, clock=time.process_time)
@@ -99,7 +103,7 @@ def gram_speed(N=7, n=500, autodiff_n=500, seed=0):
     cpu_chol = min(_best_time(lambda: chol(Kn).block_until_ready(), repeats=2, clock=time.process_time),
                    _best_time(lambda: np.linalg.cholesky(Kn_np), repeats=2, clock=time.process_time))
     Xa = tuple(x[:autodiff_n] for x in X)
-    ad = jax.jit(lambda p, X: autodiff_torque_gram(p, None, X, X, chunk=2048))
+    ad = jax.jit(lambda p, X: autodiff_torque_gram(p, X, X, chunk=2048))
     Ka = ad(p, Xa).block_until_ready()
     t_ad = _best_time(lambda: ad(p, Xa).block_until_ready(), repeats=1)
     err = float(jnp.max(jnp.abs(Ka - K[: autodiff_n * N, : autodiff_n * N])))

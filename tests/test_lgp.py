@@ -197,6 +197,47 @@ def test_compiled_matches_model(dissipative, request):
     np.testing.assert_allclose(model.mass_matrix(q)[2], model.mass_matrix(q[2]), atol=1e-14)
 
 
+@pytest.mark.parametrize("dissipation,elastic,with_prior", [(None, False, False), ("viscous", False, True),
+                                                            ("viscous_coulomb", False, True), ("rayleigh", False, False),
+                                                            ("black_box", True, False)])
+def test_every_compiled_quantity_matches_the_jax_model(truth, dissipation, elastic, with_prior):
+    """One NumPy path per quantity of :class:`CompiledLagrangianGP`, each against the JAX model
+    (closed forms vs ``jax.jacfwd``; round-off only), for every dissipation model and the elastic
+    energy. A few optimiser steps suffice: the posterior's algebra is under test, not the fit."""
+    rng = np.random.default_rng(31)
+    prior = plants.MultibodyModel(plants.make_two_link_plant(masses=(1.5, 0.5), damping=(0.5, 0.5))) \
+        if with_prior else None
+    extra = {"coulomb_width": 0.1} if dissipation == "viscous_coulomb" else {}
+    model = LagrangianGP.fit(*_samples(truth, 10, rng, noise=0.05), prior=prior, dissipation=dissipation,
+                             elastic=elastic, restarts=1, maxiter=3, **extra)
+    fast = model.compile()
+    assert fast.posterior is model.posterior
+    q, v, a = rng.uniform(-1.2, 1.2, (3, 4, 2))
+    pairs = [("mass_matrix", (q,)), ("bias_term", (q, v)), ("gravity", (q,)), ("dissipation", (q, v)),
+             ("coriolis_matrix", (q, v)), ("potential_energy", (q,)), ("kinetic_energy", (q, v)),
+             ("forward_dynamics", (q, v, a)), ("torque_variance", (q, v, a)), ("torque_prior_variance", (q, v, a))]
+    for name, args in pairs:
+        A, B = getattr(model, name)(*args), getattr(fast, name)(*args)
+        np.testing.assert_allclose(B, A, rtol=0, atol=1e-9 * max(1.0, np.max(np.abs(A))), err_msg=name)
+    tau, cov = model.inverse_dynamics(q, v, a)
+    np.testing.assert_allclose(fast.torque_mean(q, v, a), tau, rtol=0, atol=1e-9 * max(1.0, np.max(np.abs(tau))))
+    np.testing.assert_allclose(fast.inverse_dynamics(q, v, a)[1], cov, rtol=0, atol=1e-9 * max(1.0, np.max(np.abs(cov))))
+    M, Cv, g = fast.dynamics_terms(q[0], v[0])
+    for A, B in ((M, model.mass_matrix(q[0])), (Cv, model.bias_term(q[0], v[0])), (g, model.gravity(q[0]))):
+        np.testing.assert_allclose(A, B, rtol=0, atol=1e-9 * max(1.0, np.max(np.abs(B))))
+    M, Cw, g = fast.control_terms(q[0], v[0], a[0])
+    np.testing.assert_allclose(Cw, model.coriolis_matrix(q[0], v[0]) @ a[0], rtol=0, atol=1e-9 * max(1.0, np.max(np.abs(Cw))))
+
+
+def test_training_inputs_are_copies_of_the_posterior_samples(conservative):
+    model, (q, v, a, _) = conservative
+    tq, tv, ta = model.training_inputs()
+    assert np.array_equal(tq, q) and np.array_equal(tv, v) and np.array_equal(ta, a)
+    tq[0, 0] += 1.0  # a copy: the model is untouched
+    assert np.array_equal(model.training_inputs()[0], q)
+    with pytest.raises(ValueError):  # the posterior's arrays are read-only
+        model.posterior.q[0, 0] = 0.0
+
 
 def test_compiled_control_terms_match_model(conservative, dissipative):
     """``control_terms(q, v, w) = (M̂, Ĉ(q, v) w, ĝ)``: one fused pass (bilinear Christoffel form)

@@ -595,7 +595,7 @@ def test_torque_prior_variance_is_the_kernel_and_bounds_the_posterior(lgp):
     for _ in range(3):
         q, v, a = rng.uniform(-2, 2, (3, 2))
         prior = fast.torque_prior_variance(q, v, a)
-        kernel = np.asarray(torque_gram(lgp._p, lgp.dissipation_kind, (q[None], v[None], a[None]),
+        kernel = np.asarray(torque_gram(lgp.hyperparameters, (q[None], v[None], a[None]),
                                         (q[None], v[None], a[None])))
         np.testing.assert_allclose(prior, kernel, rtol=1e-10, atol=1e-12)
         np.testing.assert_allclose(lgp.torque_prior_variance(q, v, a), prior, rtol=1e-10, atol=1e-12)
@@ -607,7 +607,8 @@ def test_torque_prior_variance_is_the_kernel_and_bounds_the_posterior(lgp):
 def test_adaptive_auto_reference_is_the_median_prior_std_at_the_training_inputs(lgp):
     obs = MomentumObserver(lgp, 5.0, adaptive=True)  # reference_std="auto"
     fast = lgp.compile()
-    tr = lgp._train_np
+    tq, tv, ta = lgp.training_inputs()
+    tr = {"q": tq, "v": tv, "a": ta}
     stds = np.sqrt([np.diag(fast.torque_prior_variance(q, v, a))
                     for q, v, a in zip(tr["q"], tr["v"], tr["a"])])
     # the 12 training inputs are fewer than the 64 it samples: the median over all of them

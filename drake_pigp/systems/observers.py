@@ -102,15 +102,10 @@ __all__ = ["MomentumObserver"]
 def _training_inputs(model):
     """``(q, v, vdot)`` training inputs of a learned model, or None (for ``reference_std="auto"``).
 
-    A model may provide ``training_inputs()``; a ``LagrangianGP`` keeps them as ``_train_np``.
+    A model may provide ``training_inputs()`` (``LagrangianGP`` does).
     """
     fn = getattr(model, "training_inputs", None)
-    if callable(fn):
-        return fn()
-    tr = getattr(model, "_train_np", None)
-    if isinstance(tr, dict) and all(k in tr for k in ("q", "v", "a")):
-        return tr["q"], tr["v"], tr["a"]
-    return None
+    return fn() if callable(fn) else None
 
 
 class MomentumObserver(LeafSystem):
