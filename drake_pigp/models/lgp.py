@@ -342,6 +342,9 @@ class LagrangianGP:
         if isinstance(hp, LagrangianGPHyperparameters) and options:
             raise TypeError(f"fit: {sorted(options)} shape the default initial point; with initial=<tree> set them in "
                             "the tree (LagrangianGP.initial_hyperparameters) and pass fixed=(...)")
+        if isinstance(hp, LagrangianGPHyperparameters) and dissipation not in (None, hp.dissipation_kind):
+            raise ValueError(f"dissipation: {dissipation!r} differs from the initial tree's "
+                             f"{hp.dissipation_kind!r}; the tree decides the model (pass dissipation=None)")
         if not isinstance(hp, LagrangianGPHyperparameters):
             hp = cls.initial_hyperparameters(q, v, vdot, tau, prior, dissipation, **options)
             if initial:

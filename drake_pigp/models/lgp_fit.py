@@ -30,7 +30,7 @@ from drake_pigp.models.lgp_hyperparameters import (
     structural_zeros,
 )
 from drake_pigp.models.lgp_posterior import (
-    joint_covariance, prior_mass_matrices, prior_torque_mean, torque_residual, virtual_observations,
+    check_structure, joint_covariance, prior_mass_matrices, prior_torque_mean, torque_residual, virtual_observations,
 )
 
 jax.config.update("jax_enable_x64", True)
@@ -135,6 +135,7 @@ def train(hyperparameters, q, v, vdot, tau, *, prior=None, anchor=None, equilibr
       order of the starting points. The caller picks one (lowest ``nlml``, or :func:`select_by_validation`).
     """
     hp = hyperparameters
+    check_structure(hp, prior)
     q, v, vdot, tau = (np.asarray(x, dtype=float) for x in (q, v, vdot, tau))
     N = q.shape[1]
     anchor = np.zeros(N) if anchor is None else np.asarray(anchor, dtype=float)

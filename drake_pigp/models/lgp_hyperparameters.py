@@ -293,6 +293,18 @@ class LagrangianGPHyperparameters(Module):
             out = out + self.noise_acc ** 2 * jnp.einsum("nij,nkj->nik", M0, M0)
         return out
 
+    def replace(self, **changes):
+        """A copy with some parts replaced, e.g. ``hp.replace(kinetic=KineticEnergyKernel.from_sigma(S, ell))``
+        or ``hp.replace(noise_acc=None)``; built by the constructor, so adding or removing an optional
+        part changes the tree (and its ``vector_names``)."""
+        parts = {k: getattr(self, k) for k in ("kinetic", "potential", "elastic", "dissipation", "noise_tau",
+                                                "noise_acc", "m0")}
+        unknown = set(changes) - set(parts)
+        if unknown:
+            raise AttributeError(f"LagrangianGPHyperparameters has no part {sorted(unknown)}; expected some of {list(parts)}")
+        parts.update(changes)
+        return LagrangianGPHyperparameters(parts.pop("kinetic"), parts.pop("potential"), **parts)
+
     def __getattr__(self, name):  # optional leaves/children read as None when absent
         if name in ("elastic", "dissipation", "noise_tau", "noise_acc", "m0"):
             return None

@@ -34,7 +34,8 @@ from drake_pigp.models.lgp_kernels import anchor_cross, anchor_gram, torque_gram
 jax.config.update("jax_enable_x64", True)
 
 __all__ = ["LagrangianGPPosterior", "condition", "joint_covariance", "torque_residual", "virtual_observations",
-           "prior_mass_matrices", "prior_torque_mean", "prior_potential", "eval_prior", "check_prior"]
+           "prior_mass_matrices", "prior_torque_mean", "prior_potential", "eval_prior", "check_prior",
+           "check_structure", "has_prior_dissipation", "chunked_torque_gram"]
 
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(20)
 _GL_NODES = 0.5 * (_GL_NODES + 1.0)
@@ -57,6 +58,15 @@ def check_prior(prior):
     if missing:
         raise TypeError(f"prior: expected an object with mass_matrix(q), bias_term(q, v), gravity(q); "
                         f"{type(prior).__name__} lacks {missing}")
+
+
+def check_structure(hyperparameters, prior):
+    """``ValueError`` unless the tree fits the prior: ``m0`` (the scale of ``M0 = m0 I``) is learned
+    exactly when there is no prior."""
+    if (prior is None) != (hyperparameters.m0 is not None):
+        raise ValueError("prior: a hyperparameter tree with m0 is for a model without a prior, one without m0 for a "
+                         f"model with a prior; found prior={type(prior).__name__ if prior is not None else None}, "
+                         f"m0={hyperparameters.m0}")
 
 
 def has_prior_dissipation(prior, dissipation_kind) -> bool:
@@ -232,9 +242,7 @@ def condition(hyperparameters, q, v, vdot, tau, *, prior=None, anchor=None, equi
     hp = hyperparameters
     q, v, vdot, tau = (np.asarray(x, dtype=float) for x in (q, v, vdot, tau))
     n, N = q.shape
-    if (prior is None) != (hp.m0 is not None):
-        raise ValueError("prior: a tree with m0 is for a model without a prior and one without m0 for a model "
-                         f"with a prior; found prior={type(prior).__name__ if prior else None}, m0={hp.m0}")
+    check_structure(hp, prior)
     anchor = np.zeros(N) if anchor is None else np.asarray(anchor, dtype=float)
     mtau = prior_torque_mean(prior, q, v, vdot, hp.dissipation_kind)
     M0 = prior_mass_matrices(prior, q, hp.m0)
