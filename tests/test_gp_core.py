@@ -226,6 +226,36 @@ def test_fit_fixed_and_bounds():
         gp.fit(t, y, bounds={"noise": (-1.0, 1.0)})
 
 
+def test_shared_trainer_returns_every_restart_and_takes_per_entry_bounds():
+    """``train_hyperparameters``: any objective over a Module's vector, every run returned (in the
+    order of the starting points), the best one is the lowest, bounds per matched entry."""
+    from drake_pigp.gp.regression import _scaled_negative_log_likelihood, train_hyperparameters, unconstrained_bounds
+
+    rng = np.random.default_rng(4)
+    X = rng.uniform(-2, 2, (40, 2))
+    y = np.sin(X[:, 0]) + 0.1 * X[:, 1] + 0.05 * rng.standard_normal(40)
+    gp = GaussianProcess(SquaredExponential(lengthscale=[1.0, 1.0]), noise=0.1)
+    theta0 = np.asarray(gp.to_vector())
+    starts = [theta0, theta0 + 0.5, theta0 - 0.5]
+    result = train_hyperparameters(gp, _scaled_negative_log_likelihood, (jnp.asarray(X), jnp.asarray(y)),
+                                   initial_points=starts, fixed=("noise",),
+                                   bounds={"kernel.lengthscale": ([0.5, 2.0], [3.0, 50.0])}, maxiter=50)
+    assert len(result.runs) == 3 and result.fun == min(r.fun for r in result.runs)
+    for run in result.runs:
+        trained = gp.from_vector(run.x)
+        ell = np.asarray(trained.kernel.lengthscale)
+        assert 0.5 <= ell[0] <= 3.0 * (1 + 1e-12) and 2.0 * (1 - 1e-12) <= ell[1] <= 50.0
+        assert float(trained.noise) == pytest.approx(0.1, rel=1e-15)  # fixed: held at its value
+        assert run.fun == pytest.approx(float(_scaled_negative_log_likelihood(trained, (X, y))), rel=1e-10)
+    lo, hi = unconstrained_bounds(gp, {"kernel.lengthscale": ([0.5, 2.0], None)}, np.arange(4))
+    np.testing.assert_allclose(lo[:2], np.log([0.5, 2.0]))  # kernel.lengthscale[0], [1]
+    assert np.all(np.isinf(hi))
+    with pytest.raises(ValueError, match="one per matched entry"):
+        unconstrained_bounds(gp, {"kernel.lengthscale": ([0.5, 2.0, 3.0], None)}, np.arange(4))
+    with pytest.raises(ValueError, match="low <= high"):
+        unconstrained_bounds(gp, {"kernel.variance": (2.0, 1.0)}, np.arange(4))
+
+
 # --- samples -------------------------------------------------------------------------------
 
 

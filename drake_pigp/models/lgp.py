@@ -55,7 +55,7 @@ from drake_pigp.gp.linalg import posterior_covariance
 from drake_pigp.models import error_bound as _eb
 from drake_pigp.models import lgp_hyperparameters as _hyper
 from drake_pigp.models.lgp_fit import (
-    fit_subsample, legacy_bounds, legacy_initial, restart_points, select_by_validation, train,
+    fit_subsample, legacy_bounds, legacy_initial, restart_points, train,
 )
 from drake_pigp.models.lgp_hyperparameters import LagrangianGPHyperparameters, initial_hyperparameters
 from drake_pigp.models.lgp_kernels import DISSIPATIONS, anchor_cross, se, torque_gram
@@ -162,7 +162,8 @@ def _dissipation_gp(hp, tr, q, v):
         return d.variance * v * jnp.sum(vv * al, axis=0)
     if kind == "viscous_coulomb":
         phi = d.coulomb_feature
-        return d.viscous_variance * v * jnp.sum(vv * al, axis=0) + d.coulomb_variance * phi(v) * jnp.sum(phi(vv) * al, axis=0)
+        return (d.viscous_variance * v * jnp.sum(vv * al, axis=0)
+                + d.coulomb_variance * phi(v) * jnp.sum(phi(vv) * al, axis=0))
     if kind == "rayleigh":
         k, _ = se(q[None], tr["q"], d.weights)
         A = (k[0][:, None] * al).T @ vv
@@ -510,7 +511,9 @@ class LagrangianGP:
         alpha = np.concatenate([self.posterior.alpha.reshape(-1), self.posterior.alpha_anchor])
         mean = (np.asarray(Kx) @ alpha).reshape(q.shape)
         m0 = self.hyperparameters.m0
-        mean = mean + (float(m0) * vdot if m0 is not None else prior_torque_mean(self.prior, q, v, vdot, self.dissipation_kind))
+        prior_mean = float(m0) * vdot if m0 is not None else prior_torque_mean(self.prior, q, v, vdot,
+                                                                              self.dissipation_kind)
+        mean = mean + prior_mean
         return _unbatch(mean, single)
 
     def _torque_cov(self, q, v, vdot):
@@ -618,7 +621,8 @@ class LagrangianGP:
             raise ValueError(f"prior: {path} was fitted without a prior; pass prior=None")
         check_prior(prior)
         try:
-            hp = _tree_from_arrays(header, {k[len("param__"):]: v for k, v in contents.items() if k.startswith("param__")})
+            params = {k[len("param__"):]: v for k, v in contents.items() if k.startswith("param__")}
+            hp = _tree_from_arrays(header, params)
             post = LagrangianGPPosterior(hyperparameters=hp, prior=prior, equilibrium=bool(header["equilibrium"]),
                                          **{k: contents[k] for k in ("q", "v", "vdot", "tau", "alpha", "anchor",
                                                                      "alpha_anchor", "cholesky")})

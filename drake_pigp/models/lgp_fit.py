@@ -234,5 +234,6 @@ def legacy_initial(initial, hyperparameters):
     elif isinstance(d, BlackBoxDissipation):
         d = BlackBoxDissipation(BlackBoxDissipation.from_sigma(initial["B"], d.lengthscale).factor
                                 if "B" in initial else d.factor, get("len_F", d.lengthscale))
-    noise = {k: (get(k, getattr(hp, k)) if getattr(hp, k) is not None else None) for k in ("noise_tau", "noise_acc", "m0")}
+    noise = {k: (get(k, getattr(hp, k)) if getattr(hp, k) is not None else None)
+             for k in ("noise_tau", "noise_acc", "m0")}
     return LagrangianGPHyperparameters(kin, pot, elastic=el, dissipation=d, **noise)

@@ -288,7 +288,10 @@ class LagrangianGPHyperparameters(Module):
     def noise_blocks(self, M0):
         """Per-sample noise ``σ_τ² I + σ_α² M0 M0ᵀ`` (n, N, N) for the prior masses ``M0`` (n, N, N)."""
         N = M0.shape[-1]
-        out = jnp.zeros(M0.shape) if self.noise_tau is None else jnp.broadcast_to(self.noise_tau ** 2 * jnp.eye(N), M0.shape)
+        if self.noise_tau is None:
+            out = jnp.zeros(M0.shape)
+        else:
+            out = jnp.broadcast_to(self.noise_tau ** 2 * jnp.eye(N), M0.shape)
         if self.noise_acc is not None:
             out = out + self.noise_acc ** 2 * jnp.einsum("nij,nkj->nik", M0, M0)
         return out

@@ -228,7 +228,8 @@ class LagrangianGPPosterior:
 
     @property
     def dissipation_kind(self):
-        """The dissipation model's kind: ``None``, ``"viscous"``, ``"viscous_coulomb"``, ``"rayleigh"``, ``"black_box"``."""
+        """The dissipation model's kind: ``None``, ``"viscous"``, ``"viscous_coulomb"``, ``"rayleigh"``,
+        ``"black_box"``."""
         return self.hyperparameters.dissipation_kind
 
 
