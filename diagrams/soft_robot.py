@@ -508,10 +508,10 @@ def report(results: StudyResults):
     figures["step_sim_time_s"] = results.seconds["step_sim"]
     figures["fit_time_s"] = results.seconds["fit"]
     hp = model.hyperparameters
-    figures["fit_noise_tau"] = float(hp["noise_tau"])
-    figures["fit_var_G"] = float(hp["var_G"])
-    for i, w in enumerate(hp["w_G"]):
-        figures[f"fit_len_G{i + 1}"] = float(1.0 / np.sqrt(w))
+    figures["fit_noise_tau"] = float(hp.noise_tau)
+    figures["fit_var_G"] = float(hp.potential.variance)
+    for i, lengthscale in enumerate(np.asarray(hp.potential.lengthscale)):
+        figures[f"fit_len_G{i + 1}"] = float(lengthscale)
     tau_fit = model.inverse_dynamics(train["q"], train["v"], train["vdot"])[0]
     figures["train_torque_rms"] = float(rms(tau_fit - train["tau_true"]))
     # held out: every 10th logged instant of the step response after its first 10 % (exact torque)

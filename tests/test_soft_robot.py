@@ -103,8 +103,8 @@ def test_smooth_fit_sends_the_unexplained_residual_to_the_noise(step_data):
     prior = PCCGalerkinModel(sr.NUM_LINKS, sr.NUM_SEGMENTS)
     model = sr.fit_soft_lgp(train, prior, fit="smooth")
     hp = model.hyperparameters
-    assert np.all(1.0 / np.sqrt(hp["w_G"]) >= 3.0 - 1e-9)
-    assert hp["noise_tau"] > 5 * sr.NOISE
+    assert np.all(np.asarray(hp.potential.lengthscale) >= 3.0 - 1e-9)
+    assert float(hp.noise_tau) > 5 * sr.NOISE
     eig = [np.linalg.eigvalsh(model.mass_matrix(q)).min() for q in step["x_r"][::100, :4]]
     assert min(eig) > 0
     with pytest.raises(ValueError, match="fit"):
