@@ -26,14 +26,11 @@ class FullNLP(Strategy):
     def __init__(self, ocp, solver=None, solver_options=None):
         super().__init__(ocp, solver, solver_options)
         self.program = SparseProgram(ocp, nonlinear_constraints=True)
-        self._u_default = np.clip(np.zeros(ocp.num_inputs), ocp.u_bounds.lower,
-                                  ocp.u_bounds.upper)
 
     def _solve(self, x0, reference, input_reference, guess):
-        ocp, program = self.ocp, self.program
-        N = ocp.horizon
+        program = self.program
         if guess is None:
-            guess = (np.tile(x0, (N + 1, 1)), np.tile(self._u_default, (N, 1)))
+            guess = self.cold_start(x0)
         program.set_initial_state(x0)
         program.set_references(reference, input_reference)
         result = self._solver.Solve(program.prog, program.initial_guess(*guess), self._options)

@@ -33,14 +33,11 @@ class RealTimeIteration(Strategy):
                              f"{initial_iterations}")
         self.initial_iterations = int(initial_iterations)
         self.program = SparseProgram(ocp, conic=self.solver != "osqp")
-        self._u_default = np.clip(np.zeros(ocp.num_inputs), ocp.u_bounds.lower,
-                                  ocp.u_bounds.upper)
 
     def _solve(self, x0, reference, input_reference, guess):
-        ocp, program = self.ocp, self.program
-        N = ocp.horizon
+        program = self.program
         if guess is None:
-            guess = (np.tile(x0, (N + 1, 1)), np.tile(self._u_default, (N, 1)))
+            guess = self.cold_start(x0)
             iterations = self.initial_iterations
         else:
             iterations = 1

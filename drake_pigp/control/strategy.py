@@ -159,6 +159,13 @@ class Strategy(abc.ABC):
                            solve_time=time.perf_counter() - t0, iterations=int(iterations),
                            qp_solves=int(qp_solves), profile=profile)
 
+    def cold_start(self, x0):
+        """The guess without a previous plan: ``x0`` held over the horizon, and the input ``0``
+        projected on the input box."""
+        ocp = self.ocp
+        u = np.clip(np.zeros(ocp.num_inputs), ocp.u_bounds.lower, ocp.u_bounds.upper)
+        return np.tile(x0, (ocp.horizon + 1, 1)), np.tile(u, (ocp.horizon, 1))
+
     @abc.abstractmethod
     def _solve(self, x0, reference, input_reference, guess):
         """``(code, states, inputs, iterations, qp_solves, profile)`` for checked arguments."""
