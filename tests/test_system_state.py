@@ -19,6 +19,7 @@ from pydrake.systems.analysis import MonteCarloSimulation, RandomSimulation, Sim
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import VectorLogSink
 
+from _doubles import VarianceModel
 from drake_pigp.plants import MultibodyModel, make_two_link_plant
 from drake_pigp.systems import AugmentedPDController, LagrangianGPDynamics, MomentumObserver
 
@@ -128,19 +129,6 @@ def test_dynamics_contexts_are_independent_and_hold_their_own_torque(model):
     sim.get_mutable_integrator().set_target_accuracy(1e-8)
     sim.AdvanceTo(0.2)
     np.testing.assert_allclose(interleaved["a"][-1], plant.GetPositionsAndVelocities(plant_ctx), atol=1e-6)
-
-
-class VarianceModel:
-    """The exact two-link with a made-up posterior covariance Σ_τ = (0.1 + q_1²) I."""
-
-    def __init__(self, model):
-        self.num_dof = 2
-        for name in ("mass_matrix", "bias_term", "gravity", "dissipation", "coriolis_matrix",
-                     "forward_dynamics"):
-            setattr(self, name, getattr(model, name))
-
-    def torque_variance(self, q, v, vdot):
-        return (0.1 + q[0] ** 2) * np.eye(2)
 
 
 def _observer_run(obs, context, segments):

@@ -16,6 +16,7 @@ from pydrake.systems.controllers import LinearQuadraticRegulator
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import ConstantVectorSource, Linearize, VectorLogSink
 
+from _doubles import VarianceModel
 from drake_pigp.plants import MultibodyModel, make_two_link_plant
 from drake_pigp.systems import AugmentedPDController, LagrangianGPDynamics, MomentumObserver
 
@@ -348,20 +349,6 @@ def test_observer_feedthrough_and_nonfinite(model):
     np.testing.assert_array_equal(obs.GetOutputPort("tau_ext_estimate").Eval(ctx), r)
     with pytest.raises(ValueError, match="gain"):
         MomentumObserver(model, -1.0)
-
-
-class VarianceModel:
-    """The exact two-link plus a made-up posterior covariance Σ_τ = s(q) I (adaptive-gain test)."""
-
-    def __init__(self, model):
-        self._m = model
-        self.num_dof = 2
-        for name in ("mass_matrix", "bias_term", "gravity", "dissipation", "coriolis_matrix",
-                     "forward_dynamics"):
-            setattr(self, name, getattr(model, name))
-
-    def torque_variance(self, q, v, vdot):
-        return (0.1 + q[0] ** 2) * np.eye(2)
 
 
 class AccelerationVarianceModel(VarianceModel):
