@@ -1,0 +1,254 @@
+"""Projector-based ("natural") PD+ tracking and its uncertainty-adaptive gain.
+
+Source: Evangelisti, Della Santina & Hirche 2024, "Exponentially stable projector-based control of
+Lagrangian systems with Gaussian processes" (arXiv), as implemented in the authors' public
+two-link code (``gevangelisti/lgp_prjctr_ctrl``: ``two_link/tl_main.m`` ``tau_sc_param``,
+``two_link/functions/tau_lgp_nat_pdp.m``, ``tau_lgp_var_nat_pdp.m``; read, not copied).
+
+**Projector-based PD+** (``ProjectorPDController``). With ``e = q - q_d``, ``edot = v - v_d``, the
+model's gravity ``g^(q)`` and dissipation ``d^(q, v)`` (``tau^_f``, the torque the joints lose)::
+
+    tau = M^(q) vdot_d + C^(q, v) v_d
+          + Pi(e, g^(q)) g^(q) - g^(e) - K_p e
+          + Pi(edot, d^(q, v)) d^(q, v) - d^(q, edot) - K_d edot,
+
+    Pi(x, f) = I - H(x^T f) x x^T / (eps + ||x||^2),   eps = 1e-3,
+
+``H`` the Heaviside step with ``H(0) = 1/2`` (the source's ``heaviside_man``). Where ``x^T f <= 0``
+the model's force ``f`` is compensated in full, as in PD+; where ``x^T f > 0`` the plant's own
+force ``-f`` pushes the error back towards zero along ``x``, and the law leaves that component
+(up to ``eps``) in place and compensates only the rest. ``-g^(e)`` and ``-d^(q, edot)`` give
+the error dynamics the arm's own gravity and damping shape as functions of the error ("structure
+preserving"): with an exact model, ``M eddot + C edot + g(e) + d(edot) + K_p e + K_d edot`` plus
+the projected parts, which vanish at ``e = 0`` (continuously: the projected term is
+``H(x^T f) x (x^T f) / (eps + ||x||^2)``, zero on the switching surface), so ``[e, edot] = 0`` is an
+exponentially stable solution. ``C^(q, v) v_d`` as in :class:`AugmentedPDController`
+(polarization of the bias term, or ``control_terms`` of a compiled L-GP).
+
+*Readings taken where the source leaves a choice:* the dissipation compensated is the model's at
+the *measured* velocity, ``d^(q, v)`` (the source's ``hatD(dq) dq``), not at ``v_d`` as the
+augmented PD law's default; the error's damping ``d^(q, edot)`` is evaluated at the measured
+configuration ``q`` (the source's damping depends on velocity only; for a viscous or
+joint-damping model both readings coincide); ``g^(e)`` is the model's gravity at the
+configuration ``q = e`` (as in the source). A model without ``dissipation`` (or
+``use_dissipation=False``) drops both damping terms.
+
+**Uncertainty-adaptive gain** (``adaptive_gain=VarianceAdaptiveGain()``). On top of ``K_p`` and
+``K_d`` the law subtracts ``K(Sigma) e`` and ``K(Sigma) edot`` with the gain (the source's
+``K_vfb``)::
+
+    K(Sigma) = (K_1^-1 + (K_3 (K_2 + Sigma) K_3)^-1)^-1 = K_1 - K_1 (K_3 (K_2 + Sigma) K_3 + K_1)^-1 K_1,
+
+``Sigma`` the model's torque covariance at the current state, ``K_1 = 100 I``, ``K_2 = 0.02 I``
+and ``K_3 = (K_2 (1/k_0 - 1/K_1))^(-1/2)`` so that ``K(0) = k_0 I = I`` and ``K -> K_1`` as
+``Sigma -> oo``. ``Sigma = model.torque_variance(q, v, vdot)`` when the model has it (a compiled
+L-GP, NumPy), else ``model.inverse_dynamics(q, v, vdot)[1]`` (zeros for a parametric model: the
+gain is then ``k_0 I``). The acceleration at which ``Sigma`` is evaluated
+(``variance_at``): ``"desired"`` (default) ``vdot = vdot_d`` -- one covariance per evaluation;
+``"predicted"`` the source's two passes: ``Sigma`` at ``vdot = 0``, the law's torque with that
+gain (the source leaves ``-K_p e`` and the damping terms out of this first torque; we keep the
+whole law), the model's forward dynamics under it, and ``Sigma`` again at that acceleration.
+
+Ports as :class:`AugmentedPDController`: inputs ``"state"`` ``[q; v]``, ``"desired_state"``
+``[q_d; v_d]``, ``"desired_acceleration"`` ``vdot_d``; outputs ``"tau"`` (direct feedthrough from
+all three: a static law) and ``"status"`` ``[nonfinite, count]``. Non-finite inputs follow the
+package's policy (:mod:`drake_pigp.systems._protocol`): the torque is the law at the last finite
+inputs, held in the Context.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.systems.framework import LeafSystem
+
+from ._protocol import NonFinitePolicy, gain_matrix, resolve_model
+
+__all__ = ["ProjectorPDController", "VarianceAdaptiveGain", "projected_compensation"]
+
+EPSILON = 1e-3
+
+
+def projected_compensation(x, force, epsilon=EPSILON):
+    """``(I - H(x^T f) x x^T / (eps + ||x||^2)) f``: the part of ``f`` the projector law compensates.
+
+    ``H`` is the Heaviside step with ``H(0) = 1/2``. ``x`` (N,) the error (``e`` or ``edot``),
+    ``force`` (N,) the model's force along it (gravity or dissipation).
+    """
+    x, force = np.asarray(x), np.asarray(force)
+    s = float(x @ force)
+    h = 1.0 if s > 0.0 else (0.0 if s < 0.0 else 0.5)
+    return force - (h * s / (epsilon + float(x @ x))) * x
+
+
+class VarianceAdaptiveGain:
+    """``K(Sigma) = (K_1^-1 + (K_3 (K_2 + Sigma) K_3)^-1)^-1`` (module docstring), NumPy.
+
+    Args:
+      k1: the gain's limit as ``Sigma -> oo`` (scalar or (N, N); default 100).
+      k2: the covariance offset ``K_2`` (default 0.02).
+      k0: the gain at ``Sigma = 0`` (scalar, default 1); sets ``K_3 = (K_2 (1/k0 - 1/K_1))^(-1/2)``.
+      num_dof: N.
+    """
+
+    def __init__(self, num_dof, k1=100.0, k2=0.02, k0=1.0):
+        n = int(num_dof)
+        self.num_dof = n
+        self.k1 = gain_matrix(k1, n, "k1")
+        self.k2 = gain_matrix(k2, n, "k2")
+        k0 = float(k0)
+        k1_min = float(np.linalg.eigvalsh(self.k1).min())
+        if not 0.0 < k0 < k1_min:
+            raise ValueError(f"k0: expected 0 < k0 < the smallest eigenvalue of k1 ({k1_min}), found {k0}")
+        self.k0 = k0
+        # K_3 = (K_2 (1/k0 I - K_1^-1))^(-1/2), for diagonal (commuting) K_1, K_2; general: via eig.
+        m = self.k2 @ (np.eye(n) / k0 - np.linalg.inv(self.k1))
+        w, U = np.linalg.eig(m)
+        if np.any(np.abs(w.imag) > 1e-12) or np.any(w.real <= 0):
+            raise ValueError("k1, k2: expected K_2 (1/k0 - K_1^-1) with positive real eigenvalues")
+        self.k3 = np.real(U @ np.diag(w.real ** -0.5) @ np.linalg.inv(U))
+
+    def gain(self, cov):
+        """``K(Sigma)`` (N, N) for the torque covariance ``cov`` (N, N)."""
+        return self.apply(cov, np.eye(self.num_dof))
+
+    def apply(self, cov, x):
+        """``K(Sigma) x`` as ``K_1 x - K_1 (K_3 (K_2 + Sigma) K_3 + K_1)^-1 K_1 x`` (one solve)."""
+        k1, k3 = self.k1, self.k3
+        a = k3 @ (self.k2 + np.asarray(cov)) @ k3 + k1
+        return k1 @ x - k1 @ np.linalg.solve(a, k1 @ x)
+
+
+class ProjectorPDController(LeafSystem):
+    """Projector-based PD+ tracking law, optionally with the variance-adaptive gain (module docstring).
+
+    Args:
+      model: a model with ``mass_matrix``, ``bias_term``, ``gravity`` (optionally ``dissipation``,
+        ``torque_variance``, ``compile``), e.g. ``LagrangianGP`` or ``MultibodyModel``.
+      kp, kd: gains, scalars, (N,) diagonals or (N, N) matrices (kept as (N, N) ``kp``, ``kd``).
+      epsilon: the projector's regularisation ``eps`` (default 1e-3).
+      use_dissipation: use ``model.dissipation`` when the model has it (default True).
+      adaptive_gain: None (projector PD+) or a :class:`VarianceAdaptiveGain` (or True for the
+        default one) added to ``K_p`` and ``K_d``.
+      variance_at: ``"desired"`` or ``"predicted"``: the acceleration of the covariance.
+
+    Context: the last finite inputs and ``nonfinite_count`` (the non-finite-input policy).
+    """
+
+    def __init__(self, model, kp, kd, *, epsilon=EPSILON, use_dissipation=True, adaptive_gain=None,
+                 variance_at="desired"):
+        super().__init__()
+        self._evaluator, n = resolve_model(model)
+        self.model = model
+        self._n = n
+        self.kp = gain_matrix(kp, n, "kp")
+        self.kd = gain_matrix(kd, n, "kd")
+        epsilon = float(epsilon)
+        if not (np.isfinite(epsilon) and epsilon > 0):
+            raise ValueError(f"epsilon: expected a finite number > 0, found {epsilon}")
+        self.epsilon = epsilon
+        if adaptive_gain is True:
+            adaptive_gain = VarianceAdaptiveGain(n)
+        if adaptive_gain is not None and not isinstance(adaptive_gain, VarianceAdaptiveGain):
+            raise TypeError(f"adaptive_gain: expected None, True or a VarianceAdaptiveGain, "
+                            f"found {type(adaptive_gain).__name__}")
+        if adaptive_gain is not None and adaptive_gain.num_dof != n:
+            raise ValueError(f"adaptive_gain: expected num_dof {n}, found {adaptive_gain.num_dof}")
+        self.adaptive_gain = adaptive_gain
+        if variance_at not in ("desired", "predicted"):
+            raise ValueError(f"variance_at: expected 'desired' or 'predicted', found {variance_at!r}")
+        self.variance_at = variance_at
+        self.use_dissipation = bool(use_dissipation)
+        self._dissipation = getattr(self._evaluator, "dissipation", None) if use_dissipation else None
+        self._control_terms = getattr(self._evaluator, "control_terms", None)
+        self._terms = getattr(self._evaluator, "dynamics_terms", None)
+        self._covariance = None
+        if adaptive_gain is not None:
+            ev = self._evaluator
+            if callable(getattr(ev, "torque_variance", None)):
+                self._covariance = ev.torque_variance
+            elif callable(getattr(ev, "inverse_dynamics", None)):
+                self._covariance = lambda q, v, a: ev.inverse_dynamics(q, v, a)[1]
+            else:
+                raise TypeError(f"adaptive_gain: {type(model).__name__} has neither torque_variance "
+                                "nor inverse_dynamics (the torque covariance)")
+            if variance_at == "predicted" and not callable(getattr(ev, "forward_dynamics", None)):
+                raise TypeError(f"variance_at='predicted': {type(model).__name__} has no forward_dynamics")
+
+        self._state_port = self.DeclareVectorInputPort("state", 2 * n)
+        self._desired_port = self.DeclareVectorInputPort("desired_state", 2 * n)
+        self._accel_port = self.DeclareVectorInputPort("desired_acceleration", n)
+        self._policy = NonFinitePolicy(self, [self._state_port, self._desired_port, self._accel_port])
+        self._tau = self._policy.hold_law("tau", n, self.control_law)
+        self.DeclareVectorOutputPort("tau", n, self._calc_tau, prerequisites_of_calc=self._tau.tickets)
+        self._policy.declare_status_port()
+
+    @property
+    def num_dof(self):
+        return self._n
+
+    def nonfinite_count(self, context):
+        """The steps with a non-finite input (or model torque) so far in this system's ``context``."""
+        return self._policy.count(context)
+
+    def _model_terms(self, q, v, v_d):
+        """``(M^(q), C^(q, v) v_d, g^(q))``."""
+        ev = self._evaluator
+        if self._control_terms is not None:
+            return self._control_terms(q, v, v_d)
+        if self._terms is not None:
+            M, b_plus, g = self._terms(q, v + v_d)
+            return M, 0.25 * (b_plus - ev.bias_term(q, v - v_d)), g
+        c_v_d = 0.25 * (ev.bias_term(q, v + v_d) - ev.bias_term(q, v - v_d))
+        return ev.mass_matrix(q), c_v_d, ev.gravity(q)
+
+    def feedback_terms(self, x, x_d, vdot_d):
+        """The law's pieces as a dict: ``feedforward`` (``M^ vdot_d + C^ v_d``), ``gravity``
+        (``Pi g^(q) - g^(e)``), ``damping`` (``Pi d^(q, v) - d^(q, edot)``, zeros without a
+        dissipation), ``pd`` (``-K_p e - K_d edot``) and the model's ``M`` (for the predicted
+        acceleration)."""
+        n, ev, eps = self._n, self._evaluator, self.epsilon
+        q, v = x[:n], x[n:]
+        q_d, v_d = x_d[:n], x_d[n:]
+        e, de = q - q_d, v - v_d
+        M, c_v_d, g = self._model_terms(q, v, v_d)
+        terms = {"M": M, "feedforward": M @ vdot_d + c_v_d,
+                 "gravity": projected_compensation(e, g, eps) - ev.gravity(e),
+                 "pd": -self.kp @ e - self.kd @ de, "g": g}
+        if self._dissipation is not None:
+            d = self._dissipation(q, v)
+            terms["damping"] = projected_compensation(de, d, eps) - self._dissipation(q, de)
+            terms["d"] = d
+        else:
+            terms["damping"] = np.zeros(n)
+            terms["d"] = np.zeros(n)
+        return terms
+
+    def torque_covariance(self, x, x_d, vdot_d, terms=None):
+        """``Sigma``: the model's torque covariance at the state and the chosen acceleration
+        (``terms``: :meth:`feedback_terms` at these inputs, when already computed)."""
+        n = self._n
+        q, v = x[:n], x[n:]
+        if self.variance_at == "desired":
+            return self._covariance(q, v, vdot_d)
+        t = self.feedback_terms(x, x_d, vdot_d) if terms is None else terms
+        e, de = q - x_d[:n], v - x_d[n:]
+        cov0 = self._covariance(q, v, np.zeros(n))
+        tau0 = self._law_from_terms(t, cov0, e, de)
+        vdot = self._evaluator.forward_dynamics(q, v, tau0)
+        return self._covariance(q, v, vdot)
+
+    def _law_from_terms(self, t, cov, e, de):
+        tau = t["feedforward"] + t["gravity"] + t["damping"] + t["pd"]
+        if cov is not None:
+            tau = tau - self.adaptive_gain.apply(cov, np.stack([e, de], axis=1)).sum(axis=1)
+        return tau
+
+    def control_law(self, x, x_d, vdot_d):
+        """The torque ``tau`` (N,) for state ``x``, desired state ``x_d`` and acceleration ``vdot_d``."""
+        n = self._n
+        t = self.feedback_terms(x, x_d, vdot_d)
+        cov = None if self.adaptive_gain is None else self.torque_covariance(x, x_d, vdot_d, t)
+        return self._law_from_terms(t, cov, x[:n] - x_d[:n], x[n:] - x_d[n:])
+
+    def _calc_tau(self, context, output):
+        output.SetFromVector(self._tau.value(context))
