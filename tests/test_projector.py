@@ -257,3 +257,33 @@ def test_exact_model_started_on_the_reference_stays_on_it(model):
     ctrl = ProjectorPDController(model, 10.0, 10.0)
     t, norm = _closed_loop(ctrl, np.array([0.0, 0.0, np.pi / 2, np.pi / 2]), 4.0, accuracy=1e-8)
     assert norm.max() < 1e-6
+
+
+def test_sample_and_hold_gain_lives_in_the_context(model):
+    # gain_update_period: K(Sigma) is sampled by a periodic event into the Context; the torque is
+    # the law with that held gain, and equals the continuous law right after an update.
+    fake = _ConstantCovarianceModel(model, 0.05)
+    ctrl = ProjectorPDController(fake, 10.0, 10.0, adaptive_gain=True, gain_update_period=0.01)
+    ctx = ctrl.CreateDefaultContext()
+    x, x_d, a = np.r_[0.3, -0.2, 0.5, 1.1], np.r_[0.1, 0.4, -0.3, 0.2], np.r_[0.7, -1.2]
+    for port, value in (("state", x), ("desired_state", x_d), ("desired_acceleration", a)):
+        ctrl.GetInputPort(port).FixValue(ctx, value)
+    # before any update the gain is K(0) = I
+    np.testing.assert_allclose(ctrl.GetOutputPort("gain").Eval(ctx), np.eye(2).reshape(-1), atol=1e-13)
+    ctrl.ExecuteForcedEvents(ctx)  # the policy's event: the inputs are latched
+    np.testing.assert_allclose(ctrl.GetOutputPort("tau").Eval(ctx), ctrl.control_law(x, x_d, a, gain=1.0),
+                               atol=1e-10)
+    # the periodic update (its first at t = 0, under a Simulator): the gain becomes K(0.05 I)
+    Simulator(ctrl, ctx).AdvanceTo(0.005)
+    np.testing.assert_allclose(ctrl.GetOutputPort("gain").Eval(ctx), _scalar_gain(0.05) * np.eye(2).reshape(-1),
+                               rtol=1e-12)
+    np.testing.assert_allclose(ctrl.GetOutputPort("tau").Eval(ctx), ctrl.control_law(x, x_d, a), atol=1e-9)
+    with pytest.raises(ValueError, match="gain_update_period"):
+        ProjectorPDController(model, 1.0, 1.0, gain_update_period=0.01)
+    # a closed loop with the held gain tracks like the continuous one (exact model: K = I throughout)
+    held = ProjectorPDController(model, 10.0, 10.0, adaptive_gain=True, gain_update_period=0.01)
+    cont = ProjectorPDController(model, 10.0, 10.0, adaptive_gain=True)
+    x0 = np.array([np.pi / 4, np.pi / 4, 0.0, 0.0])
+    t1, n1 = _closed_loop(held, x0, 3.0)
+    t2, n2 = _closed_loop(cont, x0, 3.0)
+    assert abs(np.interp(3.0, t1, n1) - np.interp(3.0, t2, n2)) < 1e-4 * n1[0]

@@ -49,6 +49,16 @@ gain is then ``k_0 I``). The acceleration at which ``Sigma`` is evaluated
 gain (the source leaves ``-K_p e`` and the damping terms out of this first torque; we keep the
 whole law), the model's forward dynamics under it, and ``Sigma`` again at that acceleration.
 
+*When the gain is computed* (``gain_update_period``): None (default) evaluates ``K(Sigma)`` in
+every evaluation of the law, as the source (a static law, one covariance per evaluation); a
+period ``T`` in s samples it every ``T`` and holds it (a discrete-state group ``"adaptive_gain"``,
+``vec(K)``, written by a periodic event from the inputs, ``K(0) = k_0 I`` before the first one;
+an update whose inputs are non-finite is skipped), so the covariance costs one evaluation per
+``T`` instead of one per integrator stage. The torque is then
+``tau = law(inputs) - K_held (e + edot)``, the first part held by the non-finite-input policy
+as before, ``e`` and ``edot`` from the same (live or held) inputs. The ``"gain"`` output port
+(N*N, ``vec(K)``, row-major) reads the gain in use.
+
 Ports as :class:`AugmentedPDController`: inputs ``"state"`` ``[q; v]``, ``"desired_state"``
 ``[q_d; v_d]``, ``"desired_acceleration"`` ``vdot_d``; outputs ``"tau"`` (direct feedthrough from
 all three: a static law) and ``"status"`` ``[nonfinite, count]``. Non-finite inputs follow the
@@ -59,9 +69,9 @@ inputs, held in the Context.
 from __future__ import annotations
 
 import numpy as np
-from pydrake.systems.framework import LeafSystem
+from pydrake.systems.framework import EventStatus, LeafSystem
 
-from ._protocol import NonFinitePolicy, gain_matrix, resolve_model
+from ._protocol import NonFinitePolicy, all_finite, gain_matrix, resolve_model
 
 __all__ = ["ProjectorPDController", "VarianceAdaptiveGain", "projected_compensation"]
 
@@ -130,12 +140,14 @@ class ProjectorPDController(LeafSystem):
       adaptive_gain: None (projector PD+) or a :class:`VarianceAdaptiveGain` (or True for the
         default one) added to ``K_p`` and ``K_d``.
       variance_at: ``"desired"`` or ``"predicted"``: the acceleration of the covariance.
+      gain_update_period: None (the gain evaluated with the law) or the sample-and-hold period (s).
 
-    Context: the last finite inputs and ``nonfinite_count`` (the non-finite-input policy).
+    Context: the last finite inputs and ``nonfinite_count`` (the non-finite-input policy); with
+    ``gain_update_period``, ``"adaptive_gain"`` (``vec(K)``, written by the periodic update).
     """
 
     def __init__(self, model, kp, kd, *, epsilon=EPSILON, use_dissipation=True, adaptive_gain=None,
-                 variance_at="desired"):
+                 variance_at="desired", gain_update_period=None):
         super().__init__()
         self._evaluator, n = resolve_model(model)
         self.model = model
@@ -174,12 +186,33 @@ class ProjectorPDController(LeafSystem):
             if variance_at == "predicted" and not callable(getattr(ev, "forward_dynamics", None)):
                 raise TypeError(f"variance_at='predicted': {type(model).__name__} has no forward_dynamics")
 
+        if gain_update_period is not None:
+            gain_update_period = float(gain_update_period)
+            if adaptive_gain is None:
+                raise ValueError("gain_update_period: only with an adaptive_gain")
+            if not (np.isfinite(gain_update_period) and gain_update_period > 0):
+                raise ValueError(f"gain_update_period: expected a period > 0 s, found {gain_update_period}")
+        self.gain_update_period = gain_update_period
+
         self._state_port = self.DeclareVectorInputPort("state", 2 * n)
         self._desired_port = self.DeclareVectorInputPort("desired_state", 2 * n)
         self._accel_port = self.DeclareVectorInputPort("desired_acceleration", n)
         self._policy = NonFinitePolicy(self, [self._state_port, self._desired_port, self._accel_port])
-        self._tau = self._policy.hold_law("tau", n, self.control_law)
-        self.DeclareVectorOutputPort("tau", n, self._calc_tau, prerequisites_of_calc=self._tau.tickets)
+        self._gain_index = None
+        if gain_update_period is None:
+            self._tau = self._policy.hold_law("tau", n, self.control_law)
+            tau_tickets = self._tau.tickets
+        else:  # the static part held by the policy; K_held (e + edot) from the Context's gain
+            self._gain_index = self.DeclareDiscreteState(adaptive_gain.gain(np.zeros((n, n))).reshape(-1))
+            self.DeclarePeriodicDiscreteUpdateEvent(gain_update_period, 0.0, self._update_gain)
+            self._tau = self._policy.hold_law("tau", n, lambda x, x_d, a: self.control_law(x, x_d, a, gain=0.0))
+            tau_tickets = (self._tau.tickets | self._policy.input_tickets()
+                           | {self.discrete_state_ticket(self._gain_index)})
+        self.DeclareVectorOutputPort("tau", n, self._calc_tau, prerequisites_of_calc=tau_tickets)
+        if adaptive_gain is not None:
+            self.DeclareVectorOutputPort("gain", n * n, self._calc_gain, prerequisites_of_calc=(
+                {self.discrete_state_ticket(self._gain_index)} if self._gain_index is not None
+                else self._policy.input_tickets()))
         self._policy.declare_status_port()
 
     @property
@@ -240,15 +273,57 @@ class ProjectorPDController(LeafSystem):
     def _law_from_terms(self, t, cov, e, de):
         tau = t["feedforward"] + t["gravity"] + t["damping"] + t["pd"]
         if cov is not None:
-            tau = tau - self.adaptive_gain.apply(cov, np.stack([e, de], axis=1)).sum(axis=1)
+            tau = tau - self.adaptive_gain.apply(cov, e + de)
         return tau
 
-    def control_law(self, x, x_d, vdot_d):
-        """The torque ``tau`` (N,) for state ``x``, desired state ``x_d`` and acceleration ``vdot_d``."""
+    def adaptive_gain_now(self, x, x_d, vdot_d, terms=None):
+        """``K(Sigma)`` (N, N) at these inputs (``None`` without an adaptive gain)."""
+        if self.adaptive_gain is None:
+            return None
+        return self.adaptive_gain.gain(self.torque_covariance(x, x_d, vdot_d, terms))
+
+    def control_law(self, x, x_d, vdot_d, gain=None):
+        """The torque ``tau`` (N,) for state ``x``, desired state ``x_d`` and acceleration ``vdot_d``.
+
+        ``gain``: the adaptive gain ``K`` to use ((N, N) or a scalar; e.g. the held one a
+        ``gain_update_period`` system used, read on its ``"gain"`` port); None: ``K(Sigma)`` now.
+        """
         n = self._n
         t = self.feedback_terms(x, x_d, vdot_d)
+        e, de = x[:n] - x_d[:n], x[n:] - x_d[n:]
+        if self.adaptive_gain is not None and gain is not None:
+            return self._law_from_terms(t, None, e, de) - np.asarray(gain) @ (e + de) if np.ndim(gain) \
+                else self._law_from_terms(t, None, e, de) - float(gain) * (e + de)
         cov = None if self.adaptive_gain is None else self.torque_covariance(x, x_d, vdot_d, t)
-        return self._law_from_terms(t, cov, x[:n] - x_d[:n], x[n:] - x_d[n:])
+        return self._law_from_terms(t, cov, e, de)
+
+    def _held_gain(self, context):
+        n = self._n
+        return context.get_discrete_state(self._gain_index).CopyToVector().reshape(n, n)
+
+    def _update_gain(self, context, discrete_state):
+        inputs = [p.Eval(context) for p in self._policy.inputs_ports]
+        if not all_finite(*inputs):  # the non-finite-input policy: the gain holds
+            return EventStatus.DidNothing()
+        gain = self.adaptive_gain_now(*inputs)
+        if not all_finite(gain):
+            return EventStatus.DidNothing()
+        discrete_state.get_mutable_vector(self._gain_index).SetFromVector(gain.reshape(-1))
+        return EventStatus.Succeeded()
 
     def _calc_tau(self, context, output):
-        output.SetFromVector(self._tau.value(context))
+        tau = self._tau.value(context)
+        if self._gain_index is not None:
+            x, x_d, _ = self._policy.inputs(context)
+            n = self._n
+            tau = tau - self._held_gain(context) @ (x[:n] - x_d[:n] + x[n:] - x_d[n:])
+        output.SetFromVector(tau)
+
+    def _calc_gain(self, context, output):
+        if self._gain_index is not None:
+            output.SetFromVector(self._held_gain(context).reshape(-1))
+            return
+        gain = self.adaptive_gain_now(*self._policy.inputs(context))  # live, or the held inputs
+        if not all_finite(gain):
+            gain = self.adaptive_gain.gain(np.zeros((self._n, self._n)))
+        output.SetFromVector(gain.reshape(-1))
