@@ -8,7 +8,9 @@ Seed ``001_4e261a0bf7300cac.txt``: the augmented PD law (PD+, ``AugmentedPDContr
 with ``K_p = K_d = 10 I`` tracks ``q_d(t) = pi/2 sin t`` on both joints from
 ``x0 = [pi/4, pi/4, 0, 0]`` for 20 s. The authors' study (issue 17) adds the projector-based PD+
 (``ProjectorPDController``) and its variance-adaptive variant (``adaptive_gain``, the gain
-``K(Sigma)`` on top of the same ``K_p = K_d = 10 I``, ``Sigma`` at the desired acceleration);
+``K(Sigma)`` on top of the same ``K_p = K_d = 10 I``, ``Sigma`` the L-GP's torque covariance at the
+desired acceleration, sampled every ``GAIN_UPDATE_PERIOD`` = 10 ms and held; ``gain_mean_natvar_lgp``,
+``gain_max_natvar_lgp``: the time mean and the maximum of its diagonal entries for ``t >= 10 s``);
 every controller uses the same gains and the same L-GP fit. The closed loops (``RUNS``):
 ``parametric``/``lgp``/``exact`` (PD+ with each model, today's keys; ``pdp_param``, ``pdp_lgp``,
 ``exact`` in the comparison table), ``nat_param``, ``nat_lgp`` (projector PD+), ``natvar_lgp``
@@ -78,6 +80,7 @@ SIGMA_ALPHA = np.pi / 180
 DATA_HORIZON = 4 * np.pi
 PRIOR = dict(masses=(1.5, 0.5), lengths=(1.5, 0.5), damping=(0.5, 1.5))
 METRIC_START = 10.0
+GAIN_UPDATE_PERIOD = 0.01  # s: the variance-adaptive gain K(Sigma) is sampled at 100 Hz and held
 BOUND_DELTA = 0.05  # failure probability of the uniform error bound
 BOUND_GRID = 200  # reference points (one period) the bound is evaluated on = its covering number
 # closed loop -> (controller, model); the first three are today's runs (PD+ with each model)
@@ -130,7 +133,8 @@ def make_controller(kind, model):
     if kind == "nat":
         return ProjectorPDController(model, KP, KD)
     if kind == "natvar":
-        return ProjectorPDController(model, KP, KD, adaptive_gain=True, variance_at="desired")
+        return ProjectorPDController(model, KP, KD, adaptive_gain=True, variance_at="desired",
+                                     gain_update_period=GAIN_UPDATE_PERIOD)
     raise ValueError(f"kind: expected 'pdp', 'nat' or 'natvar', found {kind!r}")
 
 
@@ -161,6 +165,10 @@ def closed_loop(model, duration, *, controller="pdp", meshcat=None, accuracy=1e-
     builder.Connect(ctrl.GetOutputPort("tau"), plant.get_actuation_input_port())
     x_log = builder.AddSystem(VectorLogSink(4))  # publish_period 0: every integrator step
     builder.Connect(plant.get_state_output_port(), x_log.get_input_port())
+    gain_log = None
+    if ctrl.HasOutputPort("gain") and getattr(ctrl, "gain_update_period", None) is not None:
+        gain_log = builder.AddSystem(VectorLogSink(4))  # the held K(Sigma), for the torque afterwards
+        builder.Connect(ctrl.GetOutputPort("gain"), gain_log.get_input_port())
     if meshcat is not None:
         from pydrake.geometry import MeshcatVisualizer
 
@@ -184,12 +192,18 @@ def closed_loop(model, duration, *, controller="pdp", meshcat=None, accuracy=1e-
     log = x_log.FindLog(context)
     t, x = log.sample_times().copy(), log.data().copy()
     q_d, v_d, vdot_d = reference(t)
-    tau = np.stack([ctrl.control_law(x[:, k], np.r_[q_d[k], v_d[k]], vdot_d[k])
+    gains = [None] * t.size
+    if gain_log is not None:
+        g_log = gain_log.FindLog(context)
+        gains = [np.interp(t, g_log.sample_times(), row) for row in g_log.data()]
+        gains = [np.array([row[k] for row in gains]).reshape(2, 2) for k in range(t.size)]
+    tau = np.stack([ctrl.control_law(x[:, k], np.r_[q_d[k], v_d[k]], vdot_d[k], *([gains[k]] if gain_log else []))
                     for k in range(t.size)], axis=1)
     return {"t": t, "x": x, "tau": tau, "wall": wall, "cpu": cpu,
             "steps": integrator.get_num_steps_taken(),
             "derivative_evaluations": integrator.get_num_derivative_evaluations(),
-            "nonfinite": ctrl.nonfinite_count(ctrl.GetMyContextFromRoot(context))}
+            "nonfinite": ctrl.nonfinite_count(ctrl.GetMyContextFromRoot(context)),
+            "gain": None if gain_log is None else np.stack([g.reshape(-1) for g in gains], axis=1)}
 
 
 def collect_data(true_model, prior_model, rng):
@@ -472,6 +486,12 @@ def report(results):
             figures[f"{name}_{c}"] = value
         if c != "exact":  # tau_max_exact keeps today's whole-run meaning
             figures[f"tau_max_{c}"] = m["tau_max_ss"]
+    gain, t_nv = runs["natvar_lgp"]["gain"], runs["natvar_lgp"]["t"]
+    if gain is not None:
+        late = t_nv >= metrics["natvar_lgp"]["metric_start"]
+        diag = gain[[0, 3]][:, late]
+        figures["gain_mean_natvar_lgp"] = float(np.trapezoid(diag.mean(axis=0), t_nv[late]) / (t_nv[late][-1] - t_nv[late][0]))
+        figures["gain_max_natvar_lgp"] = float(diag.max())
     bound = tracking_bound(results["lgp"], results["prior_model"], results["true_model"], runs["lgp"])
     metrics["bound"] = bound
     figures["bound_delta"] = BOUND_DELTA
