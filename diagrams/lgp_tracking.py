@@ -91,14 +91,14 @@ COMPARISON = {"pdp_param": "parametric", "pdp_lgp": "lgp", "nat_param": "nat_par
               "nat_lgp": "nat_lgp", "natvar_lgp": "natvar_lgp", "exact": "exact"}
 
 
-def reference(t):
-    """``(q_d, v_d, vdot_d)`` of ``q_d = pi/2 sin t`` on both joints; ``t`` scalar or (m,)."""
+def reference(t, omega=1.0):
+    """``(q_d, v_d, vdot_d)`` of ``q_d = pi/2 sin(omega t)`` on both joints; ``t`` scalar or (m,)."""
     t = np.asarray(t, dtype=float)
-    s, c = np.sin(t)[..., None] * np.ones(2), np.cos(t)[..., None] * np.ones(2)
-    return AMPLITUDE * s, AMPLITUDE * c, -AMPLITUDE * s
+    s, c = np.sin(omega * t)[..., None] * np.ones(2), np.cos(omega * t)[..., None] * np.ones(2)
+    return AMPLITUDE * s, AMPLITUDE * omega * c, -AMPLITUDE * omega ** 2 * s
 
 
-def _sine_reference_system():
+def _sine_reference_system(omega=1.0):
     from pydrake.systems.framework import LeafSystem
 
     class SineReference(LeafSystem):
@@ -112,13 +112,11 @@ def _sine_reference_system():
                                          prerequisites_of_calc={self.time_ticket()})
 
         def _state(self, context, out):
-            t = context.get_time()
-            a, b = AMPLITUDE * np.sin(t), AMPLITUDE * np.cos(t)
-            out.SetFromVector(np.array([a, a, b, b]))
+            q_d, v_d, _ = reference(context.get_time(), omega)
+            out.SetFromVector(np.r_[q_d, v_d])
 
         def _accel(self, context, out):
-            a = -AMPLITUDE * np.sin(context.get_time())
-            out.SetFromVector(np.array([a, a]))
+            out.SetFromVector(reference(context.get_time(), omega)[2])
 
     return SineReference()
 
@@ -138,7 +136,7 @@ def make_controller(kind, model):
     raise ValueError(f"kind: expected 'pdp', 'nat' or 'natvar', found {kind!r}")
 
 
-def closed_loop(model, duration, *, controller="pdp", meshcat=None, accuracy=1e-4):
+def closed_loop(model, duration, *, controller="pdp", meshcat=None, accuracy=1e-4, omega=1.0, x0=X0):
     """Simulate the ``controller`` loop (:func:`make_controller`) with ``model`` on the true plant.
 
     The state is logged at every integrator step (so logging forces no extra step boundaries);
@@ -158,7 +156,7 @@ def closed_loop(model, duration, *, controller="pdp", meshcat=None, accuracy=1e-
     plant = make_two_link_plant(builder=builder) if meshcat is not None else \
         builder.AddSystem(make_two_link_plant())
     ctrl = builder.AddSystem(make_controller(controller, model))
-    ref = builder.AddSystem(_sine_reference_system())
+    ref = builder.AddSystem(_sine_reference_system(omega))
     builder.Connect(plant.get_state_output_port(), ctrl.GetInputPort("state"))
     builder.Connect(ref.GetOutputPort("desired_state"), ctrl.GetInputPort("desired_state"))
     builder.Connect(ref.GetOutputPort("desired_acceleration"), ctrl.GetInputPort("desired_acceleration"))
@@ -177,7 +175,7 @@ def closed_loop(model, duration, *, controller="pdp", meshcat=None, accuracy=1e-
 
     simulator = Simulator(diagram)
     context = simulator.get_mutable_context()
-    plant.SetPositionsAndVelocities(plant.GetMyMutableContextFromRoot(context), X0)
+    plant.SetPositionsAndVelocities(plant.GetMyMutableContextFromRoot(context), np.asarray(x0, dtype=float))
     integrator = simulator.get_mutable_integrator()
     integrator.set_target_accuracy(accuracy)
     simulator.Initialize()
@@ -191,7 +189,7 @@ def closed_loop(model, duration, *, controller="pdp", meshcat=None, accuracy=1e-
         meshcat.PublishRecording()
     log = x_log.FindLog(context)
     t, x = log.sample_times().copy(), log.data().copy()
-    q_d, v_d, vdot_d = reference(t)
+    q_d, v_d, vdot_d = reference(t, omega)
     gains = [None] * t.size
     if gain_log is not None:
         g_log = gain_log.FindLog(context)
@@ -199,7 +197,7 @@ def closed_loop(model, duration, *, controller="pdp", meshcat=None, accuracy=1e-
         gains = [np.array([row[k] for row in gains]).reshape(2, 2) for k in range(t.size)]
     tau = np.stack([ctrl.control_law(x[:, k], np.r_[q_d[k], v_d[k]], vdot_d[k], *([gains[k]] if gain_log else []))
                     for k in range(t.size)], axis=1)
-    return {"t": t, "x": x, "tau": tau, "wall": wall, "cpu": cpu,
+    return {"t": t, "x": x, "tau": tau, "wall": wall, "cpu": cpu, "omega": float(omega),
             "steps": integrator.get_num_steps_taken(),
             "derivative_evaluations": integrator.get_num_derivative_evaluations(),
             "nonfinite": ctrl.nonfinite_count(ctrl.GetMyContextFromRoot(context)),
@@ -247,13 +245,13 @@ def model_errors(model, true_model, num=200):
     }
 
 
-def tracking_metrics(run):
-    """``||[e, edot]||`` over time; L2 (time RMS) and max for ``t >= 10 s`` (or the second half)."""
+def tracking_metrics(run, metric_start=METRIC_START):
+    """``||[e, edot]||`` over time; L2 (time RMS) and max for ``t >= metric_start`` (or the second half)."""
     t, x = run["t"], run["x"]
-    q_d, v_d, _ = reference(t)
+    q_d, v_d, _ = reference(t, run.get("omega", 1.0))
     err = np.vstack([x[:2] - q_d.T, x[2:] - v_d.T])
     norm = np.linalg.norm(err, axis=0)
-    late = t >= min(METRIC_START, 0.5 * t[-1])
+    late = t >= min(metric_start, 0.5 * t[-1])
     tau_norm = np.linalg.norm(run["tau"], axis=0)
     e_norm, de_norm = np.linalg.norm(err[:2], axis=0), np.linalg.norm(err[2:], axis=0)
     tl, span = t[late], t[late][-1] - t[late][0]
