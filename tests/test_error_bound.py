@@ -34,8 +34,8 @@ def test_arguments_are_checked():
         tracking_error_bound(1.0, -np.eye(2), np.eye(2), 1.0, 2.0, 0.0)
     with pytest.raises(ValueError, match="mass_min"):
         tracking_error_bound(1.0, np.eye(2), np.eye(2), 3.0, 2.0, 0.0)
-    with pytest.raises(ValueError, match="theta"):
-        tracking_error_bound(1.0, np.eye(2), np.eye(2), 1.0, 2.0, 0.0, theta=1.0)
+    with pytest.raises(ValueError, match="coriolis_bound"):
+        tracking_error_bound(1.0, np.eye(2), np.eye(2), 1.0, 2.0, -1.0)
 
 
 def test_helpers_against_the_two_link_closed_form():
@@ -83,4 +83,5 @@ def test_two_link_under_a_bounded_torque_error_stays_inside_the_envelope():
         envelope = bound.envelope(t, z[0])
         assert np.all(z <= envelope), (w, np.max(z / envelope))
         assert z[t >= 6].max() <= bound.ultimate
+        assert envelope[-1] >= bound.ultimate * (1 - 1e-12)  # the envelope's θ < 1 stay above the limit
         assert z[t >= 6].max() > 1e-3  # the disturbance is felt: the test is not trivially met

@@ -84,29 +84,39 @@ def uniform_error_bound(cov, delta: float, covering_number: float, d: float = 0.
 class TrackingErrorBound:
     """The result of :func:`tracking_error_bound`: the ultimate bound and the envelope over time.
 
-    Attributes: ``ultimate`` (the bound on ``limsup ‖[e, ė]‖``), ``radius`` ``μ`` (outside it ``V``
-    decays), ``c`` (the Lyapunov cross weight chosen), ``alpha_1``, ``alpha_2`` (``α₁‖z‖² ≤ V ≤
-    α₂‖z‖²``), ``lambda_q`` (``λ_min(Q)``), ``rate`` ``γ`` of ``V`` outside the ball, ``theta``.
+    Attributes: ``ultimate`` (the bound on ``limsup ‖[e, ė]‖``, the ``θ → 1`` limit), ``c`` (the
+    Lyapunov cross weight chosen), ``alpha_1``, ``alpha_2`` (``α₁‖z‖² ≤ V ≤ α₂‖z‖²``),
+    ``lambda_q`` (``λ_min(Q)``), ``delta_tau`` (``Δ̄``).
     """
 
-    def __init__(self, *, ultimate, radius, c, alpha_1, alpha_2, lambda_q, rate, theta, delta_tau):
-        self.ultimate, self.radius, self.c = float(ultimate), float(radius), float(c)
+    THETAS = np.linspace(0.02, 0.98, 49)
+
+    def __init__(self, *, ultimate, c, alpha_1, alpha_2, lambda_q, delta_tau):
+        self.ultimate, self.c = float(ultimate), float(c)
         self.alpha_1, self.alpha_2, self.lambda_q = float(alpha_1), float(alpha_2), float(lambda_q)
-        self.rate, self.theta, self.delta_tau = float(rate), float(theta), float(delta_tau)
+        self.delta_tau = float(delta_tau)
+
+    def radius(self, theta):
+        """``μ(θ) = sqrt(1 + c²) Δ̄ / (θ λ_Q)``: outside it ``V̇ ≤ -(1 - θ) λ_Q ‖z‖²``."""
+        return np.sqrt(1 + self.c ** 2) * self.delta_tau / (theta * self.lambda_q)
 
     def envelope(self, t, initial_error):
-        """``‖[e, ė](t)‖ ≤ sqrt(max(α₂ ‖z₀‖² e^{-γ t}, α₂ μ²) / α₁)`` for ``t ≥ 0`` (s), ``z₀ = [e, ė](0)``."""
-        t = np.asarray(t, dtype=float)
+        """``‖[e, ė](t)‖ ≤ min_θ sqrt(max(α₂ ‖z₀‖² e^{-γ(θ) t}, α₂ μ(θ)²) / α₁)``, ``γ(θ) = (1 - θ) λ_Q / α₂``,
+        for ``t ≥ 0`` (s) and ``z₀ = [e, ė](0)``: each ``θ ∈ (0, 1)`` gives a bound, so does their
+        minimum (over ``THETAS``)."""
+        t = np.asarray(t, dtype=float)[..., None]
         z0 = float(np.linalg.norm(initial_error))
-        v = np.maximum(self.alpha_2 * z0 ** 2 * np.exp(-self.rate * t), self.alpha_2 * self.radius ** 2)
-        return np.sqrt(v / self.alpha_1)
+        th = self.THETAS
+        v = np.maximum(self.alpha_2 * z0 ** 2 * np.exp(-(1 - th) * self.lambda_q / self.alpha_2 * t),
+                       self.alpha_2 * self.radius(th) ** 2)
+        return np.sqrt(v.min(axis=-1) / self.alpha_1)
 
     def __repr__(self):
         return (f"TrackingErrorBound(ultimate={self.ultimate:.4g}, delta_tau={self.delta_tau:.4g}, "
                 f"c={self.c:.3g})")
 
 
-def tracking_error_bound(delta_tau, kp, kd, mass_min, mass_max, coriolis_bound, *, theta=0.9,
+def tracking_error_bound(delta_tau, kp, kd, mass_min, mass_max, coriolis_bound, *,
                          num_c=400) -> TrackingErrorBound:
     """Ultimate bound on ``z = [e, ė]`` of the augmented PD law from a torque-error bound ``Δ̄``.
 
@@ -130,7 +140,10 @@ def tracking_error_bound(delta_tau, kp, kd, mass_min, mass_max, coriolis_bound, 
     ``V̇ ≤ -(1 - θ) λ_Q ‖z‖² ≤ -γ V`` with ``γ = (1 - θ) λ_Q / α₂``, and ``{V ≤ α₂ μ²}`` is
     invariant, so (Khalil, *Nonlinear Systems*, Thm. 4.18)::
 
-        ‖z(t)‖ ≤ sqrt(max(α₂ ‖z₀‖² e^{-γ t}, α₂ μ²) / α₁)  →  ultimate = sqrt(α₂/α₁) μ ∝ Δ̄.
+        ‖z(t)‖ ≤ sqrt(max(α₂ ‖z₀‖² e^{-γ t}, α₂ μ²) / α₁),   limsup ‖z‖ ≤ sqrt(α₂/α₁) μ,
+
+    for every ``θ ∈ (0, 1)``: the envelope is the minimum over a grid of ``θ``, the ultimate bound
+    the ``θ → 1`` limit ``sqrt(α₂/α₁) sqrt(1 + c²) Δ̄ / λ_Q ∝ Δ̄``.
 
     ``c`` is chosen on a grid of ``num_c`` values where ``Q ≻ 0`` and ``α₁ > 0`` to minimise the
     ultimate bound.
@@ -150,7 +163,7 @@ def tracking_error_bound(delta_tau, kp, kd, mass_min, mass_max, coriolis_bound, 
       kp, kd: (N, N) symmetric gains (``kd`` including the plant's linear damping ``D``).
       mass_min, mass_max: ``λ_m``, ``λ_M`` bounds of the true inertia matrix's eigenvalues.
       coriolis_bound: ``k_C`` bound of ``‖C(q, v)‖`` (spectral norm) on the region.
-      theta: ``θ ∈ (0, 1)``: the part of ``λ_Q`` spent on the disturbance (the rest sets the rate).
+      num_c: the grid of ``c`` searched.
     """
     delta_tau = float(delta_tau)
     if not (np.isfinite(delta_tau) and delta_tau >= 0):
@@ -165,8 +178,6 @@ def tracking_error_bound(delta_tau, kp, kd, mass_min, mass_max, coriolis_bound, 
         raise ValueError(f"mass_min, mass_max: expected 0 < mass_min ≤ mass_max, found {mass_min}, {mass_max}")
     if not (np.isfinite(coriolis_bound) and coriolis_bound >= 0):
         raise ValueError(f"coriolis_bound: expected a finite number ≥ 0, found {coriolis_bound}")
-    if not 0 < theta < 1:
-        raise ValueError(f"theta: expected 0 < theta < 1, found {theta}")
     kp_min, kp_max = np.linalg.eigvalsh(kp)[[0, -1]]
     kd_min, kd_norm = np.linalg.eigvalsh(kd).min(), np.linalg.norm(kd, 2)
     lm, lM, kc = float(mass_min), float(mass_max), float(coriolis_bound)
@@ -180,15 +191,14 @@ def tracking_error_bound(delta_tau, kp, kd, mass_min, mass_max, coriolis_bound, 
         a2 = np.linalg.eigvalsh(0.5 * np.array([[kp_max, c * lM], [c * lM, lM]]))[-1]
         if lam_q <= 0 or a1 <= 0:
             continue
-        scale = np.sqrt(a2 / a1) * np.sqrt(1 + c * c) / (theta * lam_q)  # ultimate / Δ̄
+        scale = np.sqrt(a2 / a1) * np.sqrt(1 + c * c) / lam_q  # ultimate / Δ̄
         if best is None or scale < best[0]:
             best = (scale, c, lam_q, a1, a2)
     if best is None:
         raise ValueError("kp, kd, mass bounds, coriolis_bound: no c > 0 makes Q and V positive definite")
     scale, c, lam_q, a1, a2 = best
-    radius = np.sqrt(1 + c * c) * delta_tau / (theta * lam_q)
-    return TrackingErrorBound(ultimate=scale * delta_tau, radius=radius, c=c, alpha_1=a1, alpha_2=a2,
-                              lambda_q=lam_q, rate=(1 - theta) * lam_q / a2, theta=theta, delta_tau=delta_tau)
+    return TrackingErrorBound(ultimate=scale * delta_tau, c=c, alpha_1=a1, alpha_2=a2, lambda_q=lam_q,
+                              delta_tau=delta_tau)
 
 
 def mass_matrix_bounds(model, q):
