@@ -17,10 +17,12 @@ Figures (``--out DIR`` writes ``DIR/tracking_frequency_sweep.json`` and the plot
 ``err_l2_median_<c>_w<omega>`` (the median over the starts of ``||[e, edot]||``'s time RMS after
 two periods; ``<omega>`` formatted ``%.3g``), ``err_l2_q25_..``/``err_l2_q75_..`` (the spread),
 ``num_runs``, ``wall_s`` (the study's wall time), ``fit_s``, ``job_s_mean``, and the per-job cost
-model: a least-squares fit ``job_s = overhead_s + simulated_s / realtime_<c>`` per controller, from
-which ``estimate_authors_s_<W>w`` extrapolates the authors' 5 x 10^4 closed loops (100 log-spaced
-frequencies in [0.1, 10] x 100 starts x 5 controllers) to ``W`` = 1, 16, 256 workers (the total
-cost divided by ``W``: ideal scaling, no start-up cost of the workers).
+model: a least-squares fit ``job_s = overhead_s + simulated_s / realtime_<c>`` per controller
+(``job_overhead_s_<c>``, ``job_realtime_<c>``: descriptive), and ``estimate_authors_s_<W>w``: the
+authors' 5 x 10^4 closed loops (100 log-spaced frequencies in [0.1, 10] x 100 starts x 5
+controllers) on ``W`` = 1, 16, 256 workers, from the measured mean job cost per controller and
+frequency interpolated log-log over ``omega`` (the total divided by ``W``: ideal scaling, no
+start-up cost of the workers).
 
     python -m diagrams.tracking_frequency_sweep --out out/tracking_frequency_sweep          # 20 x 20 x 5
     python -m diagrams.tracking_frequency_sweep --quick --out /tmp/sweep                    # the test's
@@ -129,10 +131,14 @@ def report(rows, controllers, omegas):
             slope, overhead = np.polyfit(sim, job, 1)
         else:
             slope, overhead = float(np.mean(job / sim)), 0.0
-        overhead = max(float(overhead), 0.0)
-        figures[f"job_overhead_s_{c}"] = overhead
+        figures[f"job_overhead_s_{c}"] = float(overhead)
         figures[f"job_realtime_{c}"] = 1.0 / slope if slope > 0 else float("inf")
-        total += AUTHORS["starts"] * float(np.sum(overhead + slope * authors_sim))
+        # the estimate: the mean job cost per measured frequency, interpolated in log-log over omega
+        # (flat outside the measured range), summed over the authors' frequencies and starts
+        w_meas = np.array(sorted({r["omega"] for r in sel}))
+        cost = np.array([np.mean([r["elapsed_s"] for r in sel if r["omega"] == w]) for w in w_meas])
+        per_omega = np.exp(np.interp(np.log(authors_omegas), np.log(w_meas), np.log(cost)))
+        total += AUTHORS["starts"] * float(np.sum(per_omega))
     total *= AUTHORS["controllers"] / len(controllers)  # their five controllers at our mean cost
     figures["estimate_authors_total_cpu_s"] = total
     for w in (1, 16, 256):
