@@ -8,6 +8,8 @@
 Every system keeps its memory in its Context and follows one non-finite-input policy, stated in
 :mod:`drake_pigp.systems._protocol`.
 * :class:`AugmentedPDController` -- the seed's augmented PD tracking law.
+* :class:`ProjectorPDController` -- projector-based PD+ (Evangelisti, Della Santina & Hirche
+  2024), optionally with the variance-adaptive gain :class:`VarianceAdaptiveGain`.
 * :class:`MomentumObserver` -- generalized-momentum observer, static or Σ-adaptive gain.
 * :class:`ModelPredictiveController` -- a :mod:`drake_pigp.control` OCP and solver strategy as a
   periodic discrete-update system (status layout :class:`MpcStatus`).
@@ -27,10 +29,11 @@ from .evaluators import FrozenVariance, MemoizingEvaluator
 from .friction import JointFriction
 from .mpc import ModelPredictiveController, MpcStatus
 from .observers import MomentumObserver
+from .projector import ProjectorPDController, VarianceAdaptiveGain
 from .reference import GPReferenceGenerator
 from .replay import contact_free_residual_covariance, replay_observers
 
 __all__ = ["AugmentedPDController", "EnergyShapingController", "FrozenVariance", "GPReferenceGenerator",
            "JointFriction", "LagrangianGPDynamics", "LagrangianGPDynamics_", "MemoizingEvaluator",
-           "ModelPredictiveController", "MomentumObserver", "MpcStatus", "contact_free_residual_covariance",
-           "replay_observers", "upright_lqr"]
+           "ModelPredictiveController", "MomentumObserver", "MpcStatus", "ProjectorPDController",
+           "VarianceAdaptiveGain", "contact_free_residual_covariance", "replay_observers", "upright_lqr"]
