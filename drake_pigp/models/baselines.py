@@ -1,0 +1,185 @@
+"""Black-box inverse-dynamics baselines with the models' protocol: ``fit(q, v, vdot, tau, seed=...)`` and
+``inverse_dynamics(q, v, vdot) -> (tau, cov)``.
+
+* :class:`MLPInverseDynamics` — an MLP ``(q, q̇, q̈) → τ`` (equinox, trained by AdamW like DeLaN);
+  the inputs are standardised with the training mean and std, the loss is DeLaN's
+  ``mean_b Σ_j (τ_j − τ̂_j)² / var(τ_j)``. ``cov`` is zeros.
+* :class:`BlackBoxGP` — one GP per joint with a squared-exponential ARD kernel on
+  ``x = [q, q̇, q̈] ∈ R^{3N}`` (the project's :class:`~drake_pigp.gp.GaussianProcess`), hyperparameters
+  by the log marginal likelihood on a seeded subsample, conditioned on all samples; ``cov`` is the
+  diagonal of the independent outputs' latent posterior variances (no observation noise, like
+  :meth:`~drake_pigp.models.LagrangianGP.torque_variance`).
+
+Never imports pydrake.
+"""
+
+from __future__ import annotations
+
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from drake_pigp.models.delan import ACTIVATIONS, check_states, check_training_data, make_mlp, _unbatch
+from drake_pigp.models.nn_training import train_adam
+
+jax.config.update("jax_enable_x64", True)
+
+__all__ = ["MLPInverseDynamics", "BlackBoxGP"]
+
+
+class MLPInverseDynamics:
+    """A black-box MLP ``τ̂ = σ_τ ∘ f_θ((x − μ_x) / σ_x)``, ``x = [q, q̇, q̈]`` (immutable; build with :meth:`fit`)."""
+
+    __slots__ = ("_net", "_x_mean", "_x_std", "_tau_mean", "_tau_std", "_info", "_num_dof")
+
+    def __init__(self, net, x_mean, x_std, tau_mean, tau_std, info=None):
+        object.__setattr__(self, "_net", net)
+        object.__setattr__(self, "_x_mean", jnp.asarray(x_mean))
+        object.__setattr__(self, "_x_std", jnp.asarray(x_std))
+        object.__setattr__(self, "_tau_mean", jnp.asarray(tau_mean))
+        object.__setattr__(self, "_tau_std", jnp.asarray(tau_std))
+        object.__setattr__(self, "_info", dict(info or {}))
+        object.__setattr__(self, "_num_dof", int(np.shape(tau_mean)[0]))
+
+    def __setattr__(self, name, value):
+        raise AttributeError(f"MLPInverseDynamics is immutable (tried to set {name!r})")
+
+    @classmethod
+    def fit(cls, q, v=None, vdot=None, tau=None, seed=0, *, width=64, depth=2, activation="tanh",
+            learning_rate=1e-3, weight_decay=1e-5, minibatch=512, epochs=5000, validation=None, patience=None,
+            chunk=25, progress=True):
+        """Train the MLP (same architecture and trainer as DeLaN's networks; ``seed`` seeds weights and batches)."""
+        q, v, vdot, tau = check_training_data(q, v, vdot, tau)
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"activation: expected one of {sorted(ACTIVATIONS)}, found {activation!r}")
+        N = q.shape[1]
+        X = np.hstack([q, v, vdot])
+        x_mean, x_std = X.mean(0), np.where(X.std(0) > 0, X.std(0), 1.0)
+        t_mean, t_std = tau.mean(0), np.where(tau.std(0) > 0, tau.std(0), 1.0)
+        net = make_mlp(3 * N, N, int(width), int(depth), activation, jax.random.PRNGKey(int(seed)))
+        Xn, Tn = (X - x_mean) / x_std, (tau - t_mean) / t_std
+
+        val = None
+        if validation is not None:
+            vq, vv, va, vt = check_training_data(*validation)
+            val = ((np.hstack([vq, vv, va]) - x_mean) / x_std, (vt - t_mean) / t_std)
+        t0 = time.perf_counter()
+        net, info = train_adam(net, _standardised_loss, (Xn, Tn), seed=int(seed), learning_rate=learning_rate,
+                               weight_decay=weight_decay, minibatch=minibatch, epochs=epochs, validation=val,
+                               patience=patience, chunk=chunk, progress=progress, desc=f"MLP seed {seed}")
+        info.update(fit_s=time.perf_counter() - t0, seed=int(seed), num_samples=int(q.shape[0]),
+                    width=int(width), depth=int(depth), activation=activation, learning_rate=float(learning_rate),
+                    weight_decay=float(weight_decay))
+        return cls(net, x_mean, x_std, t_mean, t_std, info)
+
+    @property
+    def num_dof(self):
+        return self._num_dof
+
+    @property
+    def info(self):
+        return dict(self._info)
+
+    def inverse_dynamics(self, q, v, vdot):
+        """``(τ̂, zeros)``."""
+        (q, v, vdot), single = check_states(self.num_dof, q=q, v=v, vdot=vdot)
+        tau = np.asarray(_mlp_predict(self._net, self._x_mean, self._x_std, self._tau_mean, self._tau_std,
+                                      jnp.asarray(np.hstack([q, v, vdot]))))
+        return _unbatch(tau, single), _unbatch(np.zeros(tau.shape + (self.num_dof,)), single)
+
+    def torque_variance(self, q, v, vdot):
+        return self.inverse_dynamics(q, v, vdot)[1]
+
+    def __repr__(self):
+        return f"MLPInverseDynamics(num_dof={self.num_dof}, epochs={self._info.get('epochs')}, seed={self._info.get('seed')})"
+
+
+def _standardised_loss(net, batch, aux):
+    """``mean_b Σ_j (τ̂_j − τ_j)² / var(τ_j)`` on standardised inputs and torques."""
+    x, t = batch
+    return jnp.mean(jnp.sum((jax.vmap(net)(x) - t) ** 2, axis=-1))
+
+
+@eqx.filter_jit
+def _mlp_predict(net, x_mean, x_std, tau_mean, tau_std, X):
+    return tau_mean + tau_std * jax.vmap(net)((X - x_mean) / x_std)
+
+
+class BlackBoxGP:
+    """Independent SE-ARD GPs, one per joint, on ``x = [q, q̇, q̈]`` (immutable; build with :meth:`fit`)."""
+
+    __slots__ = ("_posteriors", "_num_dof", "_info")
+
+    def __init__(self, posteriors, info=None):
+        object.__setattr__(self, "_posteriors", tuple(posteriors))
+        object.__setattr__(self, "_num_dof", len(self._posteriors))
+        object.__setattr__(self, "_info", dict(info or {}))
+
+    def __setattr__(self, name, value):
+        raise AttributeError(f"BlackBoxGP is immutable (tried to set {name!r})")
+
+    @classmethod
+    def fit(cls, q, v=None, vdot=None, tau=None, seed=0, *, restarts=3, noise=None, max_fit_samples=500,
+            maxiter=200):
+        """Fit each joint's SE-ARD GP by the log marginal likelihood, then condition on all samples.
+
+        Args:
+          q, v, vdot, tau: (n, N) samples (or a :class:`drake_pigp.data.Dataset` as ``q``).
+          seed: seeds the restarts and the hyperparameter subsample.
+          restarts: L-BFGS-B runs per joint (the first from unit lengthscales, variance ``var(τ_j)``).
+          noise: ``None`` learns each joint's noise std (initial ``0.1 std(τ_j)``); a number fixes it.
+          max_fit_samples: hyperparameters on a seeded subsample of at most this many samples.
+        """
+        from drake_pigp.gp import GaussianProcess, SquaredExponential
+
+        q, v, vdot, tau = check_training_data(q, v, vdot, tau)
+        if noise is not None and not (np.isfinite(noise) and noise > 0):
+            raise ValueError(f"noise: expected None or a finite std > 0, found {noise}")
+        n, N = q.shape
+        X = np.hstack([q, v, vdot])
+        rng = np.random.default_rng(seed)
+        sub = rng.choice(n, size=min(n, int(max_fit_samples)), replace=False) if n > max_fit_samples else np.arange(n)
+        t0 = time.perf_counter()
+        posteriors, hypers = [], []
+        for j in range(N):
+            y = tau[:, j]
+            scale = float(np.std(y)) or 1.0
+            gp = GaussianProcess(SquaredExponential(lengthscale=np.ones(3 * N), variance=scale**2),
+                                 noise=0.1 * scale if noise is None else float(noise))
+            gp = gp.fit(X[sub], y[sub], restarts=restarts, seed=seed + j, maxiter=maxiter,
+                        fixed=() if noise is None else ("noise",))
+            posteriors.append(gp.condition(X, y))
+            hypers.append({k: np.asarray(x).tolist() for k, x in gp.parameters().items()})
+        info = {"fit_s": time.perf_counter() - t0, "seed": int(seed), "num_samples": int(n),
+                "num_fit_samples": int(len(sub)), "hyperparameters": hypers}
+        return cls(posteriors, info)
+
+    @property
+    def num_dof(self):
+        return self._num_dof
+
+    @property
+    def info(self):
+        return dict(self._info)
+
+    def inverse_dynamics(self, q, v, vdot, chunk=4096):
+        """``(τ̂, Cov τ)``: per-joint posterior means and a diagonal (N, N) latent covariance."""
+        (q, v, vdot), single = check_states(self.num_dof, q=q, v=v, vdot=vdot)
+        X = np.hstack([q, v, vdot])
+        mean = np.empty((X.shape[0], self.num_dof))
+        var = np.empty_like(mean)
+        for s in range(0, X.shape[0], chunk):
+            for j, post in enumerate(self._posteriors):
+                m, s2 = post.predict(X[s:s + chunk])
+                mean[s:s + chunk, j], var[s:s + chunk, j] = np.asarray(m), np.maximum(np.asarray(s2), 0.0)
+        cov = np.einsum("bi,ij->bij", var, np.eye(self.num_dof))
+        return _unbatch(mean, single), _unbatch(cov, single)
+
+    def torque_variance(self, q, v, vdot):
+        return self.inverse_dynamics(q, v, vdot)[1]
+
+    def __repr__(self):
+        return f"BlackBoxGP(num_dof={self.num_dof}, num_samples={self._info.get('num_samples')})"

@@ -1,0 +1,146 @@
+"""Minibatch Adam training of equinox networks (shared by DeLaN and the black-box MLP).
+
+One jitted call runs ``chunk`` epochs (``lax.scan`` over epochs and, inside, over minibatches), so
+the Python loop only shuffles indices and updates the tqdm bar. Optimiser: ``optax.adamw``
+(Adam with decoupled weight decay, the optimiser of DeLaN's JAX example). Each epoch visits a
+seeded permutation of the samples in minibatches of ``minibatch`` and drops the incomplete last
+one (as DeLaN's replay memory does); with fewer samples than ``minibatch`` the whole set is one
+batch. Never imports pydrake.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+jax.config.update("jax_enable_x64", True)
+
+__all__ = ["train_adam", "epoch_batches"]
+
+
+@functools.lru_cache(maxsize=None)
+def _adamw(learning_rate, weight_decay):
+    """One optax transformation per setting (so the jitted step below is reused across fits)."""
+    return optax.adamw(learning_rate=learning_rate, weight_decay=weight_decay)
+
+
+def _loss_value(params, static, batch, aux, loss_fn):
+    return loss_fn(eqx.combine(params, static), batch, aux)
+
+
+_loss = eqx.filter_jit(_loss_value)
+
+
+@eqx.filter_jit
+def _run_chunk(params, static, opt_state, data, aux, idx, loss_fn, opt):
+    """``idx.shape[0]`` epochs of AdamW steps, one per minibatch ``idx[e, b]``; the mean loss per epoch."""
+    def step(carry, ib):
+        p, s = carry
+        loss, grads = jax.value_and_grad(_loss_value)(p, static, tuple(x[ib] for x in data), aux, loss_fn)
+        updates, s = opt.update(grads, s, p)
+        return (optax.apply_updates(p, updates), s), loss
+
+    def epoch(carry, idx_epoch):
+        carry, losses = jax.lax.scan(step, carry, idx_epoch)
+        return carry, jnp.mean(losses)
+
+    (params, opt_state), epoch_losses = jax.lax.scan(epoch, (params, opt_state), idx)
+    return params, opt_state, epoch_losses
+
+
+def epoch_batches(rng, num_samples, minibatch, num_epochs):
+    """Index array (num_epochs, num_batches, batch) of seeded permutations, incomplete batches dropped."""
+    batch = min(int(minibatch), int(num_samples))
+    num_batches = num_samples // batch
+    idx = np.stack([rng.permutation(num_samples)[: num_batches * batch] for _ in range(num_epochs)])
+    return idx.reshape(num_epochs, num_batches, batch)
+
+
+def train_adam(model, loss_fn, data, aux=(), *, seed=0, learning_rate=1e-4, weight_decay=1e-5, minibatch=512,
+               epochs=1000, validation=None, patience=None, chunk=25, progress=True, desc="training"):
+    """Minimise ``loss_fn(model, batch, aux)`` over minibatches of ``data`` with AdamW.
+
+    Args:
+      model: an equinox module (its inexact arrays are trained, everything else is static).
+      loss_fn: ``loss_fn(model, batch, aux) -> scalar``, ``batch`` a tuple like ``data``; a
+        module-level function, so that the jitted training step is compiled once per shape and
+        reused across fits (the same holds for the optimiser, cached per setting).
+      data: tuple of arrays with the samples along axis 0.
+      aux: tuple of arrays passed to every ``loss_fn`` call (e.g. normalisation constants).
+      seed: seeds the minibatch permutations.
+      learning_rate, weight_decay: ``optax.adamw`` settings.
+      minibatch: samples per minibatch.
+      epochs: maximum number of epochs.
+      validation: optional tuple like ``data``: its loss is evaluated every ``chunk`` epochs and the
+        model of the lowest validation loss is returned (early stopping when ``patience`` is set).
+      patience: stop after this many validation checks without improvement (``None``: never stop).
+      chunk: epochs per jitted call (and between validation checks / progress updates).
+      progress: show a tqdm progress bar.
+
+    Returns:
+      ``(model, info)``; ``info`` has ``epochs`` (run), ``train_loss`` (mean minibatch loss per
+      epoch, a list), ``validation_loss`` (per check, a list, or ``None``), ``best_epoch``,
+      ``stopped_early`` and ``train_s`` (wall time of the loop, compilation included).
+    """
+    from tqdm.auto import tqdm
+
+    epochs, chunk = int(epochs), max(1, int(chunk))
+    if epochs < 1:
+        raise ValueError(f"epochs: expected a positive integer, found {epochs}")
+    if patience is not None and validation is None:
+        raise ValueError("patience: early stopping needs validation data, found validation=None")
+    data = tuple(jnp.asarray(x) for x in data)
+    aux = tuple(jnp.asarray(x) for x in aux)
+    n = int(data[0].shape[0])
+    opt = _adamw(float(learning_rate), float(weight_decay))
+    params, static = eqx.partition(model, eqx.is_inexact_array)
+    opt_state = opt.init(params)
+    val = None if validation is None else tuple(jnp.asarray(x) for x in validation)
+
+    rng = np.random.default_rng(seed)
+    train_loss, val_hist = [], []
+    best = (np.inf, params, 0)
+    checks_without_gain = 0
+    stopped_early = False
+    done = 0
+    t0 = time.perf_counter()
+    with tqdm(total=epochs, desc=desc, disable=not progress, leave=False) as bar:
+        while done < epochs:
+            k = min(chunk, epochs - done)
+            idx = jnp.asarray(epoch_batches(rng, n, minibatch, k))
+            params, opt_state, losses = _run_chunk(params, static, opt_state, data, aux, idx, loss_fn, opt)
+            losses = np.asarray(losses)
+            train_loss.extend(float(x) for x in losses)
+            done += k
+            bar.update(k)
+            postfix = {"loss": f"{losses[-1]:.3e}"}
+            if not np.all(np.isfinite(losses)):
+                raise FloatingPointError(f"{desc}: the training loss became non-finite at epoch {done} "
+                                         f"(learning_rate {learning_rate} too large?)")
+            if val is not None:
+                vl = float(_loss(params, static, val, aux, loss_fn))
+                val_hist.append(vl)
+                postfix["val"] = f"{vl:.3e}"
+                if vl < best[0]:
+                    best, checks_without_gain = (vl, params, done), 0
+                else:
+                    checks_without_gain += 1
+                if patience is not None and checks_without_gain >= patience:
+                    stopped_early = True
+                    bar.set_postfix(postfix)
+                    break
+            bar.set_postfix(postfix)
+    train_s = time.perf_counter() - t0
+    if val is not None:
+        params, best_epoch = best[1], best[2]
+    else:
+        best_epoch = done
+    info = {"epochs": done, "train_loss": train_loss, "validation_loss": val_hist if val is not None else None,
+            "best_epoch": best_epoch, "stopped_early": stopped_early, "train_s": train_s}
+    return eqx.combine(params, static), info
