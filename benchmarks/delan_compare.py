@@ -140,20 +140,28 @@ def plot(figures, arrays, out):
     tau, labels = arrays["tau"], arrays["labels"]
     models = [(k, c, lbl) for k, c, lbl in (("delan", "C3", "DeLaN"), ("lgp", "C0", "L-GP"), ("mlp", "C2", "MLP"),
                                             ("gp", "C1", "black-box GP")) if f"{k}_clean" in arrays]
-    fig, axes = plt.subplots(3, 1, figsize=(11, 8.5), gridspec_kw={"height_ratios": [1, 1, 0.9]})
+    fig, axes = plt.subplots(5, 1, figsize=(11, 13), gridspec_kw={"height_ratios": [1, 1, 1, 1, 0.9]})
     bounds = np.flatnonzero(labels[1:] != labels[:-1]) + 1
     edges = np.concatenate([[0], bounds, [len(labels)]])
-    for j, ax in enumerate(axes[:2]):
+    for j in range(2):
+        ax, ax_err = axes[j], axes[2 + j]
         ax.plot(tau[:, j], "k", lw=2.2, label="ground truth")
         for k, c, lbl in models:
             ax.plot(arrays[f"{k}_clean"][:, j], color=c, lw=1.0, alpha=0.85, label=lbl)
-        for b in bounds:
-            ax.axvline(b, color="0.6", ls="--", lw=0.6)
-        ax.set_xticks((edges[:-1] + edges[1:]) / 2, labels[edges[:-1]])
+            err = np.maximum(np.abs(arrays[f"{k}_clean"][:, j] - tau[:, j]), 1e-8)
+            ax_err.plot(err, color=c, lw=0.8, alpha=0.85, label=lbl)
         ax.set_ylabel(f"τ_{j + 1} [N·m]")
+        ax_err.set_yscale("log")
+        ax_err.set_ylabel(f"|τ̂_{j + 1} − τ_{j + 1}| [N·m]")
+        for a in (ax, ax_err):
+            for b in bounds:
+                a.axvline(b, color="0.6", ls="--", lw=0.6)
+            a.set_xticks((edges[:-1] + edges[1:]) / 2, labels[edges[:-1]])
     axes[0].legend(loc="upper right", ncol=5, fontsize=8)
-    axes[0].set_title("DeLaN character data, test characters (trained on the other 17, noise-free torques)")
-    ax = axes[2]
+    axes[0].set_title("DeLaN character data, test characters (trained on the other 17, noise-free torques; "
+                      "DeLaN: first reported seed)")
+    axes[2].set_title("absolute prediction error", fontsize=9)
+    ax = axes[4]
     levels = list(NOISE_LEVELS.items())
     x = np.arange(len(levels))
     for k, c, lbl in models:
@@ -194,6 +202,7 @@ def write(figures, arrays, out):
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "delan_compare.json").write_text(json.dumps(figures, indent=2, sort_keys=True))
+    np.savez(out / "delan_compare_predictions.npz", **arrays)  # test predictions, to redraw the plot
     plot(figures, arrays, out)
 
 
