@@ -206,9 +206,9 @@ def write(figures, arrays, out):
     plot(figures, arrays, out)
 
 
-def quick(out=None, path=DELAN_PATH):
+def quick(out=None, path=DELAN_PATH, baselines=True):
     """The reduced run (every 10th training sample, 20 epochs, one seed): figures, and files if ``out``."""
-    figures, arrays = run(path, QUICK, progress=False, log=lambda *a: None)
+    figures, arrays = run(path, QUICK, progress=False, baselines=baselines, log=lambda *a: None)
     if out is not None:
         write(figures, arrays, out)
     return figures

@@ -122,22 +122,25 @@ class BlackBoxGP:
         raise AttributeError(f"BlackBoxGP is immutable (tried to set {name!r})")
 
     @classmethod
-    def fit(cls, q, v=None, vdot=None, tau=None, seed=0, *, restarts=3, noise=None, max_fit_samples=500,
-            maxiter=200):
+    def fit(cls, q, v=None, vdot=None, tau=None, seed=0, *, restarts=3, noise=None, initial_noise=None,
+            max_fit_samples=500, maxiter=500):
         """Fit each joint's SE-ARD GP by the log marginal likelihood, then condition on all samples.
 
         Args:
           q, v, vdot, tau: (n, N) samples (or a :class:`drake_pigp.data.Dataset` as ``q``).
-          seed: seeds the restarts and the hyperparameter subsample.
+          seed: seeds the hyperparameter subsample; joint ``j`` restarts from seed ``seed + j``.
           restarts: L-BFGS-B runs per joint (the first from unit lengthscales, variance ``var(τ_j)``).
-          noise: ``None`` learns each joint's noise std (initial ``0.1 std(τ_j)``); a number fixes it.
+          noise: ``None`` learns each joint's noise std; a number fixes it.
+          initial_noise: the learned noise std's initial value (default ``0.1 std(τ_j)``).
           max_fit_samples: hyperparameters on a seeded subsample of at most this many samples.
+          maxiter: L-BFGS-B iterations per restart.
         """
         from drake_pigp.gp import GaussianProcess, SquaredExponential
 
         q, v, vdot, tau = check_training_data(q, v, vdot, tau)
-        if noise is not None and not (np.isfinite(noise) and noise > 0):
-            raise ValueError(f"noise: expected None or a finite std > 0, found {noise}")
+        for name, val in (("noise", noise), ("initial_noise", initial_noise)):
+            if val is not None and not (np.isfinite(val) and val > 0):
+                raise ValueError(f"{name}: expected None or a finite std > 0, found {val}")
         n, N = q.shape
         X = np.hstack([q, v, vdot])
         rng = np.random.default_rng(seed)
@@ -147,8 +150,8 @@ class BlackBoxGP:
         for j in range(N):
             y = tau[:, j]
             scale = float(np.std(y)) or 1.0
-            gp = GaussianProcess(SquaredExponential(lengthscale=np.ones(3 * N), variance=scale**2),
-                                 noise=0.1 * scale if noise is None else float(noise))
+            start = float(noise) if noise is not None else 0.1 * scale if initial_noise is None else float(initial_noise)
+            gp = GaussianProcess(SquaredExponential(lengthscale=np.ones(3 * N), variance=scale**2), noise=start)
             gp = gp.fit(X[sub], y[sub], restarts=restarts, seed=seed + j, maxiter=maxiter,
                         fixed=() if noise is None else ("noise",))
             posteriors.append(gp.condition(X, y))
