@@ -17,14 +17,14 @@ convention with ``g = −τ_g``. Training minimises DeLaN's inverse-model loss
 ``mean_b Σ_j (τ_j − τ̂_j)² / var(τ_j)`` (torque variance of the training set) with AdamW.
 
 Defaults: the configuration of DeLaN's JAX example ``jax_example_DeLaN.py``
-(github.com/milutter/deep_lagrangian_networks, the code that produced its stored
-``delan_structured_char_seed_*`` models): width 64, depth 2 (two hidden layers, the seed's
+(github.com/milutter/deep_lagrangian_networks; the script that writes the repository's stored
+``data/delan_models/delan_structured_char_seed_*.jax`` models): width 64, depth 2 (two hidden layers, the seed's
 "reference dimension 2×64"), ``tanh``, ``diagonal_epsilon = 0.1``, ``diagonal_shift = 2.0``, features
 ``[cos q, sin q]``, minibatch 512 (incomplete batches dropped), ``optax.adamw`` with learning rate
 ``1e-4`` and weight decay ``1e-5``, 5000 epochs for the character data, and Haiku's default
 initialisation (weights ``truncated_normal(−2, 2) / √fan_in``, biases 0). Not taken: the PyTorch
-example's softplus, ``ε = 0.01``, Xavier init with gains ``√2``/``0.1``, learning rate ``5e-4``
-and ``10⁴`` epochs (a different, older configuration). Differences from the reference: float64,
+example's softplus, ``ε = 0.01``, Xavier init with gains ``√2``/``0.1`` and
+learning rate ``5e-4`` (a different, older configuration). Differences from the reference: float64,
 and the forward model solves ``M q̈ = τ − C q̇ − g`` exactly (DeLaN adds ``1e-4 I`` to ``M``).
 
     from drake_pigp.models.delan import DeepLagrangianNetwork, DelanEnsemble
