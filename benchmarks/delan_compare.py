@@ -21,6 +21,9 @@ Figures (one flat JSON object in ``DIR/delan_compare.json``; RMS = per-element t
 * ``lgp_char_test_rms``, ``lgp_char_fit_s``, ``lgp_char_coverage95`` (test torques inside the L-GP's
   95 % interval of the noise-free torque), ``lgp_fit_subsample``;
 * the same RMS figures with the suffixes ``_noise01`` and ``_noise10``;
+* with ``--ensemble``: ``ensemble_char_test_rms``, ``ensemble_char_coverage95`` (test torques inside
+  the 5-member DeLaN ensemble's 95 % interval), ``ensemble_char_mean_halfwidth95``, ``ensemble_char_fit_s``
+  (all members), noise 0;
 * extras: ``mlp_char_test_rms*`` and ``gp_char_test_rms*`` (black-box MLP and independent SE GPs),
   ``*_char_mass_rms`` and ``*_char_gravity_rms`` (against the data set's ``M(q)`` and ``g(q)``, noise 0).
 """
@@ -37,7 +40,7 @@ import numpy as np
 from drake_pigp.data import load_delan_character
 from drake_pigp.models import LagrangianGP
 from drake_pigp.models.baselines import BlackBoxGP, MLPInverseDynamics
-from drake_pigp.models.delan import DELAN_DEFAULTS, DeepLagrangianNetwork
+from drake_pigp.models.delan import DELAN_DEFAULTS, DeepLagrangianNetwork, DelanEnsemble
 
 DELAN_PATH = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" / "delan_character.npz"
 DELAN_REFERENCE_RMS = (0.0033, 0.0026, 0.0044)  # structured DeLaN, stored 10-seed results: mean, min, max
@@ -128,6 +131,20 @@ def run(path=DELAN_PATH, settings=FULL, progress=True, baselines=True, log=print
     lo, hi = DELAN_REFERENCE_RMS[1:]
     figures["delan_in_reference_range"] = bool(lo <= figures["delan_char_test_rms"] <= hi)
     return figures, arrays
+
+
+def ensemble_study(path=DELAN_PATH, settings=FULL, num_members=5, progress=True):
+    """A 5-member DeLaN ensemble (ensemble seed = the first reported seed), noise 0: RMS and 95 % coverage."""
+    split = load_delan_character(path)
+    train, test = split.train.subsample(settings["every"]), split.test
+    ens = DelanEnsemble.fit(*train.arrays(), seed=settings["seeds"][0], num_members=num_members,
+                            epochs=settings["delan_epochs"], progress=progress)
+    mean = ens.inverse_dynamics(test.q, test.v, test.vdot)[0]
+    lo, hi = ens.predictive_interval(test.q, test.v, test.vdot, level=0.95)
+    return {"ensemble_char_test_rms": _rms(mean, test.tau),
+            "ensemble_char_coverage95": float(np.mean((lo <= test.tau) & (test.tau <= hi))),
+            "ensemble_char_mean_halfwidth95": float(np.mean(hi - lo) / 2), "ensemble_char_fit_s": ens.fit_s,
+            "ensemble_num_members": num_members}
 
 
 def plot(figures, arrays, out):
@@ -223,6 +240,7 @@ def main(argv=None):
     parser.add_argument("--epochs", type=int, default=None, help=f"DeLaN epochs (default {DELAN_DEFAULTS['epochs']})")
     parser.add_argument("--no-baselines", action="store_true", help="skip the black-box MLP and GP")
     parser.add_argument("--no-progress", action="store_true", help="no tqdm progress bars")
+    parser.add_argument("--ensemble", action="store_true", help="also a 5-member DeLaN ensemble at noise 0")
     args = parser.parse_args(argv)
     settings = dict(QUICK if args.quick else FULL)
     if args.seeds:
@@ -231,6 +249,8 @@ def main(argv=None):
         settings["delan_epochs"] = args.epochs
     t0 = time.perf_counter()
     figures, arrays = run(args.data, settings, progress=not args.no_progress, baselines=not args.no_baselines)
+    if args.ensemble:
+        figures.update(ensemble_study(args.data, settings, progress=not args.no_progress))
     figures["total_s"] = time.perf_counter() - t0
     print_table(figures)
     if args.out is not None:
