@@ -5,10 +5,27 @@
   GP trainer (:mod:`.lgp_fit`), the posterior object and the joint Gram (:mod:`.lgp_posterior`),
   the closed-form matrix kernels (:mod:`.lgp_kernels`), the uniform error bound
   (:mod:`.error_bound`) and the NumPy evaluator of a posterior for Drake callbacks (:mod:`.lgp_compiled`).
+* :class:`DeepLagrangianNetwork`, :class:`DelanEnsemble` — structured DeLaN (Lutter et al. 2019)
+  and its ensemble (:mod:`.delan`, equinox + optax); :class:`MLPInverseDynamics` and
+  :class:`BlackBoxGP` — black-box baselines (:mod:`.baselines`). All follow
+  ``fit(q, v, vdot, tau, seed=...)`` and ``inverse_dynamics(q, v, vdot) -> (tau, cov)``. They are
+  imported on first use, so ``import drake_pigp.models`` does not load equinox.
 """
 
 from drake_pigp.models.lgp import LagrangianGP
 from drake_pigp.models.lgp_hyperparameters import LagrangianGPHyperparameters
 from drake_pigp.models.lgp_posterior import LagrangianGPPosterior
 
-__all__ = ["LagrangianGP", "LagrangianGPHyperparameters", "LagrangianGPPosterior"]
+_LAZY = {"DeepLagrangianNetwork": "delan", "DelanEnsemble": "delan",
+         "MLPInverseDynamics": "baselines", "BlackBoxGP": "baselines"}
+
+__all__ = ["BlackBoxGP", "DeepLagrangianNetwork", "DelanEnsemble", "LagrangianGP",
+           "LagrangianGPHyperparameters", "LagrangianGPPosterior", "MLPInverseDynamics"]
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(f"drake_pigp.models.{_LAZY[name]}"), name)
+    raise AttributeError(f"module 'drake_pigp.models' has no attribute {name!r}")
