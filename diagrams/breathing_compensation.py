@@ -20,7 +20,7 @@ needle that must follow the patient's breathing in six quantities (x, y, z, A, B
   through box constraints on positions (a safety box), velocities and accelerations.
 * Arm: ``make_iiwa14_plant`` (discrete ``MultibodyPlant``, 1 ms steps) with the needle tip
   0.15 m along the flange (``iiwa_link_7``) axis. The MPC's task acceleration becomes joint accelerations by differential IK,
-  ``qdd = J^+ (xdd - Jdot qdot) + (I - J^+ J) qdd_null`` with Drake's
+  ``vdot = J^+ (xdd - Jdot v) + (I - J^+ J) vdot_null`` with Drake's
   ``CalcJacobianSpatialVelocity`` / ``CalcBiasSpatialAcceleration`` (angles A, B, C map to the
   angular velocity through Drake's ``RollPitchYaw`` rate maps), and Drake's
   ``InverseDynamicsController`` (computed torque) drives the plant.
@@ -245,7 +245,7 @@ def _make_systems():
         Task coordinates relative to the nominal needle pose ``X_WN0``: ``p - p0`` and the angles
         (A, B, C) of ``R0^T R`` (so they stay near 0, far from the RPY singularity).
         ``"task_state"`` = ``[p - p0; ABC; p_dot; ABC_dot]`` (12) depends on the plant state only;
-        ``"qdd_desired"`` = ``J^+ (a_des - Jdot qdot) + (I - J^+ J) qdd_null`` (7) on both inputs,
+        ``"vdot_desired"`` = ``J^+ (a_des - Jdot v) + (I - J^+ J) vdot_null`` (7) on both inputs,
         with ``a_des = [R0 (M abc_ddot + M_dot abc_dot); p_ddot]`` (spatial, world frame) and a
         null-space PD toward the nominal configuration.
         """
@@ -265,7 +265,7 @@ def _make_systems():
             self._a = self.DeclareVectorInputPort("task_acceleration", 6)
             self.DeclareVectorOutputPort("task_state", 12, self._calc_task,
                                          {self.input_port_ticket(self._x.get_index())})
-            self.DeclareVectorOutputPort("qdd_desired", nq, self._calc_qdd,
+            self.DeclareVectorOutputPort("vdot_desired", nq, self._calc_vdot,
                                          {self.input_port_ticket(self._x.get_index()),
                                           self.input_port_ticket(self._a.get_index())})
 
@@ -290,7 +290,7 @@ def _make_systems():
             output.SetFromVector(np.concatenate([p - self.p0, abc_from_rpy(rpy), V[3:],
                                                  abc_from_rpy(rpy_dot)]))
 
-        def _calc_qdd(self, context, output):
+        def _calc_vdot(self, context, output):
             x = self._x.Eval(context)
             a = self._a.Eval(context)
             nq = self.plant.num_positions()
@@ -304,9 +304,9 @@ def _make_systems():
             a_des = np.concatenate([self.R0 @ alpha_rel, a[:3]])
             Jp = np.linalg.pinv(J)
             q, v = x[:nq], x[nq:]
-            qdd_null = -self.kp * (q - self.q0) - self.kd * v
-            qdd = Jp @ (a_des - Jdot_v) + (np.eye(nq) - Jp @ J) @ qdd_null
-            output.SetFromVector(qdd)
+            vdot_null = -self.kp * (q - self.q0) - self.kd * v
+            vdot = Jp @ (a_des - Jdot_v) + (np.eye(nq) - Jp @ J) @ vdot_null
+            output.SetFromVector(vdot)
 
     return GPBreathingReference, NeedleTaskSpace
 
@@ -416,7 +416,7 @@ def run(duration=8.0, seed=0, meshcat=False, offline_duration=32.0, offline_rate
     builder.Connect(task.GetOutputPort("task_state"), mpc.GetInputPort("state"))
     builder.Connect(ref_port, mpc.GetInputPort("reference"))
     builder.Connect(mpc.GetOutputPort("u"), task.GetInputPort("task_acceleration"))
-    builder.Connect(task.GetOutputPort("qdd_desired"), idc.get_input_port_desired_acceleration())
+    builder.Connect(task.GetOutputPort("vdot_desired"), idc.get_input_port_desired_acceleration())
     builder.Connect(plant.get_state_output_port(), idc.get_input_port_estimated_state())
     builder.Connect(plant.get_state_output_port(), idc.get_input_port_desired_state())
     builder.Connect(idc.get_output_port_control(), plant.get_actuation_input_port())
