@@ -12,9 +12,9 @@ needle that must follow the patient's breathing in six quantities (x, y, z, A, B
   those fixed hyperparameters ("safe data updates") and its posterior mean and mean derivative over the horizon are the MPC reference
   (variances not used, as on the slide). Two interchangeable implementations of that reference:
   ``--reference numpy`` (default; this file's ``GPBreathingReference``, a NumPy Cholesky per
-  update, tested against the library's posterior) and ``--reference generator`` (helper D2's
+  update, tested against the library's posterior) and ``--reference generator`` (the library's
   ``GPReferenceGenerator`` with the same GPs; its data update goes through the library's
-  ``condition``, ~0.1 s per GP here, so that run is several times slower).
+  ``condition`` with its jitter-policy checks, so that run is several times slower).
 * MPC: :class:`~drake_pigp.systems.ModelPredictiveController`, horizon 30 at 4 ms, six decoupled
   double integrators in task space (state ``[p; p_dot]``, input the task acceleration), coupled
   through box constraints on positions (a safety box), velocities and accelerations.
@@ -172,9 +172,9 @@ class PeriodicMeanEvaluator:
     def condition(self, t, y):
         """Safe data update: condition on (t, y) with the fixed (offline) hyperparameters.
 
-        ``alpha = (K + s_n^2 I)^{-1} (y - c) / scale`` by a NumPy/SciPy Cholesky (about 1 ms for
-        200 samples; the library's ``condition`` runs its jitter-policy checks, ~0.1 s per call
-        here, too slow for a 25 Hz update inside a simulation). ``c`` is the window's mean.
+        ``alpha = (K + s_n^2 I)^{-1} (y - c) / scale`` by a NumPy/SciPy Cholesky (the library's
+        ``condition`` runs its jitter-policy checks, too slow for a 25 Hz update inside a
+        simulation). ``c`` is the window's mean.
         """
         import scipy.linalg
 
@@ -532,7 +532,7 @@ def main(argv=None):
     parser.add_argument("--solver", default="osqp", choices=["osqp", "clarabel"])
     parser.add_argument("--reference", default="numpy", choices=["numpy", "generator"],
                         help="this file's NumPy GP evaluator (default) or helper D2's "
-                             "GPReferenceGenerator (same GPs; ~0.1 s per data update here)")
+                             "GPReferenceGenerator (same GPs; slower data updates)")
     args = parser.parse_args(argv)
     figures, logs = run(duration=args.duration, seed=args.seed, meshcat=args.meshcat,
                         solver=args.solver, reference=args.reference)
