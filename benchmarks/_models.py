@@ -28,9 +28,11 @@ import numpy as np
 
 __all__ = ["MODELS", "ModelUnavailable", "Predictor", "available", "fit_model"]
 
-#: Fixed optimiser budgets (the same for every data set and data size).
-LGP_OPTIONS = {"restarts": 2, "maxiter": 200, "max_fit_samples": 300}
-GP_OPTIONS = {"restarts": 2, "maxiter": 300}
+#: Fixed optimiser budgets (the same for every data set and data size). The L-GP's likelihood is
+#: multimodal on the seed's q̇ = q̈ = 1 data; on the tuning data set (seed 100, never reported),
+#: 8 restarts reached a better optimum than 2 or 4 at D = 200 (judged by the likelihood only).
+LGP_OPTIONS = {"restarts": 8, "maxiter": 500, "max_fit_samples": 300}
+GP_OPTIONS = {"restarts": 4, "maxiter": 500}
 
 
 class ModelUnavailable(RuntimeError):
