@@ -96,9 +96,11 @@ def _fit_gp(q, v, vdot, tau, seed, **options):
         parts = [post.predict(Xs) for post in posteriors]
         return np.stack([np.asarray(m) for m, _ in parts], axis=1), np.stack([np.asarray(s) for _, s in parts], axis=1)
 
+    # one jitted call for every output, the posteriors baked in as constants; compiled once per batch shape
+    mean_fn = jax.jit(lambda Xs: jax.numpy.stack([post.mean(Xs) for post in posteriors], axis=1))
+
     def torque(q, v, vdot):
-        Xs = np.hstack([q, v, vdot])
-        return np.stack([np.asarray(post.mean(Xs)) for post in posteriors], axis=1)
+        return np.asarray(mean_fn(np.hstack([q, v, vdot])))
 
     def torque_and_cov(q, v, vdot):
         mean, var = torque_and_var(q, v, vdot)

@@ -71,6 +71,22 @@ def _maxrss_mb():
     return peak / 2**20 if sys.platform == "darwin" else peak / 2**10  # bytes on macOS, KiB on Linux
 
 
+class PeakMemory:
+    """``with PeakMemory() as peak: ...`` then ``peak.rise_mb``: the rise of the process's
+    resident-set high-water mark (``ru_maxrss``) over the resident set at entry, and
+    ``peak.total_mb``, the high-water mark itself. Meaningful in a fresh process, whose earlier
+    high-water mark (the imports) lies below what the block allocates."""
+
+    def __enter__(self):
+        self.start_mb = _rss_mb()
+        return self
+
+    def __exit__(self, *exc):
+        self.total_mb = _maxrss_mb()
+        self.rise_mb = max(self.total_mb - self.start_mb, 0.0)
+        return False
+
+
 def arm_samples(n, rng):
     """``(q, q̇, q̈, τ)`` of ``n`` uniform states of the friction-free iiwa (``MultibodyPlant`` torques)."""
     from drake_pigp.plants import MultibodyModel, make_iiwa14_plant
@@ -94,23 +110,22 @@ def efficiency_job(model, n, quick, seed):
         options.update(maxiter=10, max_fit_samples=min(n, 30))
     if quick and model == "gp":
         options.update(maxiter=20)
-    rss_start = _rss_mb()
-    t0, c0 = time.perf_counter(), time.process_time()
-    predictor = fit_model(model, q, v, vdot, tau, seed=seed, **options)
-    fit_s, fit_cpu_s = time.perf_counter() - t0, time.process_time() - c0
+    with PeakMemory() as peak:
+        t0, c0 = time.perf_counter(), time.process_time()
+        predictor = fit_model(model, q, v, vdot, tau, seed=seed, **options)
+        fit_s, fit_cpu_s = time.perf_counter() - t0, time.process_time() - c0
 
-    rms = float(np.sqrt(np.mean((predictor.torque(*test[:3]) - test[3]) ** 2)))
-    states = [x[:, None, :] for x in test[:3]]  # (NUM_TEST, 1, N): one state per query
-    predictor.torque(states[0][0], states[1][0], states[2][0])  # warm-up (JIT, caches)
-    times = np.empty(NUM_QUERIES)
-    for i in range(NUM_QUERIES):
-        t0 = time.perf_counter()
-        predictor.torque(states[0][i], states[1][i], states[2][i])
-        times[i] = time.perf_counter() - t0
-    peak = _maxrss_mb()
-    return {"fit_s": fit_s, "fit_cpu_s": fit_cpu_s, "predict_us": 1e6 * float(np.median(times)), "predict_mean_us": 1e6 * float(np.mean(times)),
-            "peak_mb": peak - rss_start, "peak_total_mb": peak, "test_rms": rms,
-            "test_tau_std": float(np.std(test[3]))}
+        rms = float(np.sqrt(np.mean((predictor.torque(*test[:3]) - test[3]) ** 2)))
+        states = [x[:, None, :] for x in test[:3]]  # (NUM_TEST, 1, N): one state per query
+        predictor.torque(states[0][0], states[1][0], states[2][0])  # warm-up (JIT, caches)
+        times = np.empty(NUM_QUERIES)
+        for i in range(NUM_QUERIES):
+            t0 = time.perf_counter()
+            predictor.torque(states[0][i], states[1][i], states[2][i])
+            times[i] = time.perf_counter() - t0
+    return {"fit_s": fit_s, "fit_cpu_s": fit_cpu_s, "predict_us": 1e6 * float(np.median(times)),
+            "predict_mean_us": 1e6 * float(np.mean(times)), "peak_mb": peak.rise_mb, "peak_total_mb": peak.total_mb,
+            "test_rms": rms, "test_tau_std": float(np.std(test[3]))}
 
 
 def fresh_process_pool(max_workers=1):
@@ -133,7 +148,8 @@ def crossover(sizes, y1, y2):
 
 
 def figures_from_rows(rows, models, sizes):
-    figures = {"num_dof": 7, "lgp_fit_samples": LGP_FIT_SAMPLES, "models": ",".join(models)}
+    figures = {"num_dof": 7, "lgp_fit_samples": LGP_FIT_SAMPLES, "models": ",".join(models),
+               "test_tau_std": rows[0]["test_tau_std"] if rows else None}
     for r in rows:
         for name in ("fit_s", "fit_cpu_s", "predict_us", "predict_mean_us", "peak_mb", "peak_total_mb", "test_rms"):
             figures[f"{name}_{r['model']}_n{r['n']}"] = r[name]
@@ -187,6 +203,7 @@ def main(argv=None):
     parser.add_argument("--models", nargs="+", default=None, choices=list(MODELS))
     parser.add_argument("--sizes", nargs="+", type=int, default=list(SIZES))
     parser.add_argument("--workers", type=int, default=1, help="simultaneous fresh processes (default 1)")
+    parser.add_argument("--no-run", action="store_true", help="run nothing: gather the stored jobs (a partial study)")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     if args.quick:
@@ -202,23 +219,28 @@ def main(argv=None):
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     jobs = job_grid(efficiency_job, seeds=[SEED], name="efficiency", model=models, n=args.sizes, quick=[args.quick])
     directory = args.out / "efficiency_jobs"
-    with fresh_process_pool(args.workers) as executor:
-        report = run_study(jobs, directory, executor=executor, progress=not args.no_progress)
-    rows = collect(jobs, directory)
+    report = None
+    if not args.no_run:
+        with fresh_process_pool(args.workers) as executor:
+            report = run_study(jobs, directory, executor=executor, progress=not args.no_progress)
+    rows = collect(jobs, directory, missing="skip" if args.no_run else "raise")
     figures = figures_from_rows(rows, models, args.sizes)
-    figures.update(num_jobs=report.num_jobs, num_run=report.num_run, wall_s=report.wall_s)
+    figures.update(num_jobs=len(jobs), num_stored=len(rows), num_run=0 if report is None else report.num_run)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "efficiency.json").write_text(json.dumps(figures, indent=1, sort_keys=True))
     print("\nmodel            n    fit [s]   predict [µs]   peak [MB]   test RMS [N·m]")
     for m in models:
         for n in args.sizes:
+            if f"fit_s_{m}_n{n}" not in figures:
+                continue
             print(f"{LABELS[m]:14s} {n:5d} {figures[f'fit_s_{m}_n{n}']:9.3g} {figures[f'predict_us_{m}_n{n}']:13.3g} "
                   f"{figures[f'peak_mb_{m}_n{n}']:11.4g} {figures[f'test_rms_{m}_n{n}']:14.4g}")
     for name, value in figures.items():
         if name.startswith("crossover_"):
             print(f"{name}: n ≈ {value:.0f}")
     plot(figures, models, args.sizes, args.out)
-    print(f"wrote {args.out / 'efficiency.json'} and efficiency.png ({report.num_run} of {report.num_jobs} jobs run)")
+    print(f"wrote {args.out / 'efficiency.json'} and efficiency.png ({figures['num_run']} of {len(jobs)} jobs run, "
+          f"{len(rows)} stored)")
     return figures
 
 

@@ -395,6 +395,8 @@ def main(argv=None):
     parser.add_argument("--dask", type=int, default=0, metavar="N", help="run on a Dask local cluster of N processes")
     parser.add_argument("--in-process", action="store_true",
                         help="run the jobs one by one in this process (a thread; for tests: no worker start-up)")
+    parser.add_argument("--no-run", action="store_true",
+                        help="run nothing: gather the jobs already stored (a partial study) into the JSON and plots")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     if args.quick:
@@ -416,7 +418,9 @@ def main(argv=None):
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     print(f"[generalisation] {len(jobs)} jobs ({', '.join(models)}) in {directory}", flush=True)
-    if args.dask:
+    if args.no_run:
+        report = None
+    elif args.dask:
         from distributed import Client, LocalCluster
 
         with LocalCluster(n_workers=args.dask, threads_per_worker=1) as cluster, Client(cluster) as client:
@@ -426,17 +430,18 @@ def main(argv=None):
             report = run_study(jobs, directory, executor=executor, progress=not args.no_progress)
     else:
         report = run_study(jobs, directory, max_workers=args.workers, progress=not args.no_progress)
-    rows = collect(jobs, directory, include_elapsed=True)
+    rows = collect(jobs, directory, include_elapsed=True, missing="skip" if args.no_run else "raise")
     figures = figures_from_rows(rows, models, args.sizes, args.noises, args.families, args.extents,
                                 args.headline_D, len(seeds))
-    figures.update(num_jobs=report.num_jobs, num_run=report.num_run, wall_s=report.wall_s,
-                   job_core_s=float(sum(r["elapsed_s"] for r in rows)))
+    figures.update(num_jobs=len(jobs), num_stored=len(rows), num_run=0 if report is None else report.num_run,
+                   job_wall_s=float(sum(r["elapsed_s"] for r in rows)),
+                   job_cpu_s=float(sum(r["fit_cpu_s"] + r["eval_cpu_s"] for r in rows)))
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "generalisation.json").write_text(json.dumps(figures, indent=1, sort_keys=True))
     print_table(figures, models, args.sizes, args.noises, args.families, args.extents, args.headline_D)
     plot(figures, models, args.sizes, args.extents, args.out)
     print(f"\nwrote {args.out / 'generalisation.json'} and 3 PNG plots beside it "
-          f"({report.num_run} of {report.num_jobs} jobs run, {report.wall_s:.0f} s)")
+          f"({figures['num_run']} of {len(jobs)} jobs run, {len(rows)} stored)")
     return figures
 
 
