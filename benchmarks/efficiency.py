@@ -20,10 +20,10 @@ compete for the cores they are timed on):
 * ``predict_us_<m>_n<n>``: median wall time of one single-state mean-torque query (after a
   warm-up), over ``NUM_QUERIES`` states: the deploy path of each model (the L-GP's compiled NumPy
   evaluator, the GP posterior mean, DeLaN's ``inverse_dynamics``).
-* ``peak_mb_<m>_n<n>``: ``ru_maxrss`` (``resource.getrusage(RUSAGE_SELF)``, the process's
-  resident-set high-water mark, which counts JAX's CPU buffers and compilation, unlike
-  ``tracemalloc``) at the job's end minus the resident set at its start (after the imports and
-  the data). ``peak_total_mb_<m>_n<n>`` is the high-water mark itself.
+* ``peak_mb_<m>_n<n>``: the rise of the process's resident-set high-water mark during fit and
+  queries over its resident set at their start (after the imports and the data): Linux's
+  ``VmHWM``, reset at the start (:class:`PeakMemory`); it counts JAX's CPU buffers and
+  compilation, unlike ``tracemalloc``. ``peak_total_mb_<m>_n<n>`` is the high-water mark itself.
 * ``test_rms_<m>_n<n>``: torque RMS on 1000 held-out states of the same distribution.
 
 ``crossover_<x>_<m1>_<m2>``: the data size where the log-log interpolated curves of figure ``x``
@@ -57,13 +57,15 @@ NUM_TEST = 1000
 SEED = 0
 
 
-def _rss_mb():
-    """The current resident set size in MB (``/proc/self/statm``; ``ru_maxrss`` where there is none)."""
+def _status_mb(field):
+    """``VmRSS`` / ``VmHWM`` of ``/proc/self/status`` in MB (Linux); None elsewhere."""
     try:
-        pages = int(pathlib.Path("/proc/self/statm").read_text().split()[1])
-        return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
-    except (OSError, ValueError, IndexError):
-        return _maxrss_mb()
+        for line in pathlib.Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) / 2**10  # kB
+    except OSError:
+        pass
+    return None
 
 
 def _maxrss_mb():
@@ -72,17 +74,27 @@ def _maxrss_mb():
 
 
 class PeakMemory:
-    """``with PeakMemory() as peak: ...`` then ``peak.rise_mb``: the rise of the process's
-    resident-set high-water mark (``ru_maxrss``) over the resident set at entry, and
-    ``peak.total_mb``, the high-water mark itself. Meaningful in a fresh process, whose earlier
-    high-water mark (the imports) lies below what the block allocates."""
+    """``with PeakMemory() as peak: ...`` then ``peak.rise_mb``, the rise of the resident set's
+    high-water mark over the resident set at entry, and ``peak.total_mb``, the high-water mark.
+
+    On Linux the mark is ``VmHWM`` of ``/proc/self/status``, reset to the current resident set at
+    entry by writing ``5`` to ``/proc/self/clear_refs``: ``getrusage``'s ``ru_maxrss`` cannot be
+    reset and, in a process started by fork + exec (``spawn``), also carries the parent's size at
+    the fork. Elsewhere ``ru_maxrss`` (then only meaningful in a fresh, small process). Resident
+    memory counts JAX's CPU buffers and compilation, which ``tracemalloc`` does not see."""
 
     def __enter__(self):
-        self.start_mb = _rss_mb()
+        self._linux = _status_mb("VmHWM") is not None
+        if self._linux:
+            try:
+                pathlib.Path("/proc/self/clear_refs").write_text("5")
+            except OSError:
+                self._linux = False
+        self.start_mb = _status_mb("VmRSS") if self._linux else _maxrss_mb()
         return self
 
     def __exit__(self, *exc):
-        self.total_mb = _maxrss_mb()
+        self.total_mb = _status_mb("VmHWM") if self._linux else _maxrss_mb()
         self.rise_mb = max(self.total_mb - self.start_mb, 0.0)
         return False
 
@@ -217,7 +229,7 @@ def main(argv=None):
             print(f"[efficiency] skipping {m}: drake_pigp.models.delan is not importable here", file=sys.stderr)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    jobs = job_grid(efficiency_job, seeds=[SEED], name="efficiency", model=models, n=args.sizes, quick=[args.quick])
+    jobs = job_grid(efficiency_job, seeds=[SEED], name="efficiency", n=args.sizes, model=models, quick=[args.quick])  # small n first
     directory = args.out / "efficiency_jobs"
     report = None
     if not args.no_run:

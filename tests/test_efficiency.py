@@ -21,7 +21,7 @@ from drake_pigp.studies import collect, job_grid, run_study  # noqa: E402
 
 
 def allocate(mb, seed):
-    """A job that touches an ``mb`` MB array inside :class:`PeakMemory` (runs in a fresh worker)."""
+    """A job that touches an ``mb`` MB array inside :class:`PeakMemory` (in a worker started from this big process)."""
     with eff.PeakMemory() as peak:
         x = np.ones(int(mb * 2**20 / 8))
         total = float(x.sum())
@@ -31,8 +31,10 @@ def allocate(mb, seed):
 
 def test_peak_memory_of_a_fresh_process_sees_the_jobs_allocation(tmp_path):
     jobs = job_grid(allocate, seeds=[0, 1], mb=[300])
+    ballast = np.ones(int(600 * 2**20 / 8))  # a big parent: ru_maxrss of a spawned child would carry it
     with eff.fresh_process_pool(1) as executor:
         run_study(jobs, tmp_path, executor=executor, progress=False)
+    del ballast
     rows = collect(jobs, tmp_path)
     assert rows[0]["pid"] != rows[1]["pid"] != os.getpid()  # one fresh process per job
     for row in rows:
