@@ -252,6 +252,7 @@ def figures_from_rows(rows, models, sizes, noises, families, extents, headline_D
                     cell = _cell(rows, model, D, family, noise)
                     if not cell:
                         continue
+                    figures[f"num_datasets_{model}_D{D}_s{noise}{suffix}"] = len(cell)  # < num_datasets: partial
                     for a in extents:
                         for metric in ("rms", "coverage", "nlpd"):
                             values = [r.get(f"{metric}_{_a_key(a)}") for r in cell]
@@ -305,6 +306,15 @@ def print_table(figures, models, sizes, noises, families, extents, headline_D):
                 print(f"{LABELS[m]:16s} {family:8s} s = {s:2d} %   RMS {rms:.4g}{extra}")
 
 
+def _legend(ax, axes):
+    """One legend on ``ax`` with every labelled line of ``axes`` (a model may lack a panel)."""
+    handles = {}
+    for other in axes:
+        for handle, label in zip(*other.get_legend_handles_labels()):
+            handles.setdefault(label, handle)
+    ax.legend(handles.values(), handles.keys(), fontsize=7)
+
+
 def plot(figures, models, sizes, extents, out):
     import matplotlib
 
@@ -332,7 +342,7 @@ def plot(figures, models, sizes, extents, out):
         ax.set_xlabel("grid extent a")
         ax.set_title(f"D = {D}")
     axes[0][0].set_ylabel("torque RMS [N·m] (median, min–max)")
-    axes[0][-1].legend(fontsize=7)
+    _legend(axes[0][-1], axes[0])
     fig.suptitle("two-link, q̇ = q̈ = 1 data, noise 0: error on [−a, a]^6 (shaded: the data's q range)", fontsize=9)
     fig.tight_layout()
     fig.savefig(out / "generalisation_rms_vs_a.png", dpi=110)
@@ -349,7 +359,7 @@ def plot(figures, models, sizes, extents, out):
         ax.set_xlabel("data-set size D")
         ax.set_title(k.replace("a", "a = "))
     axes[0][0].set_ylabel("torque RMS [N·m] (median)")
-    axes[0][-1].legend(fontsize=7)
+    _legend(axes[0][-1], axes[0])
     fig.tight_layout()
     fig.savefig(out / "generalisation_rms_vs_D.png", dpi=110)
     plt.close(fig)
