@@ -165,7 +165,7 @@ def figures_from_rows(rows, models, sizes):
     for r in rows:
         for name in ("fit_s", "fit_cpu_s", "predict_us", "predict_mean_us", "peak_mb", "peak_total_mb", "test_rms"):
             figures[f"{name}_{r['model']}_n{r['n']}"] = r[name]
-    for name in ("fit_s", "predict_us", "peak_mb"):
+    for name in ("fit_s", "fit_cpu_s", "predict_us", "peak_mb"):
         for i, m1 in enumerate(models):
             for m2 in models[i + 1:]:
                 ns = [n for n in sizes if f"{name}_{m1}_n{n}" in figures and f"{name}_{m2}_n{n}" in figures]
