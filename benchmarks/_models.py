@@ -6,13 +6,15 @@ Every entry is trained on exactly the samples it is given and returns a :class:`
   (the conservative L-GP), hyperparameters by the log marginal likelihood, conditioned on all
   samples. Mean torque by the compiled NumPy evaluator (``compile().torque_mean``), covariance
   ``Cov τ`` by ``inverse_dynamics``.
-* ``gp``: the black-box GP ``(q, q̇, q̈) → τ_j``, one independent GP with a squared-exponential
-  ARD kernel per joint, hyperparameters (lengthscales, variance, noise) by the log marginal
-  likelihood. Its covariance is diagonal (independent outputs).
-* ``delan``, ``ensemble``, ``mlp``: structured DeLaN, a 5-member DeLaN ensemble and a black-box
-  MLP from ``drake_pigp.models.delan`` (protocol: ``Model(**options).fit(q, v, vdot, tau, seed=)``
-  → ``trained.inverse_dynamics(q, v, vdot) → (τ (b, N), cov (b, N, N))``, cov zeros for DeLaN and
-  the MLP). Imported when first used; :class:`ModelUnavailable` when that module is missing.
+* ``gp``: :class:`drake_pigp.models.BlackBoxGP`, the black-box GP ``(q, v, vdot) → τ_j``, one
+  independent squared-exponential ARD GP per joint, hyperparameters (lengthscales, variance,
+  noise) by the log marginal likelihood. Its covariance is diagonal (independent outputs).
+* ``delan``, ``ensemble``, ``mlp``: :class:`drake_pigp.models.DeepLagrangianNetwork` (structured
+  DeLaN), :class:`~drake_pigp.models.DelanEnsemble` (5 members) and
+  :class:`~drake_pigp.models.MLPInverseDynamics` (protocol: ``Model.fit(q, v, vdot, tau, seed=,
+  **options)`` → ``trained.inverse_dynamics(q, v, vdot) → (τ (b, N), cov (b, N, N))``, cov zeros
+  for DeLaN and the MLP). Imported when first used; :class:`ModelUnavailable` when equinox or
+  optax is missing.
 
 No setting here is tuned on a test grid: the GP hyperparameters come from the training data's
 marginal likelihood, the optimiser budgets below are fixed for every data set.
@@ -76,55 +78,27 @@ def _fit_lgp(q, v, vdot, tau, seed, **options):
 
 
 def _fit_gp(q, v, vdot, tau, seed, **options):
-    import jax
+    from drake_pigp.models import BlackBoxGP
 
-    jax.config.update("jax_enable_x64", True)
-    from drake_pigp.gp import GaussianProcess, SquaredExponential
-
-    options = {**GP_OPTIONS, **options}
-    X = np.hstack([q, v, vdot])
-    posteriors = []
-    for j in range(tau.shape[1]):
-        y = tau[:, j]
-        scale = float(np.std(y)) or 1.0
-        prior = GaussianProcess(SquaredExponential(lengthscale=np.ones(X.shape[1]), variance=scale**2),
-                                noise=1e-2 * scale)
-        posteriors.append(prior.fit(X, y, seed=seed, **options).condition(X, y))
-
-    def torque_and_var(q, v, vdot):
-        Xs = np.hstack([q, v, vdot])
-        parts = [post.predict(Xs) for post in posteriors]
-        return np.stack([np.asarray(m) for m, _ in parts], axis=1), np.stack([np.asarray(s) for _, s in parts], axis=1)
-
-    # one jitted call for every output, the posteriors baked in as constants; compiled once per batch shape
-    mean_fn = jax.jit(lambda Xs: jax.numpy.stack([post.mean(Xs) for post in posteriors], axis=1))
-
-    def torque(q, v, vdot):
-        return np.asarray(mean_fn(np.hstack([q, v, vdot])))
-
-    def torque_and_cov(q, v, vdot):
-        mean, var = torque_and_var(q, v, vdot)
-        return mean, var[:, :, None] * np.eye(var.shape[1])  # independent outputs: diagonal covariance
-
-    return Predictor("gp", posteriors, q.shape[1], torque, torque_and_cov, has_covariance=True)
+    model = BlackBoxGP.fit(q, v, vdot, tau, seed=seed, **{**GP_OPTIONS, **options})
+    return Predictor("gp", model, q.shape[1], lambda *x: model.inverse_dynamics(*x)[0], model.inverse_dynamics,
+                     has_covariance=True)
 
 
-def _delan_class(name):
+def _model_class(name):
+    import drake_pigp.models as models
+
     try:
-        import drake_pigp.models.delan as delan
-    except ImportError as error:
-        raise ModelUnavailable(f"{name}: drake_pigp.models.delan cannot be imported here ({error})") from None
-    try:
-        return getattr(delan, name)
-    except AttributeError:
-        raise ModelUnavailable(f"{name}: drake_pigp.models.delan has no {name}") from None
+        return getattr(models, name)
+    except ImportError as error:  # equinox or optax missing
+        raise ModelUnavailable(f"{name}: cannot be imported here ({error})") from None
 
 
 def _protocol_fit(registry_name, class_name, has_covariance):
-    """An entry for a model of the ``Model(**options).fit(q, v, vdot, tau, seed=)`` protocol."""
+    """An entry for a model of the ``Model.fit(q, v, vdot, tau, seed=, **options)`` protocol."""
 
     def fit(q, v, vdot, tau, seed, **options):
-        trained = _delan_class(class_name)(**options).fit(q, v, vdot, tau, seed=seed)
+        trained = _model_class(class_name).fit(q, v, vdot, tau, seed=seed, **{"progress": False, **options})
         return Predictor(registry_name, trained, q.shape[1], lambda *x: trained.inverse_dynamics(*x)[0],
                          trained.inverse_dynamics, has_covariance=has_covariance)
 
@@ -135,9 +109,9 @@ def _protocol_fit(registry_name, class_name, has_covariance):
 #: name → fit function. The order is the order of tables and plot legends.
 MODELS = {
     "lgp": _fit_lgp,
-    "delan": _protocol_fit("delan", "DeLaN", has_covariance=False),
-    "ensemble": _protocol_fit("ensemble", "DeLaNEnsemble", has_covariance=True),
-    "mlp": _protocol_fit("mlp", "BlackBoxMLP", has_covariance=False),
+    "delan": _protocol_fit("delan", "DeepLagrangianNetwork", has_covariance=False),
+    "ensemble": _protocol_fit("ensemble", "DelanEnsemble", has_covariance=True),
+    "mlp": _protocol_fit("mlp", "MLPInverseDynamics", has_covariance=False),
     "gp": _fit_gp,
 }
 #: display names for tables and plots.
@@ -151,7 +125,8 @@ def available(name) -> bool:
     if name in ("lgp", "gp"):
         return True
     try:
-        _delan_class({"delan": "DeLaN", "ensemble": "DeLaNEnsemble", "mlp": "BlackBoxMLP"}[name])
+        _model_class({"delan": "DeepLagrangianNetwork", "ensemble": "DelanEnsemble",
+                      "mlp": "MLPInverseDynamics"}[name])
     except ModelUnavailable:
         return False
     return True

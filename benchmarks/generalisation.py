@@ -29,7 +29,7 @@ Setup (every choice here is fixed before any result is seen; nothing is tuned on
 * Scores per grid: torque RMS (every point); for models with a covariance (L-GP, ensemble, GP),
   the 95 % coverage of the noise-free torque by the latent marginal interval ``τ̂_j ± 1.96 σ_j``
   and the mean NLPD of a measurement with the data's noise variance ``σ² = ((s/100) std_j)²``
-  (expected over the noise in closed form, :mod:`drake_pigp.models.metrics`; for ``s = 0`` the
+  (expected over the noise in closed form, :mod:`drake_pigp.metrics`; for ``s = 0`` the
   density of the noise-free torque) on the first ``num_uq_points`` grid points (10⁵ by default:
   the L-GP's covariance costs about twice its mean).
 * Models: :mod:`benchmarks._models` (``lgp``, ``delan``, ``ensemble``, ``mlp``, ``gp``); those
@@ -160,7 +160,7 @@ def generalisation_job(model, D, family, noise, grid_points, uq_points, extents,
 
     jax.config.update("jax_enable_x64", True)
     from benchmarks._models import fit_model
-    from drake_pigp.models.metrics import gaussian_nlpd, interval_coverage
+    from drake_pigp.metrics import gaussian_nlpd, interval_coverage
 
     q, v, vdot, tau, sigma = make_dataset(seed, D, family, noise)
     t0, c0 = time.perf_counter(), time.process_time()

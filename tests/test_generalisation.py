@@ -1,4 +1,4 @@
-"""The generalisation study (benchmarks/generalisation.py) and its scores (drake_pigp.models.metrics).
+"""The generalisation study (benchmarks/generalisation.py) and its scores (drake_pigp.metrics).
 
 Measured facts: the batched closed-form two-link torque equals ``MultibodyPlant``'s inverse
 dynamics; coverage and NLPD equal their closed forms (exact interval cases, SciPy's Gaussian log
@@ -17,7 +17,7 @@ from scipy.stats import multivariate_normal
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # the repo root, for `benchmarks`
 
-from drake_pigp.models.metrics import gaussian_nlpd, interval_coverage, torque_rms  # noqa: E402
+from drake_pigp.metrics import gaussian_nlpd, interval_coverage, torque_rms  # noqa: E402
 
 Z95 = 1.959963984540054
 
