@@ -1,6 +1,7 @@
 """Test doubles shared by several test modules (pytest puts this folder on ``sys.path``)."""
 
 import numpy as np
+from pydrake.systems.framework import LeafSystem
 
 
 class VarianceModel:
@@ -15,3 +16,22 @@ class VarianceModel:
 
     def torque_variance(self, q, v, vdot):
         return (0.1 + q[0] ** 2) * np.eye(2)
+
+
+class SineReference(LeafSystem):
+    """q_d = a sin t on both joints: outputs "desired_state" and "desired_acceleration"."""
+
+    def __init__(self, amplitude=np.pi / 2):
+        super().__init__()
+        self.a = amplitude
+        self.DeclareVectorOutputPort("desired_state", 4, self._state,
+                                     prerequisites_of_calc={self.time_ticket()})
+        self.DeclareVectorOutputPort("desired_acceleration", 2, self._accel,
+                                     prerequisites_of_calc={self.time_ticket()})
+
+    def _state(self, context, out):
+        t = context.get_time()
+        out.SetFromVector(np.r_[self.a * np.sin(t) * np.ones(2), self.a * np.cos(t) * np.ones(2)])
+
+    def _accel(self, context, out):
+        out.SetFromVector(-self.a * np.sin(context.get_time()) * np.ones(2))

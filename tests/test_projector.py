@@ -10,9 +10,10 @@ import logging
 import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
-from pydrake.systems.framework import DiagramBuilder, LeafSystem
+from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import VectorLogSink
 
+from _doubles import SineReference
 from drake_pigp.plants import MultibodyModel, make_two_link_plant
 from drake_pigp.systems import ProjectorPDController, VarianceAdaptiveGain
 from drake_pigp.systems.projector import projected_compensation
@@ -200,27 +201,11 @@ def test_feedthrough_nonfinite_and_arguments(model, caplog):
 # --- exact-model closed loops --------------------------------------------------------------------
 
 
-class _SineReference(LeafSystem):
-    def __init__(self, amplitude=np.pi / 2):
-        super().__init__()
-        self.a = amplitude
-        self.DeclareVectorOutputPort("desired_state", 4, self._state, prerequisites_of_calc={self.time_ticket()})
-        self.DeclareVectorOutputPort("desired_acceleration", 2, self._accel,
-                                     prerequisites_of_calc={self.time_ticket()})
-
-    def _state(self, context, out):
-        t = context.get_time()
-        out.SetFromVector(np.r_[self.a * np.sin(t) * np.ones(2), self.a * np.cos(t) * np.ones(2)])
-
-    def _accel(self, context, out):
-        out.SetFromVector(-self.a * np.sin(context.get_time()) * np.ones(2))
-
-
 def _closed_loop(ctrl, x0, duration, accuracy=1e-7):
     builder = DiagramBuilder()
     plant = builder.AddSystem(make_two_link_plant())
     builder.AddSystem(ctrl)
-    ref = builder.AddSystem(_SineReference())
+    ref = builder.AddSystem(SineReference())
     builder.Connect(plant.get_state_output_port(), ctrl.GetInputPort("state"))
     builder.Connect(ref.GetOutputPort("desired_state"), ctrl.GetInputPort("desired_state"))
     builder.Connect(ref.GetOutputPort("desired_acceleration"), ctrl.GetInputPort("desired_acceleration"))

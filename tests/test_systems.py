@@ -13,10 +13,10 @@ import pytest
 from hypothesis import given, settings, strategies as st
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.controllers import LinearQuadraticRegulator
-from pydrake.systems.framework import DiagramBuilder, LeafSystem
+from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, Linearize, VectorLogSink
 
-from _doubles import VarianceModel
+from _doubles import SineReference, VarianceModel
 from drake_pigp.plants import MultibodyModel, make_two_link_plant
 from drake_pigp.systems import AugmentedPDController, LagrangianGPDynamics, MomentumObserver
 
@@ -24,25 +24,6 @@ from drake_pigp.systems import AugmentedPDController, LagrangianGPDynamics, Mome
 @pytest.fixture(scope="module")
 def model():
     return MultibodyModel(make_two_link_plant())
-
-
-class SineReference(LeafSystem):
-    """q_d = a sin t on both joints: outputs "desired_state" and "desired_acceleration"."""
-
-    def __init__(self, amplitude=np.pi / 2):
-        super().__init__()
-        self.a = amplitude
-        self.DeclareVectorOutputPort("desired_state", 4, self._state,
-                                     prerequisites_of_calc={self.time_ticket()})
-        self.DeclareVectorOutputPort("desired_acceleration", 2, self._accel,
-                                     prerequisites_of_calc={self.time_ticket()})
-
-    def _state(self, context, out):
-        t = context.get_time()
-        out.SetFromVector(np.r_[self.a * np.sin(t) * np.ones(2), self.a * np.cos(t) * np.ones(2)])
-
-    def _accel(self, context, out):
-        out.SetFromVector(-self.a * np.sin(context.get_time()) * np.ones(2))
 
 
 # --- AugmentedPDController ---------------------------------------------------------------------

@@ -78,6 +78,32 @@ def resolve_model(model, required=_REQUIRED, compile=True):
     return evaluator, int(n)
 
 
+class ModelTerms:
+    """``(M^(q), C^(q, v) w, g^(q))`` of a model at one state, by the cheapest path it offers.
+
+    A compiled L-GP's ``control_terms(q, v, w)`` gives all three from one kernel pass; a model with
+    ``dynamics_terms(q, v) -> (M, C(q, v) v, g)`` gives ``M``, ``g`` and ``b(q, v + w)`` from one,
+    plus one more bias term; otherwise three protocol calls. ``C(q, v) w`` is the polarization
+    ``[b(q, v + w) - b(q, v - w)] / 4`` of the bias term ``b(q, v) = C(q, v) v`` (a Christoffel
+    quadratic form, symmetric in its two slots), so no ``dM/dq`` tensor is formed. The methods are
+    looked up once: this runs in every integrator step's controller callback.
+    """
+
+    def __init__(self, evaluator):
+        self._evaluator = evaluator
+        self._control_terms = getattr(evaluator, "control_terms", None)
+        self._dynamics_terms = getattr(evaluator, "dynamics_terms", None)
+
+    def __call__(self, q, v, w):
+        if self._control_terms is not None:
+            return self._control_terms(q, v, w)
+        ev = self._evaluator
+        if self._dynamics_terms is not None:
+            M, b_plus, g = self._dynamics_terms(q, v + w)
+            return M, 0.25 * (b_plus - ev.bias_term(q, v - w)), g
+        return ev.mass_matrix(q), 0.25 * (ev.bias_term(q, v + w) - ev.bias_term(q, v - w)), ev.gravity(q)
+
+
 def gain_matrix(value, n, name):
     """A gain as an (n, n) matrix from a scalar, an (n,) diagonal or an (n, n) array."""
     arr = np.asarray(value, dtype=float)

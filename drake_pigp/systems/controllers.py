@@ -31,7 +31,7 @@ from __future__ import annotations
 
 from pydrake.systems.framework import LeafSystem
 
-from ._protocol import NonFinitePolicy, gain_matrix, renamed_keywords, resolve_model
+from ._protocol import ModelTerms, NonFinitePolicy, gain_matrix, renamed_keywords, resolve_model
 
 __all__ = ["AugmentedPDController"]
 
@@ -72,10 +72,7 @@ class AugmentedPDController(LeafSystem):
         self.coriolis = coriolis
         self._dissipation = (getattr(self._evaluator, "dissipation", None)
                              if use_dissipation else None)
-        # Optional fast path of compiled models: dynamics_terms(q, v) -> (M, C(q, v) v, g).
-        self._terms = getattr(self._evaluator, "dynamics_terms", None)
-        # Faster still: control_terms(q, v, w) -> (M, C(q, v) w, g) in one pass (compiled L-GP).
-        self._control_terms = getattr(self._evaluator, "control_terms", None)
+        self._model_terms = ModelTerms(self._evaluator)  # (M, C(q, v) v_d, g), cheapest path
 
         self._state_port = self.DeclareVectorInputPort("state", 2 * n)
         self._desired_port = self.DeclareVectorInputPort("desired_state", 2 * n)
@@ -99,20 +96,11 @@ class AugmentedPDController(LeafSystem):
         n, ev = self._n, self._evaluator
         q, v = x[:n], x[n:]
         q_d, v_d = x_d[:n], x_d[n:]
-        if self.coriolis == "polarization" and self._control_terms is not None:
-            # One shared kernel pass for (M, C(q, v) v_d, g) (bilinear Christoffel form).
-            M, c_v_d, g = self._control_terms(q, v, v_d)
+        if self.coriolis == "polarization":
+            M, c_v_d, g = self._model_terms(q, v, v_d)
             tau = M @ vdot_d + c_v_d + g
-        elif self.coriolis == "polarization" and self._terms is not None:
-            # One shared kernel pass for (M, b(q, v + v_d), g), one more for b(q, v - v_d).
-            M, b_plus, g = self._terms(q, v + v_d)
-            tau = M @ vdot_d + 0.25 * (b_plus - ev.bias_term(q, v - v_d)) + g
         else:
-            if self.coriolis == "polarization":
-                c_v_d = 0.25 * (ev.bias_term(q, v + v_d) - ev.bias_term(q, v - v_d))
-            else:
-                c_v_d = ev.coriolis_matrix(q, v) @ v_d
-            tau = ev.mass_matrix(q) @ vdot_d + c_v_d + ev.gravity(q)
+            tau = ev.mass_matrix(q) @ vdot_d + ev.coriolis_matrix(q, v) @ v_d + ev.gravity(q)
         if self._dissipation is not None:
             tau = tau + self._dissipation(q, v_d if self.dissipation_at == "desired" else v)
         return tau - self.kp @ (q - q_d) - self.kd @ (v - v_d)

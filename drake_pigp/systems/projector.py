@@ -71,7 +71,7 @@ from __future__ import annotations
 import numpy as np
 from pydrake.systems.framework import EventStatus, LeafSystem
 
-from ._protocol import NonFinitePolicy, all_finite, gain_matrix, resolve_model
+from ._protocol import ModelTerms, NonFinitePolicy, all_finite, gain_matrix, resolve_model
 
 __all__ = ["ProjectorPDController", "VarianceAdaptiveGain", "projected_compensation"]
 
@@ -171,8 +171,7 @@ class ProjectorPDController(LeafSystem):
         self.variance_at = variance_at
         self.use_dissipation = bool(use_dissipation)
         self._dissipation = getattr(self._evaluator, "dissipation", None) if use_dissipation else None
-        self._control_terms = getattr(self._evaluator, "control_terms", None)
-        self._terms = getattr(self._evaluator, "dynamics_terms", None)
+        self._model_terms = ModelTerms(self._evaluator)  # (M, C(q, v) v_d, g), cheapest path
         self._covariance = None
         if adaptive_gain is not None:
             ev = self._evaluator
@@ -222,17 +221,6 @@ class ProjectorPDController(LeafSystem):
     def nonfinite_count(self, context):
         """The steps with a non-finite input (or model torque) so far in this system's ``context``."""
         return self._policy.count(context)
-
-    def _model_terms(self, q, v, v_d):
-        """``(M^(q), C^(q, v) v_d, g^(q))``."""
-        ev = self._evaluator
-        if self._control_terms is not None:
-            return self._control_terms(q, v, v_d)
-        if self._terms is not None:
-            M, b_plus, g = self._terms(q, v + v_d)
-            return M, 0.25 * (b_plus - ev.bias_term(q, v - v_d)), g
-        c_v_d = 0.25 * (ev.bias_term(q, v + v_d) - ev.bias_term(q, v - v_d))
-        return ev.mass_matrix(q), c_v_d, ev.gravity(q)
 
     def feedback_terms(self, x, x_d, vdot_d):
         """The law's pieces as a dict: ``feedforward`` (``M^ vdot_d + C^ v_d``), ``gravity``
