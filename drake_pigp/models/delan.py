@@ -47,6 +47,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from drake_pigp.models._npz import read_npz_with_header
 from drake_pigp.models.nn_training import train_adam
 
 jax.config.update("jax_enable_x64", True)
@@ -355,25 +356,6 @@ class DeepLagrangianNetwork:
         h = self._hyper
         return (f"DeepLagrangianNetwork(num_dof={h['num_dof']}, width={h['width']}, depth={h['depth']}, "
                 f"activation={h['activation']!r}, epochs={self._info.get('epochs')}, seed={self._info.get('seed')})")
-
-
-def read_npz_with_header(path, fmt, version, kind):
-    """The JSON header and arrays of an ``.npz`` written with a ``header`` entry; clear errors otherwise."""
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            contents = {k: data[k] for k in data.files}
-    except Exception as err:
-        raise ValueError(f"path: {path} is corrupt or not an npz file ({type(err).__name__}: {err})") from None
-    try:
-        header = json.loads(str(contents.pop("header")))
-    except Exception:
-        raise ValueError(f"path: {path} is not a {kind} file (no readable JSON header)") from None
-    if not isinstance(header, dict) or header.get("format") != fmt:
-        found = header.get("format") if isinstance(header, dict) else None
-        raise ValueError(f"path: {path} is not a {kind} file (format {found!r}, expected {fmt!r})")
-    if header.get("version") != version:
-        raise ValueError(f"path: {path} has format version {header.get('version')}, this code reads {version}")
-    return header, contents
 
 
 def fill_leaves(skeleton, contents, path):

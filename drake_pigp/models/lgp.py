@@ -51,6 +51,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 
+from drake_pigp.models._npz import read_npz_with_header
 from drake_pigp.gp.linalg import posterior_covariance
 from drake_pigp.models import error_bound as _eb
 from drake_pigp.models import lgp_hyperparameters as _hyper
@@ -601,20 +602,9 @@ class LagrangianGP:
     def load(cls, path, prior=None):
         """Load a model written by :meth:`save` (format version :data:`FORMAT_VERSION`). A model
         fitted with a prior needs the same ``prior``."""
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                contents = {k: data[k] for k in data.files}
-        except Exception as err:
-            raise ValueError(f"path: {path} is corrupt or not an npz file ({type(err).__name__}: {err})") from None
-        try:
-            header = json.loads(str(contents["header"]))
-        except Exception:
-            raise ValueError(f"path: {path} is not a LagrangianGP file (no readable JSON header)") from None
-        if not isinstance(header, dict) or header.get("format") != FORMAT:
-            raise ValueError(f"path: {path} is not a LagrangianGP file (format {header.get('format') if isinstance(header, dict) else None!r})")
-        if header.get("version") != FORMAT_VERSION:
-            raise ValueError(f"path: {path} has LagrangianGP format version {header.get('version')}; this code reads "
-                             f"version {FORMAT_VERSION} only (refit the model, or load it with the version that wrote it)")
+        header, contents = read_npz_with_header(
+            path, FORMAT, FORMAT_VERSION, "LagrangianGP",
+            on_version=" (refit the model, or load it with the version that wrote it)")
         if header["has_prior"] and prior is None:
             raise ValueError(f"prior: {path} was fitted with a prior ({header['prior_type']}); pass the same prior to load()")
         if not header["has_prior"] and prior is not None:
