@@ -70,6 +70,33 @@ def epoch_batches(rng, num_samples, minibatch, num_epochs):
     return idx.reshape(num_epochs, num_batches, batch)
 
 
+class _EarlyStopping:
+    """The lowest validation loss seen and whether to stop (``patience`` checks without a gain).
+
+    Shared by :func:`train_adam` and :func:`train_lbfgs`: ``check(loss, params, step)`` after each
+    validation, ``best(params, step)`` at the end (the best parameters and their step when a
+    finite validation loss was seen, else the last ones).
+    """
+
+    def __init__(self, patience):
+        self.patience = patience
+        self.loss, self.params, self.step = np.inf, None, 0
+        self.checks_without_gain = 0
+
+    def check(self, loss, params, step):
+        """Record a validation ``loss``; ``True`` when training should stop."""
+        if loss < self.loss:
+            self.loss, self.params, self.step, self.checks_without_gain = loss, params, step, 0
+        else:
+            self.checks_without_gain += 1
+        return self.patience is not None and self.checks_without_gain >= self.patience
+
+    def best(self, params, step):
+        if self.params is not None and np.isfinite(self.loss):
+            return self.params, self.step
+        return params, step
+
+
 def train_adam(model, loss_fn, data, aux=(), *, seed=0, learning_rate=1e-4, weight_decay=1e-5, minibatch=512,
                epochs=1000, validation=None, patience=None, chunk=25, progress=True, desc="training"):
     """Minimise ``loss_fn(model, batch, aux)`` over minibatches of ``data`` with AdamW.
@@ -113,8 +140,7 @@ def train_adam(model, loss_fn, data, aux=(), *, seed=0, learning_rate=1e-4, weig
 
     rng = np.random.default_rng(seed)
     train_loss, val_hist = [], []
-    best = (np.inf, params, 0)
-    checks_without_gain = 0
+    early = _EarlyStopping(patience)
     stopped_early = False
     done = 0
     t0 = time.perf_counter()
@@ -135,20 +161,13 @@ def train_adam(model, loss_fn, data, aux=(), *, seed=0, learning_rate=1e-4, weig
                 vl = float(_loss(params, static, val, aux, loss_fn))
                 val_hist.append(vl)
                 postfix["val"] = f"{vl:.3e}"
-                if vl < best[0]:
-                    best, checks_without_gain = (vl, params, done), 0
-                else:
-                    checks_without_gain += 1
-                if patience is not None and checks_without_gain >= patience:
+                if early.check(vl, params, done):
                     stopped_early = True
                     bar.set_postfix(postfix)
                     break
             bar.set_postfix(postfix)
     train_s = time.perf_counter() - t0
-    if val is not None:
-        params, best_epoch = best[1], best[2]
-    else:
-        best_epoch = done
+    params, best_epoch = early.best(params, done)
     info = {"epochs": done, "train_loss": train_loss, "validation_loss": val_hist if val is not None else None,
             "best_epoch": best_epoch, "stopped_early": stopped_early, "train_s": train_s}
     return eqx.combine(params, static), info
@@ -208,9 +227,9 @@ def train_lbfgs(model, loss_fn, data, aux=(), *, iterations=500, memory_size=10,
     params, static = eqx.partition(model, eqx.is_inexact_array)
     opt_state = opt.init(params)
     losses, val_hist = [], []
-    best = (np.inf, params, 0)
+    early = _EarlyStopping(patience)
     last_finite = params
-    checks_without_gain, done = 0, 0
+    done = 0
     stopped_early = converged = False
     gnorm = np.inf
     t0 = time.perf_counter()
@@ -237,11 +256,7 @@ def train_lbfgs(model, loss_fn, data, aux=(), *, iterations=500, memory_size=10,
                 vl = float(_loss(params, static, val, aux, loss_fn))
                 val_hist.append(vl)
                 postfix["val"] = f"{vl:.3e}"
-                if vl < best[0]:
-                    best, checks_without_gain = (vl, params, done), 0
-                else:
-                    checks_without_gain += 1
-                if patience is not None and checks_without_gain >= patience:
+                if early.check(vl, params, done):
                     stopped_early = True
                     bar.set_postfix(postfix)
                     break
@@ -250,10 +265,7 @@ def train_lbfgs(model, loss_fn, data, aux=(), *, iterations=500, memory_size=10,
                 converged = True
                 break
     train_s = time.perf_counter() - t0
-    if val is not None and np.isfinite(best[0]):
-        params, best_iteration = best[1], best[2]
-    else:
-        best_iteration = done
+    params, best_iteration = early.best(params, done)
     info = {"iterations": done, "loss": losses, "grad_norm": gnorm,
             "validation_loss": val_hist if val is not None else None, "best_iteration": best_iteration,
             "stopped_early": stopped_early, "converged": converged, "train_s": train_s}
