@@ -4,8 +4,10 @@ Every entry is trained on exactly the samples it is given and returns a :class:`
 
 * ``lgp``: :meth:`drake_pigp.models.LagrangianGP.fit` without a prior and without dissipation
   (the conservative L-GP), hyperparameters by the log marginal likelihood, conditioned on all
-  samples. Mean torque by the compiled NumPy evaluator (``compile().torque_mean``), covariance
-  ``Cov τ`` by ``inverse_dynamics``.
+  samples. Mean torque by :class:`BatchedLagrangianGPMean` (the posterior means in closed form,
+  jit-compiled over whole batches of states; the same figures as the compiled NumPy evaluator's
+  per-state ``torque_mean``, tested), covariance ``Cov τ`` by the JAX model's batched
+  ``torque_variance``.
 * ``gp``: :class:`drake_pigp.models.BlackBoxGP`, the black-box GP ``(q, v, vdot) → τ_j``, one
   independent squared-exponential ARD GP per joint, hyperparameters (lengthscales, variance,
   noise) by the log marginal likelihood. Its covariance is diagonal (independent outputs).
@@ -28,7 +30,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["MODELS", "ModelUnavailable", "Predictor", "available", "fit_model"]
+__all__ = ["BatchedLagrangianGPMean", "MODELS", "ModelUnavailable", "Predictor", "available", "fit_model"]
 
 #: Fixed optimiser budgets (the same for every data set and data size). The L-GP's likelihood is
 #: multimodal on the seed's q̇ = q̈ = 1 data; on the tuning data set (seed 100, never reported),
@@ -69,12 +71,120 @@ class Predictor:
         return np.asarray(tau, dtype=float), np.asarray(cov, dtype=float)
 
 
+class BatchedLagrangianGPMean:
+    """The posterior-mean torque of a prior-free, shared-kernel L-GP at many states at once (JAX).
+
+    The study scores 10⁶-point grids; the compiled NumPy evaluator runs one state at a time and the
+    JAX model vmaps per-state matrix products, both far slower there. This writes the same means
+    as matrix products over a whole batch ``b`` of states. With ``d_bi = q_b − q_i``,
+    ``u_bi = W_T d_bi``, ``k_bi = exp(−½ d_biᵀ u_bi)``, ``s_bi = q̇_i·u_bi``, ``t_bi = α_i·u_bi``
+    (module docstring of :mod:`drake_pigp.models.lgp`; seed 001, "Lagrangian GP"):
+
+    * ``M̂(q_b) = m0 I + Σ ∘ Σ_i k_bi [sym(α_i q̈_iᵀ) + s_bi sym(α_i q̇_iᵀ) − ½ t_bi q̇_i q̇_iᵀ]``: three
+      ``(b, n) @ (n, N²)`` products;
+    * ``Ĉ q̇ = Ṁ q̇ − ½ ∇_q (q̇ᵀ M̂ q̇)`` (the Christoffel form), ``Ṁ`` by one ``jax.jvp`` along
+      ``q̇_b`` and the gradient by ``jax.grad`` of the batch sum (each state's terms depend on its
+      own ``q_b`` only);
+    * ``ĝ = ∇V̂``, ``V̂(q_b) = σ_G² [Σ_i k^G_bi (u^G_bi·α_i) + k^G_b,e (α_e,0 + u^G_b,e·α_e,1:)]`` (the
+      anchor's virtual observations; the gradient term only with ``equilibrium``), by ``jax.grad``;
+    * ``τ̂ = M̂ q̈ + Ĉ q̇ + ĝ`` (+ ``σ_v² q̇ ∘ Σ_i q̇_i ∘ α_i`` for viscous dissipation).
+
+    Args:
+      model: a :class:`drake_pigp.models.LagrangianGP` without a prior, with the shared kernel
+        form, no elastic energy and no or viscous dissipation (what ``lgp`` fits); others are
+        refused with a ``ValueError`` naming what is unsupported.
+      chunk: states per jit-compiled call (bounds memory: a few ``(chunk, n, N)`` arrays); a short
+        last chunk is padded, so each model compiles once.
+    """
+
+    def __init__(self, model, chunk=2_000):
+        import jax
+        import jax.numpy as jnp
+
+        hp = model.hyperparameters
+        unsupported = [name for name, bad in (("a prior", model.prior is not None),
+                                              ("per-entry kernels", hp.kinetic.per_entry),
+                                              ("an elastic energy", hp.elastic is not None),
+                                              (f"dissipation {model.dissipation_kind!r}",
+                                               model.dissipation_kind not in (None, "viscous")))
+                       if bad]
+        if unsupported:
+            raise ValueError(f"model: expected a prior-free shared-kernel L-GP, found one with {', '.join(unsupported)}")
+        if int(chunk) < 1:
+            raise ValueError(f"chunk: expected a positive number of states, found {chunk}")
+        self.model, self.chunk = model, int(chunk)
+        post = model.posterior
+        self.num_dof = N = model.num_dof
+        Q, V, A, Al = (jnp.asarray(x) for x in (post.q, post.v, post.vdot, post.alpha))
+        outer = lambda x, y: (x[:, :, None] * y[:, None, :]).reshape(-1, N * N)  # noqa: E731
+        sym = lambda x, y: 0.5 * (outer(x, y) + outer(y, x))  # noqa: E731
+        Af, Bf, Gf = sym(Al, A), sym(Al, V), outer(V, V)
+        Sigma, wT = jnp.asarray(hp.kinetic.sigma), jnp.asarray(hp.kinetic.weights)
+        varG, wG = jnp.asarray(hp.potential.variance), jnp.asarray(hp.potential.weights)
+        anchor, ae = jnp.asarray(post.anchor), jnp.asarray(post.alpha_anchor)
+        m0 = 0.0 if hp.m0 is None else float(hp.m0)
+        viscous = (jnp.asarray(hp.dissipation.variance) * jnp.sum(V * Al, axis=0)
+                   if model.dissipation_kind == "viscous" else jnp.zeros(N))
+        with_gradient = bool(model.equilibrium)
+
+        def mass_gp(q):  # (b, N, N)
+            d = q[:, None, :] - Q[None]
+            u = d * wT
+            k = jnp.exp(-0.5 * jnp.sum(d * u, axis=-1))
+            s, t = jnp.einsum("bik,ik->bi", u, V), jnp.einsum("bik,ik->bi", u, Al)
+            return Sigma * (k @ Af + (k * s) @ Bf - 0.5 * (k * t) @ Gf).reshape(-1, N, N)
+
+        def potential_gp(q):  # (b,)
+            d = q[:, None, :] - Q[None]
+            u = d * wG
+            k = jnp.exp(-0.5 * jnp.sum(d * u, axis=-1))
+            value = jnp.sum(k * jnp.einsum("bik,ik->bi", u, Al), axis=1)
+            de = q - anchor
+            ue = de * wG
+            ke = jnp.exp(-0.5 * jnp.sum(de * ue, axis=-1))
+            value = value + ke * ae[0]
+            if with_gradient:
+                value = value + ke * (ue @ ae[1:])
+            return varG * value
+
+        def torque(q, v, a):
+            M, Mdot = jax.jvp(mass_gp, (q,), (v,))
+            grad_e = jax.grad(lambda x: jnp.einsum("bi,bij,bj->", v, mass_gp(x), v))(q)
+            g = jax.grad(lambda x: jnp.sum(potential_gp(x)))(q)
+            return (jnp.einsum("bij,bj->bi", M, a) + m0 * a + jnp.einsum("bij,bj->bi", Mdot, v) - 0.5 * grad_e
+                    + g + viscous * v)
+
+        self._torque = jax.jit(torque)
+
+    def torque(self, q, v, vdot):
+        """``τ̂`` (b, N) at the states ``(q, q̇, q̈)`` (b, N) each, ``chunk`` states per call."""
+        import jax.numpy as jnp
+
+        arrays = [np.asarray(x, dtype=float) for x in (q, v, vdot)]
+        for label, x in zip(("q", "v", "vdot"), arrays):
+            if x.ndim != 2 or x.shape != arrays[0].shape or x.shape[1] != self.num_dof:
+                raise ValueError(f"{label}: expected a (b, {self.num_dof}) array of the shape of q, found {x.shape}")
+        b = arrays[0].shape[0]
+        out = np.empty((b, self.num_dof))
+        for start in range(0, b, self.chunk):
+            rows = [x[start:start + self.chunk] for x in arrays]
+            m = rows[0].shape[0]
+            if m < self.chunk:  # pad a short last chunk with zeros: one compiled shape per model
+                rows = [np.concatenate([x, np.zeros((self.chunk - m, self.num_dof))]) for x in rows]
+            out[start:start + m] = np.asarray(self._torque(*(jnp.asarray(x) for x in rows)))[:m]
+        return out
+
+    def torque_and_cov(self, q, v, vdot):
+        """``(τ̂, Cov τ)``: the batched mean and the JAX model's ``torque_variance`` (b, N, N)."""
+        return self.torque(q, v, vdot), np.asarray(self.model.torque_variance(q, v, vdot))
+
+
 def _fit_lgp(q, v, vdot, tau, seed, **options):
     from drake_pigp.models import LagrangianGP
 
     model = LagrangianGP.fit(q, v, vdot, tau, prior=None, dissipation=None, seed=seed, **{**LGP_OPTIONS, **options})
-    compiled = model.compile()
-    return Predictor("lgp", model, q.shape[1], compiled.torque_mean, model.inverse_dynamics, has_covariance=True)
+    batched = BatchedLagrangianGPMean(model)
+    return Predictor("lgp", model, q.shape[1], batched.torque, batched.torque_and_cov, has_covariance=True)
 
 
 def _fit_gp(q, v, vdot, tau, seed, **options):

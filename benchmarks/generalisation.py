@@ -325,7 +325,9 @@ def plot(figures, models, sizes, extents, out):
 
     akeys = [_a_key(a) for a in extents]
     sizes = [D for D in sizes if any(f"rms_{m}_D{D}_s0_{akeys[0]}" in figures for m in models)]
-    fig, axes = plt.subplots(1, len(sizes), figsize=(3.2 * len(sizes), 3.2), sharey=True, squeeze=False)
+    # a panel per D, at least 5 inches in all: the two-line title must fit over a single panel
+    fig, axes = plt.subplots(1, max(len(sizes), 1), figsize=(max(3.2 * len(sizes), 5.0), 3.6), sharey=True,
+                             squeeze=False, layout="constrained")
     for ax, D in zip(axes[0], sizes):
         ax.plot(extents, [figures.get(f"rms_zero_{k}") for k in akeys], "k:", label="zero predictor")
         for i, m in enumerate(models):
@@ -343,12 +345,13 @@ def plot(figures, models, sizes, extents, out):
         ax.set_title(f"D = {D}")
     axes[0][0].set_ylabel("torque RMS [N·m] (median, min–max)")
     _legend(axes[0][-1], axes[0])
-    fig.suptitle("two-link, q̇ = q̈ = 1 data, noise 0: error on [−a, a]^6 (shaded: the data's q range)", fontsize=9)
-    fig.tight_layout()
+    fig.suptitle("two-link, q̇ = q̈ = 1 data, noise 0: torque error on [−a, a]^6\n"
+                 "(shaded: the data's q range)", fontsize=9)
     fig.savefig(out / "generalisation_rms_vs_a.png", dpi=110)
     plt.close(fig)
 
-    fig, axes = plt.subplots(1, len(extents), figsize=(3.4 * len(extents), 3.2), sharey=True, squeeze=False)
+    fig, axes = plt.subplots(1, len(extents), figsize=(3.4 * len(extents), 3.4), sharey=True, squeeze=False,
+                             layout="constrained")
     for ax, k in zip(axes[0], akeys):
         for i, m in enumerate(models):
             Ds = [D for D in sizes if f"rms_{m}_D{D}_s0_{k}" in figures]
@@ -360,23 +363,30 @@ def plot(figures, models, sizes, extents, out):
         ax.set_title(k.replace("a", "a = "))
     axes[0][0].set_ylabel("torque RMS [N·m] (median)")
     _legend(axes[0][-1], axes[0])
-    fig.tight_layout()
+    fig.suptitle("two-link, q̇ = q̈ = 1 data, noise 0: torque error against the data-set size", fontsize=9)
     fig.savefig(out / "generalisation_rms_vs_D.png", dpi=110)
     plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(4.8, 3.4))
-    for i, m in enumerate(models):
-        for j, D in enumerate(sizes):
-            cov = [figures.get(f"coverage_{m}_D{D}_s0_{k}") for k in akeys]
-            if any(x is None for x in cov):
-                continue
-            ax.plot(extents, cov, ["o-", "s--", "^:", "v-.", "d-"][j % 5], color=f"C{i}", label=f"{LABELS[m]}, D = {D}")
-    ax.axhline(0.95, color="k", lw=0.8)
-    ax.set_ylim(0, 1.02)
-    ax.set_xlabel("grid extent a")
-    ax.set_ylabel("95 % interval coverage")
-    ax.legend(fontsize=6)
-    fig.tight_layout()
+    # coverage: a panel per noise level (headline family); a line per model and D
+    noises = sorted({int(name.split("_s")[1].split("_")[0]) for name in figures
+                     if name.startswith("coverage_") and "_D" in name and not name.endswith(("_mean", "_min", "_max"))
+                     and "_uniform" not in name}) or [0]
+    fig, axes = plt.subplots(1, len(noises), figsize=(max(3.6 * len(noises), 5.0), 3.6), sharey=True, squeeze=False,
+                             layout="constrained")
+    for ax, s in zip(axes[0], noises):
+        for i, m in enumerate(models):
+            for j, D in enumerate(sizes):
+                cov = [figures.get(f"coverage_{m}_D{D}_s{s}_{k}") for k in akeys]
+                if any(x is None for x in cov):
+                    continue
+                ax.plot(extents, cov, ["o-", "s--", "^:", "v-.", "d-"][j % 5], color=f"C{i}",
+                        label=f"{LABELS[m]}, D = {D}")
+        ax.axhline(0.95, color="k", lw=0.8)
+        ax.set_ylim(0, 1.02)
+        ax.set_xlabel("grid extent a")
+        ax.set_title(f"noise {s} % of the torque std", fontsize=9)
+    axes[0][0].set_ylabel("95 % interval coverage (median)")
+    _legend(axes[0][-1], axes[0])
     fig.savefig(out / "generalisation_coverage_vs_a.png", dpi=110)
     plt.close(fig)
 

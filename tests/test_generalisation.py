@@ -172,3 +172,42 @@ def test_quick_study_writes_the_issue_keys_and_the_lgp_beats_the_zero_predictor(
     # a rerun finds every job on disk
     again = gen.main(["--quick", "--in-process", "--no-progress", "--out", str(tmp_path)])
     assert again["num_run"] == 0 and again["rms_lgp_D10_s0_a1"] == written["rms_lgp_D10_s0_a1"]
+
+
+# --- the L-GP's batched grid evaluation -----------------------------------------------------------
+@pytest.fixture(scope="module")
+def conditioned_lgp():
+    """A conservative L-GP conditioned (not trained: initial hyperparameters) on a D = 12 data set."""
+    from drake_pigp.models import LagrangianGP
+
+    q, v, vdot, tau, _ = gen.make_dataset(5, 12, "uniform", 0)
+    hp = LagrangianGP.initial_hyperparameters(q, v, vdot, tau, None, dissipation=None)
+    return LagrangianGP.condition(hp, q, v, vdot, tau, None)
+
+
+def test_batched_lgp_mean_equals_the_compiled_per_state_evaluator(conditioned_lgp):
+    """The study's grid path (whole chunks through JAX) against the per-state NumPy evaluator it replaced."""
+    from benchmarks._models import BatchedLagrangianGPMean
+
+    batched = BatchedLagrangianGPMean(conditioned_lgp, chunk=64)  # several chunks and a padded last one
+    compiled = conditioned_lgp.compile()
+    qu, vu, au = next(gen.grid_chunks(150, chunk=150))
+    for a in (1.0, 3.0):
+        expected = compiled.torque_mean(a * qu, a * vu, a * au)
+        found = batched.torque(a * qu, a * vu, a * au)
+        assert np.max(np.abs(found - expected)) <= 1e-9 * np.max(np.abs(expected))
+
+
+def test_batched_lgp_mean_refuses_what_it_does_not_cover(conditioned_lgp):
+    from types import SimpleNamespace
+
+    from benchmarks._models import BatchedLagrangianGPMean
+
+    with pytest.raises(ValueError, match="chunk"):
+        BatchedLagrangianGPMean(conditioned_lgp, chunk=0)
+    with pytest.raises(ValueError, match="vdot"):
+        BatchedLagrangianGPMean(conditioned_lgp).torque(np.zeros((3, 2)), np.zeros((3, 2)), np.zeros((4, 2)))
+    with_prior = SimpleNamespace(prior=object(), hyperparameters=conditioned_lgp.hyperparameters,
+                                 dissipation_kind="rayleigh")
+    with pytest.raises(ValueError, match="a prior, dissipation 'rayleigh'"):
+        BatchedLagrangianGPMean(with_prior)
