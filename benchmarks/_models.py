@@ -93,11 +93,14 @@ class BatchedLagrangianGPMean:
       model: a :class:`drake_pigp.models.LagrangianGP` without a prior, with the shared kernel
         form, no elastic energy and no or viscous dissipation (what ``lgp`` fits); others are
         refused with a ``ValueError`` naming what is unsupported.
-      chunk: states per jit-compiled call (bounds memory: a few ``(chunk, n, N)`` arrays); a short
-        last chunk is padded, so each model compiles once.
+      chunk: states per jit-compiled call; a short last chunk is padded, so each model compiles
+        once. Default: about ``PAIRS_PER_CALL`` state–sample pairs (``(chunk, n, N)`` arrays that stay
+        in cache: on this project's machine smaller chunks ran faster for larger ``n``).
     """
 
-    def __init__(self, model, chunk=2_000):
+    PAIRS_PER_CALL = 50_000
+
+    def __init__(self, model, chunk=None):
         import jax
         import jax.numpy as jnp
 
@@ -110,10 +113,12 @@ class BatchedLagrangianGPMean:
                        if bad]
         if unsupported:
             raise ValueError(f"model: expected a prior-free shared-kernel L-GP, found one with {', '.join(unsupported)}")
+        post = model.posterior
+        if chunk is None:
+            chunk = min(max(self.PAIRS_PER_CALL // post.num_samples, 128), 2_000)
         if int(chunk) < 1:
             raise ValueError(f"chunk: expected a positive number of states, found {chunk}")
         self.model, self.chunk = model, int(chunk)
-        post = model.posterior
         self.num_dof = N = model.num_dof
         Q, V, A, Al = (jnp.asarray(x) for x in (post.q, post.v, post.vdot, post.alpha))
         outer = lambda x, y: (x[:, :, None] * y[:, None, :]).reshape(-1, N * N)  # noqa: E731

@@ -51,9 +51,16 @@ wall times) and ``fit_cpu_s_*`` / ``eval_cpu_s_*`` (the same in process CPU time
 machine disturbs less). Plots beside it: ``generalisation_rms_vs_a.png``, ``generalisation_rms_vs_D.png``,
 ``generalisation_coverage_vs_a.png``.
 
-Cost: the default plan is the headline cell (family ``fixed``, noise 0) at every ``D`` for every
-model but the ensemble, plus the noise and family axes and the ensemble at ``HEADLINE_D`` only;
-``--all-cells`` runs the full Cartesian grid. The README records measured per-job costs.
+Cost: the default plan (:func:`study_jobs`) is the headline cell (family ``fixed``, noise 0) at
+every ``D`` for every model but the ensemble; at ``HEADLINE_D`` only, the other noise levels and the
+second family noise-free (:data:`SECOND_FAMILY_NOISES`); the ensemble at ``HEADLINE_D`` on the
+headline family at :data:`ENSEMBLE_NOISES` only. ``--all-cells`` runs the full Cartesian grid.
+The JSON states the measured cost: ``job_cpu_s_<m>_D<D>`` (median CPU seconds of one job),
+``plan_cpu_s_estimate`` and ``full_grid_cpu_s_estimate`` (every job of the plan / of the full grid
+at the median cost of its model and ``D``, or of the model's nearest measured ``D``; the
+``*_jobs_without_estimate`` keys count jobs of models never measured), and
+``full_grid_wall_h_w<W>``, that CPU time spread ideally over ``W`` workers (the jobs are
+independent; no job is shorter than its own cost).
 """
 
 from __future__ import annotations
@@ -80,9 +87,20 @@ HEADLINE_D = 50
 NOISES = (0, 1, 10)  # percent of the torque std
 FAMILIES = ("fixed", "uniform")
 EXTENTS = (1.0, 2.0, 3.0)
+#: the default plan's cuts (``--all-cells`` lifts them): the ensemble (5 DeLaN trainings and
+#: evaluations per job) on the headline family at these noise levels only; the second family
+#: noise-free only. Both axes run at ``HEADLINE_D`` only.
+ENSEMBLE_NOISES = (0, 10)
+SECOND_FAMILY_NOISES = (0,)
+#: worker counts for which the JSON states the full grid's ideal wall time (``full_grid_wall_h_w<W>``)
+COST_WORKERS = (1, 2, 8, 32, 128)
 NUM_GRID_POINTS = 1_000_000
 NUM_UQ_POINTS = 100_000
 CHUNK = 10_000
+#: recorded in each job's result (not its key: the figures do not change): 2 = the L-GP's grid
+#: mean through :class:`benchmarks._models.BatchedLagrangianGPMean` (1, absent: the per-state
+#: NumPy loop, ~20x slower). Cost estimates use a cell's newest jobs only.
+EVAL_VERSION = 2
 
 
 # --- the truth ------------------------------------------------------------------------------------
@@ -189,7 +207,7 @@ def generalisation_job(model, D, family, noise, grid_points, uq_points, extents,
             sq_true[a] += float(np.sum(truth**2))
         uq_seen += b if uq else 0
     out = {"fit_s": fit_s, "eval_s": time.perf_counter() - t0, "fit_cpu_s": fit_cpu_s,
-           "eval_cpu_s": time.process_time() - c0, "num_uq_scored": uq_seen}
+           "eval_cpu_s": time.process_time() - c0, "num_uq_scored": uq_seen, "eval_version": EVAL_VERSION}
     n_entries = grid_points * NUM_DOF
     for a in extents:
         key = _a_key(a)
@@ -205,8 +223,13 @@ def generalisation_job(model, D, family, noise, grid_points, uq_points, extents,
 def study_jobs(models, sizes=SIZES, noises=NOISES, families=FAMILIES, seeds=SEEDS.report,
                grid_points=NUM_GRID_POINTS, uq_points=NUM_UQ_POINTS, extents=EXTENTS, headline_D=HEADLINE_D,
                all_cells=False, quick=False):
-    """The jobs: the headline cell (``fixed``, noise 0) at every ``D``; the other noise levels and
-    families at ``headline_D`` only; the ensemble at ``headline_D`` only (``all_cells``: everything)."""
+    """The jobs (``all_cells``: the full Cartesian grid). The default plan:
+
+    * the headline cell (``fixed``, noise 0) at every ``D`` for every model but the ensemble;
+    * at ``headline_D`` only: the other noise levels of the headline family, and the second family
+      at :data:`SECOND_FAMILY_NOISES`, for every model but the ensemble;
+    * the ensemble at ``headline_D``, headline family, :data:`ENSEMBLE_NOISES` only.
+    """
     common = dict(grid_points=[grid_points], uq_points=[uq_points], extents=[tuple(float(a) for a in extents)],
                   quick=[bool(quick)])
     jobs = []
@@ -214,14 +237,47 @@ def study_jobs(models, sizes=SIZES, noises=NOISES, families=FAMILIES, seeds=SEED
         cells = []
         for family in families:
             for noise in noises:
-                headline_cell = family == FAMILIES[0] and noise == 0
                 for D in sizes:
-                    if all_cells or ((headline_cell or D == headline_D) and (model != "ensemble" or D == headline_D)):
+                    if all_cells or in_default_plan(model, D, family, noise, headline_D):
                         cells.append((family, noise, D))
         for family, noise, D in cells:
             jobs += job_grid(generalisation_job, seeds=seeds, name="generalisation", model=[model], D=[D],
                              family=[family], noise=[noise], **common)
     return jobs
+
+
+def in_default_plan(model, D, family, noise, headline_D=HEADLINE_D):
+    """Whether the cell (model, D, family, noise) is in the default plan (:func:`study_jobs`)."""
+    if model == "ensemble":
+        return D == headline_D and family == FAMILIES[0] and noise in ENSEMBLE_NOISES
+    if family == FAMILIES[0] and noise == 0:
+        return True
+    return D == headline_D and (family == FAMILIES[0] or noise in SECOND_FAMILY_NOISES)
+
+
+def job_cost_s(rows):
+    """``{(model, D): median CPU seconds of a job}`` (fit + evaluation) over the stored jobs of the
+    newest :data:`EVAL_VERSION` present for that model and ``D``."""
+    costs = {}
+    for r in rows:
+        costs.setdefault((r["model"], r["D"]), []).append((r.get("eval_version", 1), r["fit_cpu_s"] + r["eval_cpu_s"]))
+    newest = {cell: max(v for v, _ in c) for cell, c in costs.items()}
+    return {cell: float(np.median([x for v, x in c if v == newest[cell]])) for cell, c in costs.items()}
+
+
+def estimate_cpu_s(jobs, costs):
+    """``(estimated CPU seconds of jobs, number of jobs without an estimate)``: each job costs the
+    median measured job of its model and ``D``, or of the model's nearest measured ``D`` (log scale)."""
+    total, unknown = 0.0, 0
+    for job in jobs:
+        model, D = job.kwargs["model"], job.kwargs["D"]
+        measured = [d for (m, d) in costs if m == model]
+        if not measured:
+            unknown += 1
+            continue
+        nearest = min(measured, key=lambda d: (abs(np.log(d / D)), -d))
+        total += costs[(model, nearest)]
+    return total, unknown
 
 
 # --- figures --------------------------------------------------------------------------------------
@@ -456,6 +512,17 @@ def main(argv=None):
     figures.update(num_jobs=len(jobs), num_stored=len(rows), num_run=0 if report is None else report.num_run,
                    job_wall_s=float(sum(r["elapsed_s"] for r in rows)),
                    job_cpu_s=float(sum(r["fit_cpu_s"] + r["eval_cpu_s"] for r in rows)))
+    # what this plan and the full grid cost, from the jobs measured here (module docstring, "Cost")
+    costs = job_cost_s(rows)
+    figures.update({f"job_cpu_s_{m}_D{D}": c for (m, D), c in costs.items()})
+    full = study_jobs(models, args.sizes, args.noises, args.families, seeds, args.grid_points, args.uq_points,
+                      args.extents, args.headline_D, all_cells=True, quick=args.quick)
+    plan_cpu, plan_unknown = estimate_cpu_s(jobs, costs)
+    full_cpu, full_unknown = estimate_cpu_s(full, costs)
+    figures.update(plan_cpu_s_estimate=plan_cpu, plan_jobs_without_estimate=plan_unknown,
+                   full_grid_num_jobs=len(full), full_grid_cpu_s_estimate=full_cpu,
+                   full_grid_jobs_without_estimate=full_unknown,
+                   **{f"full_grid_wall_h_w{w}": full_cpu / w / 3600.0 for w in COST_WORKERS})
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "generalisation.json").write_text(json.dumps(figures, indent=1, sort_keys=True))
     print_table(figures, models, args.sizes, args.noises, args.families, args.extents, args.headline_D)

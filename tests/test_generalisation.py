@@ -130,16 +130,30 @@ def test_data_sets_are_shared_by_models_and_noise_levels_and_the_grid_by_every_j
 
 
 def test_plan_cuts_the_ensemble_and_the_noise_axes_to_the_headline_size():
-    jobs = gen.study_jobs(["lgp", "ensemble"], sizes=(10, 50), noises=(0, 10), families=("fixed", "uniform"),
+    jobs = gen.study_jobs(["lgp", "ensemble"], sizes=(10, 50), noises=(0, 1, 10), families=("fixed", "uniform"),
                           seeds=(0, 1), headline_D=50)
     cells = {(j.kwargs["model"], j.kwargs["D"], j.kwargs["family"], j.kwargs["noise"]) for j in jobs}
-    assert ("lgp", 10, "fixed", 0) in cells and ("lgp", 10, "fixed", 10) not in cells
-    assert ("lgp", 50, "uniform", 10) in cells
-    assert {c for c in cells if c[0] == "ensemble"} == {("ensemble", 50, f, s) for f in ("fixed", "uniform") for s in (0, 10)}
+    assert {c for c in cells if c[0] == "lgp"} == {("lgp", 10, "fixed", 0), ("lgp", 50, "fixed", 0), ("lgp", 50, "fixed", 1),
+                                                   ("lgp", 50, "fixed", 10), ("lgp", 50, "uniform", 0)}
+    assert {c for c in cells if c[0] == "ensemble"} == {("ensemble", 50, "fixed", 0), ("ensemble", 50, "fixed", 10)}
     assert len(jobs) == 2 * (len(cells))
     full = gen.study_jobs(["lgp"], sizes=(10, 50), noises=(0, 10), families=("fixed", "uniform"), seeds=(0,),
                           all_cells=True)
     assert len(full) == 2 * 2 * 2
+
+
+def test_cost_estimate_prices_each_job_at_its_nearest_measured_size():
+    jobs = gen.study_jobs(["lgp", "mlp"], sizes=(10, 20, 200), noises=(0,), families=("fixed",), seeds=(0, 1))
+    rows = [{"model": "lgp", "D": 10, "fit_cpu_s": 1.0, "eval_cpu_s": 2.0},
+            {"model": "lgp", "D": 10, "fit_cpu_s": 1.0, "eval_cpu_s": 4.0},
+            {"model": "lgp", "D": 100, "fit_cpu_s": 10.0, "eval_cpu_s": 40.0},
+            {"model": "lgp", "D": 10, "fit_cpu_s": 1.0, "eval_cpu_s": 2.0, "eval_version": 2},
+            {"model": "lgp", "D": 10, "fit_cpu_s": 1.0, "eval_cpu_s": 5.0, "eval_version": 2},
+            {"model": "lgp", "D": 10, "fit_cpu_s": 1.0, "eval_cpu_s": 300.0}]  # an older, slower evaluation
+    costs = gen.job_cost_s(rows)
+    assert costs == {("lgp", 10): 4.5, ("lgp", 100): 50.0}  # D = 10: the median of the two newer jobs
+    # D = 10, 20 at the D = 10 median (20 is nearer 10 than 100 on a log scale), D = 200 at D = 100's; mlp unknown
+    assert gen.estimate_cpu_s(jobs, costs) == (2 * 4.5 + 2 * 4.5 + 2 * 50.0, 6)
 
 
 def test_unavailable_models_are_refused_by_name():
