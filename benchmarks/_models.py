@@ -4,9 +4,10 @@ Every entry is trained on exactly the samples it is given and returns a :class:`
 
 * ``lgp``: :meth:`drake_pigp.models.LagrangianGP.fit` without a prior and without dissipation
   (the conservative L-GP), hyperparameters by the log marginal likelihood, conditioned on all
-  samples. Mean torque by :class:`BatchedLagrangianGPMean` (the posterior means in closed form,
-  jit-compiled over whole batches of states; the same figures as the compiled NumPy evaluator's
-  per-state ``torque_mean``, tested), covariance ``Cov τ`` by the JAX model's batched
+  samples. Mean torque of batches by :class:`BatchedLagrangianGPMean` (the posterior means in
+  closed form, jit-compiled over whole batches of states; the same figures as the compiled NumPy
+  evaluator's per-state ``torque_mean``, tested), of fewer than ``LGP_BATCHED_FROM`` states (a
+  controller's query) by that compiled evaluator; covariance ``Cov τ`` by the JAX model's batched
   ``torque_variance``.
 * ``gp``: :class:`drake_pigp.models.BlackBoxGP`, the black-box GP ``(q, v, vdot) → τ_j``, one
   independent squared-exponential ARD GP per joint, hyperparameters (lengthscales, variance,
@@ -184,12 +185,22 @@ class BatchedLagrangianGPMean:
         return self.torque(q, v, vdot), np.asarray(self.model.torque_variance(q, v, vdot))
 
 
+#: below this many states the L-GP's mean goes through the compiled NumPy evaluator (its deploy
+#: path: no padded chunk), from this many on through :class:`BatchedLagrangianGPMean`.
+LGP_BATCHED_FROM = 32
+
+
 def _fit_lgp(q, v, vdot, tau, seed, **options):
     from drake_pigp.models import LagrangianGP
 
     model = LagrangianGP.fit(q, v, vdot, tau, prior=None, dissipation=None, seed=seed, **{**LGP_OPTIONS, **options})
-    batched = BatchedLagrangianGPMean(model)
-    return Predictor("lgp", model, q.shape[1], batched.torque, batched.torque_and_cov, has_covariance=True)
+    compiled, batched = model.compile(), BatchedLagrangianGPMean(model)
+
+    def torque(q, v, vdot):
+        small = np.ndim(q) == 1 or np.shape(q)[0] < LGP_BATCHED_FROM
+        return compiled.torque_mean(q, v, vdot) if small else batched.torque(q, v, vdot)
+
+    return Predictor("lgp", model, q.shape[1], torque, batched.torque_and_cov, has_covariance=True)
 
 
 def _fit_gp(q, v, vdot, tau, seed, **options):

@@ -1,7 +1,8 @@
 """Efficiency at N = 7: training time, prediction time per state and peak memory against the data size.
 
     python -m benchmarks.efficiency --out out/efficiency            # n in (50, 100, 200, 500, 1000)
-    python -m benchmarks.efficiency --quick --out out/eff_quick     # the test suite's version
+    python -m benchmarks.efficiency --quick --out out/eff_quick     # n in (20, 40), lgp and gp: a minute
+    python -m benchmarks.efficiency --tiny --out out/eff_tiny       # seconds: the default test suite's version
 
 Seed 001, "Efficiency comparison for N = 7": the L-GP against DeLaN (and the black-box GP) on the
 project's 7-DoF arm (:func:`drake_pigp.plants.make_iiwa14_plant` without joint friction: the
@@ -25,6 +26,10 @@ compete for the cores they are timed on):
   ``VmHWM``, reset at the start (:class:`PeakMemory`); it counts JAX's CPU buffers and
   compilation, unlike ``tracemalloc``. ``peak_total_mb_<m>_n<n>`` is the high-water mark itself.
 * ``test_rms_<m>_n<n>``: torque RMS on 1000 held-out states of the same distribution.
+
+``--tiny`` (the default suite's run, never reported): ``n = 8``, every model with a token budget
+(:data:`TINY_OPTIONS`: a DeLaN of one hidden layer of 8 for 5 epochs, 3 optimiser iterations for
+the GPs), 50 test states and 20 queries; still one fresh process per job.
 
 ``crossover_<x>_<m1>_<m2>``: the data size where the log-log interpolated curves of figure ``x``
 of ``m1`` and ``m2`` cross (only when they do inside the measured range). Plot:
@@ -55,6 +60,9 @@ FIT_OPTIONS = {"lgp": {"restarts": 1, "maxiter": 60, "max_fit_samples": LGP_FIT_
 NUM_QUERIES = 200
 NUM_TEST = 1000
 SEED = 0
+TINY_OPTIONS = {"lgp": {"restarts": 1, "maxiter": 3, "max_fit_samples": 8}, "gp": {"restarts": 1, "maxiter": 3},
+                "delan": {"width": 8, "depth": 1, "epochs": 5, "minibatch": 8}}
+TINY_SIZES, TINY_TEST, TINY_QUERIES = (8,), 50, 20
 
 
 def _status_mb(field):
@@ -108,20 +116,26 @@ def arm_samples(n, rng):
     return q, v, vdot, np.asarray(true.inverse_dynamics(q, v, vdot)[0])
 
 
-def efficiency_job(model, n, quick, seed):
-    """Fit ``model`` on ``n`` arm samples in this (fresh) process; time it, a query, and the memory."""
+def efficiency_job(model, n, quick, seed, tiny=False):
+    """Fit ``model`` on ``n`` arm samples in this (fresh) process; time it, a query, and the memory.
+
+    ``tiny`` (passed only by ``--tiny``, so the other runs' job keys stay as they were):
+    :data:`TINY_OPTIONS`, ``TINY_TEST`` test states and ``TINY_QUERIES`` queries."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
     from benchmarks._models import fit_model
 
     q, v, vdot, tau = arm_samples(n, derive_rng(seed, "data", n))
-    test = arm_samples(NUM_TEST, derive_rng(seed, "test"))
+    test = arm_samples(TINY_TEST if tiny else NUM_TEST, derive_rng(seed, "test"))
+    num_queries = TINY_QUERIES if tiny else NUM_QUERIES
     options = dict(FIT_OPTIONS.get(model, {}))
     if quick and model == "lgp":
         options.update(maxiter=10, max_fit_samples=min(n, 30))
     if quick and model == "gp":
         options.update(maxiter=20)
+    if tiny:
+        options.update(TINY_OPTIONS.get(model, {}))
     with PeakMemory() as peak:
         t0, c0 = time.perf_counter(), time.process_time()
         predictor = fit_model(model, q, v, vdot, tau, seed=seed, **options)
@@ -130,8 +144,8 @@ def efficiency_job(model, n, quick, seed):
         rms = float(np.sqrt(np.mean((predictor.torque(*test[:3]) - test[3]) ** 2)))
         states = [x[:, None, :] for x in test[:3]]  # (NUM_TEST, 1, N): one state per query
         predictor.torque(states[0][0], states[1][0], states[2][0])  # warm-up (JIT, caches)
-        times = np.empty(NUM_QUERIES)
-        for i in range(NUM_QUERIES):
+        times = np.empty(num_queries)
+        for i in range(num_queries):
             t0 = time.perf_counter()
             predictor.torque(states[0][i], states[1][i], states[2][i])
             times[i] = time.perf_counter() - t0
@@ -189,7 +203,7 @@ def plot(figures, models, sizes, out):
 
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
     for ax, (name, label) in zip(axes, [("fit_s", "training time [s]"), ("predict_us", "prediction per state [µs]"),
-                                        ("peak_mb", "peak memory [MB] (ru_maxrss rise)")]):
+                                        ("peak_mb", "peak memory rise [MB] (VmHWM)")]):
         for i, m in enumerate(models):
             ns = [n for n in sizes if f"{name}_{m}_n{n}" in figures]
             if ns:
@@ -212,15 +226,21 @@ def main(argv=None):
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("out/efficiency"))
     parser.add_argument("--quick", action="store_true", help="n in (20, 40), lgp and gp, small optimiser budgets")
+    parser.add_argument("--tiny", action="store_true",
+                        help="seconds: n = 8, every model with a token budget (the default test suite's run)")
     parser.add_argument("--models", nargs="+", default=None, choices=list(MODELS))
     parser.add_argument("--sizes", nargs="+", type=int, default=list(SIZES))
     parser.add_argument("--workers", type=int, default=1, help="simultaneous fresh processes (default 1)")
     parser.add_argument("--no-run", action="store_true", help="run nothing: gather the stored jobs (a partial study)")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
+    if args.quick and args.tiny:
+        parser.error("--quick, --tiny: expected at most one of them")
     if args.quick:
         args.models = args.models or ["lgp", "gp"]
         args.sizes = [20, 40]
+    if args.tiny:
+        args.sizes = list(TINY_SIZES)
     models = []
     for m in args.models or list(MODELS):
         if available(m):
@@ -229,7 +249,9 @@ def main(argv=None):
             print(f"[efficiency] skipping {m}: drake_pigp.models.delan is not importable here", file=sys.stderr)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    jobs = job_grid(efficiency_job, seeds=[SEED], name="efficiency", n=args.sizes, model=models, quick=[args.quick])  # small n first
+    tiny = {"tiny": [True]} if args.tiny else {}  # absent otherwise: the stored runs' keys stay valid
+    jobs = job_grid(efficiency_job, seeds=[SEED], name="efficiency", n=args.sizes, model=models, quick=[args.quick],
+                    **tiny)  # small n first
     directory = args.out / "efficiency_jobs"
     report = None
     if not args.no_run:

@@ -60,3 +60,34 @@ def test_quick_study_writes_the_issue_keys(tmp_path):
             assert 0 <= written[f"peak_mb_{m}_n{n}"] <= written[f"peak_total_mb_{m}_n{n}"]
     assert written["test_rms_lgp_n40"] < written["test_tau_std"]  # the L-GP beats the zero predictor
     assert (tmp_path / "efficiency.png").stat().st_size > 0
+
+
+
+def _check_tiny_study(tmp_path, models):
+    extra = [] if models is None else ["--models", *models]
+    figures = eff.main(["--tiny", "--workers", "2", "--no-progress", "--out", str(tmp_path), *extra])
+    written = json.loads((tmp_path / "efficiency.json").read_text())
+    assert written.keys() == figures.keys()
+    ran = written["models"].split(",")
+    assert written["num_run"] == len(ran) and (models is None or ran == list(models))
+    for m in ran:
+        assert written[f"fit_s_{m}_n8"] > 0 and written[f"fit_cpu_s_{m}_n8"] > 0
+        assert 0 < written[f"predict_us_{m}_n8"] < 1e6
+        assert 0 <= written[f"peak_mb_{m}_n8"] <= written[f"peak_total_mb_{m}_n8"]
+        assert np.isfinite(written[f"test_rms_{m}_n8"])
+    assert (tmp_path / "efficiency.png").stat().st_size > 0
+    return ran
+
+
+def test_tiny_study_of_the_black_box_gp_writes_the_issue_keys(tmp_path):
+    """The default suite's run: one job (n = 8, a token budget) in a fresh process, through the whole
+    pipeline (spawn, peak memory, JSON, plot). The GP: the L-GP and DeLaN spend about 9 s of CPU each
+    compiling their JAX code in a fresh process, however small the budget."""
+    assert _check_tiny_study(tmp_path, ["gp"]) == ["gp"]
+
+
+@pytest.mark.slow  # three fresh processes that each compile a model: about 30 s of CPU
+def test_tiny_study_runs_every_model(tmp_path):
+    from benchmarks._models import available
+
+    assert _check_tiny_study(tmp_path, None) == [m for m in eff.MODELS if available(m)]
