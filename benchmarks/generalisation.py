@@ -31,7 +31,7 @@ Setup (every choice here is fixed before any result is seen; nothing is tuned on
   and the mean NLPD of a measurement with the data's noise variance ``σ² = ((s/100) std_j)²``
   (expected over the noise in closed form, :mod:`drake_pigp.metrics`; for ``s = 0`` the
   density of the noise-free torque) on the first ``num_uq_points`` grid points (10⁵ by default:
-  the L-GP's covariance costs about twice its mean).
+  the L-GP's covariance costs 10–25 times its batched mean per state).
 * Models: :mod:`benchmarks._models` (``lgp``, ``delan``, ``ensemble``, ``mlp``, ``gp``); those
   that do not import here are skipped with a message.
 
