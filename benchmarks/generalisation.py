@@ -413,8 +413,12 @@ def plot(figures, models, sizes, extents, out):
             Ds = [D for D in sizes if f"rms_{m}_D{D}_s0_{k}" in figures]
             if Ds:
                 ax.plot(Ds, [figures[f"rms_{m}_D{D}_s0_{k}"] for D in Ds], "o-", color=f"C{i}", label=LABELS[m])
+        if f"rms_zero_{k}" in figures:
+            ax.axhline(figures[f"rms_zero_{k}"], color="k", ls=":", label="zero predictor")
         ax.set_xscale("log")
         ax.set_yscale("log")
+        ax.set_xticks(sizes, [str(D) for D in sizes])  # the measured sizes, no crowded minor labels
+        ax.minorticks_off()
         ax.set_xlabel("data-set size D")
         ax.set_title(k.replace("a", "a = "))
     axes[0][0].set_ylabel("torque RMS [N·m] (median)")
