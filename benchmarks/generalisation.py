@@ -31,7 +31,7 @@ Setup (every choice here is fixed before any result is seen; nothing is tuned on
   and the mean NLPD of a measurement with the data's noise variance ``σ² = ((s/100) std_j)²``
   (expected over the noise in closed form, :mod:`drake_pigp.metrics`; for ``s = 0`` the
   density of the noise-free torque) on the first ``num_uq_points`` grid points (10⁵ by default:
-  the L-GP's covariance costs about twice its mean).
+  the L-GP's covariance costs 10–25 times its batched mean per state).
 * Models: :mod:`benchmarks._models` (``lgp``, ``delan``, ``ensemble``, ``mlp``, ``gp``); those
   that do not import here are skipped with a message.
 
@@ -51,9 +51,16 @@ wall times) and ``fit_cpu_s_*`` / ``eval_cpu_s_*`` (the same in process CPU time
 machine disturbs less). Plots beside it: ``generalisation_rms_vs_a.png``, ``generalisation_rms_vs_D.png``,
 ``generalisation_coverage_vs_a.png``.
 
-Cost: the default plan is the headline cell (family ``fixed``, noise 0) at every ``D`` for every
-model but the ensemble, plus the noise and family axes and the ensemble at ``HEADLINE_D`` only;
-``--all-cells`` runs the full Cartesian grid. The README records measured per-job costs.
+Cost: the default plan (:func:`study_jobs`) is the headline cell (family ``fixed``, noise 0) at
+every ``D`` for every model but the ensemble; at ``HEADLINE_D`` only, the other noise levels and the
+second family noise-free (:data:`SECOND_FAMILY_NOISES`); the ensemble at ``HEADLINE_D`` on the
+headline family at :data:`ENSEMBLE_NOISES` only. ``--all-cells`` runs the full Cartesian grid.
+The JSON states the measured cost: ``job_cpu_s_<m>_D<D>`` (median CPU seconds of one job),
+``plan_cpu_s_estimate`` and ``full_grid_cpu_s_estimate`` (every job of the plan / of the full grid
+at the median cost of its model and ``D``, or of the model's nearest measured ``D``; the
+``*_jobs_without_estimate`` keys count jobs of models never measured), and
+``full_grid_wall_h_w<W>``, that CPU time spread ideally over ``W`` workers (the jobs are
+independent; no job is shorter than its own cost).
 """
 
 from __future__ import annotations
@@ -80,9 +87,20 @@ HEADLINE_D = 50
 NOISES = (0, 1, 10)  # percent of the torque std
 FAMILIES = ("fixed", "uniform")
 EXTENTS = (1.0, 2.0, 3.0)
+#: the default plan's cuts (``--all-cells`` lifts them): the ensemble (5 DeLaN trainings and
+#: evaluations per job) on the headline family at these noise levels only; the second family
+#: noise-free only. Both axes run at ``HEADLINE_D`` only.
+ENSEMBLE_NOISES = (0, 10)
+SECOND_FAMILY_NOISES = (0,)
+#: worker counts for which the JSON states the full grid's ideal wall time (``full_grid_wall_h_w<W>``)
+COST_WORKERS = (1, 2, 8, 32, 128)
 NUM_GRID_POINTS = 1_000_000
 NUM_UQ_POINTS = 100_000
 CHUNK = 10_000
+#: recorded in each job's result (not its key: the figures do not change): 2 = the L-GP's grid
+#: mean through :class:`benchmarks._models.BatchedLagrangianGPMean` (1, absent: the per-state
+#: NumPy loop, ~20x slower). Cost estimates use a cell's newest jobs only.
+EVAL_VERSION = 2
 
 
 # --- the truth ------------------------------------------------------------------------------------
@@ -189,7 +207,7 @@ def generalisation_job(model, D, family, noise, grid_points, uq_points, extents,
             sq_true[a] += float(np.sum(truth**2))
         uq_seen += b if uq else 0
     out = {"fit_s": fit_s, "eval_s": time.perf_counter() - t0, "fit_cpu_s": fit_cpu_s,
-           "eval_cpu_s": time.process_time() - c0, "num_uq_scored": uq_seen}
+           "eval_cpu_s": time.process_time() - c0, "num_uq_scored": uq_seen, "eval_version": EVAL_VERSION}
     n_entries = grid_points * NUM_DOF
     for a in extents:
         key = _a_key(a)
@@ -205,8 +223,13 @@ def generalisation_job(model, D, family, noise, grid_points, uq_points, extents,
 def study_jobs(models, sizes=SIZES, noises=NOISES, families=FAMILIES, seeds=SEEDS.report,
                grid_points=NUM_GRID_POINTS, uq_points=NUM_UQ_POINTS, extents=EXTENTS, headline_D=HEADLINE_D,
                all_cells=False, quick=False):
-    """The jobs: the headline cell (``fixed``, noise 0) at every ``D``; the other noise levels and
-    families at ``headline_D`` only; the ensemble at ``headline_D`` only (``all_cells``: everything)."""
+    """The jobs (``all_cells``: the full Cartesian grid). The default plan:
+
+    * the headline cell (``fixed``, noise 0) at every ``D`` for every model but the ensemble;
+    * at ``headline_D`` only: the other noise levels of the headline family, and the second family
+      at :data:`SECOND_FAMILY_NOISES`, for every model but the ensemble;
+    * the ensemble at ``headline_D``, headline family, :data:`ENSEMBLE_NOISES` only.
+    """
     common = dict(grid_points=[grid_points], uq_points=[uq_points], extents=[tuple(float(a) for a in extents)],
                   quick=[bool(quick)])
     jobs = []
@@ -214,14 +237,47 @@ def study_jobs(models, sizes=SIZES, noises=NOISES, families=FAMILIES, seeds=SEED
         cells = []
         for family in families:
             for noise in noises:
-                headline_cell = family == FAMILIES[0] and noise == 0
                 for D in sizes:
-                    if all_cells or ((headline_cell or D == headline_D) and (model != "ensemble" or D == headline_D)):
+                    if all_cells or in_default_plan(model, D, family, noise, headline_D):
                         cells.append((family, noise, D))
         for family, noise, D in cells:
             jobs += job_grid(generalisation_job, seeds=seeds, name="generalisation", model=[model], D=[D],
                              family=[family], noise=[noise], **common)
     return jobs
+
+
+def in_default_plan(model, D, family, noise, headline_D=HEADLINE_D):
+    """Whether the cell (model, D, family, noise) is in the default plan (:func:`study_jobs`)."""
+    if model == "ensemble":
+        return D == headline_D and family == FAMILIES[0] and noise in ENSEMBLE_NOISES
+    if family == FAMILIES[0] and noise == 0:
+        return True
+    return D == headline_D and (family == FAMILIES[0] or noise in SECOND_FAMILY_NOISES)
+
+
+def job_cost_s(rows):
+    """``{(model, D): median CPU seconds of a job}`` (fit + evaluation) over the stored jobs of the
+    newest :data:`EVAL_VERSION` present for that model and ``D``."""
+    costs = {}
+    for r in rows:
+        costs.setdefault((r["model"], r["D"]), []).append((r.get("eval_version", 1), r["fit_cpu_s"] + r["eval_cpu_s"]))
+    newest = {cell: max(v for v, _ in c) for cell, c in costs.items()}
+    return {cell: float(np.median([x for v, x in c if v == newest[cell]])) for cell, c in costs.items()}
+
+
+def estimate_cpu_s(jobs, costs):
+    """``(estimated CPU seconds of jobs, number of jobs without an estimate)``: each job costs the
+    median measured job of its model and ``D``, or of the model's nearest measured ``D`` (log scale)."""
+    total, unknown = 0.0, 0
+    for job in jobs:
+        model, D = job.kwargs["model"], job.kwargs["D"]
+        measured = [d for (m, d) in costs if m == model]
+        if not measured:
+            unknown += 1
+            continue
+        nearest = min(measured, key=lambda d: (abs(np.log(d / D)), -d))
+        total += costs[(model, nearest)]
+    return total, unknown
 
 
 # --- figures --------------------------------------------------------------------------------------
@@ -325,7 +381,9 @@ def plot(figures, models, sizes, extents, out):
 
     akeys = [_a_key(a) for a in extents]
     sizes = [D for D in sizes if any(f"rms_{m}_D{D}_s0_{akeys[0]}" in figures for m in models)]
-    fig, axes = plt.subplots(1, len(sizes), figsize=(3.2 * len(sizes), 3.2), sharey=True, squeeze=False)
+    # a panel per D, at least 5 inches in all: the two-line title must fit over a single panel
+    fig, axes = plt.subplots(1, max(len(sizes), 1), figsize=(max(3.2 * len(sizes), 5.0), 3.6), sharey=True,
+                             squeeze=False, layout="constrained")
     for ax, D in zip(axes[0], sizes):
         ax.plot(extents, [figures.get(f"rms_zero_{k}") for k in akeys], "k:", label="zero predictor")
         for i, m in enumerate(models):
@@ -343,40 +401,52 @@ def plot(figures, models, sizes, extents, out):
         ax.set_title(f"D = {D}")
     axes[0][0].set_ylabel("torque RMS [N·m] (median, min–max)")
     _legend(axes[0][-1], axes[0])
-    fig.suptitle("two-link, q̇ = q̈ = 1 data, noise 0: error on [−a, a]^6 (shaded: the data's q range)", fontsize=9)
-    fig.tight_layout()
+    fig.suptitle("two-link, q̇ = q̈ = 1 data, noise 0: torque error on [−a, a]^6\n"
+                 "(shaded: the data's q range)", fontsize=9)
     fig.savefig(out / "generalisation_rms_vs_a.png", dpi=110)
     plt.close(fig)
 
-    fig, axes = plt.subplots(1, len(extents), figsize=(3.4 * len(extents), 3.2), sharey=True, squeeze=False)
+    fig, axes = plt.subplots(1, len(extents), figsize=(3.4 * len(extents), 3.4), sharey=True, squeeze=False,
+                             layout="constrained")
     for ax, k in zip(axes[0], akeys):
         for i, m in enumerate(models):
             Ds = [D for D in sizes if f"rms_{m}_D{D}_s0_{k}" in figures]
             if Ds:
                 ax.plot(Ds, [figures[f"rms_{m}_D{D}_s0_{k}"] for D in Ds], "o-", color=f"C{i}", label=LABELS[m])
+        if f"rms_zero_{k}" in figures:
+            ax.axhline(figures[f"rms_zero_{k}"], color="k", ls=":", label="zero predictor")
         ax.set_xscale("log")
         ax.set_yscale("log")
+        ax.set_xticks(sizes, [str(D) for D in sizes])  # the measured sizes, no crowded minor labels
+        ax.minorticks_off()
         ax.set_xlabel("data-set size D")
         ax.set_title(k.replace("a", "a = "))
     axes[0][0].set_ylabel("torque RMS [N·m] (median)")
     _legend(axes[0][-1], axes[0])
-    fig.tight_layout()
+    fig.suptitle("two-link, q̇ = q̈ = 1 data, noise 0: torque error against the data-set size", fontsize=9)
     fig.savefig(out / "generalisation_rms_vs_D.png", dpi=110)
     plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(4.8, 3.4))
-    for i, m in enumerate(models):
-        for j, D in enumerate(sizes):
-            cov = [figures.get(f"coverage_{m}_D{D}_s0_{k}") for k in akeys]
-            if any(x is None for x in cov):
-                continue
-            ax.plot(extents, cov, ["o-", "s--", "^:", "v-.", "d-"][j % 5], color=f"C{i}", label=f"{LABELS[m]}, D = {D}")
-    ax.axhline(0.95, color="k", lw=0.8)
-    ax.set_ylim(0, 1.02)
-    ax.set_xlabel("grid extent a")
-    ax.set_ylabel("95 % interval coverage")
-    ax.legend(fontsize=6)
-    fig.tight_layout()
+    # coverage: a panel per noise level (headline family); a line per model and D
+    noises = sorted({int(name.split("_s")[1].split("_")[0]) for name in figures
+                     if name.startswith("coverage_") and "_D" in name and not name.endswith(("_mean", "_min", "_max"))
+                     and "_uniform" not in name}) or [0]
+    fig, axes = plt.subplots(1, len(noises), figsize=(max(3.6 * len(noises), 5.0), 3.6), sharey=True, squeeze=False,
+                             layout="constrained")
+    for ax, s in zip(axes[0], noises):
+        for i, m in enumerate(models):
+            for j, D in enumerate(sizes):
+                cov = [figures.get(f"coverage_{m}_D{D}_s{s}_{k}") for k in akeys]
+                if any(x is None for x in cov):
+                    continue
+                ax.plot(extents, cov, ["o-", "s--", "^:", "v-.", "d-"][j % 5], color=f"C{i}",
+                        label=f"{LABELS[m]}, D = {D}")
+        ax.axhline(0.95, color="k", lw=0.8)
+        ax.set_ylim(0, 1.02)
+        ax.set_xlabel("grid extent a")
+        ax.set_title(f"noise {s} % of the torque std", fontsize=9)
+    axes[0][0].set_ylabel("95 % interval coverage (median)")
+    _legend(axes[0][-1], axes[0])
     fig.savefig(out / "generalisation_coverage_vs_a.png", dpi=110)
     plt.close(fig)
 
@@ -446,6 +516,17 @@ def main(argv=None):
     figures.update(num_jobs=len(jobs), num_stored=len(rows), num_run=0 if report is None else report.num_run,
                    job_wall_s=float(sum(r["elapsed_s"] for r in rows)),
                    job_cpu_s=float(sum(r["fit_cpu_s"] + r["eval_cpu_s"] for r in rows)))
+    # what this plan and the full grid cost, from the jobs measured here (module docstring, "Cost")
+    costs = job_cost_s(rows)
+    figures.update({f"job_cpu_s_{m}_D{D}": c for (m, D), c in costs.items()})
+    full = study_jobs(models, args.sizes, args.noises, args.families, seeds, args.grid_points, args.uq_points,
+                      args.extents, args.headline_D, all_cells=True, quick=args.quick)
+    plan_cpu, plan_unknown = estimate_cpu_s(jobs, costs)
+    full_cpu, full_unknown = estimate_cpu_s(full, costs)
+    figures.update(plan_cpu_s_estimate=plan_cpu, plan_jobs_without_estimate=plan_unknown,
+                   full_grid_num_jobs=len(full), full_grid_cpu_s_estimate=full_cpu,
+                   full_grid_jobs_without_estimate=full_unknown,
+                   **{f"full_grid_wall_h_w{w}": full_cpu / w / 3600.0 for w in COST_WORKERS})
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "generalisation.json").write_text(json.dumps(figures, indent=1, sort_keys=True))
     print_table(figures, models, args.sizes, args.noises, args.families, args.extents, args.headline_D)

@@ -130,16 +130,30 @@ def test_data_sets_are_shared_by_models_and_noise_levels_and_the_grid_by_every_j
 
 
 def test_plan_cuts_the_ensemble_and_the_noise_axes_to_the_headline_size():
-    jobs = gen.study_jobs(["lgp", "ensemble"], sizes=(10, 50), noises=(0, 10), families=("fixed", "uniform"),
+    jobs = gen.study_jobs(["lgp", "ensemble"], sizes=(10, 50), noises=(0, 1, 10), families=("fixed", "uniform"),
                           seeds=(0, 1), headline_D=50)
     cells = {(j.kwargs["model"], j.kwargs["D"], j.kwargs["family"], j.kwargs["noise"]) for j in jobs}
-    assert ("lgp", 10, "fixed", 0) in cells and ("lgp", 10, "fixed", 10) not in cells
-    assert ("lgp", 50, "uniform", 10) in cells
-    assert {c for c in cells if c[0] == "ensemble"} == {("ensemble", 50, f, s) for f in ("fixed", "uniform") for s in (0, 10)}
+    assert {c for c in cells if c[0] == "lgp"} == {("lgp", 10, "fixed", 0), ("lgp", 50, "fixed", 0), ("lgp", 50, "fixed", 1),
+                                                   ("lgp", 50, "fixed", 10), ("lgp", 50, "uniform", 0)}
+    assert {c for c in cells if c[0] == "ensemble"} == {("ensemble", 50, "fixed", 0), ("ensemble", 50, "fixed", 10)}
     assert len(jobs) == 2 * (len(cells))
     full = gen.study_jobs(["lgp"], sizes=(10, 50), noises=(0, 10), families=("fixed", "uniform"), seeds=(0,),
                           all_cells=True)
     assert len(full) == 2 * 2 * 2
+
+
+def test_cost_estimate_prices_each_job_at_its_nearest_measured_size():
+    jobs = gen.study_jobs(["lgp", "mlp"], sizes=(10, 20, 200), noises=(0,), families=("fixed",), seeds=(0, 1))
+    rows = [{"model": "lgp", "D": 10, "fit_cpu_s": 1.0, "eval_cpu_s": 2.0},
+            {"model": "lgp", "D": 10, "fit_cpu_s": 1.0, "eval_cpu_s": 4.0},
+            {"model": "lgp", "D": 100, "fit_cpu_s": 10.0, "eval_cpu_s": 40.0},
+            {"model": "lgp", "D": 10, "fit_cpu_s": 1.0, "eval_cpu_s": 2.0, "eval_version": 2},
+            {"model": "lgp", "D": 10, "fit_cpu_s": 1.0, "eval_cpu_s": 5.0, "eval_version": 2},
+            {"model": "lgp", "D": 10, "fit_cpu_s": 1.0, "eval_cpu_s": 300.0}]  # an older, slower evaluation
+    costs = gen.job_cost_s(rows)
+    assert costs == {("lgp", 10): 4.5, ("lgp", 100): 50.0}  # D = 10: the median of the two newer jobs
+    # D = 10, 20 at the D = 10 median (20 is nearer 10 than 100 on a log scale), D = 200 at D = 100's; mlp unknown
+    assert gen.estimate_cpu_s(jobs, costs) == (2 * 4.5 + 2 * 4.5 + 2 * 50.0, 6)
 
 
 def test_unavailable_models_are_refused_by_name():
@@ -172,3 +186,42 @@ def test_quick_study_writes_the_issue_keys_and_the_lgp_beats_the_zero_predictor(
     # a rerun finds every job on disk
     again = gen.main(["--quick", "--in-process", "--no-progress", "--out", str(tmp_path)])
     assert again["num_run"] == 0 and again["rms_lgp_D10_s0_a1"] == written["rms_lgp_D10_s0_a1"]
+
+
+# --- the L-GP's batched grid evaluation -----------------------------------------------------------
+@pytest.fixture(scope="module")
+def conditioned_lgp():
+    """A conservative L-GP conditioned (not trained: initial hyperparameters) on a D = 12 data set."""
+    from drake_pigp.models import LagrangianGP
+
+    q, v, vdot, tau, _ = gen.make_dataset(5, 12, "uniform", 0)
+    hp = LagrangianGP.initial_hyperparameters(q, v, vdot, tau, None, dissipation=None)
+    return LagrangianGP.condition(hp, q, v, vdot, tau, None)
+
+
+def test_batched_lgp_mean_equals_the_compiled_per_state_evaluator(conditioned_lgp):
+    """The study's grid path (whole chunks through JAX) against the per-state NumPy evaluator it replaced."""
+    from benchmarks._models import BatchedLagrangianGPMean
+
+    batched = BatchedLagrangianGPMean(conditioned_lgp, chunk=64)  # several chunks and a padded last one
+    compiled = conditioned_lgp.compile()
+    qu, vu, au = next(gen.grid_chunks(150, chunk=150))
+    for a in (1.0, 3.0):
+        expected = compiled.torque_mean(a * qu, a * vu, a * au)
+        found = batched.torque(a * qu, a * vu, a * au)
+        assert np.max(np.abs(found - expected)) <= 1e-9 * np.max(np.abs(expected))
+
+
+def test_batched_lgp_mean_refuses_what_it_does_not_cover(conditioned_lgp):
+    from types import SimpleNamespace
+
+    from benchmarks._models import BatchedLagrangianGPMean
+
+    with pytest.raises(ValueError, match="chunk"):
+        BatchedLagrangianGPMean(conditioned_lgp, chunk=0)
+    with pytest.raises(ValueError, match="vdot"):
+        BatchedLagrangianGPMean(conditioned_lgp).torque(np.zeros((3, 2)), np.zeros((3, 2)), np.zeros((4, 2)))
+    with_prior = SimpleNamespace(prior=object(), hyperparameters=conditioned_lgp.hyperparameters,
+                                 dissipation_kind="rayleigh")
+    with pytest.raises(ValueError, match="a prior, dissipation 'rayleigh'"):
+        BatchedLagrangianGPMean(with_prior)
