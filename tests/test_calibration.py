@@ -147,3 +147,80 @@ def test_reduced_benchmark_two_link(tmp_path):
     assert 0.7 <= data["z_rms_two_link"] <= 1.5
     assert 0.90 <= data["coverage95_two_link"] <= 0.99
     assert data["nlpd_two_link"] <= data["nlpd_two_link_before"] + 0.05
+
+
+def _low_speed_hyperparameters(two_link, rng, n=12):
+    true, prior = two_link
+    q, v, a, _, tau = _samples(true, n, rng)
+    hp = LagrangianGP.initial_hyperparameters(q, v, a, tau, prior, "viscous", torque_noise=0.05, accel_noise=0.01,
+                                              discrepancy=[0.05, 0.02])
+    return (q, v, a, tau), hp.replace(discrepancy_low_speed=np.array([0.3, 0.1]),
+                                      discrepancy_velocity=np.array([0.1, 0.2]))
+
+
+def test_low_speed_discrepancy_is_the_closed_form_in_the_gram_and_the_covariance(two_link, tmp_path):
+    """``δ_j(q̇_j)² = δ_j² + δ_s,j² exp(-q̇_j² / (2 v_δ,j²))`` in the Gram's blocks and the torque
+    covariance, JAX and compiled NumPy alike, kept by save/load; the constant ``δ`` is its special case."""
+    true, prior = two_link
+    rng = np.random.default_rng(4)
+    (q, v, a, tau), hp = _low_speed_hyperparameters(two_link, rng)
+    assert "discrepancy_velocity[1]" in hp.vector_names() and hp.state_dependent_discrepancy
+    constant = hp.replace(discrepancy_low_speed=None, discrepancy_velocity=None)
+    assert not constant.state_dependent_discrepancy
+    M0 = np.stack([np.eye(2)] * 3)
+    vs = np.array([[0.0, 0.0], [0.1, -0.2], [3.0, 5.0]])
+    expected = np.array([0.05, 0.02]) ** 2 + np.array([0.3, 0.1]) ** 2 * np.exp(-0.5 * (vs / [0.1, 0.2]) ** 2)
+    np.testing.assert_allclose(np.asarray(hp.discrepancy_variance(vs)), expected, rtol=1e-14)
+    np.testing.assert_allclose(np.asarray(hp.noise_blocks(M0, vs)) - np.asarray(constant.noise_blocks(M0, vs)),
+                               np.stack([np.diag(e) for e in expected - [0.05 ** 2, 0.02 ** 2]]), atol=1e-15)
+    np.testing.assert_allclose(np.asarray(hp.discrepancy_variance(vs))[0], [0.05 ** 2 + 0.09, 0.02 ** 2 + 0.01])
+    with pytest.raises(ValueError, match="v:"):
+        hp.noise_blocks(M0)
+    with pytest.raises(ValueError, match="both or neither"):
+        constant.replace(discrepancy_low_speed=np.ones(2))
+    with pytest.raises(ValueError, match="discrepancy_low_speed"):
+        hp.replace(discrepancy=None)
+    with pytest.raises(ValueError, match="discrepancy_velocity"):
+        hp.replace(discrepancy_velocity=np.ones(3))
+    model = LagrangianGP.condition(hp, q, v, a, tau, prior)
+    qs, vs, as_ = (rng.uniform(-1, 1, (6, 2)) for _ in range(3))
+    vs[0] = 0.0
+    cov = model.torque_variance(qs, vs, as_)
+    lagrangian_part = cov - np.asarray(hp.discrepancy_covariance(vs))
+    assert np.all(np.linalg.eigvalsh(lagrangian_part) > -1e-12)
+    np.testing.assert_allclose(model.compile().torque_variance(qs, vs, as_), cov, rtol=0, atol=1e-10)
+    model.save(tmp_path / "m.npz")
+    loaded = LagrangianGP.load(tmp_path / "m.npz", prior=prior)
+    np.testing.assert_array_equal(np.asarray(loaded.hyperparameters.discrepancy_velocity), [0.1, 0.2])
+    np.testing.assert_allclose(loaded.torque_variance(qs, vs, as_), cov, rtol=1e-12)
+
+
+@pytest.mark.slow  # half a minute on a loaded machine: two calibrations on 300 validation samples
+def test_low_speed_calibration_finds_a_misfit_at_low_speed(two_link):
+    """A Stribeck-like misfit ``0.4 exp(-(q̇/0.1)²) tanh(q̇/0.02)`` N·m that only low speeds see: the
+    low-speed form puts its variance there (v_δ about the misfit's width, δ_s about its size) and
+    scores a better validation likelihood than the constant δ, which spreads it over every speed."""
+    true, prior = two_link
+    rng = np.random.default_rng(5)
+
+    def with_misfit(n, slow_fraction=0.5):
+        q, v, a, tau, tau_m = _samples(true, n, rng)
+        slow = rng.random(n) < slow_fraction
+        v[slow] *= 0.15
+        tau = np.stack([true.inverse_dynamics(*x)[0] for x in zip(q, v, a)])
+        tau = tau + 0.4 * np.exp(-(v / 0.1) ** 2) * np.tanh(v / 0.02)
+        return q, v, a, tau + 0.02 * rng.standard_normal(tau.shape)
+
+    q, v, a, tau = with_misfit(20)
+    hp = LagrangianGP.initial_hyperparameters(q, v, a, tau, prior, "viscous", torque_noise=0.02, accel_noise=1e-3,
+                                              discrepancy=0.05)
+    model = LagrangianGP.condition(hp, q, v, a, tau, prior)
+    validation = with_misfit(300)
+    constant = calibrate_discrepancy(model, validation, iterations=1)
+    low_speed = calibrate_discrepancy(model, validation, iterations=1, form="low_speed")
+    assert low_speed.info["validation_nlpd"][1] < constant.info["validation_nlpd"][1] - 0.1
+    hp_l = low_speed.hyperparameters
+    assert np.all((np.asarray(hp_l.discrepancy_velocity) > 0.02) & (np.asarray(hp_l.discrepancy_velocity) < 0.3))
+    assert np.all(np.asarray(hp_l.discrepancy_low_speed) > 0.1)
+    with pytest.raises(ValueError, match="form"):
+        calibrate_discrepancy(model, validation, form="quadratic")

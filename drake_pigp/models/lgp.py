@@ -565,7 +565,7 @@ class LagrangianGP:
         b, N = q.shape
         Z = Z.reshape(-1, b, N)
         # the model-discrepancy term (zeros without one) is part of the torque, not of the noise
-        return posterior_covariance(Kss, np.swapaxes(Z, 0, 1)) + np.asarray(self.hyperparameters.discrepancy_covariance())
+        return posterior_covariance(Kss, np.swapaxes(Z, 0, 1)) + np.asarray(self.hyperparameters.discrepancy_covariance(v))
 
     def torque_variance(self, q, v, vdot):
         """Posterior covariance of the (noise-free) torque ``τ(q, q̇, q̈)`` (N, N), the
@@ -708,7 +708,8 @@ def _tree_from_arrays(header, arrays):
     elif kind is not None:
         raise ValueError(f"unknown dissipation {kind!r}")
     hp = LagrangianGPHyperparameters(kinetic, potential, elastic=elastic, dissipation=dissipation,
-                                     **{k: p.get(k) for k in ("noise_tau", "noise_acc", "m0", "discrepancy")})
+                                     **{k: p.get(k) for k in ("noise_tau", "noise_acc", "m0", "discrepancy",
+                                                               "discrepancy_low_speed", "discrepancy_velocity")})
     if [n for n, _, _ in hp.parameter_specs()] != names:
         raise ValueError(f"hyperparameters {names} do not form a tree")
     return hp

@@ -142,7 +142,11 @@ class CompiledLagrangianGP:
         self._wT = np.ones(N) if hp.kinetic.per_entry else np.asarray(hp.kinetic.weights)
         self._wG = np.asarray(hp.potential.weights)
         self._varG = float(hp.potential.variance)
-        self._discrepancy = np.asarray(hp.discrepancy_covariance())  # diag δ² (zeros without one): part of τ's covariance
+        # diag δ² (zeros without one): part of τ's covariance
+        self._discrepancy = np.zeros((N, N)) if hp.discrepancy is None else np.diag(np.asarray(hp.discrepancy) ** 2)
+        # the low-speed part δ_s² exp(-q̇² / (2 v_δ²)) of a state-dependent discrepancy (None without one)
+        self._low_speed = None if not hp.state_dependent_discrepancy else (
+            np.asarray(hp.discrepancy_low_speed) ** 2, -0.5 / np.asarray(hp.discrepancy_velocity) ** 2)
         self._m0I = None if hp.m0 is None else float(hp.m0) * np.eye(N)
         self._anchor = post.anchor
         self._ae = post.alpha_anchor
@@ -556,7 +560,10 @@ class CompiledLagrangianGP:
             Ka = np.concatenate([Ka, self._varG * ke * (np.diag(self._wG) - np.outer(ue, ue))], axis=1)
         Kss = self._torque_prior_block(q, v, a)
         Z = self._solve_L(np.concatenate([Kx, Ka], axis=1).T)  # the transpose of a C array is Fortran-ordered
-        return posterior_covariance(Kss, Z) + self._discrepancy
+        cov = posterior_covariance(Kss, Z) + self._discrepancy
+        if self._low_speed is not None:
+            cov[self._diag_rows, self._diag_rows] += self._low_speed[0] * np.exp(self._low_speed[1] * v * v)
+        return cov
 
     def _jax_covariance(self):
         """Whether the covariances go through the JAX model (the parts this NumPy port lacks)."""

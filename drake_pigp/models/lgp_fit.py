@@ -45,7 +45,8 @@ from drake_pigp.models.lgp_posterior import (
 jax.config.update("jax_enable_x64", True)
 
 __all__ = ["Restart", "negative_log_marginal_likelihood", "fit_subsample", "restart_points", "train",
-           "select_by_validation", "validation_nlpd", "select_discrepancy_by_validation", "calibrate_discrepancy", "legacy_initial",
+           "select_by_validation", "validation_nlpd", "select_discrepancy_by_validation", "calibrate_discrepancy",
+           "DISCREPANCY_FORMS", "LOW_SPEED_STARTS", "legacy_initial",
            "legacy_bounds", "RESTART_SCALE"]
 
 #: Standard deviation of the restarts' perturbation of the initial point (unconstrained space).
@@ -211,7 +212,7 @@ def validation_nlpd(hyperparameters, data):
     Z = jax.scipy.linalg.solve_triangular(L, Ks.T, lower=True).reshape(-1, b, N)
     prior_blocks = jax.vmap(lambda x1, x2, x3: torque_gram(hp, (x1[None], x2[None], x3[None]),
                                                            (x1[None], x2[None], x3[None])))(qv, vv, av)
-    S = prior_blocks - jnp.einsum("kbi,kbj->bij", Z, Z) + hp.noise_blocks(M0v)
+    S = prior_blocks - jnp.einsum("kbi,kbj->bij", Z, Z) + hp.noise_blocks(M0v, vv)
     Ls = jnp.linalg.cholesky(S)
     w = jax.scipy.linalg.solve_triangular(Ls, r[..., None], lower=True)[..., 0]
     logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(Ls, axis1=1, axis2=2)), axis=1)
@@ -281,16 +282,49 @@ def select_discrepancy_by_validation(model, validation, *, free=("discrepancy",)
                                   info=info)
 
 
-def calibrate_discrepancy(model, validation, *, iterations=3, bounds=(1e-6, 1e3)):
+#: The forms of :func:`calibrate_discrepancy`'s discrepancy: a constant ``δ_j`` per joint, or
+#: ``δ_j(q̇_j)² = δ_j² + δ_s,j² exp(-q̇_j² / (2 v_δ,j²))`` (:meth:`.LagrangianGPHyperparameters.discrepancy_variance`).
+DISCREPANCY_FORMS = ("constant", "low_speed")
+
+#: Starting values of ``v_δ`` [rad/s] of the low-speed form's per-joint search.
+LOW_SPEED_STARTS = (0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
+
+
+def _low_speed_fit(r2, s2, v, delta_bounds, velocity_bounds=(1e-3, 10.0)):
+    """``(δ, δ_s, v_δ)`` of one joint minimising the marginal validation NLPD with variance
+    ``s2 + δ² + δ_s² exp(-v² / (2 v_δ²))`` (L-BFGS-B in logs, from each of :data:`LOW_SPEED_STARTS`)."""
+    from scipy.optimize import minimize
+
+    def f(x):
+        d2 = np.exp(2 * x[0]) + np.exp(2 * x[1]) * np.exp(-0.5 * v ** 2 * np.exp(-2 * x[2]))
+        return float(np.mean(np.log(s2 + d2) + r2 / (s2 + d2)))
+
+    scale = math.sqrt(max(float(np.mean(np.clip(r2 - s2, 0.0, None))), delta_bounds[0] ** 2))
+    box = [tuple(np.log(delta_bounds))] * 2 + [tuple(np.log(velocity_bounds))]
+    best = None
+    for v0 in LOW_SPEED_STARTS:
+        x0 = np.clip(np.log([0.5 * scale, scale, v0]), [b[0] for b in box], [b[1] for b in box])
+        res = minimize(f, x0, method="L-BFGS-B", bounds=box)
+        if best is None or res.fun < best.fun:
+            best = res
+    return np.exp(best.x)
+
+
+def calibrate_discrepancy(model, validation, *, iterations=3, bounds=(1e-6, 1e3), form="constant"):
     """``model`` re-conditioned with the per-joint discrepancy ``δ`` that maximises the validation
     likelihood joint by joint; cheap enough for thousands of training samples.
 
     Each of ``iterations`` steps takes the current model's validation residuals ``r_ij`` and
-    predictive variances without the discrepancy, ``s_ij² = Σ_jj(x_i) - δ_j² + Σ_n,jj(x_i)`` (the
-    Lagrangian posterior plus the noise blocks), sets each ``δ_j`` to the minimiser of the joint's
-    marginal validation NLPD
+    predictive variances without the discrepancy, ``s_ij² = Σ_jj(x_i) - δ_j(x_i)² + Σ_n,jj(x_i)``
+    (the Lagrangian posterior plus the noise blocks), sets each ``δ_j`` to the minimiser of the
+    joint's marginal validation NLPD
 
         1/b Σ_i [log(s_ij² + δ_j²) + r_ij² / (s_ij² + δ_j²)] / 2   (bounded scalar search in log δ_j),
+
+    or, with ``form="low_speed"``, ``δ_j²`` replaced by ``δ_j² + δ_s,j² exp(-q̇_ij² / (2 v_δ,j²))``
+    and the three per-joint values searched together (:data:`LOW_SPEED_STARTS`): the form for a
+    misfit concentrated near velocity reversals (a friction law the model class lacks,
+    :class:`.LagrangianGPHyperparameters`),
 
     and re-conditions on the training samples (so the Gram carries the new ``δ`` too). A fixed point
     of the steps is a stationary point of the per-joint marginal validation likelihood with the
@@ -301,7 +335,8 @@ def calibrate_discrepancy(model, validation, *, iterations=3, bounds=(1e-6, 1e3)
       model: a conditioned :class:`.LagrangianGP`, with or without a discrepancy term.
       validation: ``(q, v, vdot, tau)`` (b, N) each, measured like the training samples.
       iterations: re-conditionings (at least 1).
-      bounds: the range of ``δ_j`` [N·m].
+      bounds: the range of ``δ_j`` (and ``δ_s,j``) [N·m].
+      form: one of :data:`DISCREPANCY_FORMS`; ``"constant"`` (default) keeps ``δ`` constant.
 
     Returns:
       the re-conditioned model; ``info["validation_nlpd"]`` (before, after: the mean over samples of
@@ -316,14 +351,17 @@ def calibrate_discrepancy(model, validation, *, iterations=3, bounds=(1e-6, 1e3)
     qv, vv, av, tv = _validation_arrays(validation, N)
     if int(iterations) < 1:
         raise ValueError(f"iterations: expected at least 1, found {iterations}")
+    if form not in DISCREPANCY_FORMS:
+        raise ValueError(f"form: expected one of {DISCREPANCY_FORMS}, found {form!r}")
     M0v = prior_mass_matrices(post.prior, qv, post.hyperparameters.m0 if post.hyperparameters.m0 is not None else 1.0)
 
     def residuals(m):
         hp = m.hyperparameters
         mean, cov = m.inverse_dynamics(qv, vv, av)
-        noise = np.asarray(hp.noise_blocks(jnp.asarray(M0v)))
-        base = np.diagonal(cov + noise, axis1=1, axis2=2) - 2 * np.diag(np.asarray(hp.discrepancy_covariance()))
-        return tv - mean, np.clip(base, 1e-300, None), np.diag(np.asarray(hp.discrepancy_covariance()))
+        noise = np.asarray(hp.noise_blocks(jnp.asarray(M0v), jnp.asarray(vv)))
+        d2 = np.asarray(hp.discrepancy_variance(vv))
+        base = np.diagonal(cov + noise, axis1=1, axis2=2) - 2 * d2
+        return tv - mean, np.clip(base, 1e-300, None), d2
 
     def marginal_nlpd(r2, s2, d2):
         return float(np.mean(np.sum(0.5 * (np.log(2 * np.pi * (s2 + d2)) + r2 / (s2 + d2)), axis=1)))
@@ -335,17 +373,24 @@ def calibrate_discrepancy(model, validation, *, iterations=3, bounds=(1e-6, 1e3)
         if before is None:
             before = marginal_nlpd(r ** 2, s2, d2)
         delta = np.empty(N)
-        for j in range(N):
-            f = lambda log_d: float(np.mean(np.log(s2[:, j] + np.exp(2 * log_d)) +  # noqa: E731
-                                            r[:, j] ** 2 / (s2[:, j] + np.exp(2 * log_d))))
-            delta[j] = math.exp(minimize_scalar(f, bounds=tuple(np.log(bounds)), method="bounded").x)
-        hp = current.hyperparameters.replace(discrepancy=delta)
+        if form == "low_speed":
+            low_speed, velocity = np.empty(N), np.empty(N)
+            for j in range(N):
+                delta[j], low_speed[j], velocity[j] = _low_speed_fit(r[:, j] ** 2, s2[:, j], vv[:, j], bounds)
+            hp = current.hyperparameters.replace(discrepancy=delta, discrepancy_low_speed=low_speed,
+                                                 discrepancy_velocity=velocity)
+        else:
+            for j in range(N):
+                f = lambda log_d: float(np.mean(np.log(s2[:, j] + np.exp(2 * log_d)) +  # noqa: E731
+                                                r[:, j] ** 2 / (s2[:, j] + np.exp(2 * log_d))))
+                delta[j] = math.exp(minimize_scalar(f, bounds=tuple(np.log(bounds)), method="bounded").x)
+            hp = current.hyperparameters.replace(discrepancy=delta)
         current = LagrangianGP.condition(hp, post.q, post.v, post.vdot, post.tau, post.prior, anchor=post.anchor,
                                          equilibrium=post.equilibrium)
     r, s2, d2 = residuals(current)
     info = dict(model.info)
     info.update({"selection": f"{info.get('selection', 'likelihood')}, then the discrepancy by validation "
-                              f"(calibrate_discrepancy, {int(iterations)} steps)",
+                              f"(calibrate_discrepancy, {form}, {int(iterations)} steps)",
                  "validation_nlpd": [before, marginal_nlpd(r ** 2, s2, d2)], "num_validation_samples": int(qv.shape[0])})
     return LagrangianGP(current.posterior, info=info)
 

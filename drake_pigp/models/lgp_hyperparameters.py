@@ -11,7 +11,8 @@ Seed 001 ("L-GP Modeling Framework", "L-GP: Dissipative Extension"). The tree::
     │                | PerEntryElasticEnergyKernel  (the per-entry form of S)
     ├── dissipation: ViscousDissipation | ViscousCoulombDissipation | RayleighDissipation
     │                | BlackBoxDissipation                                 (optional)
-    └── noise_tau, noise_acc, m0, discrepancy                              (each optional)
+    └── noise_tau, noise_acc, m0, discrepancy,                             (each optional)
+        discrepancy_low_speed, discrepancy_velocity                        (optional, together)
 
 Its :meth:`~drake_pigp.gp.base.Module.vector_names` (``kinetic.factor[0]``, ``kinetic.lengthscale[1]``,
 ``potential.variance``, ``dissipation.variance[0]``, ``noise_tau`` ...) are the names that
@@ -326,10 +327,21 @@ class LagrangianGPHyperparameters(Module):
         the torque (:meth:`discrepancy_covariance`). Its likelihood is that of a per-joint noise, so
         learn it with ``noise_tau`` fixed at the sensor's specification, or choose it on validation
         data (:func:`.lgp_fit.select_discrepancy_by_validation`). ``None``: none.
+      discrepancy_low_speed, discrepancy_velocity: ``δ_s`` [N·m] and ``v_δ`` [rad/s] (N,) each, of a
+        state-dependent discrepancy concentrated at low joint speed (:meth:`discrepancy_variance`)::
+
+            δ_j(q̇_j)² = δ_j² + δ_s,j² exp(-q̇_j² / (2 v_δ,j²))
+
+        The friction misfit of a viscous-Coulomb model is largest where a joint reverses: the
+        Stribeck peak and the pre-sliding regime of a drive sit at ``|q̇_j|`` below a few 0.1 rad/s
+        (Olsson et al. 1998, "Friction models and friction compensation"), and a constant ``δ`` is
+        then too large at speed and too small near reversals (:mod:`benchmarks.calibration`).
+        Independent between samples like ``δ``. Both or neither; they need ``discrepancy``.
+        ``None``: the constant ``δ``.
     """
 
     def __init__(self, kinetic, potential, *, elastic=None, dissipation=None, noise_tau=None, noise_acc=None,
-                 m0=None, discrepancy=None):
+                 m0=None, discrepancy=None, discrepancy_low_speed=None, discrepancy_velocity=None):
         if not isinstance(kinetic, KineticEnergyKernel):
             raise TypeError(f"kinetic: expected a KineticEnergyKernel, found {type(kinetic).__name__}")
         if not isinstance(potential, PotentialEnergyKernel):
@@ -358,6 +370,21 @@ class LagrangianGPHyperparameters(Module):
                                  f"{tuple(discrepancy.shape)}")
             hyper.append("discrepancy")
         values["discrepancy"] = discrepancy
+        if (discrepancy_low_speed is None) != (discrepancy_velocity is None):
+            raise ValueError("discrepancy_low_speed, discrepancy_velocity: expected both or neither, found "
+                             f"{discrepancy_low_speed!r} and {discrepancy_velocity!r}")
+        if discrepancy_low_speed is not None and discrepancy is None:
+            raise ValueError("discrepancy_low_speed: expected a model with a constant discrepancy too, "
+                             "found discrepancy=None")
+        for name, value in (("discrepancy_low_speed", discrepancy_low_speed),
+                            ("discrepancy_velocity", discrepancy_velocity)):
+            if value is not None:
+                value = check_positive(value, name, "LagrangianGPHyperparameters")
+                if value.shape != (kinetic.num_dof,):
+                    raise ValueError(f"{name}: expected shape ({kinetic.num_dof},) (one per joint), found "
+                                     f"{tuple(value.shape)}")
+                hyper.append(name)
+            values[name] = value
         self._set(**values)
         self._set(_instance_leaves=(children, tuple(hyper)))
 
@@ -370,8 +397,10 @@ class LagrangianGPHyperparameters(Module):
         """``None`` or the dissipation's ``kind`` (``"viscous"``, ``"viscous_coulomb"``, ...)."""
         return None if self.dissipation is None else self.dissipation.kind
 
-    def noise_blocks(self, M0):
-        """Per-sample noise ``σ_τ² I + σ_α² M0 M0ᵀ`` (n, N, N) for the prior masses ``M0`` (n, N, N)."""
+    def noise_blocks(self, M0, v=None):
+        """Per-sample noise ``σ_τ² I + σ_α² M0 M0ᵀ + diag δ(q̇)²`` (n, N, N) for the prior masses ``M0``
+        (n, N, N) at samples with velocities ``v`` (n, N); ``v`` is needed with a state-dependent
+        discrepancy only (:meth:`discrepancy_variance`)."""
         N = M0.shape[-1]
         if self.noise_tau is None:
             out = jnp.zeros(M0.shape)
@@ -380,22 +409,45 @@ class LagrangianGPHyperparameters(Module):
         if self.noise_acc is not None:
             out = out + self.noise_acc ** 2 * jnp.einsum("nij,nkj->nik", M0, M0)
         if self.discrepancy is not None:
-            out = out + jnp.diag(self.discrepancy ** 2)
+            out = out + self.discrepancy_covariance(v)
         return out
 
-    def discrepancy_covariance(self):
-        """``diag δ²`` (N, N) of the model-discrepancy term: what the predictive covariance of the
-        torque adds to the posterior of the Lagrangian part (zeros without one)."""
+    @property
+    def state_dependent_discrepancy(self) -> bool:
+        """Whether the discrepancy depends on the joint velocities (``discrepancy_low_speed``)."""
+        return self.discrepancy_low_speed is not None
+
+    def discrepancy_variance(self, v=None):
+        """``δ_j(q̇_j)²`` [N²·m²] (..., N): ``δ_j² + δ_s,j² exp(-q̇_j² / (2 v_δ,j²))``, the second term
+        with ``discrepancy_low_speed`` only (``v`` (..., N) is then required); zeros without a
+        discrepancy. JAX, traceable."""
+        N = self.num_dof
         if self.discrepancy is None:
-            return jnp.zeros((self.num_dof, self.num_dof))
-        return jnp.diag(self.discrepancy ** 2)
+            return jnp.zeros(N) if v is None else jnp.zeros(jnp.shape(v))
+        d2 = self.discrepancy ** 2
+        if self.discrepancy_low_speed is None:
+            return d2 if v is None else jnp.broadcast_to(d2, jnp.shape(v))
+        if v is None:
+            raise ValueError("v: the model's discrepancy depends on the joint velocities "
+                             "(discrepancy_low_speed); expected (..., N) velocities, found None")
+        if tuple(jnp.shape(v))[-1:] != (N,):
+            raise ValueError(f"v: expected (..., {N}) velocities, found shape {tuple(jnp.shape(v))}")
+        return d2 + self.discrepancy_low_speed ** 2 * jnp.exp(-0.5 * (v / self.discrepancy_velocity) ** 2)
+
+    def discrepancy_covariance(self, v=None):
+        """``diag δ(q̇)²`` (N, N), or (..., N, N) at velocities ``v`` (..., N), of the model-discrepancy
+        term: what the predictive covariance of the torque adds to the posterior of the Lagrangian
+        part (zeros without one; :meth:`discrepancy_variance`)."""
+        d2 = self.discrepancy_variance(v)
+        return d2[..., :, None] * jnp.eye(self.num_dof)
 
     def replace(self, **changes):
         """A copy with some parts replaced, e.g. ``hp.replace(kinetic=KineticEnergyKernel.from_sigma(S, ell))``
         or ``hp.replace(noise_acc=None)``; built by the constructor, so adding or removing an optional
         part changes the tree (and its ``vector_names``)."""
         parts = {k: getattr(self, k) for k in ("kinetic", "potential", "elastic", "dissipation", "noise_tau",
-                                                "noise_acc", "m0", "discrepancy")}
+                                                "noise_acc", "m0", "discrepancy", "discrepancy_low_speed",
+                                                "discrepancy_velocity")}
         unknown = set(changes) - set(parts)
         if unknown:
             raise AttributeError(f"LagrangianGPHyperparameters has no part {sorted(unknown)}; expected some of {list(parts)}")
@@ -403,7 +455,8 @@ class LagrangianGPHyperparameters(Module):
         return LagrangianGPHyperparameters(parts.pop("kinetic"), parts.pop("potential"), **parts)
 
     def __getattr__(self, name):  # optional leaves/children read as None when absent
-        if name in ("elastic", "dissipation", "noise_tau", "noise_acc", "m0", "discrepancy"):
+        if name in ("elastic", "dissipation", "noise_tau", "noise_acc", "m0", "discrepancy", "discrepancy_low_speed",
+                    "discrepancy_velocity"):
             return None
         raise AttributeError(f"{type(self).__name__} has no attribute {name!r}")
 

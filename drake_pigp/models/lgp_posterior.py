@@ -142,7 +142,7 @@ def joint_covariance(hyperparameters, q, v, vdot, M0, anchor, equilibrium, *, gr
     X = (q, v, vdot)
     K = jnp.asarray(gram(hp, X, X))
     idx = jnp.arange(n)
-    K = K.reshape(n, N, n, N).at[idx, :, idx, :].add(hp.noise_blocks(M0)).reshape(n * N, n * N)
+    K = K.reshape(n, N, n, N).at[idx, :, idx, :].add(hp.noise_blocks(M0, v)).reshape(n * N, n * N)
     Kx = anchor_cross(hp.potential, q, anchor, equilibrium)
     Ke = anchor_gram(hp.potential, equilibrium)
     return jnp.block([[K, Kx], [Kx.T, Ke]])
