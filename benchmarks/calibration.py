@@ -2,6 +2,7 @@
 
     python -m benchmarks.calibration --out DIR          # DIR/calibration.json, DIR/calibration.png
     python -m benchmarks.calibration --quick --out DIR  # the reduced run of tests/test_calibration.py
+    python -m benchmarks.calibration --spread-seeds 3,4,5,6,7 --out DIR   # + the spread over data seeds
 
 A probabilistic torque model is *calibrated* when its errors against the true torque look like
 draws from its own predictive ``N(τ̂, Σ)``: z-scores ``(τ̂_j - τ_j) / sqrt(Σ_jj)`` with RMS 1, 95 %
@@ -19,19 +20,41 @@ Two tasks, each with three disjoint data sets (train / validation / test):
 * **iiwa** -- the momentum-observer study's 7-DoF arm (``diagrams.momentum_observer``: published
   inertials plus rotor inertia and a Stribeck friction that the L-GP's viscous-Coulomb
   dissipation lacks), the study's own fit (``fit_lgp``: 300 samples of the 15 s training record,
-  manufacturer prior). Validation: 150 samples of the same training record half-way between
-  training samples (measured, noisy). Test: the free validation record (the "nearby" excitation,
-  8 s, true torques, every 40th sample), which ``model_quality`` scores.
+  manufacturer prior). Validation: the study's discrepancy-validation record
+  (``diagrams.momentum_observer.models.discrepancy_validation_record``: another motion near the
+  training one, 8 s, measured, every 40th sample). Test: the free validation record (the "nearby"
+  excitation, 8 s, true torques, every 40th sample), which ``model_quality`` scores.
 
 "before" is the maximum-likelihood fit of earlier versions (two-link: the benchmark's, sensor
 noises fixed at their true values; iiwa: ``fit_lgp(discrepancy=False)``, ``σ_τ`` and ``σ_α``
 learned). "after" fixes the sensor noises at their specification, learns a per-joint
 model-discrepancy term ``δ`` with the other hyperparameters and re-chooses it on the validation
 split (:func:`drake_pigp.models.lgp_fit.calibrate_discrepancy`); ``δ`` is part of the torque's
-predictive covariance.
+predictive covariance. The iiwa's discrepancy has the form :data:`IIWA_DISCREPANCY_FORM`.
+
+**Why the iiwa posterior was overconfident** (measured on the seed-0 fit, the constant ``δ``
+chosen on the training record's midpoints, z-RMS 1.23 on the test). (i) The Lagrangian
+posterior's own std is 0.01-0.05 N·m against errors of 0.03-0.2 N·m: ``δ`` carries nearly all of
+the predictive variance, so its size decides the calibration. (ii) The test error is the friction
+misfit: per joint it correlates with the truth's Stribeck excess (the part of the Stribeck-Coulomb
+law the model's viscous-Coulomb dissipation lacks) at -0.2 to -0.76, not with the distance from the
+training inputs (correlation of a sample's z-RMS with it -0.07). (iii) It depends on speed: the
+z-RMS is 1.3-1.6 for ``|q̇_j| < 0.2`` rad/s and 0.55-0.77 above 0.4 rad/s. (iv) The choice of ``δ``
+on the midpoints of the training record, 25 ms from training samples of the same motion, is the
+largest error: there the GP's kinetic and potential corrections interpolate the training
+trajectory's own misfit, the residuals understate the error along any other motion, and ``δ``
+comes out too small (a low-speed form chosen there even collapses the constant part and does
+worse). Chosen on a second record of another nearby motion instead, the constant ``δ`` is
+calibrated (``*_midpoints`` figures: the earlier choice, same fit). The state-dependent form
+:meth:`~drake_pigp.models.lgp_hyperparameters.LagrangianGPHyperparameters.discrepancy_variance` was
+compared with it on the tuning seeds 100-102 (``--form``); :data:`IIWA_DISCREPANCY_FORM` is the one
+with the lower test NLPD there.
 
 Figures (``calibration.json``): ``z_rms_<task>``, ``coverage95_<task>``, ``nlpd_<task>`` and the
-same with ``_before``; ``torque_rms_<task>`` (the mean is hardly changed by ``δ``),
+same with ``_before``; ``<figure>_<task>_seed_mean`` / ``_seed_std`` (``--spread-seeds``: the
+"after" model on each of those data seeds, mean and std with ddof 1; seeds never used to choose
+anything), ``spread_seeds``; ``z_rms_iiwa_midpoints``, ``coverage95_iiwa_midpoints``,
+``nlpd_iiwa_midpoints`` (the same fit, ``δ`` chosen on the training record's midpoints as before); ``torque_rms_<task>`` (the mean is hardly changed by ``δ``),
 ``std_rms_<task>[_before]`` (RMS of the predicted std), ``discrepancy_<task>_joint<j>`` (``δ_j``,
 N·m), ``noise_tau_<task>`` (the learned or fixed ``σ_τ``), ``error_std_corr_<task>[_before]`` (the
 correlation of ``|e|`` with the predicted std over the test samples, mean over joints).
@@ -57,6 +80,9 @@ from drake_pigp.metrics import gaussian_nlpd, interval_coverage  # noqa: E402
 TWO_LINK_SIGMA_TAU = 0.1
 TWO_LINK_SIGMA_ACC = np.pi / 180
 IIWA_STRIDE = 40
+#: The form of the iiwa's discrepancy (:data:`drake_pigp.models.lgp_fit.DISCREPANCY_FORMS`), chosen on seeds 100-102.
+IIWA_DISCREPANCY_FORM = "constant"
+SPREAD_FIGURES = ("z_rms", "coverage95", "nlpd", "torque_rms")
 LEVELS = np.linspace(0.05, 0.99, 20)
 
 
@@ -110,7 +136,8 @@ def two_link_data(seed=0, num_samples=34, num_validation=34, grid=4):
     return prior, train, validation, (qg, vg, ag, tau_g)
 
 
-def two_link_task(seed=0, restarts=3, grid=4, maxiter=200):
+def two_link_task(seed=0, restarts=3, grid=4, maxiter=200, with_before=True):
+    """``(before, after, test, extra)`` of the two-link task (``before`` None without ``with_before``)."""
     from drake_pigp.models import LagrangianGP
     from drake_pigp.models.lgp_fit import calibrate_discrepancy
 
@@ -118,7 +145,7 @@ def two_link_task(seed=0, restarts=3, grid=4, maxiter=200):
     options = {"prior": prior, "dissipation": "viscous", "seed": seed, "restarts": restarts, "maxiter": maxiter,
                "torque_noise": TWO_LINK_SIGMA_TAU, "accel_noise": TWO_LINK_SIGMA_ACC}
     t0 = time.perf_counter()
-    before = LagrangianGP.fit(*train, **options)
+    before = LagrangianGP.fit(*train, **options) if with_before else None
     t_fit = time.perf_counter() - t0
     t0 = time.perf_counter()
     after = calibrate_discrepancy(LagrangianGP.fit(*train, discrepancy="auto", **options), validation)
@@ -142,33 +169,63 @@ def iiwa_records(seed=0, train_duration=15.0, duration=8.0):
     return scenario, train, test
 
 
-def iiwa_task(seed=0, train_duration=15.0, duration=8.0, num_samples=300, fit_options=None):
-    from diagrams.momentum_observer.models import fit_lgp, nominal_model, validation_split
+def iiwa_task(seed=0, train_duration=15.0, duration=8.0, num_samples=300, fit_options=None, with_before=True,
+              form=None, forms=()):
+    """``(before, after, test, extra)`` of the iiwa task (``before`` None without ``with_before``).
+
+    ``after``: the maximum-likelihood fit with ``δ`` (sensor noises fixed), ``δ`` of ``form`` (default
+    :data:`IIWA_DISCREPANCY_FORM`) chosen on the discrepancy-validation record. ``extra["models"]``:
+    the same fit with ``δ`` of each of ``forms`` chosen there, and ``"midpoints"`` (the constant ``δ``
+    chosen on the training record's midpoints, the earlier choice).
+    """
+    from diagrams.momentum_observer.models import (
+        VALIDATION_STRIDE, discrepancy_validation_record, fit_lgp, nominal_model, validation_split)
+    from drake_pigp.models.lgp_fit import calibrate_discrepancy
+
+    form = IIWA_DISCREPANCY_FORM if form is None else form
     scenario, train, test_record = iiwa_records(seed, train_duration, duration)
+    val_record = discrepancy_validation_record(scenario, duration)
+    k = np.arange(0, len(val_record["t"]), VALIDATION_STRIDE)
+    validation = tuple(val_record[key][k] for key in ("q", "v", "vdot", "tau_m"))
     prior = nominal_model(scenario.nominal_scale)
     options = {"num_samples": num_samples, "seed": seed, "coulomb_width": scenario.truth.coulomb_width,
                **(fit_options or {})}
     t0 = time.perf_counter()
-    before = fit_lgp(train, prior, discrepancy=False, **options)
+    before = fit_lgp(train, prior, discrepancy=False, **options) if with_before else None
     t_fit = time.perf_counter() - t0
     t0 = time.perf_counter()
-    after = fit_lgp(train, prior, discrepancy=True, torque_noise=scenario.noise.tau, accel_noise=scenario.noise.vdot,
-                    **options)
+    learned = fit_lgp(train, prior, discrepancy=True, torque_noise=scenario.noise.tau,
+                      accel_noise=scenario.noise.vdot, calibrate=False, **options)
+    after = calibrate_discrepancy(learned, validation, form=form)
     t_sel = time.perf_counter() - t0
+    models = {f: calibrate_discrepancy(learned, validation, form=f) for f in forms if f != form}
+    models["midpoints"] = calibrate_discrepancy(learned, validation_split(train, num_samples))
     idx = np.arange(0, len(test_record["t"]), IIWA_STRIDE)
     test = tuple(test_record[k][idx] for k in ("q", "v", "vdot", "tau_m"))
     return before, after, test, {"fit_s_iiwa_before": t_fit, "fit_s_iiwa": t_sel, "num_test_iiwa": int(idx.size),
-                                 "iiwa_seed": seed}
+                                 "iiwa_seed": seed, "iiwa_discrepancy_form": form, "models": models}
 
 
 def evaluate(name, before, after, test, extra):
-    """Scores of both models on ``test = (q, v, vdot, tau_true)``; figures and the plot's arrays."""
+    """Scores of both models on ``test = (q, v, vdot, tau_true)``; figures and the plot's arrays.
+    ``extra["models"]`` (optional): further models, scored as ``<figure>_<name>_<label>``."""
     q, v, a, tau = test
+    extra = dict(extra)
+    others = extra.pop("models", {})
     s_before = scores(*before.inverse_dynamics(q, v, a), tau)
     s_after = scores(*after.inverse_dynamics(q, v, a), tau)
     figures = _task_figures(name, s_before, s_after, extra)
-    for j, d in enumerate(np.asarray(after.hyperparameters.discrepancy)):
+    for label, model in others.items():
+        s = scores(*model.inverse_dynamics(q, v, a), tau)
+        for key in ("z_rms", "coverage95", "nlpd", "torque_rms", "std_rms", "error_std_corr"):
+            figures[f"{key}_{name}_{label}"] = s[key]
+    hp = after.hyperparameters
+    for j, d in enumerate(np.asarray(hp.discrepancy)):
         figures[f"discrepancy_{name}_joint{j + 1}"] = float(d)
+    if hp.state_dependent_discrepancy:
+        for j, (d, w) in enumerate(zip(np.asarray(hp.discrepancy_low_speed), np.asarray(hp.discrepancy_velocity))):
+            figures[f"discrepancy_low_speed_{name}_joint{j + 1}"] = float(d)
+            figures[f"discrepancy_velocity_{name}_joint{j + 1}"] = float(w)
     figures[f"noise_tau_{name}"] = float(after.hyperparameters.noise_tau)
     figures[f"validation_nlpd_{name}_before"], figures[f"validation_nlpd_{name}"] = after.info["validation_nlpd"]
     return figures, {"before": s_before, "after": s_after}
@@ -214,12 +271,53 @@ def plot(results, out):
     plt.close(fig)
 
 
+def _forms(args):
+    from drake_pigp.models.lgp_fit import DISCREPANCY_FORMS
+
+    return DISCREPANCY_FORMS if args.compare_forms else ()
+
+
+def seed_spread(tasks, seeds, *, quick=False, form=None, forms=()):
+    """``<figure>_<task>[_<label>]_seed_mean`` / ``_seed_std`` (ddof 1) of the "after" model (and of
+    ``forms``, ``midpoints`` on the iiwa) over the data ``seeds``, each seed's figures as
+    ``<figure>_<task>_seed<k>``; no "before" fits."""
+    rows = {}
+    for seed in seeds:
+        if "two_link" in tasks:
+            _, after, test, _ = two_link_task(seed, restarts=1 if quick else 3, grid=3 if quick else 4,
+                                              maxiter=60 if quick else 200, with_before=False)
+            rows.setdefault("two_link", []).append(scores(*after.inverse_dynamics(*test[:3]), test[3]))
+        if "iiwa" in tasks:
+            kw = dict(train_duration=4.0, duration=2.0, num_samples=80,
+                      fit_options={"fit_samples": 40, "maxiter": 15}) if quick else {}
+            _, after, test, extra = iiwa_task(seed, with_before=False, form=form, forms=forms, **kw)
+            rows.setdefault("iiwa", []).append(scores(*after.inverse_dynamics(*test[:3]), test[3]))
+            for label, model in extra["models"].items():
+                rows.setdefault(f"iiwa_{label}", []).append(scores(*model.inverse_dynamics(*test[:3]), test[3]))
+    out = {"spread_seeds": list(seeds)}
+    for name, per_seed in rows.items():
+        for key in SPREAD_FIGURES:
+            values = np.array([s[key] for s in per_seed])
+            out[f"{key}_{name}_seed_mean"] = float(np.mean(values))
+            out[f"{key}_{name}_seed_std"] = float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
+            for seed, value in zip(seeds, values):
+                out[f"{key}_{name}_seed{seed}"] = float(value)
+    return out
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="out/calibration", help="output directory")
     parser.add_argument("--seed", type=int, default=0, help="data seed of both tasks (default 0)")
     parser.add_argument("--quick", action="store_true", help="reduced run (smaller data, one restart)")
     parser.add_argument("--tasks", default="two_link,iiwa", help="comma-separated tasks (default both)")
+    parser.add_argument("--spread-seeds", default="",
+                        help="comma-separated data seeds on which to repeat the 'after' model of each task: "
+                             "<figure>_<task>_seed_mean / _seed_std (seeds never used to choose anything, e.g. 3,4,5,6,7)")
+    parser.add_argument("--form", default=None,
+                        help=f"the iiwa's discrepancy form (default {IIWA_DISCREPANCY_FORM!r}); "
+                             "--compare-forms scores the others on the same fit as <figure>_iiwa_<form>")
+    parser.add_argument("--compare-forms", action="store_true", help="score every discrepancy form on the iiwa")
     args = parser.parse_args(argv)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -236,9 +334,12 @@ def main(argv=None):
             run = iiwa_task(args.seed, train_duration=4.0, duration=2.0, num_samples=80,
                             fit_options={"fit_samples": 40, "maxiter": 15})
         else:
-            run = iiwa_task(args.seed)
+            run = iiwa_task(args.seed, form=args.form, forms=_forms(args))
         f, results["iiwa"] = evaluate("iiwa", *run)
         figures.update(f)
+    spread = [int(s) for s in args.spread_seeds.split(",") if s.strip()]
+    if spread:
+        figures.update(seed_spread(tasks, spread, quick=args.quick, form=args.form, forms=_forms(args)))
     figures["wall_s"] = time.perf_counter() - t_start
     (out / "calibration.json").write_text(json.dumps(figures, indent=1, sort_keys=True))
     plot(results, out)

@@ -59,8 +59,24 @@ def validation_split(meas, num_samples):
     return tuple(meas[k][mid] for k in ("q", "v", "vdot", "tau_m"))
 
 
+#: Every how many samples (1 kHz) of a discrepancy-validation record :func:`fit_lgp` scores.
+VALIDATION_STRIDE = 40
+
+
+def discrepancy_validation_record(scenario, duration=8.0):
+    """The measured record of ``scenario.discrepancy_validation`` (``duration`` s) on which
+    :func:`fit_lgp` chooses the model discrepancy: simulated like the training record, its own
+    measurement-noise seed."""
+    from .truth import measure, simulate_truth
+
+    return measure(simulate_truth(scenario.discrepancy_validation, duration, truth=scenario.truth,
+                                  controller_scale=scenario.nominal_scale, label="discrepancy validation"),
+                   scenario.noise, scenario.measurement_seeds["discrepancy_validation"])
+
+
 def fit_lgp(meas, prior, *, num_samples, seed, fit_samples=100, restarts=1, maxiter=40,
-            lengthscale_min=2.0, coulomb_width=None, discrepancy=True, torque_noise=None, accel_noise=None):
+            lengthscale_min=2.0, coulomb_width=None, discrepancy=True, torque_noise=None, accel_noise=None,
+            validation=None, discrepancy_form="constant", calibrate=True):
     """Fit the L-GP on ``num_samples`` equidistant samples of the training excitation.
 
     The hyperparameters are trained on a seeded random subsample of ``fit_samples`` of them
@@ -93,8 +109,15 @@ def fit_lgp(meas, prior, *, num_samples, seed, fit_samples=100, restarts=1, maxi
     (``benchmarks.calibration``). The noise of a measurement cannot be told from a misfit by any
     likelihood, so the sensors' noise std ``torque_noise`` (N m) and ``accel_noise`` (rad/s^2) --
     their specification, known to the engineer -- are fixed, ``δ`` is learned with the other
-    hyperparameters and then re-chosen on the training record's held-out samples
-    (:func:`validation_split`, :func:`drake_pigp.models.lgp_fit.calibrate_discrepancy`).
+    hyperparameters and then re-chosen on held-out data
+    (:func:`drake_pigp.models.lgp_fit.calibrate_discrepancy`, form ``discrepancy_form``):
+    ``validation``, a measured record of another motion (every :data:`VALIDATION_STRIDE`-th
+    sample; :func:`discrepancy_validation_record`), or without one the training record's held-out
+    midpoints (:func:`validation_split`). The midpoints lie 25 ms from training samples of the same
+    motion, where the GP's corrections interpolate the friction misfit of the training trajectory
+    itself; their residuals understate the error along any other motion and the δ chosen on them
+    leaves the posterior overconfident (``benchmarks.calibration``). ``calibrate=False``: the
+    maximum-likelihood model with its learned ``δ``, before that choice.
 
     The resulting model quality is reported by the study (``torque_rms_lgp_static``,
     ``mass_matrix_error_lgp_static``, ``torque_z_rms_lgp_static``).
@@ -118,8 +141,15 @@ def fit_lgp(meas, prior, *, num_samples, seed, fit_samples=100, restarts=1, maxi
                              equilibrium=False, max_fit_samples=min(fit_samples, num_samples),
                              restarts=restarts, maxiter=maxiter, initial=initial, bounds=bounds,
                              coulomb_width=coulomb_width, **noise)
-    if not discrepancy:
+    if not (discrepancy and calibrate):
         return model
     from drake_pigp.models.lgp_fit import calibrate_discrepancy
 
-    return calibrate_discrepancy(model, validation_split(meas, num_samples))
+    if validation is None:
+        held_out = validation_split(meas, num_samples)
+    elif isinstance(validation, dict):
+        k = np.arange(0, len(validation["t"]), VALIDATION_STRIDE)
+        held_out = tuple(validation[key][k] for key in ("q", "v", "vdot", "tau_m"))
+    else:
+        held_out = tuple(validation)
+    return calibrate_discrepancy(model, held_out, form=discrepancy_form)

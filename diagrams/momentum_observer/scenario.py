@@ -71,6 +71,8 @@ class Scenario:
       truth, noise: the simulated arm's drive effects and the sensors' noise.
       nominal_scale: the manufacturer model's per-link mass and inertia factors.
       training, validation, calibration: the excitations (callables ``t -> (q, v, vdot)``).
+      discrepancy_validation: the excitation of the record on which the L-GP's model discrepancy is
+        chosen (:func:`~.models.fit_lgp`): another motion near the training one, never the validation.
       validation_kind: ``"nearby"`` or ``"random"``.
       measurement_seeds: the seed of each record's measurement noise.
     """
@@ -84,6 +86,7 @@ class Scenario:
     calibration: object
     validation_kind: str
     measurement_seeds: dict
+    discrepancy_validation: object = None
 
     def contact_pulses(self, t):
         """``tau_ext(t)`` (K, 7) of the validation with contacts (:func:`~drake_pigp.models.excitation.contact_pulses`)."""
@@ -98,7 +101,10 @@ def make_scenario(seed=0, validation="nearby", *, truth=None, noise=None):
     (:func:`~drake_pigp.models.excitation.nearby_trajectory`: a different motion in the region the
     training data cover), or ``"random"``, an independent excitation (seed + 1000), which in 7-D
     passes far from the single training trajectory. Calibration of the contact test: an independent
-    excitation (seed + 500), never used for fitting.
+    excitation (seed + 500), never used for fitting. The L-GP's discrepancy validation: the training
+    series with 1.1x amplitudes, ``q0`` offset by -0.05 rad, started half a period later (a second
+    motion near the training one, as the test's "nearby" is; its parameters were set once, before
+    any figure of it was seen).
     """
     training = excitation(seed)
     if validation == "random":
@@ -112,4 +118,5 @@ def make_scenario(seed=0, validation="nearby", *, truth=None, noise=None):
                     validation=validation_trajectory, calibration=excitation(seed + 500),
                     validation_kind=validation,
                     measurement_seeds={"training": seed + 1, "calibration": seed + 501,
-                                       "free": seed + 3, "contact": seed + 7})
+                                       "free": seed + 3, "contact": seed + 7, "discrepancy_validation": seed + 900},
+                    discrepancy_validation=nearby_trajectory(training, amplitude_scale=1.1, offset=-0.05, phase=0.5))

@@ -9,7 +9,7 @@ import numpy as np
 from diagrams._common import Timer, progress
 from drake_pigp.metrics import estimation_error_std
 
-from .models import fit_lgp, identify_parametric, nominal_model
+from .models import discrepancy_validation_record, fit_lgp, identify_parametric, nominal_model
 from .replay import calibrate_contact_test, observer_info, run_median_gain_control, run_observers
 from .scenario import NUM_DOF, Scenario
 from .truth import exact_model, measure, simulate_truth
@@ -89,11 +89,14 @@ def run(scenario: Scenario, *, duration=8.0, train_duration=15.0, num_samples=30
 
     adaptive, options, lgp = {}, {}, None
     if include_lgp:
+        fit_kw = {"coulomb_width": truth.coulomb_width, "torque_noise": noise.tau, "accel_noise": noise.vdot,
+                  **(fit_options or {})}
+        if fit_kw.get("discrepancy", True) and "validation" not in fit_kw:
+            progress("simulating the discrepancy-validation excitation ...")
+            fit_kw["validation"] = discrepancy_validation_record(scenario, duration)
         progress(f"fitting the L-GP on {num_samples} samples ...")
         with Timer() as t_fit:
-            lgp = fit_lgp(train, nominal, num_samples=num_samples, seed=scenario.seed,
-                          **{"coulomb_width": truth.coulomb_width, "torque_noise": noise.tau,
-                             "accel_noise": noise.vdot, **(fit_options or {})})
+            lgp = fit_lgp(train, nominal, num_samples=num_samples, seed=scenario.seed, **fit_kw)
         results.fit_seconds = t_fit.seconds
         progress(f"  L-GP fitted in {t_fit.seconds:.1f} s")
         models["lgp_static"] = lgp
