@@ -180,3 +180,20 @@ def test_diagram_smoke(tmp_path):
     assert np.isfinite(data["fit_time_s"])
     assert (tmp_path / "momentum_observer_free.png").exists()
     assert (tmp_path / "momentum_observer_ext.png").exists()
+
+
+def test_discrepancy_validation_is_another_nearby_motion_with_its_own_noise():
+    """The record the L-GP's δ is chosen on: the training series at 1.1x amplitude, q0 - 0.05 rad,
+    half a period later; neither the training nor the reported validation, its own noise seed."""
+    from diagrams.momentum_observer.scenario import make_scenario
+    from drake_pigp.models.excitation import nearby_trajectory
+
+    scenario = make_scenario(3)
+    t = np.linspace(0.0, 8.0, 50)
+    q_d = scenario.discrepancy_validation(t)[0]
+    expected = nearby_trajectory(scenario.training, amplitude_scale=1.1, offset=-0.05, phase=0.5)(t)[0]
+    np.testing.assert_array_equal(q_d, expected)
+    for other in (scenario.training, scenario.validation, scenario.calibration):
+        assert np.sqrt(np.mean((other(t)[0] - q_d) ** 2)) > 0.04
+    seeds = scenario.measurement_seeds
+    assert len(set(seeds.values())) == len(seeds)
