@@ -271,36 +271,79 @@ def plot(results, out):
     plt.close(fig)
 
 
+class _InTurn:
+    """A ``concurrent.futures`` executor that runs each job when its result is asked for."""
+
+    def submit(self, fn, *args, **kwargs):
+        from concurrent.futures import Future
+
+        class _Lazy(Future):
+            def result(self, timeout=None):
+                if not self.done():
+                    self.set_result(fn(*args, **kwargs))
+                return super().result(timeout)
+        return _Lazy()
+
+    def shutdown(self, wait=True):
+        pass
+
+
+def _executor(workers):
+    if workers <= 0:
+        return _InTurn()
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+
+
 def _forms(args):
     from drake_pigp.models.lgp_fit import DISCREPANCY_FORMS
 
     return DISCREPANCY_FORMS if args.compare_forms else ()
 
 
-def seed_spread(tasks, seeds, *, quick=False, form=None, forms=()):
+def spread_job(task, seed, quick=False, form=None, forms=()):
+    """One job of :func:`seed_spread`: ``{name: figures}`` of the "after" model of ``task`` on data
+    ``seed`` (and, on the iiwa, of ``forms`` and ``midpoints`` as ``iiwa_<label>``)."""
+    jax.config.update("jax_enable_x64", True)
+    keep = lambda s: {k: s[k] for k in SPREAD_FIGURES}  # noqa: E731
+    if task == "two_link":
+        _, after, test, _ = two_link_task(seed, restarts=1 if quick else 3, grid=3 if quick else 4,
+                                          maxiter=60 if quick else 200, with_before=False)
+        return {"two_link": keep(scores(*after.inverse_dynamics(*test[:3]), test[3]))}
+    kw = dict(train_duration=4.0, duration=2.0, num_samples=80,
+              fit_options={"fit_samples": 40, "maxiter": 15}) if quick else {}
+    _, after, test, extra = iiwa_task(seed, with_before=False, form=form, forms=forms, **kw)
+    out = {"iiwa": keep(scores(*after.inverse_dynamics(*test[:3]), test[3]))}
+    for label, model in extra["models"].items():
+        out[f"iiwa_{label}"] = keep(scores(*model.inverse_dynamics(*test[:3]), test[3]))
+    return out
+
+
+def submit_spread(executor, tasks, seeds, **options):
+    """The futures of :func:`spread_job` for every task and seed (``executor``: any
+    ``concurrent.futures.Executor``), in :func:`seed_spread`'s order."""
+    return [(seed, executor.submit(spread_job, task, seed, **options)) for seed in seeds for task in tasks]
+
+
+def seed_spread(jobs):
     """``<figure>_<task>[_<label>]_seed_mean`` / ``_seed_std`` (ddof 1) of the "after" model (and of
-    ``forms``, ``midpoints`` on the iiwa) over the data ``seeds``, each seed's figures as
-    ``<figure>_<task>_seed<k>``; no "before" fits."""
-    rows = {}
-    for seed in seeds:
-        if "two_link" in tasks:
-            _, after, test, _ = two_link_task(seed, restarts=1 if quick else 3, grid=3 if quick else 4,
-                                              maxiter=60 if quick else 200, with_before=False)
-            rows.setdefault("two_link", []).append(scores(*after.inverse_dynamics(*test[:3]), test[3]))
-        if "iiwa" in tasks:
-            kw = dict(train_duration=4.0, duration=2.0, num_samples=80,
-                      fit_options={"fit_samples": 40, "maxiter": 15}) if quick else {}
-            _, after, test, extra = iiwa_task(seed, with_before=False, form=form, forms=forms, **kw)
-            rows.setdefault("iiwa", []).append(scores(*after.inverse_dynamics(*test[:3]), test[3]))
-            for label, model in extra["models"].items():
-                rows.setdefault(f"iiwa_{label}", []).append(scores(*model.inverse_dynamics(*test[:3]), test[3]))
-    out = {"spread_seeds": list(seeds)}
+    the other forms and ``midpoints`` on the iiwa) over the data seeds of ``jobs`` (from
+    :func:`submit_spread`), each seed's figures as ``<figure>_<task>_seed<k>``; no "before" fits."""
+    rows, seeds = {}, []
+    for seed, future in jobs:
+        if seed not in seeds:
+            seeds.append(seed)
+        for name, figures in future.result().items():
+            rows.setdefault(name, []).append((seed, figures))
+    out = {"spread_seeds": seeds}
     for name, per_seed in rows.items():
         for key in SPREAD_FIGURES:
-            values = np.array([s[key] for s in per_seed])
+            values = np.array([s[key] for _, s in per_seed])
             out[f"{key}_{name}_seed_mean"] = float(np.mean(values))
             out[f"{key}_{name}_seed_std"] = float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
-            for seed, value in zip(seeds, values):
+            for (seed, _), value in zip(per_seed, values):
                 out[f"{key}_{name}_seed{seed}"] = float(value)
     return out
 
@@ -318,12 +361,17 @@ def main(argv=None):
                         help=f"the iiwa's discrepancy form (default {IIWA_DISCREPANCY_FORM!r}); "
                              "--compare-forms scores the others on the same fit as <figure>_iiwa_<form>")
     parser.add_argument("--compare-forms", action="store_true", help="score every discrepancy form on the iiwa")
+    parser.add_argument("--workers", type=int, default=0,
+                        help="processes for the --spread-seeds jobs, beside the main run (default 0: in turn)")
     args = parser.parse_args(argv)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     figures, results = {"seed": args.seed, "quick": bool(args.quick)}, {}
     t_start = time.perf_counter()
+    spread = [int(s) for s in args.spread_seeds.split(",") if s.strip()]
+    executor = _executor(args.workers)
+    jobs = submit_spread(executor, tasks, spread, quick=args.quick, form=args.form, forms=_forms(args))
     if "two_link" in tasks:
         run = two_link_task(args.seed, restarts=1 if args.quick else 3, grid=3 if args.quick else 4,
                             maxiter=60 if args.quick else 200)
@@ -337,9 +385,9 @@ def main(argv=None):
             run = iiwa_task(args.seed, form=args.form, forms=_forms(args))
         f, results["iiwa"] = evaluate("iiwa", *run)
         figures.update(f)
-    spread = [int(s) for s in args.spread_seeds.split(",") if s.strip()]
     if spread:
-        figures.update(seed_spread(tasks, spread, quick=args.quick, form=args.form, forms=_forms(args)))
+        figures.update(seed_spread(jobs))
+    executor.shutdown()
     figures["wall_s"] = time.perf_counter() - t_start
     (out / "calibration.json").write_text(json.dumps(figures, indent=1, sort_keys=True))
     plot(results, out)
