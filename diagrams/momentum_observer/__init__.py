@@ -32,7 +32,8 @@ zero-order holds, fixed-step RK2 at 1 ms), one per model:
    dissipation, fitted on ``--samples`` samples of the training excitation with bounds from what
    an engineer knows of the arm (:func:`~.models.fit_lgp`): the sensors' noise std fixed at their
    specification (:class:`~.scenario.Noise`) and a per-joint model-discrepancy term ``δ`` in the
-   torque covariance, chosen on held-out samples of the training record (``--no-discrepancy``:
+   torque covariance, chosen on a second measured record of another motion near the training one
+   (``Scenario.discrepancy_validation``; never the reported validation) (``--no-discrepancy``:
    the earlier fit, ``σ_τ`` and ``σ_α`` learned, no ``δ``);
 4. **Σ-adaptive L-GP** -- the same model with ``adaptive=True``: the gain
    ``K_0 (I + D^-1 Σ_τ D^-1)^-1``, ``D = diag(σ_ref)`` (``--reference-std``), sample-and-hold at
