@@ -81,7 +81,7 @@ TWO_LINK_SIGMA_TAU = 0.1
 TWO_LINK_SIGMA_ACC = np.pi / 180
 IIWA_STRIDE = 40
 #: The form of the iiwa's discrepancy (:data:`drake_pigp.models.lgp_fit.DISCREPANCY_FORMS`), chosen on seeds 100-102.
-IIWA_DISCREPANCY_FORM = "constant"
+IIWA_DISCREPANCY_FORM = "low_speed"
 SPREAD_FIGURES = ("z_rms", "coverage95", "nlpd", "torque_rms")
 LEVELS = np.linspace(0.05, 0.99, 20)
 
