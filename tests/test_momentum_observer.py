@@ -197,3 +197,25 @@ def test_discrepancy_validation_is_another_nearby_motion_with_its_own_noise():
         assert np.sqrt(np.mean((other(t)[0] - q_d) ** 2)) > 0.04
     seeds = scenario.measurement_seeds
     assert len(set(seeds.values())) == len(seeds)
+
+
+def test_tuning_chooses_the_lowest_mean_relative_error_std():
+    from diagrams.momentum_observer.tuning import grid_variants, select_settings, variant_scores
+
+    variants = grid_variants({"reference_std": (0.05, 0.1), "contact_gain": (80.0,),
+                              "acceleration_time_constant": (0.05,)})
+    a, b = sorted(variants)  # sigma0.05, sigma0.1
+    assert variants[a]["reference_std"] == 0.05 and len(variants) == 2
+    base = {"std_lgp_static": 0.1, "std_lgp_static_ext": 1.0}
+    seed1 = {**base, f"std_{a}": 0.05, f"std_{a}_ext": 0.6, f"std_{b}": 0.06, f"std_{b}_ext": 0.5}
+    seed2 = {**base, f"std_{a}": 0.05, f"std_{a}_ext": 0.7, f"std_{b}": 0.04, f"std_{b}_ext": 0.8}
+    assert variant_scores(seed1, variants)[a] == pytest.approx(0.5 + 0.6)
+    # scores: a 1.1 and 1.2 (mean 1.15), b 1.1 and 1.25 (mean 1.175): a, though b wins on neither seed's free run
+    seed2[f"std_{b}_ext"] = 0.85
+    setting, table = select_settings([seed1, seed2], variants)
+    assert setting == variants[a]
+    assert table[b]["mean"] == pytest.approx((1.1 + 1.25) / 2)
+    with pytest.raises(ValueError, match="grid"):
+        grid_variants({"reference_std": (0.1,)})
+    with pytest.raises(ValueError, match="per_seed_figures"):
+        select_settings([], variants)

@@ -53,7 +53,7 @@ class StudyResults:
 def run(scenario: Scenario, *, duration=8.0, train_duration=15.0, num_samples=300, gain=20.0,
         include_lgp=True, include_exact=True, meshcat=None, fit_options=None, reference_std=0.05,
         sweep=(), acceleration="residual", contact_test=True, contact_gain=80.0, median_gain_control=True,
-        acceleration_time_constant=0.05):
+        acceleration_time_constant=0.05, variants=None):
     """Simulate the arm, identify and fit the models, replay the observers on both validations.
 
     ``sweep``: extra Σ-adaptive observers, one per ``reference_std`` value (N m) (the
@@ -62,7 +62,10 @@ def run(scenario: Scenario, *, duration=8.0, train_duration=15.0, num_samples=30
     ``contact_gain`` (1/s; None: ``K_0``) during a detected contact. ``median_gain_control``: add
     the control row ``lgp_median_gain`` (:func:`~.replay.run_median_gain_control`).
     ``acceleration_time_constant`` (s, None: no filter): the adaptive observers' filter of the
-    acceleration at which they evaluate ``Σ_τ``. Returns a :class:`StudyResults`.
+    acceleration at which they evaluate ``Σ_τ``. ``variants``: ``{name: settings}`` of further
+    Σ-adaptive observers (names ``lgp_adaptive_sigma*``, left out of ``model_quality``), each with its
+    own ``reference_std``, ``contact_gain`` and ``acceleration_time_constant`` (:mod:`.tuning`).
+    Returns a :class:`StudyResults`.
     """
     truth, noise, seeds = scenario.truth, scenario.noise, scenario.measurement_seeds
     settings = {"duration_s": duration, "train_duration_s": train_duration, "seed": scenario.seed,
@@ -113,6 +116,15 @@ def run(scenario: Scenario, *, duration=8.0, train_duration=15.0, num_samples=30
             options = {name: {"residual_covariance": C0, "contact_gain": contact_gain} for name in adaptive}
         for name in adaptive:
             options.setdefault(name, {})["acceleration_time_constant"] = acceleration_time_constant
+        for name, setting in (variants or {}).items():
+            if not name.startswith("lgp_adaptive_sigma"):
+                raise ValueError(f"variants: expected names starting with 'lgp_adaptive_sigma', found {name!r}")
+            models[name] = lgp
+            adaptive[name] = float(setting["reference_std"])
+            options[name] = {"acceleration_time_constant": setting["acceleration_time_constant"] or None}
+            if contact_test:
+                options[name].update(residual_covariance=results.residual_covariance,
+                                     contact_gain=setting["contact_gain"])
 
     for suffix, tau_ext, label, seed in (("", None, "free motion", seeds["free"]),
                                          ("_ext", scenario.contact_pulses, "with contacts", seeds["contact"])):
