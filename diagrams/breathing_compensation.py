@@ -1,34 +1,44 @@
-"""Breathing-motion compensation with a GP-supported MPC on a 7-DoF arm (issue 5, loop 2).
+"""Breathing-motion compensation with a GP-supported MPC on a 7-DoF arm (issues 5 and 15).
 
 Seed ``000_c2f4b77adebde257.txt``, "Physics-Informed MPC for Medical Robotics": a robot holds a
-needle that must follow the patient's breathing in six quantities (x, y, z, A, B, C).
+needle that must follow the patient's breathing in six quantities (x, y, z, A, B, C), with
+"an individual GP with periodic kernel for each quantity; coupling via constraints",
+"guaranteed trackability using constrained GP", "patient-specific hyperparameters and safe data
+updates for online reference predictions"; the seed's MPC uses the GP means only ("variances
+not (directly) exploited"). Here:
 
-* Patient: synthetic clinical-like records from Lujan's ``z0 - b cos^{2n}(pi t / tau - phi)``
-  with drift, amplitude variation and noise (:mod:`drake_pigp.models.breathing`): an "offline"
-  record (another session of the same patient) and the "online" one during the intervention.
-* Reference: per quantity its own GP with a periodic kernel (``drake_pigp.gp``), hyperparameters
-  learned OFFLINE on the offline record (32 s at 5 Hz; time-invariant, patient-specific); ONLINE
-  at every new measurement (25 Hz) the GP is re-conditioned on the last 8 s of measurements with
-  those fixed hyperparameters ("safe data updates") and its posterior mean and mean derivative over the horizon are the MPC reference
-  (variances not used, as on the slide). Two interchangeable implementations of that reference:
-  ``--reference numpy`` (default; this file's ``GPBreathingReference``, a NumPy Cholesky per
-  update, tested against the library's posterior) and ``--reference generator`` (the library's
-  ``GPReferenceGenerator`` with the same GPs; its data update goes through the library's
-  ``condition`` with its jitter-policy checks, so that run is several times slower).
-* MPC: :class:`~drake_pigp.systems.ModelPredictiveController`, horizon 30 at 4 ms, six decoupled
-  double integrators in task space (state ``[p; p_dot]``, input the task acceleration), coupled
-  through box constraints on positions (a safety box), velocities and accelerations.
-* Arm: ``make_iiwa14_plant`` (discrete ``MultibodyPlant``, 1 ms steps) with the needle tip
-  0.15 m along the flange (``iiwa_link_7``) axis. The MPC's task acceleration becomes joint accelerations by differential IK,
-  ``vdot = J^+ (xdd - Jdot v) + (I - J^+ J) vdot_null`` with Drake's
-  ``CalcJacobianSpatialVelocity`` / ``CalcBiasSpatialAcceleration`` (angles A, B, C map to the
-  angular velocity through Drake's ``RollPitchYaw`` rate maps), and Drake's
-  ``InverseDynamicsController`` (computed torque) drives the plant.
+* Patient (:data:`~drake_pigp.models.breathing.HARD_PATIENT`): 130 s (30 breaths) of Lujan
+  ``cos^{2n}`` breathing driven breath by breath: period drifting 3.7 -> 4.5 s and depth
+  0.95 -> 0.8, each breath +-8 % / +-12 % irregular, a 6 s breath hold at t ~ 63 s, baseline
+  drift, 0.1 mm / 0.02 deg measurement noise at 12.5 Hz.
+* Reference: one periodic-kernel GP per quantity, hyperparameters (one shared period) learned on
+  the 12 s before the intervention UNDER the trackability constraints (positions in the safety
+  box, velocities and accelerations inside the MPC's state and input boxes) with
+  :class:`~drake_pigp.models.reference.ReferenceLearningProblem` and SNOPT, the machinery of
+  ``diagrams/unicycle_sync.py``; the constraints hold on a grid over one period and are checked
+  on a 10x denser grid (``reference_feasible_dense``).
+* Safe online updates (:class:`~drake_pigp.systems.GPReferenceGenerator`, hyperparameters
+  fixed, window 8 s): each new sample (12.5 Hz) is accepted only if the updated reference stays
+  inside the trackability boxes on the dense grid over one period ahead AND its held-out error
+  on the last ``RECENT`` samples (leave-one-out) is not larger than the current reference's
+  (prediction/leave-one-out) on the same samples; otherwise the previous window is kept. The
+  window, the weights, the counts and the std table live in the generator's Context.
+* Coupling via constraints: the needle shaft must cross the skin within ``SKIN_RADIUS`` of the
+  moving entry point (a linearised disk, 4 pairs of rows ``|n_k^T (L x - e)| <= r``, ``L`` of
+  :func:`lateral_map` mixing x, y, z with the angles B, C): rows of the MPC involving five
+  quantities at once (:func:`coupled_mpc_problem`).
+* Variances exploited: the reference's predictive std tightens those rows by
+  ``Phi^-1(level) std`` (cautious, ``level`` 0.95), compared with the same run with the
+  variances unused (``*_mean_only``).
+* MPC: :class:`~drake_pigp.systems.ModelPredictiveController`, horizon 30 at 4 ms, task-space
+  double integrators plus the exogenous entry point; the arm (``make_iiwa14_plant``, discrete,
+  1 ms) follows the task acceleration through differential IK and Drake's
+  ``InverseDynamicsController``.
 
-Reported: mean absolute control errors of the needle against the patient's true (noise-free)
-motion in mm and degrees (seed: e_x = 0.97 mm, e_y = 0.20 mm, e_z = 0.78 mm, e_A = 0.23 deg,
-e_B = 0.10 deg, e_C = 0.19 deg), constraint violations of the closed loop at every MPC sample
-and solve-time statistics.
+Reported: the seed's mean absolute control errors of the needle against the patient's true
+motion (seed: e_x = 0.97 mm, e_y = 0.20 mm, e_z = 0.78 mm, e_A = 0.23 deg, e_B = 0.10 deg,
+e_C = 0.19 deg), box and coupling violations, accepted/rejected updates, solve times against
+the 4 ms budget.
 
 Run: ``python -m diagrams.breathing_compensation --out out/breathing_compensation``.
 """
@@ -37,7 +47,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from drake_pigp.models.breathing import DEFAULT_PATIENT, QUANTITIES
+from drake_pigp.models.breathing import HARD_PATIENT, QUANTITIES
 from diagrams._common import Timer, make_parser, new_figure, progress, start_meshcat, write_report
 
 #: MPC shape of the seed: horizon 30 at 4 ms.
@@ -50,6 +60,24 @@ _DEG = np.pi / 180.0
 V_MAX = np.array([0.01, 0.01, 0.013, 1.5 * _DEG, 1.5 * _DEG, 1.5 * _DEG])
 A_MAX = np.array([0.2, 0.2, 0.2, 10 * _DEG, 10 * _DEG, 10 * _DEG])
 P_BOX = np.array([0.02, 0.02, 0.02, 3 * _DEG, 3 * _DEG, 3 * _DEG])
+
+NAME = "breathing_compensation"
+#: measurements and safe data updates (Hz), the reference's data window (s), the record before
+#: the intervention the hyperparameters are learned on (s)
+ONLINE_RATE, WINDOW, OFFLINE_DURATION = 12.5, 8.0, 12.0
+#: recent samples of the error test of a data update (about 1 s) and its relative slack: the
+#: statistic is a sum of 6 x 12 squared standardised residuals, whose relative std is
+#: sqrt(2 / 72) = 17 %, so 25 % is "does not grow" beyond its own noise (about 1.5 std)
+RECENT, RECENT_TOLERANCE = 12, 0.25
+#: coverage t_bar (upper bound of the period, s) and constraint grid points of the learning
+COVERAGE, GRID_POINTS = 5.0, 30
+#: the needle tip's depth below the skin (m) and the allowed shaft offset at the skin (m)
+NEEDLE_DEPTH, SKIN_RADIUS = 0.06, 1.0e-3
+#: decay time (s) of the locally periodic kernel ``Periodic x SE(decay)``: breaths further back
+#: than a few ``decay`` inform the reference less (None: the strictly periodic kernel)
+DECAY = 4.0
+#: confidence level of the cautious tightening
+LEVEL = 0.95
 
 
 def task_space_model(period=PERIOD):
@@ -131,113 +159,231 @@ def abc_from_rpy(rpy):
 
 
 # --------------------------------------------------------------------------------------------
-# Reference: per-quantity periodic GPs, online re-conditioning with fixed hyperparameters
+# Reference: one periodic GP per quantity, hyperparameters learned under trackability
 # --------------------------------------------------------------------------------------------
-def fit_offline_gps(t, Y, restarts=1, seed=0):
-    """One ``GaussianProcess(Periodic)`` per quantity, hyperparameters by marginal likelihood.
+def trackability_boxes():
+    """``(Y, X, U)`` of the reference: positions in the safety box, ``(p, p_dot)`` in the MPC's
+    state box, ``p_ddot`` in its input box (what the task-space MPC, hence the arm, can follow)."""
+    from drake_pigp.models.reference import Box
 
-    The data are centred and scaled per quantity (the mean and scale are stored with the GP);
-    the periodic kernel's period starts at 4 s (the typical breathing period), bounded to
-    [2, 8] s.
+    return (Box.make((-P_BOX, P_BOX), 6, "y_bounds"),
+            Box.make((np.concatenate([-P_BOX, -V_MAX]), np.concatenate([P_BOX, V_MAX])), 12,
+                     "x_bounds"),
+            Box.make((-A_MAX, A_MAX), 6, "u_bounds"))
+
+
+def reference_problem(t, Y, period=4.0, lengthscale=1.0, noise_fraction=0.03, decay=DECAY,
+                      coverage=COVERAGE, grid_points=GRID_POINTS):
+    """The constrained learning problem of :func:`learn_reference` with its initial guess: per
+    quantity ``Periodic(period, lengthscale, var(Y_j))``, constant mean ``mean(Y_j)``, noise
+    ``noise_fraction std(Y_j)``; the constraint grid ``grid_points`` times over ``[0, t_bar]``."""
+    from drake_pigp.gp import ConstantMean, GaussianProcess, Periodic, SquaredExponential
+    from drake_pigp.gp.kernels import Product
+    from drake_pigp.models.reference import ReferenceLearningProblem, integrator_chain_flatness
+
+    def kernel(j):
+        k = Periodic(period=period, lengthscale=lengthscale, variance=float(np.var(Y[:, j])))
+        return k if decay is None else Product(k, SquaredExponential(lengthscale=decay, variance=1.0))
+
+    yb, xb, ub = trackability_boxes()
+    gps = [GaussianProcess(kernel(j),
+                           mean=ConstantMean(float(np.mean(Y[:, j]))),
+                           noise=noise_fraction * float(np.std(Y[:, j]))) for j in range(6)]
+    return ReferenceLearningProblem(gps, t, Y, integrator_chain_flatness(6, 2),
+                                    np.linspace(0.0, coverage, grid_points), y_bounds=yb,
+                                    x_bounds=xb, u_bounds=ub, coverage=coverage, margin=0.02,
+                                    theta_spread=1.5)
+
+
+def learn_reference(t, Y, seed=0, solver="snopt", coverage=COVERAGE, grid_points=GRID_POINTS,
+                    max_iterations=40, log=progress):
+    """Patient-specific hyperparameters of six periodic-kernel GPs under trackability constraints.
+
+    :class:`~drake_pigp.models.reference.ReferenceLearningProblem` with the flatness map of six
+    double integrators (``x = (y, y_dot)``, ``u = y_ddot``) and the boxes of
+    :func:`trackability_boxes`, one shared period (one patient, one breathing rhythm) bounded by
+    the coverage ``t_bar``; the period is scanned first, then plain maximum likelihood, then the
+    constrained problem (:func:`~drake_pigp.systems.reference.learn_constrained_hyperparameters`,
+    SNOPT) from the ML optimum. The constraints are imposed on ``grid_points`` times over one
+    ``t_bar`` (the posterior mean is ``T_p``-periodic) and checked on a 10x denser grid
+    (``ConstrainedFit.dense_violations``). Returns ``(fit, problem, theta_ml)``.
     """
-    from drake_pigp.gp import GaussianProcess, Periodic
+    from drake_pigp.systems.reference import learn_constrained_hyperparameters
 
-    gps = []
-    for j in range(Y.shape[1]):
-        mu, sd = float(Y[:, j].mean()), float(Y[:, j].std())
-        y = (Y[:, j] - mu) / sd
-        gp = GaussianProcess(Periodic(period=4.0, lengthscale=1.0, variance=1.0), noise=0.1)
-        trained = gp.fit(t, y, restarts=restarts, seed=seed + j,
-                         bounds={"kernel.period": (2.0, 8.0)})
-        gps.append((trained, sd))
-    return gps
+    problem = reference_problem(t, Y, coverage=coverage, grid_points=grid_points)
+    period, _ = problem.scan_period(np.linspace(3.0, coverage, 21))
+    problem = problem.with_theta0(np.concatenate([[np.log(period)], problem.theta0[1:]]))
+    theta_ml, _ = problem.fit_unconstrained(restarts=2, seed=seed)
+    log("ML hyperparameters: T_p = %.3f s, dense violation %.3g"
+        % (float(problem.periods(theta_ml)[0]), problem.violations(theta_ml, dense_grid(problem))["max"]))
+    fit = learn_constrained_hyperparameters(problem, theta0=theta_ml, solver=solver,
+                                            max_iterations=max_iterations)
+    log("constrained hyperparameters (%s): %s in %.1f s, T_p = %.3f s, dense violation %.3g"
+        % (solver, fit.status, fit.solve_time, float(problem.periods(fit.theta)[0]),
+           fit.dense_violations["max"]))
+    return fit, problem, theta_ml
 
 
-class PeriodicMeanEvaluator:
-    """NumPy posterior mean and its time derivative of a periodic-kernel GP (for callbacks).
+def reference_with_hyperparameters(problem, theta, with_cost=True):
+    """A :class:`~drake_pigp.systems.reference.ConstrainedFit` at given hyperparameters (no
+    solve; for tests and short runs): the grid and dense-grid violations measured."""
+    import jax
 
-    ``m(t) = c + sum_i k(t, t_i) alpha_i``, ``k = s2 exp(-2 sin^2(pi (t - t')/T) / l^2)``,
-    ``dk/dt = -k (2 pi / (l^2 T)) sin(2 pi (t - t') / T)`` (tested against the library's
-    ``GaussianProcess.condition(...).predict_derivatives``).
+    from drake_pigp.systems.reference import ConstrainedFit
+
+    theta = np.asarray(theta, dtype=float)
+    return ConstrainedFit(
+        theta=theta, gps=[jax.tree_util.tree_map(np.asarray, gp) for gp in problem.unpack(theta)],
+        success=True, status="given", solver="none", solver_status=0, solve_time=0.0,
+        cost=float(problem.cost_and_gradient(theta)[0]) if with_cost else float("nan"),
+        cost_evaluations=int(with_cost),
+        constraint_evaluations=0, violations=problem.violations(theta),
+        dense_violations=problem.violations(theta, dense_grid(problem)))
+
+
+def dense_grid(problem):
+    """The 10x denser check grid over the same span as ``problem.grid``."""
+    return np.linspace(problem.grid.min(), problem.grid.max(), 10 * problem.grid.size)
+
+
+def _tightening_margin(std, level):
+    """Cautious constraint tightening ``Phi^-1(level) * std`` (one-sided, per constraint row).
+
+    The margin COMMON to the project (``drake_pigp.control.tightening``, written in parallel by
+    the learned-MPC work, will replace this private helper)."""
+    import scipy.stats
+
+    return scipy.stats.norm.ppf(level) * np.asarray(std)
+
+
+# --------------------------------------------------------------------------------------------
+# Coupling constraint: the needle shaft crosses the skin near the (moving) entry point
+# --------------------------------------------------------------------------------------------
+#: directions ``n_k`` of the coupling rows ``|n_k^T (s - e)| <= r``: a square of half-width ``r``
+#: in the skin plane (world x and y), which keeps the (x, B) and (y, C) pairs separate QPs
+COUPLING_DIRECTIONS = np.eye(2)
+
+
+def lateral_map(R0, depth=NEEDLE_DEPTH):
+    """``L (2, 6)``: where the needle shaft crosses the skin, in the skin plane (world x, y).
+
+    The skin is the horizontal plane ``depth`` above the needle tip. With the needle along the
+    flange ``z`` axis and ``R = R0 Rz(A) Ry(B) Rx(C)``, the needle axis is
+    ``R0 (e_z + [B, -C, 0])`` to first order in the angles, so the shaft point at the skin is
+    ``p - depth R0 (e_z + [B, -C, 0])`` (depth along the near-vertical needle) and its
+    horizontal position, up to a constant, ``[x, y] - depth (B R0[:2, 0] - C R0[:2, 1])``:
+    linear in ``(x, y, z, A, B, C)``, coupling each position with an angle. The patient's
+    entry point ``e`` is the same map of the patient's motion."""
+    R0 = np.asarray(R0)
+    L = np.zeros((2, 6))
+    L[:, :2] = np.eye(2)
+    L[:, 4], L[:, 5] = -depth * R0[:2, 0], depth * R0[:2, 1]
+    return L
+
+
+def coupled_mpc_problem(R0, center=None, radius=SKIN_RADIUS, depth=NEEDLE_DEPTH, period=PERIOD,
+                        horizon=HORIZON):
+    """The breathing OCP with the skin-entry coupling constraint (20 states).
+
+    State ``xi = [x (12); e (2); e_dot (2); e_ddot (2); m (4)]``: the needle's task state, the
+    entry point's lateral position and its first two derivatives (exogenous: ``e`` follows its
+    second-order Taylor expansion over the 0.12 s horizon, read from the GP reference at each
+    step), and the tightening margins ``m_k`` (constant over the horizon). Outputs: the needle
+    state (tracked, weights of :func:`make_breathing_mpc`) and, per direction ``n_k``,
+    ``n_k^T (L x_p - e) + m_k <= r`` and ``n_k^T (L x_p - e) - m_k >= -r`` (zero weight): the
+    shaft stays within ``r - m_k`` of the entry point along ``n_k``. Boxes on the needle as in
+    :func:`make_breathing_mpc`. Input ``u`` (6) the task acceleration. The rows are linear in
+    the state: the small-angle linearisation of :func:`lateral_map`, exact for the planned
+    motion's sub-degree angles.
     """
+    from drake_pigp.control import OptimalControlProblem
+    import scipy.linalg
 
-    def __init__(self, gp, scale):
-        k = gp.kernel
-        self.T = float(np.asarray(k.period).ravel()[0])
-        self.l2 = float(np.asarray(k.lengthscale).ravel()[0]) ** 2
-        self.s2 = float(k.variance)
-        self.noise2 = float(gp.noise) ** 2
-        self.gp, self.scale = gp, float(scale)
+    center = np.zeros(6) if center is None else np.asarray(center, float)
+    h, K = period, len(COUPLING_DIRECTIONS)
+    A12, B12 = task_space_model(period)
+    nx = 12 + 6 + K
+    A = np.zeros((nx, nx))
+    A[:12, :12] = A12
+    E = np.array([[1.0, h, 0.5 * h * h], [0.0, 1.0, h], [0.0, 0.0, 1.0]])
+    A[12:18, 12:18] = np.kron(E, np.eye(2))
+    A[18:, 18:] = np.eye(K)
+    B = np.zeros((nx, 6))
+    B[:12] = B12
+    L = lateral_map(R0, depth)
+    NL = COUPLING_DIRECTIONS @ L                      # (K, 6)
+    C = np.zeros((12 + 2 * K, nx))
+    C[:12, :12] = np.eye(12)
+    C[12:12 + K, :6], C[12 + K:, :6] = NL, NL
+    C[12:12 + K, 12:14] = C[12 + K:, 12:14] = -COUPLING_DIRECTIONS
+    C[12:12 + K, 18:] = np.eye(K)
+    C[12 + K:, 18:] = -np.eye(K)
+    Qd = np.concatenate([np.full(6, 1e4), np.full(6, 1.0), np.zeros(2 * K)])
+    R = np.full(6, 1e-2)
+    P12 = scipy.linalg.solve_discrete_are(A12, B12, np.diag(Qd[:12]), np.diag(R))
+    P = np.zeros((12 + 2 * K, 12 + 2 * K))
+    P[:12, :12] = 0.5 * (P12 + P12.T)
+    inf = np.full(nx - 12, np.inf)
+    x_lo = np.concatenate([center - P_BOX, -V_MAX, -inf])
+    x_hi = np.concatenate([center + P_BOX, V_MAX, inf])
+    y_lo = np.concatenate([np.full(12 + K, -np.inf), np.full(K, -radius)])
+    y_hi = np.concatenate([np.full(12, np.inf), np.full(K, radius), np.full(K, np.inf)])
+    return OptimalControlProblem((A, B), horizon, period, Qd, R, P=P, output_map=C,
+                                 x_bounds=(x_lo, x_hi), u_bounds=(-A_MAX, A_MAX),
+                                 y_bounds=(y_lo, y_hi))
 
-    def condition(self, t, y):
-        """Safe data update: condition on (t, y) with the fixed (offline) hyperparameters.
 
-        ``alpha = (K + s_n^2 I)^{-1} (y - c) / scale`` by a NumPy/SciPy Cholesky (the library's
-        ``condition`` runs its jitter-policy checks, too slow for a 25 Hz update inside a
-        simulation). ``c`` is the window's mean.
-        """
-        import scipy.linalg
+def make_coupled_mpc(R0, solver="osqp", **problem):
+    """:class:`~drake_pigp.systems.ModelPredictiveController` on :func:`coupled_mpc_problem`:
+    condensed QPs, one per decoupled block ((x, B) and (y, C) with their entry-point rows, z,
+    A), unconstrained minimiser first, OSQP settings of
+    :func:`make_breathing_mpc`."""
+    from drake_pigp.control import choose_strategy
+    from drake_pigp.systems.mpc import ModelPredictiveController
 
-        t, y = np.asarray(t, float), np.asarray(y, float)
-        self.offset = float(np.mean(y))
-        d = t[:, None] - t[None, :]
-        K = self.s2 * np.exp(-2.0 * np.sin(np.pi * d / self.T) ** 2 / self.l2)
-        K[np.diag_indices_from(K)] += self.noise2
-        factor = scipy.linalg.cho_factor(K, lower=True)
-        self.t_data = t
-        self.alpha = scipy.linalg.cho_solve(factor, (y - self.offset) / self.scale) * self.scale
-
-    def mean_and_rate(self, ts):
-        d = ts[:, None] - self.t_data[None, :]
-        arg = np.pi * d / self.T
-        k = self.s2 * np.exp(-2.0 * np.sin(arg) ** 2 / self.l2)
-        dk = -k * (2.0 * np.pi / (self.l2 * self.T)) * np.sin(2.0 * arg)
-        return self.offset + k @ self.alpha, dk @ self.alpha
+    ocp = coupled_mpc_problem(R0, **problem)
+    options = {"polishing": 0, "scaling": 5, "eps_abs": 3e-7, "eps_rel": 3e-7} \
+        if solver == "osqp" else {}
+    return ModelPredictiveController(ocp, choose_strategy(ocp, solver=solver, solver_options=options))
 
 
 def _make_systems():
     """The diagram's small LeafSystems (defined lazily: pydrake.systems imports)."""
-    from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+    from pydrake.math import RollPitchYaw, RotationMatrix
     from pydrake.multibody.tree import JacobianWrtVariable
-    from pydrake.systems.framework import BasicVector, LeafSystem
+    from pydrake.systems.framework import LeafSystem
 
-    class GPBreathingReference(LeafSystem):
-        """Outputs the MPC reference ``[p_ref; v_ref]`` over the horizon from six periodic GPs.
+    class CoupledMpcState(LeafSystem):
+        """The coupled MPC's state ``[x (12); e, e_dot, e_ddot (6); m (K)]`` from its inputs.
 
-        Online "safe data updates" every ``update_period``: each GP is re-conditioned on the
-        measurements of the last ``window`` seconds with t_i <= t (fixed hyperparameters). The
-        output depends on time and on the stored window only (no feedthrough).
+        ``"task_state"`` (12); ``"reference_derivatives"`` ((3)(N+1)(6), order-major, from
+        :class:`~drake_pigp.systems.GPReferenceGenerator`): ``e^(k) = L m_+^(k)(t)``;
+        ``"reference_std"`` ((N+1) 6): the margin ``m_k = Phi^-1(level) max_i std(n_k^T L y_i)``
+        over the horizon, with independent per-quantity GPs ``std(n^T L y)^2 = sum_j
+        (n^T L)_j^2 std_j^2``; ``level=None``: mean only, ``m = 0``. A pure function of its
+        inputs (nothing remembered).
         """
 
-        def __init__(self, evaluators, t_meas, y_meas, window, update_period, horizon, period):
+        def __init__(self, L, level, horizon=HORIZON):
             super().__init__()
-            self.ev, self.t_meas, self.y_meas = evaluators, t_meas, y_meas
-            self.window, self.N, self.h = window, horizon, period
-            self._g = self.DeclareDiscreteState(1)  # time of the last data update
-            self.DeclarePeriodicDiscreteUpdateEvent(update_period, 0.0, self._update)
-            self.DeclareVectorOutputPort("reference", (horizon + 1) * 12, self._calc,
-                                         {self.time_ticket(), self.xd_ticket()})
-            self.condition_at(0.0)
-            self.num_updates = 0
+            self.L, self.level, self.N = np.asarray(L), level, horizon
+            self.NL2 = (COUPLING_DIRECTIONS @ self.L) ** 2
+            self._x = self.DeclareVectorInputPort("task_state", 12)
+            self._d = self.DeclareVectorInputPort("reference_derivatives", 3 * (horizon + 1) * 6)
+            self._s = self.DeclareVectorInputPort("reference_std", (horizon + 1) * 6)
+            self.DeclareVectorOutputPort("mpc_state", 12 + 6 + len(COUPLING_DIRECTIONS), self._calc)
 
-        def condition_at(self, t):
-            sel = (self.t_meas <= t + 1e-12) & (self.t_meas > t - self.window)
-            for j, ev in enumerate(self.ev):
-                ev.condition(self.t_meas[sel], self.y_meas[sel, j])
-            self._t_cond = t
-
-        def _update(self, context, discrete_state):
-            t = context.get_time()
-            self.condition_at(t)
-            self.num_updates += 1
-            discrete_state.get_mutable_vector(self._g).SetFromVector([t])
+        def margins(self, std):
+            if self.level is None:
+                return np.zeros(len(COUPLING_DIRECTIONS))
+            row_std = np.sqrt(self.NL2 @ (np.asarray(std).reshape(self.N + 1, 6) ** 2).T)
+            return _tightening_margin(row_std.max(axis=1), self.level)
 
         def _calc(self, context, output):
-            ts = context.get_time() + np.arange(self.N + 1) * self.h
-            ref = np.empty((self.N + 1, 12))
-            for j, ev in enumerate(self.ev):
-                ref[:, j], ref[:, 6 + j] = ev.mean_and_rate(ts)
-            output.SetFromVector(ref.ravel())
+            D = self._d.Eval(context).reshape(3, self.N + 1, 6)
+            e = [self.L @ D[k, 0] for k in range(3)]
+            output.SetFromVector(np.concatenate([self._x.Eval(context), *e,
+                                                 self.margins(self._s.Eval(context))]))
 
     class NeedleTaskSpace(LeafSystem):
         """Plant state -> needle task state; MPC task acceleration -> joint accelerations.
@@ -308,88 +454,51 @@ def _make_systems():
             vdot = Jp @ (a_des - Jdot_v) + (np.eye(nq) - Jp @ J) @ vdot_null
             output.SetFromVector(vdot)
 
-    return GPBreathingReference, NeedleTaskSpace
-
-
-def _generator_reference(builder, gps, t_on, y_on, window, online_rate):
-    """The MPC reference from helper D2's :class:`~drake_pigp.systems.GPReferenceGenerator`.
-
-    The offline GPs (fitted on centred, scaled data) are re-expressed in physical units
-    (variance x sd^2, noise x sd, constant mean = the mean of the first online window); the
-    generator appends each online measurement (25 Hz, fed by a zero-order-hold trajectory of
-    the record) to its data window with the hyperparameters fixed, and outputs the posterior
-    mean and its first derivative over the horizon (order-major), which a ``MatrixGain``
-    permutes into the MPC's stage-major ``[p_ref; v_ref]``. Returns that reference port.
-    """
-    from pydrake.trajectories import PiecewisePolynomial
-    from pydrake.systems.primitives import MatrixGain, TrajectorySource
-
-    from drake_pigp.gp import ConstantMean, GaussianProcess, Periodic
-    from drake_pigp.systems import GPReferenceGenerator
-
-    before = t_on <= 1e-12
-    W = int(round(window * online_rate))
-    t0, y0 = t_on[before][-W:], y_on[before][-W:]
-    phys = []
-    for j, (gp, sd) in enumerate(gps):
-        k = gp.kernel
-        phys.append(GaussianProcess(
-            Periodic(period=float(np.ravel(k.period)[0]), lengthscale=float(np.ravel(k.lengthscale)[0]),
-                     variance=float(k.variance) * sd ** 2),
-            mean=ConstantMean(float(y0[:, j].mean())), noise=float(gp.noise) * sd))
-    gen = builder.AddSystem(GPReferenceGenerator(
-        phys, t0, y0, horizon=HORIZON, period=PERIOD, order=1, window=W,
-        update_period=1.0 / online_rate, update_offset=1.0 / online_rate))
-    after = ~before
-    traj = PiecewisePolynomial.ZeroOrderHold(t_on[after], y_on[after].T)
-    meas = builder.AddSystem(TrajectorySource(traj))
-    builder.Connect(meas.get_output_port(), gen.GetInputPort("measurement"))
-    N1 = HORIZON + 1
-    perm = np.zeros((N1 * 12, 2 * N1 * 6))
-    for i in range(N1):
-        for j in range(6):
-            perm[i * 12 + j, 0 * N1 * 6 + i * 6 + j] = 1.0       # p_ref
-            perm[i * 12 + 6 + j, 1 * N1 * 6 + i * 6 + j] = 1.0   # v_ref
-    gain = builder.AddSystem(MatrixGain(perm))
-    builder.Connect(gen.GetOutputPort("reference_derivatives"), gain.get_input_port())
-    return gain.get_output_port()
+    return CoupledMpcState, NeedleTaskSpace
 
 
 Q_NOMINAL = np.array([0.0, 0.55, 0.0, -1.45, 0.0, 1.15, 0.0])
 NEEDLE_OFFSET = np.array([0.0, 0.0, 0.15])  # needle tip in the flange (iiwa_link_7) frame
 
 
-def run(duration=8.0, seed=0, meshcat=False, offline_duration=32.0, offline_rate=5.0,
-        online_rate=25.0, window=8.0, update_period=0.04, solver="osqp", time_step=0.001,
-        reference="numpy", log=progress):
-    """Build, simulate and measure the closed loop; returns (figures, logs)."""
+def run(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False, solver="osqp",
+        time_step=0.001, learned=None, log=progress):
+    """Learn the reference (unless ``learned`` = :func:`learn_reference`'s result is given),
+    build, simulate and measure one closed loop; ``level=None`` runs mean-only (variances
+    unused). Returns ``(figures, logs)``."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
     from pydrake.systems.analysis import Simulator
     from pydrake.systems.controllers import InverseDynamicsController
     from pydrake.systems.framework import DiagramBuilder
-    from pydrake.systems.primitives import LogVectorOutput
+    from pydrake.systems.primitives import LogVectorOutput, MatrixGain, TrajectorySource
+    from pydrake.trajectories import PiecewisePolynomial
 
+    from drake_pigp.models.reference import integrator_chain_flatness
     from drake_pigp.plants import make_iiwa14_plant
+    from drake_pigp.systems import GPReferenceGenerator
 
-    patient = DEFAULT_PATIENT
-    log("patient records: offline (%.0f s at %.0f Hz) and online (at %.0f Hz)"
-        % (offline_duration, offline_rate, online_rate))
-    t_off, _, y_off = patient.record(offline_duration, offline_rate, seed=seed + 100)
-    t_on, clean_on, y_on = patient.record(duration + window + 1.0, online_rate, seed=seed,
-                                          t0=-window)
-    base = patient.clean(np.array([0.0]), seed=seed)[0]  # motion at t = 0 -> task origin
-    y_on, clean_on = y_on - base, clean_on - base
+    patient = HARD_PATIENT if patient is None else patient
+    duration = float(patient.duration if duration is None else duration)
+    base = patient.clean(np.array([0.0]))[0]  # the motion at t = 0 -> task origin
+    if learned is None:
+        log("offline record (%.0f s before the intervention at %.1f Hz), constrained learning ..."
+            % (OFFLINE_DURATION, ONLINE_RATE))
+        t_off, _, y_off = patient.record(OFFLINE_DURATION, ONLINE_RATE, seed=seed + 100,
+                                         t0=-OFFLINE_DURATION)
+        with Timer() as t_fit:
+            fit, problem, theta_ml = learn_reference(t_off, y_off - base, seed=seed, solver="snopt",
+                                                     log=log)
+        learned = dict(fit=fit, problem=problem, theta_ml=theta_ml, seconds=t_fit.seconds)
+    fit, problem = learned["fit"], learned["problem"]
+    t_on, clean_on, y_on = patient.record(duration + WINDOW + 1.0, ONLINE_RATE, seed=seed,
+                                          t0=-WINDOW)
+    y_on = y_on - base
+    W = int(round(WINDOW * ONLINE_RATE))
+    before = t_on <= 1e-12
 
-    log("offline GP hyperparameters (6 periodic-kernel GPs, marginal likelihood) ...")
-    with Timer() as t_fit:
-        gps = fit_offline_gps(t_off, y_off - y_off.mean(0), seed=seed)
-    evaluators = [PeriodicMeanEvaluator(gp, sd) for gp, sd in gps]
-    periods = [ev.T for ev in evaluators]
-    log("fitted in %.1f s; periods %s s" % (t_fit.seconds, np.round(periods, 3)))
-
-    GPBreathingReference, NeedleTaskSpace = _make_systems()
+    CoupledMpcState, NeedleTaskSpace = _make_systems()
     builder = DiagramBuilder()
     if meshcat:
         plant = make_iiwa14_plant(friction=True, builder=builder, time_step=time_step)
@@ -398,23 +507,40 @@ def run(duration=8.0, seed=0, meshcat=False, offline_duration=32.0, offline_rate
         builder.AddSystem(plant)
     flange = plant.GetFrameByName("iiwa_link_7")
     task = builder.AddSystem(NeedleTaskSpace(plant, flange, NEEDLE_OFFSET, Q_NOMINAL))
+    L = lateral_map(task.R0)
     nq = plant.num_positions()
-    # computed torque on the same (rigid-body) model; the plant's joint damping is the inner
-    # loop's model error, corrected by the MPC's feedback at 250 Hz
     idc = builder.AddSystem(InverseDynamicsController(plant, np.zeros(nq), np.zeros(nq),
                                                       np.zeros(nq), True))
-    mpc = builder.AddSystem(make_breathing_mpc(solver=solver))
-    if reference == "generator":
-        ref_port = _generator_reference(builder, gps, t_on, y_on, window, online_rate)
-    elif reference == "numpy":
-        ref_port = builder.AddSystem(GPBreathingReference(
-            evaluators, t_on, y_on, window, update_period, HORIZON, PERIOD)).GetOutputPort(
-                "reference")
-    else:
-        raise ValueError(f"reference: expected 'generator' or 'numpy', found {reference!r}")
+    mpc = builder.AddSystem(make_coupled_mpc(task.R0, solver=solver))
+    safe_grid = dense_grid(problem) - problem.grid.min()
+    gen = builder.AddSystem(GPReferenceGenerator(
+        fit.gps, t_on[before][-W:], y_on[before][-W:], horizon=HORIZON, period=PERIOD,
+        flatness=integrator_chain_flatness(6, 2), window=W, update_period=1.0 / ONLINE_RATE,
+        update_offset=1.0 / ONLINE_RATE, safe_bounds=trackability_boxes(), safe_grid=safe_grid,
+        error_check=RECENT, error_tolerance=RECENT_TOLERANCE, std_output=True))
+    meas = builder.AddSystem(TrajectorySource(
+        PiecewisePolynomial.ZeroOrderHold(t_on[~before], y_on[~before].T)))
+    state = builder.AddSystem(CoupledMpcState(L, level))
+    K, N1 = len(COUPLING_DIRECTIONS), HORIZON + 1
+    ny = 12 + 2 * K
+    pad = np.zeros((N1 * ny, N1 * 12))
+    for i in range(N1):
+        pad[i * ny:i * ny + 12, i * 12:(i + 1) * 12] = np.eye(12)
+    ref = builder.AddSystem(MatrixGain(pad))
+    first = builder.AddSystem(MatrixGain(np.hstack([np.eye(12), np.zeros((12, 12 * HORIZON))])))
+    first_std = builder.AddSystem(MatrixGain(np.hstack([np.eye(6), np.zeros((6, 6 * HORIZON))])))
+
+    builder.Connect(meas.get_output_port(), gen.GetInputPort("measurement"))
     builder.Connect(plant.get_state_output_port(), task.GetInputPort("plant_state"))
-    builder.Connect(task.GetOutputPort("task_state"), mpc.GetInputPort("state"))
-    builder.Connect(ref_port, mpc.GetInputPort("reference"))
+    builder.Connect(task.GetOutputPort("task_state"), state.GetInputPort("task_state"))
+    builder.Connect(gen.GetOutputPort("reference_derivatives"),
+                    state.GetInputPort("reference_derivatives"))
+    builder.Connect(gen.GetOutputPort("reference_std"), state.GetInputPort("reference_std"))
+    builder.Connect(state.GetOutputPort("mpc_state"), mpc.GetInputPort("state"))
+    builder.Connect(gen.GetOutputPort("state_reference"), ref.get_input_port())
+    builder.Connect(ref.get_output_port(), mpc.GetInputPort("reference"))
+    builder.Connect(gen.GetOutputPort("state_reference"), first.get_input_port())
+    builder.Connect(gen.GetOutputPort("reference_std"), first_std.get_input_port())
     builder.Connect(mpc.GetOutputPort("u"), task.GetInputPort("task_acceleration"))
     builder.Connect(task.GetOutputPort("vdot_desired"), idc.get_input_port_desired_acceleration())
     builder.Connect(plant.get_state_output_port(), idc.get_input_port_estimated_state())
@@ -426,35 +552,58 @@ def run(duration=8.0, seed=0, meshcat=False, offline_duration=32.0, offline_rate
         vis = start_meshcat()
         if vis is not None:
             AddDefaultVisualization(builder, meshcat=vis)
-    log_task = LogVectorOutput(task.GetOutputPort("task_state"), builder, 0.001)
+    log_task = LogVectorOutput(task.GetOutputPort("task_state"), builder, PERIOD)
     log_u = LogVectorOutput(mpc.GetOutputPort("u"), builder, PERIOD)
     log_status = LogVectorOutput(mpc.GetOutputPort("status"), builder, PERIOD)
-    log_ref = LogVectorOutput(ref_port, builder, PERIOD)
+    log_ref = LogVectorOutput(first.get_output_port(), builder, PERIOD)
+    log_std = LogVectorOutput(first_std.get_output_port(), builder, PERIOD)
+    log_margin = LogVectorOutput(state.GetOutputPort("mpc_state"), builder, PERIOD)
+    log_data = LogVectorOutput(gen.GetOutputPort("data_status"), builder, 1.0 / ONLINE_RATE)
     diagram = builder.Build()
 
+    # the reference the loop starts from, on the dense grid (later ones pass the same check)
     sim = Simulator(diagram)
     ctx = sim.get_mutable_context()
     plant.SetPositions(plant.GetMyMutableContextFromRoot(ctx), Q_NOMINAL)
+    gen_ctx = gen.GetMyContextFromRoot(ctx)
+    D0, x0s, u0s = gen._evaluate(np.asarray(safe_grid), *(np.asarray(a) for a in (
+        gen.window_data(gen_ctx)[0], gen.weights(gen_ctx))))
+    yb, xb, ub = trackability_boxes()
+    online_violation = max(yb.violation(np.asarray(D0)[0]), xb.violation(np.asarray(x0s)),
+                           ub.violation(np.asarray(u0s)))
     sim.Initialize()
-    log("simulating %.1f s (MPC at %.0f Hz, horizon %d) ..." % (duration, 1 / PERIOD, HORIZON))
+    log("simulating %.1f s (%s; MPC at %.0f Hz, horizon %d) ..."
+        % (duration, "mean only" if level is None else f"cautious, level {level}",
+           1 / PERIOD, HORIZON))
     with Timer() as t_sim:
-        steps = 8
+        steps = max(int(np.ceil(duration / 16.0)), 1)
         for i in range(1, steps + 1):
             sim.AdvanceTo(duration * i / steps)
-            log("  t = %.2f s" % (duration * i / steps))
+            log("  t = %.1f s" % (duration * i / steps))
     return _measure(locals())
 
 
+def skin_offsets(L, needle6, patient6):
+    """``|n_k^T L (needle - patient)|`` (m): the shaft's distance from the TRUE entry point along
+    each direction, ``(m, K)``."""
+    return np.abs((np.asarray(needle6) - np.asarray(patient6)) @ (COUPLING_DIRECTIONS @ L).T)
+
+
 def _measure(L):
-    duration, ctx = L["duration"], L["ctx"]
-    patient, seed, base = L["patient"], L["seed"], L["base"]
+    from drake_pigp.systems.mpc import MpcStatus
+
+    duration, ctx, patient, base = L["duration"], L["ctx"], L["patient"], L["base"]
     task_log = L["log_task"].FindLog(ctx)
     t, Xt = task_log.sample_times(), task_log.data().T
-    true = L["patient"].clean(t, seed=seed) - base
+    true = patient.clean(t) - base
     status = L["log_status"].FindLog(ctx).data().T
     u = L["log_u"].FindLog(ctx).data().T
     t_ref = L["log_ref"].FindLog(ctx).sample_times()
-    ref0 = L["log_ref"].FindLog(ctx).data().T[:, :6]
+    ref0 = L["log_ref"].FindLog(ctx).data().T
+    std0 = L["log_std"].FindLog(ctx).data().T
+    margins = L["log_margin"].FindLog(ctx).data().T[:, 18:]
+    data_log = L["log_data"].FindLog(ctx)
+    t_data, data = data_log.sample_times(), data_log.data().T
     scale = np.array([1e3, 1e3, 1e3, 180 / np.pi, 180 / np.pi, 180 / np.pi])
     err = (Xt[:, :6] - true) * scale
     figures = {}
@@ -464,18 +613,12 @@ def _measure(L):
     for j, name in enumerate(QUANTITIES):
         unit = "mm" if j < 3 else "deg"
         figures[f"e_{name}_{unit}_max"] = float(np.max(np.abs(err[:, j])))
-    # GP reference vs the true motion (what no controller can remove)
-    true_ref_t = patient.clean(t_ref, seed=seed) - base
+    true_ref_t = patient.clean(t_ref) - base
     for j, name in enumerate(QUANTITIES):
         unit = "mm" if j < 3 else "deg"
-        figures[f"gp_ref_err_{name}_{unit}"] = float(np.mean(np.abs((ref0[:, j] - true_ref_t[:, j])
-                                                                   * scale[j])))
-    # the MPC's own tracking error: needle against the GP reference it was given
-    for j, name in enumerate(QUANTITIES):
-        unit = "mm" if j < 3 else "deg"
-        r = np.interp(t, t_ref, ref0[:, j])
-        figures[f"mpc_err_{name}_{unit}"] = float(np.mean(np.abs((Xt[:, j] - r) * scale[j])))
-    # constraint satisfaction at every logged instant (1 ms) and at every MPC sample
+        figures[f"gp_ref_err_{name}_{unit}"] = float(np.mean(np.abs(
+            (ref0[:, j] - true_ref_t[:, j]) * scale[j])))
+    # box constraints of the needle at every MPC sample
     bound = np.concatenate([P_BOX, V_MAX])
     state_excess = np.abs(Xt) - bound
     input_excess = np.abs(u) - A_MAX
@@ -484,66 +627,139 @@ def _measure(L):
     figures["max_input_excess"] = float(input_excess.max())
     figures["velocity_box_use"] = float(np.max(np.abs(Xt[:, 6:]) / V_MAX))
     figures["acceleration_box_use"] = float(np.max(np.abs(u) / A_MAX))
-    from drake_pigp.systems.mpc import MpcStatus
-
+    # the coupling constraint against the TRUE entry point (what the MPC only knows through the GP)
+    off = skin_offsets(L["L"], Xt[:, :6], true)
+    figures["coupling_violations"] = int(np.sum(np.any(off > SKIN_RADIUS + 1e-9, axis=1)))
+    figures["coupling_max_offset_mm"] = float(off.max() * 1e3)
+    figures["coupling_mean_margin_mm"] = float(np.mean(margins) * 1e3)
+    figures["reference_std_z_mean_mm"] = float(np.mean(std0[:, 2]) * 1e3)
+    figures["reference_abs_err_over_std_z_median"] = float(np.median(
+        np.abs(ref0[:, 2] - true_ref_t[:, 2]) / np.maximum(std0[:, 2], 1e-12)))
     st = status[1:]
     ms = st[:, MpcStatus.SOLVE_TIME] * 1e3
+    fit = L["fit"]
     figures.update({
-        "mpc_steps": int(len(st)), "solve_median_ms": float(np.median(ms)),
-        "solve_p99_ms": float(np.percentile(ms, 99)), "solve_max_ms": float(ms.max()),
+        "duration_s": float(duration), "mpc_steps": int(len(st)),
+        "updates_accepted": int(data[-1, 0]), "updates_rejected": int(data[-1, 1]),
+        "reference_feasible_dense": int(fit.dense_violations["max"] <= 0.0
+                                        and L["online_violation"] <= 0.0),
+        "reference_dense_violation_offline": float(fit.dense_violations["max"]),
+        "reference_dense_violation_online_start": float(L["online_violation"]),
+        "constrained_fit_status": fit.status, "constrained_fit_s": float(fit.solve_time),
+        "reference_period_s": float(L["problem"].periods(fit.theta)[0]),
+        "solve_median_ms": float(np.median(ms)), "solve_p99_ms": float(np.percentile(ms, 99)),
+        "solve_max_ms": float(ms.max()),
+        "within_budget_share": float(np.mean(ms <= PERIOD * 1e3)),
+        "qp_solve_steps_share": float(np.mean(st[:, MpcStatus.QP_SOLVES] > 0)),
         "fallback_steps": int(np.sum(st[:, MpcStatus.FALLBACK] > 0)),
         "failed_solves": int(np.sum(st[:, MpcStatus.CODE] != 0)),
-        "gp_periods_s": ",".join(f"{p:.3f}" for p in L["periods"]),
-        "gp_fit_s": float(L["t_fit"].seconds), "sim_wall_s": float(L["t_sim"].seconds),
-        "duration_s": float(duration), "horizon": HORIZON, "period_ms": PERIOD * 1e3,
-        "seed_e_x_mm": 0.97, "seed_e_y_mm": 0.20, "seed_e_z_mm": 0.78,
-        "seed_e_A_deg": 0.23, "seed_e_B_deg": 0.10, "seed_e_C_deg": 0.19,
+        "sim_wall_s": float(L["t_sim"].seconds), "horizon": HORIZON, "period_ms": PERIOD * 1e3,
+        "level": float("nan") if L["level"] is None else float(L["level"]),
+        "skin_radius_mm": SKIN_RADIUS * 1e3, "needle_depth_mm": NEEDLE_DEPTH * 1e3,
     })
-    logs = dict(t=t, X=Xt, true=true, t_ref=t_ref, ref0=ref0, u=u, status=status, err=err,
-                scale=scale)
+    logs = dict(t=t, X=Xt, true=true, t_ref=t_ref, ref0=ref0, std0=std0, u=u, status=status,
+                err=err, scale=scale, t_data=t_data, data=data, offsets=off, margins=margins,
+                t_meas=L["t_on"], y_meas=L["y_on"], pause=patient.pause, learned=L["learned"], L=L["L"])
     return figures, logs
 
 
-def plot(logs):
-    fig, axes = new_figure(6, 1, figsize=(10, 13), sharex=True)
-    fig2, axes2 = new_figure(6, 1, figsize=(10, 13), sharex=True)
-    t, sc = logs["t"], logs["scale"]
+SEED_TABLE = {"e_x_mm": 0.97, "e_y_mm": 0.20, "e_z_mm": 0.78, "e_A_deg": 0.23, "e_B_deg": 0.10,
+              "e_C_deg": 0.19}
+
+
+def plot(logs, logs_mean_only=None):
+    """The patient, the reference with its 2-sigma band and the update markers, the errors."""
+    sc = logs["scale"]
+    fig, axes = new_figure(3, 1, figsize=(12, 10), sharex=True)
+    t, tm = logs["t"], logs["t_meas"]
+    pause = logs["pause"]
+    ax = axes[0, 0]
+    for j, name in enumerate(QUANTITIES[:3]):
+        ax.plot(t, logs["true"][:, j] * 1e3, lw=0.8, label=f"{name} (true)")
+    ax.plot(tm[tm > 0], logs["y_meas"][tm > 0, 2] * 1e3, "k.", ms=1.0, label="z measured")
+    ax.set_ylabel("patient [mm]")
+    ax.set_title("patient: drift, irregular breaths, breath hold (shaded)")
+    ax = axes[1, 0]
+    r, s = logs["ref0"][:, 2] * 1e3, logs["std0"][:, 2] * 1e3
+    ax.plot(t, logs["true"][:, 2] * 1e3, "k-", lw=0.8, label="z true")
+    ax.plot(logs["t_ref"], r, "C1-", lw=0.8, label="GP reference")
+    ax.fill_between(logs["t_ref"], r - 2 * s, r + 2 * s, color="C1", alpha=0.3,
+                    label="reference +-2 std")
+    dd = np.diff(logs["data"], axis=0, prepend=np.zeros((1, 2)))
+    rej = logs["t_data"][dd[:, 1] > 0]
+    ax.plot(rej, np.interp(rej, logs["t_ref"], r), "rx", ms=4, label=f"rejected update ({len(rej)})")
+    acc = logs["t_data"][dd[:, 0] > 0]
+    ax.plot(acc, np.full(acc.shape, ax.get_ylim()[0]), "g|", ms=4,
+            label=f"accepted update ({len(acc)})")
+    ax.set_ylabel("z [mm]")
+    ax.legend(loc="upper right", fontsize=7, ncol=3)
+    ax = axes[2, 0]
+    ax.plot(t, logs["offsets"].max(axis=1) * 1e3, "C0-", lw=0.6, label="skin offset (cautious)")
+    if logs_mean_only is not None:
+        ax.plot(logs_mean_only["t"], logs_mean_only["offsets"].max(axis=1) * 1e3, "C3-", lw=0.6,
+                alpha=0.7, label="skin offset (mean only)")
+    ax.axhline(SKIN_RADIUS * 1e3, color="k", ls="--", lw=0.8, label="radius r")
+    ax.set_ylabel("shaft - entry point [mm]")
+    ax.set_xlabel("t [s]")
+    ax.legend(loc="upper right", fontsize=7)
+    for a in axes[:, 0]:
+        if np.all(np.isfinite(pause)):
+            a.axvspan(*pause, color="0.85", zorder=0)
+    axes[0, 0].legend(loc="upper right", fontsize=7, ncol=4)
+
+    fig2, axes2 = new_figure(6, 1, figsize=(12, 12), sharex=True)
     for j, name in enumerate(QUANTITIES):
         unit = "mm" if j < 3 else "deg"
-        ax = axes[j, 0]
-        ax.plot(t, logs["true"][:, j] * sc[j], "k-", lw=1.0, label="patient (true)")
-        ax.plot(logs["t_ref"], logs["ref0"][:, j] * sc[j], "C1--", lw=1.0, label="GP reference")
-        ax.plot(t, logs["X"][:, j] * sc[j], "C0-", lw=0.8, label="needle")
-        ax.set_ylabel(f"{name} [{unit}]")
-        ax2 = axes2[j, 0]
-        ax2.plot(t, logs["err"][:, j], "C3-", lw=0.8)
-        ax2.set_ylabel(f"e_{name} [{unit}]")
-        ax2.axhline(0, color="k", lw=0.5)
-    axes[0, 0].legend(loc="upper right", fontsize=8)
-    axes[-1, 0].set_xlabel("t [s]")
-    axes2[-1, 0].set_xlabel("t [s]")
-    axes[0, 0].set_title("breathing compensation: needle vs patient motion and GP reference")
+        a = axes2[j, 0]
+        a.plot(t, logs["err"][:, j], "C0-", lw=0.6, label="cautious")
+        if logs_mean_only is not None:
+            a.plot(logs_mean_only["t"], logs_mean_only["err"][:, j], "C3-", lw=0.6, alpha=0.6,
+                   label="mean only")
+        a.set_ylabel(f"e_{name} [{unit}]")
+        a.axhline(0, color="k", lw=0.5)
+        if np.all(np.isfinite(pause)):
+            a.axvspan(*pause, color="0.85", zorder=0)
+    axes2[0, 0].legend(loc="upper right", fontsize=7)
     axes2[0, 0].set_title("control errors (needle - true patient motion)")
-    return {"breathing_tracking": fig, "breathing_errors": fig2}
+    axes2[-1, 0].set_xlabel("t [s]")
+    return {"breathing_reference": fig, "breathing_errors": fig2}
 
 
 def main(argv=None):
-    parser = make_parser("breathing_compensation", default_duration=8.0, description=__doc__)
+    parser = make_parser(NAME, default_duration=HARD_PATIENT.duration, description=__doc__)
     parser.add_argument("--solver", default="osqp", choices=["osqp", "clarabel"])
-    parser.add_argument("--reference", default="numpy", choices=["numpy", "generator"],
-                        help="this file's NumPy GP evaluator (default) or helper D2's "
-                             "GPReferenceGenerator (same GPs; slower data updates)")
+    parser.add_argument("--level", type=float, default=LEVEL,
+                        help="confidence level of the cautious tightening (default %(default)s)")
     args = parser.parse_args(argv)
-    figures, logs = run(duration=args.duration, seed=args.seed, meshcat=args.meshcat,
-                        solver=args.solver, reference=args.reference)
-    figures["reference_source"] = args.reference
-    write_report(args.out, "breathing_compensation", figures, plots=plot(logs))
+    figures, logs = run(duration=args.duration, seed=args.seed, level=args.level,
+                        meshcat=args.meshcat, solver=args.solver)
+    learned = logs.pop("learned")
+    mean_only, logs_mo = run(duration=args.duration, seed=args.seed, level=None,
+                             solver=args.solver, learned=learned)
+    logs_mo.pop("learned")
+    return report(args.out, figures, logs, mean_only, logs_mo, learned["seconds"])
+
+
+def report(out, figures, logs, mean_only, logs_mo, fit_seconds):
+    """Merge the cautious run's figures with the mean-only run's (``*_mean_only``) and the
+    seed's table (``seed_*``, ``*_over_seed``); write the JSON and the plots."""
+    figures = dict(figures)
+    for key in [k for k in figures if k.startswith("e_") and not k.endswith("_max")] + [
+            "violations", "coupling_violations", "coupling_max_offset_mm", "solve_median_ms",
+            "solve_p99_ms", "within_budget_share", "updates_accepted", "updates_rejected"]:
+        figures[f"{key}_mean_only"] = mean_only[key]
+    for key, value in SEED_TABLE.items():
+        figures[f"seed_{key}"] = value
+        figures[f"{key}_over_seed"] = figures[key] / value
+    figures["reference_fit_s"] = float(fit_seconds)
+    write_report(out, NAME, figures, plots=plot(logs, logs_mo))
     return figures
 
 
 __all__ = ["HORIZON", "PERIOD", "V_MAX", "A_MAX", "P_BOX", "task_space_model",
-           "make_breathing_mpc", "rpy_rate_matrix", "rpy_rate_matrix_dot", "fit_offline_gps",
-           "PeriodicMeanEvaluator", "run", "main"]
+           "make_breathing_mpc", "rpy_rate_matrix", "rpy_rate_matrix_dot", "trackability_boxes",
+           "learn_reference", "dense_grid", "lateral_map", "coupled_mpc_problem",
+           "make_coupled_mpc", "skin_offsets", "run", "main"]
 
 if __name__ == "__main__":
     main()

@@ -1,12 +1,14 @@
-"""Breathing compensation: Lujan model, GP reference evaluator, angle-rate maps, smoke run."""
+"""Breathing compensation: Lujan model, the irregular patient, the trackability-constrained GP
+reference with safe data updates, angle-rate maps, the coupled MPC in a short closed loop."""
 
 import numpy as np
 import pytest
 from pydrake.math import RollPitchYaw
 
-from diagrams.breathing_compensation import (A_MAX, P_BOX, V_MAX, PeriodicMeanEvaluator,
-                                             rpy_rate_matrix, rpy_rate_matrix_dot)
-from drake_pigp.models.breathing import DEFAULT_PATIENT, lujan, lujan_derivative
+from diagrams.breathing_compensation import (A_MAX, P_BOX, V_MAX, rpy_rate_matrix,
+                                             rpy_rate_matrix_dot)
+from drake_pigp.models.breathing import (DEFAULT_PATIENT, HARD_PATIENT, IrregularBreathingPatient,
+                                         lujan, lujan_derivative)
 
 
 def test_lujan_model_and_its_derivative():
@@ -44,33 +46,194 @@ def test_rpy_rate_matrix_matches_drake_and_its_derivative_is_consistent():
         np.testing.assert_allclose(rpy_rate_matrix_dot(rpy, rpy_dot), fd, atol=1e-8)
 
 
-def test_numpy_reference_evaluator_matches_the_library_posterior():
+def test_hard_patient_has_drift_irregular_breaths_and_a_pause():
+    P = HARD_PATIENT
+    starts, periods, depths = P.breath_starts, P.breath_periods, P.breath_depths
+    during = (starts >= 0) & (starts < P.duration)
+    assert P.duration >= 120.0 and during.sum() >= 28          # >= 2 min, ~30 breaths
+    # drift: the period grows and the depth shrinks along the intervention (linear trends)
+    T, a = periods[during], depths[during]
+    assert T[-6:].mean() - T[:6].mean() > 0.4
+    assert a[:6].mean() - a[-6:].mean() > 0.05
+    # irregular: breath-to-breath scatter around the trend of about period_jitter (8 %)
+    trend = P.period_start + (P.period_end - P.period_start) * np.clip(starts[during] / P.duration, 0, 1)
+    assert 0.04 < np.std(T / trend - 1.0) < 0.12
+    # the pause: 6 s during which only the baseline drift moves (exhale: cos term zero)
+    t0, t1 = P.pause
+    assert np.isclose(t1 - t0, P.pause_duration) and 40.0 < t0 < 90.0
+    t = np.linspace(t0 + 0.01, t1 - 0.01, 500)
+    drift = np.array([ax.drift for ax in P.axes])
+    z = P.clean(t)
+    np.testing.assert_allclose(z - z[0], (t - t[0])[:, None] * drift, atol=1e-9)
+    # continuous with continuous velocity (PCHIP phase and depth): no jumps between 1 ms samples
+    tt = np.arange(-5.0, P.duration, 1e-3)
+    zz = P.clean(tt)
+    assert np.max(np.abs(np.diff(zz[:, 2]))) < 2e-5          # < 20 um per ms (peak 15 mm/s)
+    vv = np.diff(zz[:, 2]) / 1e-3
+    assert np.max(np.abs(np.diff(vv))) < 1e-3                # < 1 mm/s change per ms
+    # seeded: the same seed gives the same patient, another seed another schedule
+    again = IrregularBreathingPatient(axes=P.axes)
+    np.testing.assert_array_equal(again.clean(tt[::100]), P.clean(tt[::100]))
+    other = IrregularBreathingPatient(axes=P.axes, seed=1)
+    assert not np.allclose(other.breath_periods[:10], periods[:10])
+    with pytest.raises(ValueError, match="t: expected times"):
+        P.clean([P.start - 1.0])
+
+
+def test_dense_feasibility_check_catches_a_peak_between_grid_points():
+    """Hand case: a sinusoidal reference whose velocity peak lies between the coarse grid points."""
     from drake_pigp.gp import GaussianProcess, Periodic
+    from drake_pigp.models.reference import ReferenceLearningProblem, integrator_chain_flatness
 
-    t, _, meas = DEFAULT_PATIENT.record(8.0, 25.0, seed=1)
-    gp = GaussianProcess(Periodic(period=4.0, lengthscale=0.8, variance=1.0), noise=0.05)
-    ev = PeriodicMeanEvaluator(gp, scale=0.004)
-    ev.condition(t, meas[:, 2])
-    post = gp.condition(t, (meas[:, 2] - ev.offset) / 0.004)
-    ts = np.linspace(8.0, 8.12, 31)
-    mean, rate = ev.mean_and_rate(ts)
-    lib = np.asarray(post.predict_derivatives(ts, order=1))
-    np.testing.assert_allclose(mean, ev.offset + 0.004 * lib[0], atol=1e-12)
-    np.testing.assert_allclose(rate, 0.004 * lib[1], atol=1e-10)
+    from diagrams.breathing_compensation import dense_grid
+
+    T, amp = 4.0, 0.01
+    w = 2 * np.pi / T
+    t = np.linspace(0.0, 8.0, 200, endpoint=False)
+    y = amp * np.sin(w * t)
+    gp = GaussianProcess(Periodic(period=T, lengthscale=2.0, variance=amp ** 2), noise=1e-7)
+    v_max = 0.95 * amp * w
+    coarse = T / 8 + np.arange(4) * T / 4          # velocity there: |cos(pi/4 + k pi/2)| = 0.707
+    problem = ReferenceLearningProblem(gp, t, y[:, None], integrator_chain_flatness(1, 2), coarse,
+                                       x_bounds=([-1.0, -v_max], [1.0, v_max]), coverage=T)
+    theta = problem.theta0
+    assert problem.violations(theta)["max"] == 0.0
+    dense = dense_grid(problem)
+    assert dense.size == 10 * coarse.size
+    expected = np.max(np.abs(amp * w * np.cos(w * dense))) - v_max  # closed form on that grid
+    found = problem.violations(theta, dense)
+    assert expected > 0.03 * amp * w
+    assert found["x"] == pytest.approx(expected, abs=1e-6 * amp * w)
 
 
-def test_short_closed_loop_runs_and_holds_the_boxes():
-    from diagrams.breathing_compensation import run
+@pytest.fixture(scope="module")
+def online_reference():
+    """Hand-set hyperparameters (no learning), the first 8 s window of the online record."""
+    from diagrams import breathing_compensation as bc
 
-    figures, logs = run(duration=0.4, offline_duration=16.0, log=lambda msg: None)
-    assert figures["mpc_steps"] == 100  # 0.4 s at 4 ms
-    assert figures["violations"] == 0
-    assert figures["max_state_excess"] <= 1e-6 and figures["max_input_excess"] <= 0.0
-    assert figures["failed_solves"] == 0 and figures["fallback_steps"] == 0
-    # starting on the patient, 0.4 s in: the needle stays within ~1 mm / 0.1 deg of the motion
-    for key in ("e_x_mm", "e_y_mm", "e_z_mm"):
-        assert figures[key] < 1.0, (key, figures[key])
-    for key in ("e_A_deg", "e_B_deg", "e_C_deg"):
-        assert figures[key] < 0.1, (key, figures[key])
+    P = HARD_PATIENT
+    base = P.clean(np.array([0.0]))[0]
+    t, _, Y = P.record(bc.OFFLINE_DURATION, bc.ONLINE_RATE, seed=100, t0=-bc.OFFLINE_DURATION)
+    problem = bc.reference_problem(t, Y - base, period=3.5, lengthscale=1.0, noise_fraction=0.03)
+    fit = bc.reference_with_hyperparameters(problem, problem.theta0, with_cost=False)
+    t_on, _, y_on = P.record(12.0, bc.ONLINE_RATE, seed=0, t0=-bc.WINDOW)
+    return dict(problem=problem, fit=fit, t=t_on, y=y_on - base, W=int(bc.WINDOW * bc.ONLINE_RATE))
+
+
+def _generator(ref, **kw):
+    from diagrams import breathing_compensation as bc
+    from drake_pigp.models.reference import integrator_chain_flatness
+    from drake_pigp.systems import GPReferenceGenerator
+
+    before = ref["t"] <= 1e-12
+    W = ref["W"]
+    return GPReferenceGenerator(ref["fit"].gps, ref["t"][before][-W:], ref["y"][before][-W:],
+                                horizon=bc.HORIZON, period=bc.PERIOD,
+                                flatness=integrator_chain_flatness(6, 2), window=W,
+                                update_period=1.0 / bc.ONLINE_RATE,
+                                update_offset=1.0 / bc.ONLINE_RATE, **kw)
+
+
+def test_safe_update_that_would_make_the_reference_infeasible_is_rejected(online_reference):
+    from diagrams import breathing_compensation as bc
+
+    ref = online_reference
+    grid = bc.dense_grid(ref["problem"]) - ref["problem"].grid.min()
+    gen = _generator(ref, safe_bounds=bc.trackability_boxes(), safe_grid=grid)
+    ctx = gen.CreateDefaultContext()
+    i = int(np.flatnonzero(ref["t"] > 1e-12)[0])
+    X0, Y0 = gen.window_data(ctx)
+    # a regular sample keeps the reference trackable: accepted, the window moves on
+    assert gen.add_data(ctx, ref["t"][i], ref["y"][i])
+    X1, Y1 = gen.window_data(ctx)
+    assert X1[-1] == ref["t"][i] and np.array_equal(X1[:-1], X0[1:])
+    # a 6 mm jump in z (a glitch or a cough): the updated reference would need more than V_MAX
+    spike = ref["y"][i + 1].copy()
+    spike[2] += 0.006
+    Xn = np.concatenate([X1[1:], [ref["t"][i + 1]]])
+    Yn = np.concatenate([Y1[1:], spike[None]])
+    _, alpha = gen.window_factors(Xn, Yn)
+    D, xs, us = gen._evaluate(ref["t"][i + 1] + grid, Xn, alpha)
+    yb, xb, ub = bc.trackability_boxes()
+    assert xb.violation(np.asarray(xs)) > 1e-3            # it would be infeasible ...
+    assert not gen.add_data(ctx, ref["t"][i + 1], spike)  # ... so it is rejected
+    X2, Y2 = gen.window_data(ctx)
+    np.testing.assert_array_equal(X2, X1)                 # the previous reference is kept
+    np.testing.assert_array_equal(Y2, Y1)
+    np.testing.assert_array_equal(gen.GetOutputPort("data_status").Eval(ctx), [1.0, 1.0])
+    # the state lives in the Context: a fresh context is untouched
+    np.testing.assert_array_equal(gen.GetOutputPort("data_status").Eval(gen.CreateDefaultContext()),
+                                  [0.0, 0.0])
+
+
+def test_error_check_rejects_an_update_that_predicts_recent_data_worse(online_reference):
+    from diagrams import breathing_compensation as bc
+
+    ref = online_reference
+    gen = _generator(ref, error_check=bc.RECENT, error_tolerance=bc.RECENT_TOLERANCE)
+    ctx = gen.CreateDefaultContext()
+    i = int(np.flatnonzero(ref["t"] > 1e-12)[0])
+    assert gen.add_data(ctx, ref["t"][i], ref["y"][i])
+    # a 5 mm outlier in x: with it in the window, the leave-one-out predictions of the RECENT
+    # samples before it get worse than the current reference's
+    outlier = ref["y"][i + 1].copy()
+    outlier[0] += 0.005
+    assert not gen.add_data(ctx, ref["t"][i + 1], outlier)
+    assert gen.add_data(ctx, ref["t"][i + 1], ref["y"][i + 1])
+    np.testing.assert_array_equal(gen.GetOutputPort("data_status").Eval(ctx), [2.0, 1.0])
+
+
+def test_recent_error_is_the_leave_one_out_error_and_std_port_the_posterior_std(online_reference):
+    """Closed-form leave-one-out (R&W eq. 5.12) against refits without each sample; the
+    ``reference_std`` port against the library's posterior variance."""
+    from diagrams import breathing_compensation as bc
+
+    ref = online_reference
+    gen = _generator(ref, std_output=True)
+    ctx = gen.CreateDefaultContext()
+    X, Y = gen.window_data(ctx)
+    Ls, alphas = gen.window_factors(X, Y)
+    count = 4
+    brute = 0.0
+    for j, gp in enumerate(gen.gps):
+        for i in range(X.size - count, X.size):
+            keep = np.arange(X.size) != i
+            mu = float(np.asarray(gp.condition(X[keep], Y[keep, j]).mean(X[i:i + 1]))[0])
+            brute += (Y[i, j] - mu) ** 2 / float(gp.noise) ** 2
+    assert gen.recent_error(Ls, alphas, count) == pytest.approx(brute, rel=1e-8)
+    brute_skip = 0.0  # the same residuals one sample earlier (skip=1)
+    for j, gp in enumerate(gen.gps):
+        for i in range(X.size - count - 1, X.size - 1):
+            keep = np.arange(X.size) != i
+            mu = float(np.asarray(gp.condition(X[keep], Y[keep, j]).mean(X[i:i + 1]))[0])
+            brute_skip += (Y[i, j] - mu) ** 2 / float(gp.noise) ** 2
+    assert gen.recent_error(Ls, alphas, count, skip=1) == pytest.approx(brute_skip, rel=1e-8)
+    # std port at t = 0.02 s (before the first update): the table of the initial window
+    ctx.SetTime(0.02)
+    std = gen.GetOutputPort("reference_std").Eval(ctx).reshape(bc.HORIZON + 1, 6)
+    t_u = 1.0 / bc.ONLINE_RATE - 1.0 / bc.ONLINE_RATE
+    start = int(round((0.02 - t_u) / bc.PERIOD))
+    ts = t_u + bc.PERIOD * (start + np.arange(bc.HORIZON + 1))
+    for j, gp in enumerate(gen.gps):
+        _, var = gp.condition(X, Y[:, j]).predict(ts)
+        np.testing.assert_allclose(std[:, j], np.sqrt(np.asarray(var)), rtol=1e-6)
+
+
+def test_coupled_mpc_meets_the_coupling_constraint_in_a_short_run(online_reference):
+    from diagrams import breathing_compensation as bc
+
+    ref = online_reference
+    learned = dict(fit=ref["fit"], problem=ref["problem"], theta_ml=ref["problem"].theta0, seconds=0.0)
+    figures, logs = bc.run(duration=0.2, learned=learned, log=lambda msg: None)
+    assert figures["mpc_steps"] == 50  # 0.2 s at 4 ms
+    assert figures["violations"] == 0 and figures["failed_solves"] == 0
+    assert figures["fallback_steps"] == 0
+    # the coupling rows: the shaft within r - margin of the REFERENCE entry point (what the MPC
+    # imposes on its predicted stages; the measured state differs from stage 1 by the arm's
+    # model error, here < 1 um) and within r of the TRUE entry point (no violation)
+    np.testing.assert_allclose(logs["t"], logs["t_ref"])
+    off_ref = bc.skin_offsets(logs["L"], logs["X"][:, :6], logs["ref0"][:, :6])
+    assert np.all(off_ref <= bc.SKIN_RADIUS - logs["margins"] + 1e-6)
+    assert figures["coupling_violations"] == 0
+    assert np.all(logs["margins"] > 0)                      # cautious: the std tightens the rows
     assert np.all(np.abs(logs["u"]) <= A_MAX + 1e-12)
-    assert np.all(np.abs(logs["X"]) <= np.concatenate([P_BOX, V_MAX]) + 1e-6)

@@ -202,10 +202,23 @@ class GPReferenceGenerator(LeafSystem):
         or None each) with ``safe_grid`` (times relative to the update time, e.g. one period):
         an update is accepted only if the updated reference satisfies them on that grid;
         otherwise the window is left unchanged and the rejection is counted.
+      error_check: optional number ``R >= 2`` of recent samples: an update (with
+        ``update_period``) is also rejected when it makes the reference predict the recent data
+        worse: on the ``R`` samples before the new one (in both windows), the candidate's and the
+        current reference's leave-one-out residuals ``y_i − μ₋ᵢ = α_i / [K⁻¹]_ii`` (Rasmussen &
+        Williams 2006, eq. 5.12), each summed as ``Σ_ij (r_ij / σ_j)²`` (``σ_j`` the output's
+        noise std). Accepted when ``e_candidate ≤ (1 + error_tolerance) e_current``: a sample
+        that does not fit the recent motion (an outlier) spoils its neighbours' predictions.
+      error_tolerance: the relative slack of that test (default 0: "does not grow").
+      std_output: declare ``"reference_std"`` (needs ``update_period``): the posterior standard
+        deviation of the latent reference at ``t + i·period`` (``i = 0..N``), computed at each
+        update event for the window it keeps over the times until the next update, so the port
+        reads a table.
 
     Context: the data window as discrete-state groups ``"window_times"`` ``χ`` (W),
     ``"window_outputs"`` ``γ`` (W n_y, output-major), ``"weights"`` ``α`` (n_y W) and
-    ``"data_updates"`` ``[accepted, rejected]``; with ``update_period`` also the non-finite-input
+    ``"data_updates"`` ``[accepted, rejected]``; with ``std_output`` the table ``[t_u, std (M n_y)]``
+    of the last update; with ``update_period`` also the non-finite-input
     policy's ``nonfinite_count`` (:mod:`drake_pigp.systems._protocol`): an update whose
     measurement is non-finite is skipped (the window holds) and the steps with a non-finite
     measurement are counted.
@@ -219,6 +232,7 @@ class GPReferenceGenerator(LeafSystem):
       ``"input_reference"``: ``(N n_u,)`` stage-major ``Ψ`` at ``i = 0..N−1`` (the MPC's
         ``"input_reference"`` layout).
       ``"data_status"``: ``[accepted_updates, rejected_updates]``.
+      ``"reference_std"`` (with ``std_output``): ``((N+1) n_y,)`` stage-major posterior std.
       ``"status"`` (with ``update_period``): ``[nonfinite, count]`` of the ``"measurement"`` input.
 
     Per evaluation: one jitted call (closed-form derivative cross-covariances of the kernel,
@@ -229,7 +243,8 @@ class GPReferenceGenerator(LeafSystem):
     def __init__(self, gps, times, outputs, *, horizon: int, period: float, order: int | None = None,
                  flatness: FlatnessMap | None = None, angle_states=(), window: int | None = None,
                  update_period: float | None = None, update_offset: float = 0.0,
-                 safe_bounds=None, safe_grid=None):
+                 safe_bounds=None, safe_grid=None, error_check: int | None = None,
+                 error_tolerance: float = 0.0, std_output: bool = False):
         super().__init__()
         gps = list(gps) if isinstance(gps, (list, tuple)) else [gps]
         for j, gp in enumerate(gps):
@@ -291,6 +306,28 @@ class GPReferenceGenerator(LeafSystem):
 
         self._evaluate = jax.jit(evaluate)
 
+        def factors(X, Y):
+            """Cholesky factors ``L_j`` (n_y, W, W) and weights ``α_j`` (n_y, W) of the window."""
+            Ls, alphas = [], []
+            for j, gp in enumerate(gps):
+                K = gp.kernel.gram(X) + gp.noise ** 2 * jnp.eye(X.shape[0])
+                L = jax.lax.linalg.cholesky(K, symmetrize_input=False)
+                r = Y[:, j] - gp.mean._batch(X[:, None])
+                Ls.append(L)
+                alphas.append(jax.scipy.linalg.cho_solve((L, True), r))
+            return jnp.stack(Ls), jnp.stack(alphas)
+
+        def latent_std(ts, X, Ls):
+            """Posterior std of each output's latent reference at ``ts``: (m, n_y)."""
+            cols = []
+            for j, gp in enumerate(gps):
+                V = jax.scipy.linalg.solve_triangular(Ls[j], gp.kernel.gram(X, ts), lower=True)
+                cols.append(jnp.sqrt(jnp.maximum(gp.kernel.diag(ts) - jnp.sum(V * V, axis=0), 0.0)))
+            return jnp.stack(cols, axis=-1)
+
+        self._factors = jax.jit(factors)
+        self._latent_std = jax.jit(latent_std)
+
         # --- safe-update check ---------------------------------------------------------------
         self._safe = None
         if safe_bounds is not None:
@@ -309,6 +346,19 @@ class GPReferenceGenerator(LeafSystem):
                 raise ValueError(f"safe_grid: expected a finite (m,) array, found shape {grid.shape}")
             self._safe = (boxes, grid)
 
+        # --- the recent-error test and the std table (optional) -----------------------------------
+        if error_check is not None:
+            if update_period is None:
+                raise ValueError("error_check: needs update_period (it tests the online updates)")
+            if not isinstance(error_check, (int, np.integer)) or not 2 <= error_check <= W:
+                raise ValueError(f"error_check: expected an integer in [2, {W}] (the window), found {error_check!r}")
+        if not (np.isscalar(error_tolerance) and np.isfinite(error_tolerance) and error_tolerance >= 0):
+            raise ValueError(f"error_tolerance: expected a finite number >= 0, found {error_tolerance!r}")
+        if std_output and update_period is None:
+            raise ValueError("std_output: needs update_period (the table is refreshed by the update events)")
+        self.error_check, self.error_tolerance = error_check, float(error_tolerance)
+        self.std_output = bool(std_output)
+
         # --- the data window: one discrete-state group per quantity
         X0, Y0 = times[-W:], outputs[-W:]
         alpha0 = self._alphas(X0, Y0)
@@ -317,6 +367,13 @@ class GPReferenceGenerator(LeafSystem):
         self._weights_index = self.DeclareDiscreteState(alpha0.reshape(-1))    # α (n_y W)
         self._updates_index = self.DeclareDiscreteState(np.zeros(2))           # [accepted, rejected]
         self._groups = (self._times_index, self._outputs_index, self._weights_index, self._updates_index)
+        self._std_index = None
+        if self.std_output:
+            steps = int(np.ceil(float(update_period) / self.period - 1e-9))
+            self._std_offsets = self.period * np.arange(steps + N + 1)       # τ_m after the update
+            t_u0 = float(update_offset) - float(update_period)
+            table0 = self._std_table(X0, self.window_factors(X0, Y0)[0], t_u0)
+            self._std_index = self.DeclareDiscreteState(np.concatenate([[t_u0], table0.reshape(-1)]))
         window = {self.discrete_state_ticket(i) for i in (self._times_index, self._weights_index)}
         self._evaluation = self.DeclareCacheEntry(
             "reference evaluation (D, x_ref, u_ref)",
@@ -332,6 +389,10 @@ class GPReferenceGenerator(LeafSystem):
                                          self._calc_state_reference, prerequisites_of_calc=deps)
             self.DeclareVectorOutputPort("input_reference", N * flatness.num_inputs,
                                          self._calc_input_reference, prerequisites_of_calc=deps)
+        if self.std_output:
+            self.DeclareVectorOutputPort("reference_std", (N + 1) * ny, self._calc_std,
+                                         prerequisites_of_calc={self.time_ticket(),
+                                                                self.discrete_state_ticket(self._std_index)})
         self.DeclareVectorOutputPort("data_status", 2, self._calc_data_status,
                                      prerequisites_of_calc={self.discrete_state_ticket(self._updates_index)})
         self._measurement_port = self._policy = None
@@ -349,6 +410,40 @@ class GPReferenceGenerator(LeafSystem):
     def _alphas(self, X, Y):
         """``α_j = (K_j + σ_j² I)⁻¹ (γ_j − m_j(χ))`` with the FIXED hyperparameters, (n_y, W)."""
         return np.stack([np.asarray(gp.condition(X, Y[:, j]).alpha) for j, gp in enumerate(self.gps)])
+
+    def window_factors(self, X, Y):
+        """``(L (n_y, W, W), α (n_y, W))`` of the window with the fixed hyperparameters: one jitted
+        call; if a factor is not finite (an ill-conditioned window) the library's
+        ``GaussianProcess.condition`` and its jitter policy (which raises with the condition
+        number) take over."""
+        Ls, alphas = (np.asarray(a) for a in self._factors(jnp.asarray(X), jnp.asarray(Y)))
+        if not (np.all(np.isfinite(Ls)) and np.all(np.isfinite(alphas))):
+            posts = [gp.condition(X, Y[:, j]) for j, gp in enumerate(self.gps)]
+            Ls = np.stack([np.asarray(p.L) for p in posts])
+            alphas = np.stack([np.asarray(p.alpha) for p in posts])
+        return Ls, alphas
+
+    def _std_table(self, X, Ls, t_u):
+        """Latent posterior std ``(M, n_y)`` at ``t_u + τ_m`` (the std table of the update at ``t_u``)."""
+        return np.asarray(self._latent_std(jnp.asarray(t_u + self._std_offsets), jnp.asarray(X), jnp.asarray(Ls)))
+
+    def recent_error(self, Ls, alphas, count, skip=0):
+        """``Σ_ij (r_ij / σ_j)²`` of leave-one-out residuals on ``count`` recent window samples,
+        the last ``skip`` samples left out of the sum.
+
+        Leave-one-out residuals ``r_i = α_i / [K⁻¹]_ii`` (Rasmussen & Williams 2006, eq. 5.12);
+        ``[K⁻¹]_ii`` of the trailing samples comes from the trailing block of the Cholesky factor
+        alone (``L⁻¹`` is lower triangular: its trailing block is the inverse of ``L``'s).
+        """
+        import scipy.linalg
+
+        size = count + skip
+        total = 0.0
+        for j, gp in enumerate(self.gps):
+            Linv = scipy.linalg.solve_triangular(Ls[j][-size:, -size:], np.eye(size), lower=True)
+            r = alphas[j][-size:] / np.sum(Linv ** 2, axis=0)
+            total += float(np.sum(r[:count] ** 2)) / float(gp.noise) ** 2
+        return total
 
     def _window(self, context):
         """``(χ (W,), γ (W, n_y), α (n_y, W), [accepted, rejected])`` of ``context`` (views)."""
@@ -399,15 +494,48 @@ class GPReferenceGenerator(LeafSystem):
     def add_data(self, context, t: float, y) -> bool:
         """Safe data update on ``context``: append ``(t, y)`` to the window (the oldest drops out),
         recompute ``α`` with the fixed hyperparameters. Returns False (window unchanged) when the
-        ``safe_bounds`` check rejects the update. A non-finite ``y`` or ``t`` raises ``ValueError``."""
-        candidate = self._candidate(context, float(t), y)
-        return self._apply(context, candidate, context.get_mutable_discrete_state)
+        ``safe_bounds`` check or the ``error_check`` rejects the update. A non-finite ``y`` or ``t`` raises ``ValueError``."""
+        return self._update_on(context, float(t), y, context.get_mutable_discrete_state)
+
+    def _update_on(self, context, t, y, vectors) -> bool:
+        """The whole update (checks, window, std table) written through ``vectors``; accepted?"""
+        if self.error_check is None and not self.std_output:
+            return self._apply(context, self._candidate(context, t, y), vectors)
+        X, Y, _, _ = self._window(context)
+        y = np.asarray(y, dtype=np.float64).reshape(-1)
+        if y.shape != (self.num_outputs,) or not np.all(np.isfinite(y)) or not np.isfinite(t):
+            raise ValueError(f"(t, y): expected a finite time and {self.num_outputs} finite outputs, found {t}, {y}")
+        Xn = np.concatenate([X[1:], [float(t)]])
+        Yn = np.concatenate([Y[1:], y[None, :]])
+        Ls_n, alpha_n = self.window_factors(Xn, Yn)
+        accept = True
+        if self._safe is not None:
+            (yb, xb, ub), grid = self._safe
+            D, xs, us = self._evaluate(jnp.asarray(t + grid), jnp.asarray(Xn), jnp.asarray(alpha_n))
+            accept = max(yb.violation(np.asarray(D)[0]), xb.violation(np.asarray(xs)),
+                         ub.violation(np.asarray(us))) <= 0.0
+        current = None
+        if accept and self.error_check is not None:
+            current = self.window_factors(X, Y)
+            # the same R samples before the new one, each predicted without itself
+            e_new = self.recent_error(Ls_n, alpha_n, self.error_check, skip=1)
+            e_cur = self.recent_error(*current, self.error_check)
+            accept = e_new <= (1.0 + self.error_tolerance) * e_cur
+        candidate = (Xn, Yn.T.reshape(-1), alpha_n.reshape(-1)) if accept else None
+        self._apply(context, candidate, vectors)
+        if self.std_output:
+            if accept:
+                Xk, Ls = Xn, Ls_n
+            else:
+                Xk, Ls = X, (current if current is not None else self.window_factors(X, Y))[0]
+            vectors(self._std_index).SetFromVector(np.concatenate([[t], self._std_table(Xk, Ls, t).reshape(-1)]))
+        return accept
 
     def _on_update(self, context, discrete_state):
         y = self._measurement_port.Eval(context)
         if not all_finite(y):  # the non-finite-input policy: the window holds (counted per step)
             return EventStatus.DidNothing()
-        self._apply(context, self._candidate(context, context.get_time(), y), discrete_state.get_mutable_vector)
+        self._update_on(context, context.get_time(), y, discrete_state.get_mutable_vector)
         return EventStatus.Succeeded()
 
     # --- evaluation ------------------------------------------------------------------------------
@@ -440,6 +568,13 @@ class GPReferenceGenerator(LeafSystem):
 
     def _calc_input_reference(self, context, output):
         output.SetFromVector(self._evaluated(context)[2].reshape(-1))
+
+    def _calc_std(self, context, output):
+        value = context.get_discrete_state(self._std_index).get_value()
+        table = value[1:].reshape(-1, self.num_outputs)
+        start = int(round((context.get_time() - value[0]) / self.period))
+        rows = np.clip(start + np.arange(self.horizon + 1), 0, table.shape[0] - 1)
+        output.SetFromVector(table[rows].reshape(-1))
 
     def _calc_data_status(self, context, output):
         output.SetFromVector(self._window(context)[3])
