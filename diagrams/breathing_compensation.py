@@ -11,12 +11,15 @@ not (directly) exploited"). Here:
   ``cos^{2n}`` breathing driven breath by breath: period drifting 3.7 -> 4.5 s and depth
   0.95 -> 0.8, each breath +-8 % / +-12 % irregular, a 6 s breath hold at t ~ 63 s, baseline
   drift, 0.1 mm / 0.02 deg measurement noise at 12.5 Hz.
-* Reference: one periodic-kernel GP per quantity, hyperparameters (one shared period) learned on
-  the 12 s before the intervention UNDER the trackability constraints (positions in the safety
+* Reference: one GP per quantity with a locally periodic kernel ``Periodic x SE(DECAY)`` (a
+  strictly periodic kernel cannot fit breaths of changing period: it ties every sample to the
+  samples one fixed period away, which disagree; README, "Breathing-motion compensation"),
+  hyperparameters (one shared period) learned on the 12 s before the intervention UNDER the
+  trackability constraints (positions in the safety
   box, velocities and accelerations inside the MPC's state and input boxes) with
   :class:`~drake_pigp.models.reference.ReferenceLearningProblem` and SNOPT, the machinery of
-  ``diagrams/unicycle_sync.py``; the constraints hold on a grid over one period and are checked
-  on a 10x denser grid (``reference_feasible_dense``).
+  ``diagrams/unicycle_sync.py``; the constraints hold on a grid over the ``t_bar`` = 5 s after
+  the data and are checked on a 10x denser grid (``reference_feasible_dense``).
 * Safe online updates (:class:`~drake_pigp.systems.GPReferenceGenerator`, hyperparameters
   fixed, window 8 s): each new sample (12.5 Hz) is accepted only if the updated reference stays
   inside the trackability boxes on the dense grid over one period ahead AND its held-out error

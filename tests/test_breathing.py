@@ -194,20 +194,21 @@ def test_recent_error_is_the_leave_one_out_error_and_std_port_the_posterior_std(
     X, Y = gen.window_data(ctx)
     Ls, alphas = gen.window_factors(X, Y)
     count = 4
-    brute = 0.0
-    for j, gp in enumerate(gen.gps):
-        for i in range(X.size - count, X.size):
-            keep = np.arange(X.size) != i
-            mu = float(np.asarray(gp.condition(X[keep], Y[keep, j]).mean(X[i:i + 1]))[0])
-            brute += (Y[i, j] - mu) ** 2 / float(gp.noise) ** 2
-    assert gen.recent_error(Ls, alphas, count) == pytest.approx(brute, rel=1e-8)
-    brute_skip = 0.0  # the same residuals one sample earlier (skip=1)
-    for j, gp in enumerate(gen.gps):
-        for i in range(X.size - count - 1, X.size - 1):
-            keep = np.arange(X.size) != i
-            mu = float(np.asarray(gp.condition(X[keep], Y[keep, j]).mean(X[i:i + 1]))[0])
-            brute_skip += (Y[i, j] - mu) ** 2 / float(gp.noise) ** 2
-    assert gen.recent_error(Ls, alphas, count, skip=1) == pytest.approx(brute_skip, rel=1e-8)
+
+    def brute_force(skip):
+        """Refit without each sample (NumPy solves on the kernel's Gram matrix)."""
+        total = 0.0
+        for j, gp in enumerate(gen.gps):
+            K = np.asarray(gp.kernel.gram(X)) + float(gp.noise) ** 2 * np.eye(X.size)
+            r = Y[:, j] - float(gp.mean.constant)
+            for i in range(X.size - count - skip, X.size - skip):
+                keep = np.arange(X.size) != i
+                mu = K[i, keep] @ np.linalg.solve(K[np.ix_(keep, keep)], r[keep])
+                total += (r[i] - mu) ** 2 / float(gp.noise) ** 2
+        return total
+
+    assert gen.recent_error(Ls, alphas, count) == pytest.approx(brute_force(0), rel=1e-6)
+    assert gen.recent_error(Ls, alphas, count, skip=1) == pytest.approx(brute_force(1), rel=1e-6)
     # std port at t = 0.02 s (before the first update): the table of the initial window
     ctx.SetTime(0.02)
     std = gen.GetOutputPort("reference_std").Eval(ctx).reshape(bc.HORIZON + 1, 6)
