@@ -676,10 +676,12 @@ def plot(logs, logs_mean_only=None):
     fig, axes = new_figure(3, 1, figsize=(12, 10), sharex=True)
     t, tm = logs["t"], logs["t_meas"]
     pause = logs["pause"]
+    shade = np.all(np.isfinite(pause)) and pause[0] < t[-1]   # the breath hold inside the run
     ax = axes[0, 0]
     for j, name in enumerate(QUANTITIES[:3]):
         ax.plot(t, logs["true"][:, j] * 1e3, lw=0.8, label=f"{name} (true)")
-    ax.plot(tm[tm > 0], logs["y_meas"][tm > 0, 2] * 1e3, "k.", ms=1.0, label="z measured")
+    seen = (tm > 0) & (tm <= t[-1])
+    ax.plot(tm[seen], logs["y_meas"][seen, 2] * 1e3, "k.", ms=1.0, label="z measured")
     ax.set_ylabel("patient [mm]")
     ax.set_title("patient: drift, irregular breaths, breath hold (shaded)")
     ax = axes[1, 0]
@@ -706,7 +708,7 @@ def plot(logs, logs_mean_only=None):
     ax.set_xlabel("t [s]")
     ax.legend(loc="upper right", fontsize=7)
     for a in axes[:, 0]:
-        if np.all(np.isfinite(pause)):
+        if shade:
             a.axvspan(*pause, color="0.85", zorder=0)
     axes[0, 0].legend(loc="upper right", fontsize=7, ncol=4)
 
@@ -720,7 +722,7 @@ def plot(logs, logs_mean_only=None):
                    label="mean only")
         a.set_ylabel(f"e_{name} [{unit}]")
         a.axhline(0, color="k", lw=0.5)
-        if np.all(np.isfinite(pause)):
+        if shade:
             a.axvspan(*pause, color="0.85", zorder=0)
     axes2[0, 0].legend(loc="upper right", fontsize=7)
     axes2[0, 0].set_title("control errors (needle - true patient motion)")
