@@ -6,6 +6,7 @@ kernel (``k_τ(x*, X) α``) against the closed-form means of M̂, Ĉ, ĝ in JAX 
 """
 
 import numpy as np
+import jax
 import jax.numpy as jnp
 import pytest
 
@@ -14,7 +15,7 @@ from drake_pigp.models.lgp_hyperparameters import (
     ElasticEnergyKernel, KineticEnergyKernel, LagrangianGPHyperparameters, PerEntryElasticEnergyKernel,
     PerEntryKineticEnergyKernel, PotentialEnergyKernel,
 )
-from drake_pigp.models.lgp_kernels import autodiff_torque_gram, torque_gram
+from drake_pigp.models.lgp_kernels import autodiff_torque_gram, per_entry_quadratic_gram, torque_gram
 
 
 def _hyper(rng, N, *, per_entry, elastic, shared_lengthscale=None):
@@ -42,6 +43,46 @@ def test_per_entry_gram_matches_autodiff(N, elastic):
     K_ad = np.asarray(autodiff_torque_gram(hp, X1, X2))
     assert np.abs(K_ad).max() > 0.1
     np.testing.assert_allclose(K, K_ad, atol=1e-10, rtol=0)
+    np.testing.assert_allclose(K, K_ad, atol=1e-12 * np.abs(K_ad).max(), rtol=0)  # 1e-12 relative
+
+
+@pytest.mark.parametrize("N, n, elastic", [(3, 7, False), (2, 6, True)])
+def test_per_entry_self_gram_computes_half_and_mirrors(N, n, elastic):
+    """``K(X, X)`` (the same arrays on both sides) computes the blocks of about half the pairs and
+    mirrors the rest; it equals the general path (copies of ``X``, tested against autodiff above)
+    to 1e-12 relative (odd and even ``n``)."""
+    rng = np.random.default_rng(20 + n)
+    X = tuple(jnp.asarray(rng.uniform(-1, 1, (n, N))) for _ in range(3))
+    copies = tuple(jnp.array(x, copy=True) for x in X)
+    hp = _hyper(rng, N, per_entry=True, elastic=elastic)
+    K = np.asarray(torque_gram(hp, X, X))
+    K_cross = np.asarray(torque_gram(hp, X, copies))
+    scale = np.abs(K_cross).max()
+    assert scale > 0.1
+    np.testing.assert_allclose(K, K_cross, atol=1e-12 * scale, rtol=0)
+    q, v, a = X
+    kin = hp.kinetic
+    with pytest.raises(ValueError, match="layout"):
+        per_entry_quadratic_gram(kin.sigma, kin.weights, q, a, v, v, q, a, v, v, layout="blocks")
+
+
+@pytest.mark.slow  # a minute on a loaded 2-core machine (two reverse-mode compilations); the slow fit uses it too
+def test_per_entry_self_gram_gradient_matches_the_general_path():
+    """The likelihood differentiates through the half-computed self-Gram (its gather and mirror):
+    the gradient of a weighted sum of ``K(X, X)`` w.r.t. every hyperparameter equals that of the
+    general path to 1e-12 relative."""
+    rng = np.random.default_rng(5)
+    N, n = 2, 4
+    X = tuple(jnp.asarray(rng.uniform(-1, 1, (n, N))) for _ in range(3))
+    copies = tuple(jnp.array(x, copy=True) for x in X)
+    hp = _hyper(rng, N, per_entry=True, elastic=True)
+    Wt = jnp.asarray(rng.standard_normal((n * N, n * N)))
+    theta = hp.to_vector()
+    grad = jax.jit(jax.grad(lambda t, X1, X2: jnp.sum(Wt * torque_gram(hp.from_vector(t), X1, X2))))
+    grad_self = np.asarray(jax.jit(lambda t, X: grad(t, X, X))(theta, X))
+    grad_cross = np.asarray(grad(theta, X, copies))
+    assert np.abs(grad_cross).min() > 1e-6  # every hyperparameter moves the Gram
+    np.testing.assert_allclose(grad_self, grad_cross, atol=1e-12 * np.abs(grad_cross).max(), rtol=0)
 
 
 @pytest.mark.parametrize("elastic", [False, True])

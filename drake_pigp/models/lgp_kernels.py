@@ -44,10 +44,11 @@ valid kernel). Its energy covariance is still ``κ_k = 1/4 (q^(k)∘q'^(k))ᵀ �
 one), and the torque covariance is the same nine products of ``X^(a)`` and ``X'^(a')``, now with
 the kernel and its derivatives *inside* the sum over entries: ``u^bc = W_bc (q - q')`` per entry,
 so the Σ-weighted sums become sums over ``P = Σ ∘ [k_bc]`` per pair and the ``∂``-terms
-contractions ``Σ_c G_ac W_ac,a'`` (:func:`per_entry_quadratic_gram`, derivation in its
-docstring). With all ``ℓ_nm`` equal it is the shared form above exactly (tested). Per pair it
-costs ``O(N³)`` instead of ``O(N²)``; it is assembled in chunks of rows so the temporaries stay
-cache-sized.
+contractions ``Σ_c G_ac W_ac,a'`` (:func:`_per_entry_blocks`, derivation in its docstring).
+With all ``ℓ_nm`` equal it is the shared form above exactly (tested). Per pair it costs ``O(N³)``
+instead of ``O(N²)``; it is assembled one row of samples at a time with the pairs on the last
+axis, and a Gram of a sample set with itself computes only half of its blocks
+(:func:`per_entry_quadratic_gram`).
 
 :func:`autodiff_torque_gram` is the generic reference: ``𝓛_q 𝓛_q'ᵀ k_L`` from the scalar
 ``k_L`` by JAX (a JVP of the gradient, i.e. Hessian-vector products, never a full Hessian),
@@ -73,6 +74,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
@@ -159,42 +161,72 @@ def kinetic_torque_gram(Sigma, w, q1, v1, a1, q2, v2, a2):
     return k[:, None, :, None] * K
 
 
-_PER_ENTRY_ROWS = 1  # rows of side 1 per chunk of the per-entry Gram (bounded, cache-sized temporaries)
-
-
 def per_entry_quadratic_gram(Sigma, W, q1, a1, v1, c1, q2, a2, v2, c2, c_sign=1.0, *, layout="pair"):
-    """:func:`_per_entry_quadratic_gram` in chunks of :data:`_PER_ENTRY_ROWS` rows of side 1
-    (``lax.map``; its temporaries are ``N²`` times the Gram's size per pair, so whole-matrix
-    passes are memory-bound): ``layout="pair"`` (n1, n2, N, N) ``[i, j, a, b]`` or ``"block"``
-    (n1, N, n2, N) ``[i, a, j, b]`` (each chunk transposed while it is in cache)."""
-    n1, N = q1.shape
-    m = _PER_ENTRY_ROWS
-    chunk = lambda *r: _per_entry_quadratic_gram(Sigma, W, *r, q2, a2, v2, c2, c_sign)  # noqa: E731
-    if layout == "block":
-        chunk_pair = chunk
-        chunk = lambda *r: jnp.transpose(chunk_pair(*r), (0, 2, 1, 3))  # noqa: E731
-    elif layout != "pair":
+    """Torque covariance of a quadratic-form energy whose matrix has per-entry SE kernels:
+    ``layout="pair"`` (n1, n2, N, N) ``[i, j, a, b]`` or ``"block"`` (n1, N, n2, N) ``[i, a, j, b]``.
+
+    The blocks are :func:`_per_entry_blocks`, one row ``i`` of side 1 against many samples of side
+    2 per step of a ``lax.map`` (long, unit-stride vectors over the samples; the temporaries are
+    ``N²`` times one row of the Gram). ``v1 = v2 = None`` drops the velocity terms (the elastic
+    energy, :func:`elastic_gram`).
+
+    **The Gram of a sample set with itself** (the same arrays passed for both sides, as
+    :func:`torque_gram` does for ``K(X, X)``) is symmetric, ``K[i, a, j, b] = K[j, b, i, a]``, so
+    only half of its blocks are computed: row ``i`` against the columns ``j = (i + t) mod n``,
+    ``0 ≤ t ≤ ⌊n/2⌋`` (every unordered pair once, a circulant split with equal work per row), and
+    the rest is the transposed blocks, gathered once into the requested layout.
+    """
+    if layout not in ("pair", "block"):
         raise ValueError(f"layout: expected 'pair' or 'block', found {layout!r}")
-    if n1 <= m:
-        return chunk(q1, a1, v1, c1)
-    pad = (-n1) % m
-    rows = [jnp.concatenate([x, jnp.zeros((pad, N))]).reshape(-1, m, N) for x in (q1, a1, v1, c1)]
-    out = jax.lax.map(lambda r: chunk(*r), tuple(rows))
-    return out.reshape(-1, *out.shape[2:])[:n1]
+    n1, N = q1.shape
+    n2 = q2.shape[0]
+    side1 = (q1, a1, v1, c1)
+    side2 = (q2, a2, v2, c2)
+    T = lambda x: None if x is None else x.T  # noqa: E731  (N, n): one sample per column
+
+    def blocks(x1, X2):  # row x1 (vectors (N,)) against the columns of X2 ((N, m) each): (m, N, N) [j, a, b]
+        x1 = tuple(None if x is None else x[:, None] for x in x1)
+        K = _per_entry_blocks(Sigma, W, x1[0] - X2[0], *x1[1:], *X2[1:], c_sign)
+        return jnp.transpose(K, (2, 0, 1))
+
+    if all(x is y for x, y in zip(side1, side2)) and n1 > 1:
+        h = n1 // 2 + 1
+        twice = tuple(None if x is None else jnp.concatenate([x.T, x.T], axis=1) for x in side1)  # (N, 2n)
+
+        def row(i):  # K[i, (i + t) mod n] for t < h
+            x1 = tuple(None if x is None else x[i] for x in side1)
+            X2 = tuple(None if x is None else jax.lax.dynamic_slice_in_dim(x, i, h, axis=1) for x in twice)
+            return blocks(x1, X2)
+
+        half = jax.lax.map(row, jnp.arange(n1))  # (n, h, N, N) [i, t, a, b]
+        i = jax.lax.broadcasted_iota(jnp.int32, (n1, n1), 0)
+        j = jax.lax.broadcasted_iota(jnp.int32, (n1, n1), 1)
+        upper = (j - i) % n1 < h  # K[i, j] was computed as row i, else as row j (transposed)
+        K = half[jnp.where(upper, i, j), jnp.where(upper, (j - i) % n1, (i - j) % n1)]
+        K = jnp.where(upper[:, :, None, None], K, jnp.swapaxes(K, -1, -2))
+    else:
+        X2 = tuple(T(x) for x in side2)
+        K = jax.lax.map(lambda x1: blocks(x1, X2), side1)  # (n1, n2, N, N)
+    return K if layout == "pair" else jnp.transpose(K, (0, 2, 1, 3))
 
 
-def _per_entry_quadratic_gram(Sigma, W, q1, a1, v1, c1, q2, a2, v2, c2, c_sign=1.0):
-    """Torque covariance of a quadratic-form energy whose matrix has per-entry SE kernels, (n1, n2, N, N).
+def _per_entry_blocks(Sigma, W, d, a1, v1, c1, a2, v2, c2, c_sign=1.0):
+    """Torque covariance blocks of a quadratic-form energy with per-entry SE kernels, (N, N, m) ``[a, a', p]``.
+
+    The vectors are (N, m) (or (N, 1), broadcast) with one pair ``p`` of samples per column:
+    ``d = q - q'`` and ``a, v, c`` of side 1, ``a', v', c'`` of side 2 (``v = v' = None``: no
+    velocity terms). Keeping the pairs on the last axis gives every elementwise product long
+    unit-stride loops; the contractions over ``m`` are matrix products with the pairs as columns.
 
     The energy's matrix ``H`` (``M`` or ``S``) has independent entries ``H_bc`` with kernels
-    ``θ_bc = Σ_bc k_bc``, ``k_bc = exp(-1/2 Σ_m W_bc,m d_m²)``, ``d = q - q'`` (seed 001,
+    ``θ_bc = Σ_bc k_bc``, ``k_bc = exp(-1/2 Σ_m W_bc,m d_m²)`` (seed 001,
     ``h_knm ~ GP(η_knm, θ_knm)``; module docstring). The torque is ``τ_a = Σ_bc X^(a)_bc H_bc`` with
     ``X^(a) = sym(e_a aᵀ) + sym(e_a vᵀ)(v·∂_q) - 1/2 σ c cᵀ ∂_a`` (kinetic: ``a = q̈``,
     ``c = v = q̇``, ``σ = 1``; elastic: ``a = c = q``, ``v = 0``, ``σ = -1``), so
     ``Cov(τ_a, τ'_a') = Σ_bc P_bc [X^(a) X'^(a') k]_bc / k_bc`` with ``P = Σ ∘ [k_bc]`` per pair.
     With ``u^bc = W_bc ∘ d``, ``s = v·u^bc``, ``s' = v'·u^bc``, ``e = vᵀW_bc v' - s s'`` and
     ``∂_m k = -u_m k``, ``∂'_n k = u_n k``, ``∂_m ∂'_n k = (W_m δ_mn - u_m u_n) k`` the nine products
-    of ``X`` and ``X'`` are (``G ∘ W`` below is ``Σ_c G_ac W_ac,a'``, one batched matmul)::
+    of ``X`` and ``X'`` are (``G ∘ W`` below is ``Σ_c G_ac W_ac,a'``)::
 
         T1-T4  1/2 δ_aa' Σ_c P_ac (a_c a'_c + s'_ac a_c v'_c - s_ac v_c a'_c + e_ac v_c v'_c)
                + 1/2 P_aa' (a_a' a'_a + s'_aa' a_a' v'_a - s_aa' v_a' a'_a + e_aa' v_a' v'_a)
@@ -204,47 +236,55 @@ def _per_entry_quadratic_gram(Sigma, W, q1, a1, v1, c1, q2, a2, v2, c2, c_sign=1
         T8     -σ/2 c_a' ([(P ∘ c v') ∘ W]_a'a v'_a - [(P ∘ c v' ∘ s') ∘ W]_a'a d_a)
         T9     1/4 (δ_aa' Σ_bc γ_bc W_bc,a - d_a d_a' Σ_bc γ_bc W_bc,a W_bc,a'),  γ_bc = P_bc c_b c_c c'_b c'_c
 
-    (``x ∘ y'`` of vectors means the matrix ``[x_c y'_c]`` broadcast over the row ``a``). With
-    all ``W_bc = W`` this is :func:`kinetic_torque_gram` / :func:`elastic_torque_gram` (tested).
-    Every pair costs ``O(N³)`` elementwise work plus ``(N², N²)`` matmuls for ``T9``.
+    (``x ∘ y'`` of vectors means the matrix ``[x_c y'_c]`` broadcast over the row ``a``). They are
+    grouped as ``Q₁ = P ∘ (a - s ∘ v)``, ``Q₂ = P ∘ (s' ∘ a + e ∘ v)`` (rows ``c``) for T1-T4 and
+    T5-T6, and ``T9`` runs over the ``N(N+1)/2`` distinct entries (``γ`` and ``W`` are symmetric in
+    ``b, c``). With all ``W_bc = W`` this is :func:`kinetic_torque_gram` /
+    :func:`elastic_torque_gram` (tested). Every pair costs ``O(N³)``.
     """
-    n1, N = q1.shape
-    n2 = q2.shape[0]
+    N, m = d.shape[0], d.shape[-1]
     Wf = W.reshape(N * N, N)  # [(b, c), m]
-    d = q1[:, None, :] - q2[None, :, :]  # (n1, n2, N)
-    shape = (n1, n2, N, N)
 
-    def weighted(x):  # Σ_m W_bc,m x_m for x (n1, n2, N): N fused multiply-adds (faster than a K = N GEMM)
-        return sum(x[..., m, None, None] * W[:, :, m] for m in range(N))
+    def weighted(x):  # Σ_m W_bc,m x_m for every pair: (N, N, m), one matrix product
+        return (Wf @ jnp.broadcast_to(x, (N, m))).reshape(N, N, m)
 
+    C = lambda x: x[None]  # noqa: E731  a vector indexed by c (or a'), the middle axis
+    A = lambda x: x[:, None]  # noqa: E731  a vector indexed by a, the first axis
     k = jnp.exp(-0.5 * weighted(d * d))
-    P = Sigma * k
-    s = weighted(v1[:, None, :] * d)
-    sp = weighted(v2[None, :, :] * d)
-    e = weighted(v1[:, None, :] * v2[None, :, :]) - s * sp
-    # vectors indexed by c (the last axis), from pair side 1 or 2
-    A1, V1, C1 = (x[:, None, None, :] for x in (a1, v1, c1))
-    A2, V2, C2 = (x[None, :, None, :] for x in (a2, v2, c2))
-    diag = 0.5 * jnp.sum(P * (A1 * A2 + sp * A1 * V2 - s * V1 * A2 + e * V1 * V2), axis=-1)  # (n1, n2, N)
-    # the same with x_a' from side 1 on the last axis, y_a from side 2 on the row axis
-    row = lambda x: x[None, :, :, None]  # noqa: E731  (1, n2, N, 1): side 2 indexed by a
-    col = lambda x: x[:, None, None, :]  # noqa: E731  (n1, 1, 1, N): side 1 indexed by a'
-    K = 0.5 * P * (row(a2) * col(a1) + sp * row(v2) * col(a1) - s * row(a2) * col(v1) + e * row(v2) * col(v1))
-    K = K + diag[..., :, None] * jnp.eye(N)
-    # [Σ_c G_ac W_ac,m]_am of four G at once: one GEMM against the block-diagonal (a c, a m) matrix
-    blocks = (jnp.eye(N)[:, None, :, None] * W[:, :, None, :]).reshape(N * N, N * N)
-    d_row, d_col = d[:, :, :, None], d[:, :, None, :]  # d_a, d_a'
-    G6 = P * V1 * C2
-    G8 = P * C1 * V2
-    G = jnp.stack([P * A1 * C2 - G6 * s, G6, P * C1 * A2 + G8 * sp, G8]).reshape(4, n1, n2, N * N)
-    H = (G @ blocks).reshape(4, n1, n2, N, N)
-    K = K + (-0.5 * c_sign) * row(c2) * (H[0] * d_col + H[1] * col(v1))  # T5 + T6
-    K = K + (0.5 * c_sign) * col(c1) * jnp.swapaxes(H[2] * d_col - H[3] * row(v2).swapaxes(-1, -2), -1, -2)  # T7 + T8
-    gamma = (P * (c1[:, None, :, None] * c1[:, None, None, :]) * (c2[None, :, :, None] * c2[None, :, None, :]))
-    gamma = gamma.reshape(n1, n2, N * N)
-    WW = (Wf[:, :, None] * Wf[:, None, :]).reshape(N * N, N * N)
-    K = K + 0.25 * ((gamma @ Wf)[..., :, None] * jnp.eye(N) - d_row * d_col * (gamma @ WW).reshape(shape))
-    return K
+    P = Sigma[:, :, None] * k
+    if v1 is None:  # no velocity terms: s = s' = e = 0
+        Q1, Q2 = P * C(a1), None
+        diag = 0.5 * jnp.sum(Q1 * C(a2), axis=1)
+        K = 0.5 * Q1 * A(a2)
+    else:
+        s = weighted(v1 * d)
+        sp = weighted(v2 * d)
+        e = weighted(v1 * v2) - s * sp
+        Q1 = P * (C(a1) - s * C(v1))
+        Q2 = P * (sp * C(a1) + e * C(v1))
+        diag = 0.5 * jnp.sum(Q1 * C(a2) + Q2 * C(v2), axis=1)
+        K = 0.5 * (Q1 * A(a2) + Q2 * A(v2))
+    K = K + jnp.eye(N)[:, :, None] * diag[:, None]
+    # T5-T8: Σ_c W[a, c, a'] G[a, c] (and the transposed pattern), unrolled over c (fused loops)
+    Wx = W[:, :, :, None]  # [a, c, a']
+    Wt = jnp.transpose(W, (2, 1, 0))[:, :, :, None]  # [a, c, a'] = W[a', c, a]
+    by_row = lambda G: sum(Wx[:, c] * G[:, c][:, None] for c in range(N))  # noqa: E731  Σ_c W_ac,a' G_ac
+    by_col = lambda G: sum(Wt[:, c] * G[:, c][None] for c in range(N))  # noqa: E731  Σ_c W_a'c,a G_a'c
+    T56 = by_row(Q1 * C(c2)) * C(d)
+    T78 = by_col(P * C(c1 * a2) + (0 if v2 is None else P * sp * C(c1 * v2))) * A(d)
+    if v1 is not None:
+        T56 = T56 + by_row(P * C(v1 * c2)) * C(v1)
+        T78 = T78 - by_col(P * C(c1 * v2)) * A(v2)
+    K = K + (0.5 * c_sign) * (C(c1) * T78 - A(c2) * T56)
+    # T9 over the distinct entries b ≥ c (weight 2 off the diagonal)
+    rows, cols = np.tril_indices(N)
+    twice = np.where(rows == cols, 1.0, 2.0)[:, None]
+    Wu = W[rows, cols]  # (N(N+1)/2, N)
+    WWu = (Wu[:, :, None] * Wu[:, None, :]).reshape(-1, N * N)
+    z = c1 * c2
+    gamma = P.reshape(N * N, m)[rows * N + cols] * (z[rows] * z[cols] * twice)
+    g = jnp.concatenate([Wu, WWu], axis=1).T @ gamma  # [Σ γ W_·,a ; Σ γ W_·,a W_·,a']
+    return K + 0.25 * (jnp.eye(N)[:, :, None] * g[:N][:, None] - A(d) * C(d) * g[N:].reshape(N, N, m))
 
 
 def potential_torque_gram(var, w, q1, q2):
@@ -279,11 +319,10 @@ def elastic_torque_gram(Sigma, w, q1, q2):
 def elastic_gram(elastic, q1, q2):
     """Elastic part of the torque kernel (n1, n2, N, N) for an :class:`.ElasticEnergyKernel`, shared
     (:func:`elastic_torque_gram`) or per-entry (:func:`per_entry_quadratic_gram` with ``a = c = q``,
-    ``v = 0``, ``σ = -1``)."""
+    no velocity terms, ``σ = -1``)."""
     if not elastic.per_entry:
         return elastic_torque_gram(elastic.sigma, elastic.weights, q1, q2)
-    z1, z2 = jnp.zeros_like(q1), jnp.zeros_like(q2)
-    return per_entry_quadratic_gram(elastic.sigma, elastic.weights, q1, q1, z1, q1, q2, q2, z2, q2, c_sign=-1.0)
+    return per_entry_quadratic_gram(elastic.sigma, elastic.weights, q1, q1, None, q1, q2, q2, None, q2, c_sign=-1.0)
 
 
 def dissipation_torque_gram(dissipation, q1, v1, q2, v2):
