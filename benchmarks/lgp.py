@@ -2,6 +2,7 @@
 
     python -m benchmarks.lgp --out out/            # full default run (a few minutes on 2 cores)
     python -m benchmarks.lgp --quick               # smaller studies (smoke test)
+    python -m benchmarks.lgp --out out/ --only gram  # just the Gram-vs-Cholesky timings
 
 Figures (one flat JSON object in ``DIR/lgp.json``):
 
@@ -291,6 +292,8 @@ def main(argv=None):
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--quick", action="store_true", help="smaller sizes (smoke test)")
     parser.add_argument("--delan", type=pathlib.Path, default=DELAN_PATH)
+    parser.add_argument("--only", nargs="+", default=None, metavar="STAGE",
+                        help="run only these stages (gram, query, two_link, two_link_per_entry, delan)")
     args = parser.parse_args(argv)
     figures = {}
     delan_arrays = {}
@@ -316,6 +319,11 @@ def main(argv=None):
                    "delan_num_train_tenth": tenth["num_train"], "delan_num_test": full["num_test"]}
             return out
         stages.append(("delan", delan))
+    if args.only is not None:
+        unknown = set(args.only) - {name for name, _ in stages}
+        if unknown:
+            raise ValueError(f"--only: expected stages among {[name for name, _ in stages]}, found {sorted(unknown)}")
+        stages = [(name, fn) for name, fn in stages if name in args.only]
     for name, fn in stages:
         t0 = time.perf_counter()
         print(f"[lgp benchmark] {name} ...", flush=True)
@@ -328,7 +336,8 @@ def main(argv=None):
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "lgp.json").write_text(json.dumps(figures, indent=2, sort_keys=True))
-        _plots(figures, delan_arrays or None, args.out)
+        if "two_link_rms_lgp" in figures:
+            _plots(figures, delan_arrays or None, args.out)
         print(f"wrote {args.out / 'lgp.json'} and PNG plots beside it")
     return figures
 
