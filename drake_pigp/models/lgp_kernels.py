@@ -184,7 +184,7 @@ def per_entry_quadratic_gram(Sigma, W, q1, a1, v1, c1, q2, a2, v2, c2, c_sign=1.
     side2 = (q2, a2, v2, c2)
     T = lambda x: None if x is None else x.T  # noqa: E731  (N, n): one sample per column
 
-    def blocks(x1, X2):  # row x1 (vectors (N,)) against the columns of X2 ((N, m) each): (m, N, N) [j, a, b]
+    def blocks(x1, X2):  # row x1 (vectors (N,)) against the columns of X2 ((N, n_p) each): (n_p, N, N) [j, a, b]
         x1 = tuple(None if x is None else x[:, None] for x in x1)
         K = _per_entry_blocks(Sigma, W, x1[0] - X2[0], *x1[1:], *X2[1:], c_sign)
         return jnp.transpose(K, (2, 0, 1))
@@ -211,9 +211,9 @@ def per_entry_quadratic_gram(Sigma, W, q1, a1, v1, c1, q2, a2, v2, c2, c_sign=1.
 
 
 def _per_entry_blocks(Sigma, W, d, a1, v1, c1, a2, v2, c2, c_sign=1.0):
-    """Torque covariance blocks of a quadratic-form energy with per-entry SE kernels, (N, N, m) ``[a, a', p]``.
+    """Torque covariance blocks of a quadratic-form energy with per-entry SE kernels, (N, N, n_p) ``[a, a', p]``.
 
-    The vectors are (N, m) (or (N, 1), broadcast) with one pair ``p`` of samples per column:
+    The vectors are (N, n_p) (or (N, 1), broadcast) with one pair ``p`` of samples per column:
     ``d = q - q'`` and ``a, v, c`` of side 1, ``a', v', c'`` of side 2 (``v = v' = None``: no
     velocity terms). Keeping the pairs on the last axis gives every elementwise product long
     unit-stride loops; the contractions over ``m`` are matrix products with the pairs as columns.
@@ -242,11 +242,11 @@ def _per_entry_blocks(Sigma, W, d, a1, v1, c1, a2, v2, c2, c_sign=1.0):
     ``b, c``). With all ``W_bc = W`` this is :func:`kinetic_torque_gram` /
     :func:`elastic_torque_gram` (tested). Every pair costs ``O(N³)``.
     """
-    N, m = d.shape[0], d.shape[-1]
+    N, n_p = d.shape[0], d.shape[-1]
     Wf = W.reshape(N * N, N)  # [(b, c), m]
 
-    def weighted(x):  # Σ_m W_bc,m x_m for every pair: (N, N, m), one matrix product
-        return (Wf @ jnp.broadcast_to(x, (N, m))).reshape(N, N, m)
+    def weighted(x):  # Σ_m W_bc,m x_m for every pair: (N, N, n_p), one matrix product
+        return (Wf @ jnp.broadcast_to(x, (N, n_p))).reshape(N, N, n_p)
 
     C = lambda x: x[None]  # noqa: E731  a vector indexed by c (or a'), the middle axis
     A = lambda x: x[:, None]  # noqa: E731  a vector indexed by a, the first axis
@@ -282,9 +282,9 @@ def _per_entry_blocks(Sigma, W, d, a1, v1, c1, a2, v2, c2, c_sign=1.0):
     Wu = W[rows, cols]  # (N(N+1)/2, N)
     WWu = (Wu[:, :, None] * Wu[:, None, :]).reshape(-1, N * N)
     z = c1 * c2
-    gamma = P.reshape(N * N, m)[rows * N + cols] * (z[rows] * z[cols] * twice)
+    gamma = P.reshape(N * N, n_p)[rows * N + cols] * (z[rows] * z[cols] * twice)
     g = jnp.concatenate([Wu, WWu], axis=1).T @ gamma  # [Σ γ W_·,a ; Σ γ W_·,a W_·,a']
-    return K + 0.25 * (jnp.eye(N)[:, :, None] * g[:N][:, None] - A(d) * C(d) * g[N:].reshape(N, N, m))
+    return K + 0.25 * (jnp.eye(N)[:, :, None] * g[:N][:, None] - A(d) * C(d) * g[N:].reshape(N, N, n_p))
 
 
 def potential_torque_gram(var, w, q1, q2):
