@@ -26,6 +26,7 @@ from drake_pigp.models.degp import DEConstrainedGP, PhysicalParameters
 from drake_pigp.models.lgp import LagrangianGP
 from drake_pigp.models.lgp_hyperparameters import LagrangianGPHyperparameters
 from drake_pigp.models.lgp_posterior import LagrangianGPPosterior
+from drake_pigp.models.lgp_sparse import SparseLagrangianGP
 from drake_pigp.models.phgp import PortHamiltonianGP, PortHamiltonianGPPosterior, PortHamiltonianStructure
 
 _LAZY = {"DeepLagrangianNetwork": "delan", "DelanEnsemble": "delan",
@@ -38,7 +39,7 @@ __all__ = ["BlackBoxGP", "DEConstrainedGP", "DampedPendulum", "DeepLagrangianNet
            "InputConvexNetwork", "LagrangianGP", "LagrangianGPHyperparameters", "LagrangianGPPosterior",
            "MLPInverseDynamics", "MonotoneNetwork", "PhysicalParameters", "PhysicsInformedControlNetwork",
            "PhysicsInformedNetwork", "PortHamiltonianGP", "PortHamiltonianGPPosterior", "PortHamiltonianStructure",
-           "TwoLinkArm", "VanDerPol"]
+           "SparseLagrangianGP", "TwoLinkArm", "VanDerPol"]
 
 
 def __getattr__(name):
