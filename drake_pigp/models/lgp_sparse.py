@@ -314,7 +314,7 @@ class SparseLagrangianGP(LagrangianGP):
 
     @classmethod
     def fit(cls, q, v=None, vdot=None, tau=None, prior=None, dissipation=None, seed=0, *, num_inducing=256,
-            batch_size=None, maxiter=100, hyperparameters=None, max_fit_samples=1000, restarts=1, equilibrium=True,
+            batch_size=None, maxiter=100, hyperparameters=None, max_fit_samples=500, restarts=1, equilibrium=True,
             anchor=None, fixed=(), bounds=None, **options):
         """Inducing states, training by the collapsed bound, conditioning on all samples.
 
