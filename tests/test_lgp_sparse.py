@@ -196,8 +196,8 @@ def test_save_load_round_trip(tmp_path, sparse, dissipative):
     (tmp_path / "junk.npz").write_bytes(b"\x00garbage")
     with pytest.raises(ValueError, match="corrupt"):
         SparseLagrangianGP.load(tmp_path / "junk.npz")
+    np.savez(tmp_path / "exact.npz", header=np.array('{"format": "drake_pigp.LagrangianGP", "version": 2}'))
     with pytest.raises(ValueError, match="not a SparseLagrangianGP"):  # an exact model's file is another format
-        LagrangianGP.condition(sparse.hyperparameters, q, v, a, q).save(tmp_path / "exact.npz")
         SparseLagrangianGP.load(tmp_path / "exact.npz")
     raw = dict(np.load(tmp_path / "s.npz"))
     del raw["alpha"]

@@ -221,6 +221,8 @@ def _negative_bound(hyperparameters, data):
 
 
 _accumulate_jit = jax.jit(_accumulate)
+_bound_from_terms_jit = jax.jit(_bound_from_terms)
+_anchor_blocks_jit = jax.jit(_anchor_blocks, static_argnames=("with_gradient",))
 
 
 def condition_sparse(hyperparameters, q, v, vdot, tau, inducing, *, prior=None, anchor=None, equilibrium=True,
@@ -239,12 +241,12 @@ def condition_sparse(hyperparameters, q, v, vdot, tau, inducing, *, prior=None, 
                        chunk=chunk, jitter=0.0)
     Z, anchor, y_e = data["Z"], data["anchor"], np.asarray(data["y_anchor"])
     with_gradient = y_e.shape[0] > 1
-    Kue, kee = (np.asarray(x) for x in _anchor_blocks(hp, Z, anchor, with_gradient))
+    Kue, kee = (np.asarray(x) for x in _anchor_blocks_jit(hp, Z, anchor, with_gradient=with_gradient))
     Kuu_full = chunked_torque_gram(hp, Z, Z)
     Kuu = Kuu_full - (Kue / kee) @ Kue.T
     L = np.asarray(cholesky(Kuu, name="K^e_uu (sparse L-GP inducing Gram, anchor-conditioned)"))
     terms = _accumulate_jit(hp, data, jnp.asarray(L))
-    bound = float(_bound_from_terms(terms, data["y_anchor"], jnp.asarray(kee)))
+    bound = float(_bound_from_terms_jit(terms, data["y_anchor"], jnp.asarray(kee)))
     A, c = np.asarray(terms[0]), np.asarray(terms[1])
     A = 0.5 * (A + A.T)
     LB = np.linalg.cholesky(np.eye(A.shape[0]) + A)
