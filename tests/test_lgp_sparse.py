@@ -314,7 +314,7 @@ def test_fit_trains_the_bound_and_predicts_held_out_torques(truth):
     rms = float(np.sqrt(np.mean((model.inverse_dynamics(*test[:3])[0] - test[3]) ** 2)))
     scale = float(np.sqrt(np.mean(test[3] ** 2)))
     print(f"sparse L-GP (n = 200, M = 40) held-out torque RMS {rms:.4f} of {scale:.2f}")
-    assert rms < 0.05 * scale
+    assert rms < 0.01 * scale  # measured ~5e-4 of the torque scale
 
 
 # --- N = 7 ------------------------------------------------------------------------------------------
