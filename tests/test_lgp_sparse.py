@@ -71,8 +71,9 @@ def _states(rng, b=6, box=1.0):
 
 # --- Z = X: the exact posterior ------------------------------------------------------------------
 def test_inducing_at_every_sample_reproduces_the_exact_posterior(hp, data):
+    data = tuple(x[:M_INDUCING] for x in data)  # M_INDUCING samples: the queries' shapes of the other tests
     exact = LagrangianGP.condition(hp, *data)
-    full = SparseLagrangianGP.condition(hp, *data, inducing=np.arange(N_SAMPLES), batch_size=7)
+    full = SparseLagrangianGP.condition(hp, *data, inducing=np.arange(M_INDUCING), batch_size=4)
     q, v, a = _states(np.random.default_rng(4))
     te, ce = exact.inverse_dynamics(q, v, a)
     ts, cs = full.inverse_dynamics(q, v, a)
@@ -86,7 +87,7 @@ def test_inducing_at_every_sample_reproduces_the_exact_posterior(hp, data):
     np.testing.assert_allclose(full.potential_energy(q), exact.potential_energy(q), rtol=1e-9, atol=1e-12)
     # the pseudo-targets τ̃ at Z = X are the observed torques (Λ = Σ_n)
     assert np.max(np.abs(full.posterior.tau - data[3])) <= 1e-6 * np.max(np.abs(data[3]))
-    assert full.num_samples == full.num_inducing == N_SAMPLES
+    assert full.num_samples == full.num_inducing == M_INDUCING
 
 
 # --- the seed's guarantees (tolerances of tests/test_lgp.py) -------------------------------------

@@ -46,7 +46,8 @@ optimiser: its optimal ``q(u)`` is closed form).
 **Inducing states**: a subset of the training states, fixed (not optimised), chosen by k-means++
 seeding (:func:`inducing_states`) on the standardised ``(q, q̇, q̈)``. Being training states keeps
 the effective pseudo-noise below (``Λ ⪯ Σ_n`` at ``Z``, below) and so its factorisation well posed;
-optimising ``3 N M`` inducing inputs by L-BFGS would cost more than a larger ``M``.
+optimising ``3 N M`` inducing inputs by L-BFGS would cost more than a larger ``M``. Training uses
+the first ``num_fit_inducing`` of them on a subsample (:meth:`SparseLagrangianGP.fit`).
 
 **Posterior** (DTC/SGPR predictive, Titsias' optimal ``q(u)``): with ``P = K_uu⁻¹ - (K_uu + G)⁻¹``
 for the anchor-conditioned kernel, ``G = K^e_uf Σ_n⁻¹ K^e_fu``, the torque covariance is
@@ -95,10 +96,11 @@ _DEFAULT_CHUNK = 256
 # inducing states
 # ---------------------------------------------------------------------------------------------
 def inducing_states(q, v, vdot, num_inducing, rng):
-    """Sorted indices of ``num_inducing`` training states chosen by k-means++ seeding (Arthur &
+    """Indices of ``num_inducing`` training states chosen by k-means++ seeding (Arthur &
     Vassilvitskii 2007) on the standardised features ``[q, q̇, q̈]``: each next state is drawn with
     probability proportional to its squared distance to the nearest one chosen. Distinct states
-    (a chosen one has distance 0), spread over the data; ``O(n M)``."""
+    (a chosen one has distance 0), spread over the data; ``O(n M)``. In the order chosen, so the
+    first ``m`` are themselves a k-means++ seeding of ``m`` states."""
     X = np.hstack([q, v, vdot])
     X = (X - X.mean(axis=0)) / np.where(X.std(axis=0) > 0, X.std(axis=0), 1.0)
     n = X.shape[0]
@@ -109,7 +111,7 @@ def inducing_states(q, v, vdot, num_inducing, rng):
         nxt = int(rng.choice(n, p=d2 / total)) if total > 0 else int(rng.choice(np.flatnonzero(d2 >= 0)))
         chosen.append(nxt)
         d2 = np.minimum(d2, np.sum((X - X[nxt]) ** 2, axis=1))
-    return np.sort(np.asarray(chosen))
+    return np.asarray(chosen)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -316,8 +318,8 @@ class SparseLagrangianGP(LagrangianGP):
 
     @classmethod
     def fit(cls, q, v=None, vdot=None, tau=None, prior=None, dissipation=None, seed=0, *, num_inducing=256,
-            batch_size=None, maxiter=100, hyperparameters=None, max_fit_samples=500, restarts=1, equilibrium=True,
-            anchor=None, fixed=(), bounds=None, **options):
+            batch_size=None, maxiter=100, hyperparameters=None, max_fit_samples=500, num_fit_inducing=64, restarts=1,
+            equilibrium=True, anchor=None, fixed=(), bounds=None, **options):
         """Inducing states, training by the collapsed bound, conditioning on all samples.
 
         Args:
@@ -330,8 +332,11 @@ class SparseLagrangianGP(LagrangianGP):
           maxiter: L-BFGS-B iterations per restart.
           hyperparameters: a :class:`.LagrangianGPHyperparameters` tree to condition with, untrained
             (``None``: train from :meth:`.LagrangianGP.initial_hyperparameters`).
-          max_fit_samples: the bound is maximised on a seeded subsample of this many samples (all
-            ``M`` inducing states kept); the model is conditioned on every sample.
+          max_fit_samples, num_fit_inducing: the bound is maximised on a seeded subsample of
+            ``max_fit_samples`` samples with the first ``num_fit_inducing`` inducing states (a bound
+            evaluation costs ``O(n_fit (m N)²)``: the hyperparameters of a smooth energy kernel are
+            set by fewer states than the posterior needs); the model is then conditioned on every
+            sample with all ``M``.
           restarts, equilibrium, anchor, fixed, bounds, options: as for :meth:`.LagrangianGP.fit`.
         """
         from drake_pigp.data import Dataset
@@ -362,8 +367,9 @@ class SparseLagrangianGP(LagrangianGP):
             if hp.noise_acc is not None and (options.get("accel_noise") is not None or prior is None):
                 fixed += ("noise_acc",)  # without a prior, σ_α² m0² I would duplicate σ_τ² I
             bounds = legacy_bounds(bounds, hp)
-            sub = np.union1d(fit_subsample(n, max(int(max_fit_samples), M), rng), inducing)
-            data = sparse_data(hp, q[sub], v[sub], vdot[sub], tau[sub], np.searchsorted(sub, inducing), prior=prior,
+            fit_inducing = inducing[: min(M, _check_num_inducing(num_fit_inducing, n))]
+            sub = np.union1d(fit_subsample(n, int(max_fit_samples), rng), fit_inducing)
+            data = sparse_data(hp, q[sub], v[sub], vdot[sub], tau[sub], np.searchsorted(sub, fit_inducing), prior=prior,
                                anchor=anchor, equilibrium=equilibrium, chunk=chunk)
             starts = restart_points(hp, restarts, rng, fixed=fixed, bounds=bounds)
             try:
@@ -375,7 +381,8 @@ class SparseLagrangianGP(LagrangianGP):
             runs = [r for r in result.runs if r.finite]
             best = min(runs, key=lambda r: r.fun)
             hp = hp.from_vector(jnp.asarray(best.x))
-            info = {"num_fit_samples": int(sub.size), "selection": "collapsed bound",
+            info = {"num_fit_samples": int(sub.size), "num_fit_inducing": int(fit_inducing.size),
+                    "selection": "collapsed bound",
                     "restart_negative_bound": [float(r.fun) for r in runs]}
         elif not isinstance(hp, LagrangianGPHyperparameters):
             raise TypeError(f"hyperparameters: expected None or a LagrangianGPHyperparameters, found {type(hp).__name__}")
