@@ -22,11 +22,21 @@ model: a least-squares fit ``job_s = overhead_s + simulated_s / realtime_<c>`` p
 authors' 5 x 10^4 closed loops (100 log-spaced frequencies in [0.1, 10] x 100 starts x 5
 controllers) on ``W`` = 1, 16, 256 workers, from the measured mean job cost per controller and
 frequency interpolated log-log over ``omega`` (the total divided by ``W``: ideal scaling, no
-start-up cost of the workers).
+start-up cost of the workers); ``estimate_plan_s``: the same estimate for this run's own plan
+(``--frequencies`` x ``--starts`` x the controllers, one worker), so that a reduced run sizes the
+full one. ``executor`` (``"process"`` or ``"dask"``) and ``workers`` say what ran the jobs.
+
+Executors: by default a process pool of ``--workers`` spawned processes; ``--dask N`` runs the same
+jobs on a Dask ``LocalCluster`` of ``N`` single-threaded worker processes (``dask[distributed]``).
+The jobs run one start after another (every frequency and controller of start 0, then of start 1,
+...), so an interrupted run holds whole starts; it resumes where it stopped. ``--report-only``
+writes the figures of the jobs stored so far without running any (``complete`` says whether all
+were there; the full run is only reported as such when ``complete`` is true).
 
     python -m diagrams.tracking_frequency_sweep --out out/tracking_frequency_sweep          # 20 x 20 x 5
     python -m diagrams.tracking_frequency_sweep --quick --out /tmp/sweep                    # the test's
     python -m diagrams.tracking_frequency_sweep --frequencies 4 --starts 2 --out /tmp/sweep # reduced
+    python -m diagrams.tracking_frequency_sweep --frequencies 3 --starts 1 --dask 1 --out /tmp/sweep_dask
 """
 
 from __future__ import annotations
@@ -107,12 +117,30 @@ def omega_key(omega):
     return f"{omega:.3g}"
 
 
-def report(rows, controllers, omegas):
-    """The figures (module docstring) from the study's table."""
+def plan_cost(rows, controllers, frequencies, starts, omega_min, omega_max):
+    """Estimated seconds of one worker for ``frequencies`` log-spaced ω in ``[omega_min, omega_max]`` x
+    ``starts`` x ``controllers``: per controller the mean measured job cost at each measured ω,
+    interpolated log-log over ω (flat outside the measured range), summed over the plan."""
+    omegas = np.geomspace(omega_min, omega_max, frequencies)
+    total = 0.0
+    for c in controllers:
+        sel = [r for r in rows if r["controller"] == c]
+        w_meas = np.array(sorted({r["omega"] for r in sel}))
+        cost = np.array([np.mean([r["elapsed_s"] for r in sel if r["omega"] == w]) for w in w_meas])
+        per_omega = np.exp(np.interp(np.log(omegas), np.log(w_meas), np.log(cost)))
+        total += starts * float(np.sum(per_omega))
+    return total
+
+
+def report(rows, controllers, omegas, plan=None):
+    """The figures (module docstring) from the study's table; ``plan``: ``(frequencies, starts,
+    omega_min, omega_max)`` of the run, for ``estimate_plan_s``."""
     figures = {"num_runs": len(rows)}
     for c in controllers:
         for w in omegas:
             err = np.array([r["err_l2"] for r in rows if r["controller"] == c and r["omega"] == w])
+            if err.size == 0:  # a partial (--report-only) table
+                continue
             figures[f"err_l2_median_{c}_w{omega_key(w)}"] = float(np.median(err))
             figures[f"err_l2_q25_{c}_w{omega_key(w)}"] = float(np.quantile(err, 0.25))
             figures[f"err_l2_q75_{c}_w{omega_key(w)}"] = float(np.quantile(err, 0.75))
@@ -120,9 +148,6 @@ def report(rows, controllers, omegas):
     figures["job_s_mean"] = float(elapsed.mean())
     figures["nonfinite_inputs"] = int(sum(r["nonfinite"] for r in rows))
     # per-job cost: job_s = overhead + simulated / realtime (least squares per controller)
-    authors_omegas = np.geomspace(AUTHORS["omega_min"], AUTHORS["omega_max"], AUTHORS["frequencies"])
-    authors_sim = PERIODS * 2 * np.pi / authors_omegas
-    total = 0.0
     for c in controllers:
         sel = [r for r in rows if r["controller"] == c]
         sim = np.array([r["simulated_s"] for r in sel])
@@ -133,16 +158,14 @@ def report(rows, controllers, omegas):
             slope, overhead = float(np.mean(job / sim)), 0.0
         figures[f"job_overhead_s_{c}"] = float(overhead)
         figures[f"job_realtime_{c}"] = 1.0 / slope if slope > 0 else float("inf")
-        # the estimate: the mean job cost per measured frequency, interpolated in log-log over omega
-        # (flat outside the measured range), summed over the authors' frequencies and starts
-        w_meas = np.array(sorted({r["omega"] for r in sel}))
-        cost = np.array([np.mean([r["elapsed_s"] for r in sel if r["omega"] == w]) for w in w_meas])
-        per_omega = np.exp(np.interp(np.log(authors_omegas), np.log(w_meas), np.log(cost)))
-        total += AUTHORS["starts"] * float(np.sum(per_omega))
+    total = plan_cost(rows, controllers, AUTHORS["frequencies"], AUTHORS["starts"],
+                      AUTHORS["omega_min"], AUTHORS["omega_max"])
     total *= AUTHORS["controllers"] / len(controllers)  # their five controllers at our mean cost
     figures["estimate_authors_total_cpu_s"] = total
     for w in (1, 16, 256):
         figures[f"estimate_authors_s_{w}w"] = total / w
+    if plan is not None:
+        figures["estimate_plan_s"] = plan_cost(rows, controllers, *plan)
     return figures
 
 
@@ -152,6 +175,8 @@ def plot(rows, controllers, omegas):
         med, lo, hi = [], [], []
         for w in omegas:
             err = np.array([r["err_l2"] for r in rows if r["controller"] == c and r["omega"] == w])
+            if err.size == 0:
+                err = np.array([np.nan])
             med.append(np.median(err))
             lo.append(np.quantile(err, 0.25))
             hi.append(np.quantile(err, 0.75))
@@ -164,6 +189,18 @@ def plot(rows, controllers, omegas):
     return {NAME: fig}
 
 
+def _run_on_dask(jobs, directory, workers):
+    """:func:`~drake_pigp.studies.run_study` on a Dask ``LocalCluster`` of ``workers`` single-threaded
+    processes; returns the number of jobs run."""
+    from distributed import Client, LocalCluster
+
+    from drake_pigp.studies import run_study
+
+    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cluster, Client(cluster) as client:
+        return run_study(jobs, directory, executor=client.get_executor()).num_run
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(prog=f"python -m diagrams.{NAME}", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -174,6 +211,10 @@ def main(argv=None):
     parser.add_argument("--starts", type=int, default=20, help="random starts per frequency (default 20)")
     parser.add_argument("--controllers", default=",".join(CONTROLLERS))
     parser.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
+    parser.add_argument("--dask", type=int, default=None, metavar="N",
+                        help="run on a Dask LocalCluster of N single-threaded worker processes instead")
+    parser.add_argument("--report-only", action="store_true",
+                        help="report the jobs stored so far, run none (complete: whether all were there)")
     parser.add_argument("--seed", type=int, default=0, help="the L-GP fit's seed (default 0)")
     parser.add_argument("--quick", action="store_true",
                         help="2 frequencies in [5, 10], 1 start, a cheap fit: the test suite's run")
@@ -197,13 +238,24 @@ def main(argv=None):
     omegas = np.geomspace(args.omega_min, args.omega_max, args.frequencies).tolist()
     jobs = job_grid(closed_loop_job, seeds=range(args.starts), omega=omegas, controller=controllers,
                     model_path=[model_path])
-    progress(f"{len(jobs)} closed loops ...")
-    start = time.perf_counter()
-    study = run_study(jobs, args.out / "jobs", max_workers=args.workers)
-    wall = time.perf_counter() - start
-    rows = collect(jobs, args.out / "jobs", include_elapsed=True)
-    figures = {"wall_s": wall, "fit_s": fit_s, "num_run": study.num_run, "frequencies": args.frequencies,
-               "starts": args.starts, **report(rows, controllers, omegas)}
+    jobs.sort(key=lambda job: job.seed)  # one start after another: a partial run holds whole starts
+    executor, workers = ("dask", args.dask) if args.dask else ("process", args.workers)
+    num_run, wall = 0, 0.0
+    if not args.report_only:
+        progress(f"{len(jobs)} closed loops on {executor} ({workers or 'all cores'} workers) ...")
+        start = time.perf_counter()
+        if args.dask:
+            num_run = _run_on_dask(jobs, args.out / "jobs", args.dask)
+        else:
+            num_run = run_study(jobs, args.out / "jobs", max_workers=args.workers).num_run
+        wall = time.perf_counter() - start
+    rows = collect(jobs, args.out / "jobs", include_elapsed=True, missing="skip")
+    if not rows:
+        parser.error(f"--report-only: no stored job in {args.out / 'jobs'}")
+    figures = {"wall_s": wall, "fit_s": fit_s, "num_run": num_run, "frequencies": args.frequencies,
+               "starts": args.starts, "executor": executor, "workers": workers or 0,
+               "complete": len(rows) == len(jobs), "num_jobs": len(jobs),
+               **report(rows, controllers, omegas, (args.frequencies, args.starts, args.omega_min, args.omega_max))}
     write_report(args.out, NAME, figures, plots=plot(rows, controllers, omegas),
                  title="Closed-loop Monte-Carlo over the reference frequency (two-link)")
     return figures
