@@ -51,7 +51,9 @@ spends inside the envelope. ``delta_tau_max_lgp`` is the L-GP's actual torque er
 (timed without visualisation; ``--meshcat`` replays the L-GP loop afterwards as a recording;
 ``realtime_factor_natvar_lgp`` the same for the variance-adaptive loop, "the" real-time factor
 of issue 17;
-``realtime_factor_cpu`` uses the process CPU time instead, robust to a shared machine),
+``realtime_factor_cpu`` uses the process CPU time instead, robust to a shared machine;
+``steps_<key>``, ``derivative_evaluations_<key>`` (= evaluations of the controller's law) and
+``us_per_derivative_cpu_<key>``: the integrator's work and its CPU cost per evaluation, per loop),
 the fit time and the models' errors against the ground truth along the reference
 (``model_tau_rms_*`` N m, ``mass_rel_err_*`` relative Frobenius, ``gravity_rms_*`` N m).
 
@@ -519,6 +521,10 @@ def report(results):
         figures[f"realtime_factor_{key}"] = duration / runs[key]["wall"]
     figures["realtime_factor_cpu_natvar_lgp"] = duration / max(runs["natvar_lgp"]["cpu"], 1e-9)
     figures["lgp_loop_us_per_derivative"] = 1e6 * lgp_run["wall"] / lgp_run["derivative_evaluations"]
+    for key, run in runs.items():  # where a loop's time goes: how many law evaluations, at what CPU cost
+        figures[f"steps_{key}"] = run["steps"]
+        figures[f"derivative_evaluations_{key}"] = run["derivative_evaluations"]
+        figures[f"us_per_derivative_cpu_{key}"] = 1e6 * run["cpu"] / max(run["derivative_evaluations"], 1)
     figures["err_ratio_lgp_over_parametric"] = metrics["lgp"]["err_l2"] / metrics["parametric"]["err_l2"]
     figures["meshcat"] = bool(results["meshcat"])
     figures["nonfinite_inputs"] = sum(run["nonfinite"] for run in runs.values())

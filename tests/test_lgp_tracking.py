@@ -44,3 +44,6 @@ def test_lgp_tracking_smoke(tmp_path):
         figures["bound_over_delta_tau"] * figures["bound_delta_tau_lgp"], rel=1e-12)
     assert 0.0 <= figures["bound_inside_fraction"] <= 1.0
     assert np.isfinite(figures["realtime_factor_natvar_lgp"])
+    for key in lgp_tracking.RUNS:  # the loop's work: every law evaluation is a derivative evaluation
+        assert figures[f"derivative_evaluations_{key}"] >= 3 * figures[f"steps_{key}"] > 0, key
+        assert figures[f"us_per_derivative_cpu_{key}"] > 0, key
