@@ -24,7 +24,9 @@ controllers) on ``W`` = 1, 16, 256 workers, from the measured mean job cost per 
 frequency interpolated log-log over ``omega`` (the total divided by ``W``: ideal scaling, no
 start-up cost of the workers); ``estimate_plan_s``: the same estimate for this run's own plan
 (``--frequencies`` x ``--starts`` x the controllers, one worker), so that a reduced run sizes the
-full one. ``executor`` (``"process"`` or ``"dask"``) and ``workers`` say what ran the jobs.
+full one. These use each job's wall time in its worker; ``estimate_authors_loop_cpu_s_<W>w`` and
+``estimate_plan_loop_cpu_s`` the same from the closed loops' CPU time alone (``loop_cpu_s``; a
+lower bound on an idle core, robust to a shared machine; absent for jobs stored without it). ``executor`` (``"process"`` or ``"dask"``) and ``workers`` say what ran the jobs.
 
 Executors: by default a process pool of ``--workers`` spawned processes; ``--dask N`` runs the same
 jobs on a Dask ``LocalCluster`` of ``N`` single-threaded worker processes (``dask[distributed]``).
@@ -86,7 +88,8 @@ def closed_loop_job(omega, controller, model_path, seed):
                                    omega=omega, x0=x0)
     m = lgp_tracking.tracking_metrics(run, metric_start=METRIC_PERIODS * period)
     return {"err_l2": m["err_l2"], "tau_l2": m["tau_rms"], "e_max": m["e_max"],
-            "simulated_s": PERIODS * period, "loop_wall_s": run["wall"], "nonfinite": run["nonfinite"]}
+            "simulated_s": PERIODS * period, "loop_wall_s": run["wall"], "loop_cpu_s": run["cpu"],
+            "nonfinite": run["nonfinite"]}
 
 
 def fit_once(out, seed=0, restarts=3, maxiter=200):
@@ -117,17 +120,18 @@ def omega_key(omega):
     return f"{omega:.3g}"
 
 
-def plan_cost(rows, controllers, frequencies, starts, omega_min, omega_max):
+def plan_cost(rows, controllers, frequencies, starts, omega_min, omega_max, cost="elapsed_s"):
     """Estimated seconds of one worker for ``frequencies`` log-spaced ω in ``[omega_min, omega_max]`` x
-    ``starts`` x ``controllers``: per controller the mean measured job cost at each measured ω,
-    interpolated log-log over ω (flat outside the measured range), summed over the plan."""
+    ``starts`` x ``controllers``: per controller the mean measured job cost (the rows' ``cost``
+    column) at each measured ω, interpolated log-log over ω (flat outside the measured range),
+    summed over the plan."""
     omegas = np.geomspace(omega_min, omega_max, frequencies)
     total = 0.0
     for c in controllers:
         sel = [r for r in rows if r["controller"] == c]
         w_meas = np.array(sorted({r["omega"] for r in sel}))
-        cost = np.array([np.mean([r["elapsed_s"] for r in sel if r["omega"] == w]) for w in w_meas])
-        per_omega = np.exp(np.interp(np.log(omegas), np.log(w_meas), np.log(cost)))
+        mean = np.array([np.mean([r[cost] for r in sel if r["omega"] == w]) for w in w_meas])
+        per_omega = np.exp(np.interp(np.log(omegas), np.log(w_meas), np.log(mean)))
         total += starts * float(np.sum(per_omega))
     return total
 
@@ -166,6 +170,13 @@ def report(rows, controllers, omegas, plan=None):
         figures[f"estimate_authors_s_{w}w"] = total / w
     if plan is not None:
         figures["estimate_plan_s"] = plan_cost(rows, controllers, *plan)
+    if all("loop_cpu_s" in r for r in rows):  # the closed loops' CPU time: robust to a shared machine
+        cpu = plan_cost(rows, controllers, AUTHORS["frequencies"], AUTHORS["starts"], AUTHORS["omega_min"],
+                        AUTHORS["omega_max"], cost="loop_cpu_s") * AUTHORS["controllers"] / len(controllers)
+        for w in (1, 16, 256):
+            figures[f"estimate_authors_loop_cpu_s_{w}w"] = cpu / w
+        if plan is not None:
+            figures["estimate_plan_loop_cpu_s"] = plan_cost(rows, controllers, *plan, cost="loop_cpu_s")
     return figures
 
 

@@ -46,6 +46,13 @@ def test_report_figures_and_partial_table():
     assert figures["estimate_authors_s_1w"] == pytest.approx(16 * figures["estimate_authors_s_16w"])
     assert figures["estimate_authors_s_1w"] == figures["estimate_authors_total_cpu_s"]
     assert figures["estimate_plan_s"] > 0 and figures["num_runs"] == len(rows)
+    assert "estimate_plan_loop_cpu_s" not in figures  # jobs stored without their CPU time
+    # with the loops' CPU time (here a third of the job's time) the CPU estimates scale with it
+    for r in rows:
+        r["loop_cpu_s"] = r["elapsed_s"] / 3
+    cpu = sweep.report(rows, controllers, omegas, plan=(20, 20, 0.1, 10.0))
+    assert cpu["estimate_plan_loop_cpu_s"] == pytest.approx(cpu["estimate_plan_s"] / 3, rel=1e-12)
+    assert cpu["estimate_authors_loop_cpu_s_16w"] == pytest.approx(cpu["estimate_authors_s_16w"] / 3, rel=1e-12)
     # a partial table (an interrupted run): the frequencies it lacks are left out, not NaN
     partial = [r for r in rows if r["omega"] != omegas[-1]]
     figures = sweep.report(partial, controllers, omegas)
@@ -66,6 +73,7 @@ def test_quick_sweep(tmp_path):
             assert saved[f"err_l2_q25_{c}_w{sweep.omega_key(w)}"] <= saved[key]
     assert saved["nonfinite_inputs"] == 0
     assert saved["estimate_authors_s_16w"] * 16 == saved["estimate_authors_s_1w"]
+    assert saved["estimate_plan_loop_cpu_s"] > 0  # the closed loops' CPU time, stored with every job
     assert (tmp_path / "tracking_frequency_sweep.png").stat().st_size > 10_000
     # resumable: a rerun finds every job stored and runs none
     again = sweep.main(["--quick", "--workers", "1", "--out", str(tmp_path)])
