@@ -127,9 +127,10 @@ def _sine_reference_system(omega=1.0):
     return SineReference()
 
 
-def make_controller(kind, model):
+def make_controller(kind, model, gain_update_period=GAIN_UPDATE_PERIOD):
     """``"pdp"`` (augmented PD / PD+), ``"nat"`` (projector PD+), ``"natvar"`` (variance-adaptive
-    projector PD+), all with ``K_p = K_d = 10 I``."""
+    projector PD+, its gain ``K(Sigma)`` sampled every ``gain_update_period`` s and held; None: in
+    every evaluation of the law, the source's static law), all with ``K_p = K_d = 10 I``."""
     from drake_pigp.systems import AugmentedPDController, ProjectorPDController
 
     if kind == "pdp":
@@ -138,11 +139,12 @@ def make_controller(kind, model):
         return ProjectorPDController(model, KP, KD)
     if kind == "natvar":
         return ProjectorPDController(model, KP, KD, adaptive_gain=True, variance_at="desired",
-                                     gain_update_period=GAIN_UPDATE_PERIOD)
+                                     gain_update_period=gain_update_period)
     raise ValueError(f"kind: expected 'pdp', 'nat' or 'natvar', found {kind!r}")
 
 
-def closed_loop(model, duration, *, controller="pdp", meshcat=None, accuracy=1e-4, omega=1.0, x0=X0):
+def closed_loop(model, duration, *, controller="pdp", meshcat=None, accuracy=1e-4, omega=1.0, x0=X0,
+                gain_update_period=GAIN_UPDATE_PERIOD):
     """Simulate the ``controller`` loop (:func:`make_controller`) with ``model`` on the true plant.
 
     The state is logged at every integrator step (so logging forces no extra step boundaries);
@@ -161,7 +163,7 @@ def closed_loop(model, duration, *, controller="pdp", meshcat=None, accuracy=1e-
     builder = DiagramBuilder()
     plant = make_two_link_plant(builder=builder) if meshcat is not None else \
         builder.AddSystem(make_two_link_plant())
-    ctrl = builder.AddSystem(make_controller(controller, model))
+    ctrl = builder.AddSystem(make_controller(controller, model, gain_update_period))
     ref = builder.AddSystem(_sine_reference_system(omega))
     builder.Connect(plant.get_state_output_port(), ctrl.GetInputPort("state"))
     builder.Connect(ref.GetOutputPort("desired_state"), ctrl.GetInputPort("desired_state"))

@@ -5,7 +5,13 @@ two-link tracks ``q_d = pi/2 sin(omega t)`` on both joints from random starts
 ``x0 ~ pi/4 U[-1, 1]^4``, for four reference periods; the metrics are taken after two. The
 controllers and the L-GP are those of :mod:`diagrams.lgp_tracking` (same gains ``K_p = K_d = 10 I``,
 the same fit for every job): ``pdp_param``, ``pdp_lgp``, ``nat_param``, ``nat_lgp``,
-``natvar_lgp`` (``CONTROLLERS``).
+``natvar_lgp`` (``CONTROLLERS``). One difference, for cost: ``natvar_lgp`` evaluates its gain
+``K(Sigma)`` in every evaluation of the law, as the authors' static law does
+(``GAIN_UPDATE_PERIOD = None``), where :mod:`diagrams.lgp_tracking` samples it every 10 ms and holds
+it. The sampling's events end an integrator step every 10 ms, and at low ``omega``, where RK3
+otherwise takes longer steps, that multiplies the steps and the cost of the study's longest jobs
+(the figures, measured, are in the README); the two give the same tracking error to well below the
+spread over the starts.
 
 One job = one closed loop ``(omega, controller, seed)`` on the study runner
 (:mod:`drake_pigp.studies`): ``x0`` from ``derive_rng(seed, "start")`` (the same start for every
@@ -56,6 +62,7 @@ CONTROLLERS = {"pdp_param": ("pdp", "parametric"), "pdp_lgp": ("pdp", "lgp"), "n
                "nat_lgp": ("nat", "lgp"), "natvar_lgp": ("natvar", "lgp")}
 PERIODS, METRIC_PERIODS = 4, 2
 START_SCALE = np.pi / 4
+GAIN_UPDATE_PERIOD = None  # natvar_lgp: K(Sigma) in every evaluation of the law (module docstring)
 AUTHORS = dict(frequencies=100, starts=100, controllers=5, omega_min=0.1, omega_max=10.0)
 
 _MODELS = {}  # per worker process: model_path -> {"parametric": ..., "lgp": compiled L-GP}
@@ -85,7 +92,7 @@ def closed_loop_job(omega, controller, model_path, seed):
     x0 = START_SCALE * derive_rng(seed, "start").uniform(-1.0, 1.0, 4)
     period = 2 * np.pi / omega
     run = lgp_tracking.closed_loop(_models(model_path)[model_key], PERIODS * period, controller=kind,
-                                   omega=omega, x0=x0)
+                                   omega=omega, x0=x0, gain_update_period=GAIN_UPDATE_PERIOD)
     m = lgp_tracking.tracking_metrics(run, metric_start=METRIC_PERIODS * period)
     return {"err_l2": m["err_l2"], "tau_l2": m["tau_rms"], "e_max": m["e_max"],
             "simulated_s": PERIODS * period, "loop_wall_s": run["wall"], "loop_cpu_s": run["cpu"],
