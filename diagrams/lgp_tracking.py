@@ -51,7 +51,9 @@ spends inside the envelope. ``delta_tau_max_lgp`` is the L-GP's actual torque er
 (timed without visualisation; ``--meshcat`` replays the L-GP loop afterwards as a recording;
 ``realtime_factor_natvar_lgp`` the same for the variance-adaptive loop, "the" real-time factor
 of issue 17;
-``realtime_factor_cpu`` uses the process CPU time instead, robust to a shared machine),
+``realtime_factor_cpu`` uses the process CPU time instead, robust to a shared machine;
+``steps_<key>``, ``derivative_evaluations_<key>`` (= evaluations of the controller's law) and
+``us_per_derivative_cpu_<key>``: the integrator's work and its CPU cost per evaluation, per loop),
 the fit time and the models' errors against the ground truth along the reference
 (``model_tau_rms_*`` N m, ``mass_rel_err_*`` relative Frobenius, ``gravity_rms_*`` N m).
 
@@ -125,9 +127,10 @@ def _sine_reference_system(omega=1.0):
     return SineReference()
 
 
-def make_controller(kind, model):
+def make_controller(kind, model, gain_update_period=GAIN_UPDATE_PERIOD):
     """``"pdp"`` (augmented PD / PD+), ``"nat"`` (projector PD+), ``"natvar"`` (variance-adaptive
-    projector PD+), all with ``K_p = K_d = 10 I``."""
+    projector PD+, its gain ``K(Sigma)`` sampled every ``gain_update_period`` s and held; None: in
+    every evaluation of the law, the source's static law), all with ``K_p = K_d = 10 I``."""
     from drake_pigp.systems import AugmentedPDController, ProjectorPDController
 
     if kind == "pdp":
@@ -136,11 +139,12 @@ def make_controller(kind, model):
         return ProjectorPDController(model, KP, KD)
     if kind == "natvar":
         return ProjectorPDController(model, KP, KD, adaptive_gain=True, variance_at="desired",
-                                     gain_update_period=GAIN_UPDATE_PERIOD)
+                                     gain_update_period=gain_update_period)
     raise ValueError(f"kind: expected 'pdp', 'nat' or 'natvar', found {kind!r}")
 
 
-def closed_loop(model, duration, *, controller="pdp", meshcat=None, accuracy=1e-4, omega=1.0, x0=X0):
+def closed_loop(model, duration, *, controller="pdp", meshcat=None, accuracy=1e-4, omega=1.0, x0=X0,
+                gain_update_period=GAIN_UPDATE_PERIOD):
     """Simulate the ``controller`` loop (:func:`make_controller`) with ``model`` on the true plant.
 
     The state is logged at every integrator step (so logging forces no extra step boundaries);
@@ -159,7 +163,7 @@ def closed_loop(model, duration, *, controller="pdp", meshcat=None, accuracy=1e-
     builder = DiagramBuilder()
     plant = make_two_link_plant(builder=builder) if meshcat is not None else \
         builder.AddSystem(make_two_link_plant())
-    ctrl = builder.AddSystem(make_controller(controller, model))
+    ctrl = builder.AddSystem(make_controller(controller, model, gain_update_period))
     ref = builder.AddSystem(_sine_reference_system(omega))
     builder.Connect(plant.get_state_output_port(), ctrl.GetInputPort("state"))
     builder.Connect(ref.GetOutputPort("desired_state"), ctrl.GetInputPort("desired_state"))
@@ -519,6 +523,10 @@ def report(results):
         figures[f"realtime_factor_{key}"] = duration / runs[key]["wall"]
     figures["realtime_factor_cpu_natvar_lgp"] = duration / max(runs["natvar_lgp"]["cpu"], 1e-9)
     figures["lgp_loop_us_per_derivative"] = 1e6 * lgp_run["wall"] / lgp_run["derivative_evaluations"]
+    for key, run in runs.items():  # where a loop's time goes: how many law evaluations, at what CPU cost
+        figures[f"steps_{key}"] = run["steps"]
+        figures[f"derivative_evaluations_{key}"] = run["derivative_evaluations"]
+        figures[f"us_per_derivative_cpu_{key}"] = 1e6 * run["cpu"] / max(run["derivative_evaluations"], 1)
     figures["err_ratio_lgp_over_parametric"] = metrics["lgp"]["err_l2"] / metrics["parametric"]["err_l2"]
     figures["meshcat"] = bool(results["meshcat"])
     figures["nonfinite_inputs"] = sum(run["nonfinite"] for run in runs.values())
