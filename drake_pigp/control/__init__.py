@@ -9,6 +9,12 @@
   :class:`SparseQP`, :class:`CondensedQP` (per decoupled block, unconstrained minimiser first),
   :class:`RealTimeIteration`, :class:`FullNLP`; and the published PINC-MPC baseline
   :class:`RmspropShooting` (gradient descent through the model, inputs clipped).
+* :class:`ModelDynamics` (:mod:`.model_dynamics`) -- any model of the project's protocol
+  (L-GP, its compiled evaluator, ``MultibodyModel``, ...) as the discrete prediction model: its
+  forward dynamics by RK4 (or semi-implicit Euler) over the period, Jacobians from the model.
+* :class:`CautiousRealTimeIteration` (:mod:`.cautious`) -- RTI with the state box tightened by
+  the model's torque covariance propagated along the horizon; the margins are
+  :mod:`.tightening`'s (Hewing, Kabzan and Zeilinger 2019).
 * :func:`choose_strategy` -- the automatic choice.
 
 ``drake_pigp.systems.ModelPredictiveController`` wraps an OCP and a strategy as a periodic
@@ -20,6 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .cautious import CautiousRealTimeIteration
 from .condensed_qp import CondensedQP
 from .nlp import FullNLP
 from .gradient_descent import RmspropShooting
@@ -30,15 +37,17 @@ from .dynamics import (
     discretize,
     discretize_dynamics,
 )
+from .model_dynamics import ModelDynamics
+from . import tightening
 from .ocp import Box, Ellipsoid, OptimalControlProblem, OutputMap
 from .rti import RealTimeIteration
 from .sparse_qp import SparseQP
 from .strategy import DEFAULT_SOLVER_OPTIONS, OcpSolution, Strategy
 
-__all__ = ["Box", "CondensedQP", "DEFAULT_SOLVER_OPTIONS", "Ellipsoid", "FullNLP",
-           "LinearDynamics", "NonlinearDynamics", "OcpSolution", "OptimalControlProblem",
+__all__ = ["Box", "CautiousRealTimeIteration", "CondensedQP", "DEFAULT_SOLVER_OPTIONS", "Ellipsoid", "FullNLP",
+           "LinearDynamics", "ModelDynamics", "NonlinearDynamics", "OcpSolution", "OptimalControlProblem",
            "OutputMap", "RealTimeIteration", "RmspropShooting", "SparseQP", "Strategy", "as_dynamics",
-           "choose_strategy", "discretize", "discretize_dynamics"]
+           "choose_strategy", "discretize", "discretize_dynamics", "tightening"]
 
 
 def choose_strategy(ocp, method="auto", formulation="auto", solver=None, solver_options=None, *,

@@ -19,6 +19,7 @@ class SparseProgram:
     """The OCP as one ``MathematicalProgram``; the per-step updates are its methods.
 
     Bindings kept for in-place updates: ``initial_state`` (``x_0 = x0`` as equal bounds),
+    ``state_bounds`` (the state box on ``x_1..x_N``, or ``None``),
     ``dynamics_rows`` (per stage ``[A_i B_i -I][x_i; u_i; x_{i+1}] = -c_i``; absent for the NLP),
     ``output_rows`` (per stage ``H_i x_i`` in ``Y``), ``state_costs`` (per stage, the fixed
     Hessian ``C'QC``, or the linearised output cost of RTI) and ``linear_cost`` (the references,
@@ -43,9 +44,11 @@ class SparseProgram:
             for i in range(N):
                 self.dynamics_rows.append(prog.AddLinearEqualityConstraint(
                     np.hstack([A0, B0, -np.eye(nx)]), -c0, np.concatenate([X[i], U[i], X[i + 1]])))
+        # the state box on x_1..x_N (its bounds are reset per step by the cautious RTI)
+        self.state_bounds = None
         if ocp.x_bounds.is_bounded:
-            prog.AddBoundingBoxConstraint(np.tile(ocp.x_bounds.lower, N),
-                                          np.tile(ocp.x_bounds.upper, N), np.concatenate(X[1:]))
+            self.state_bounds = prog.AddBoundingBoxConstraint(
+                np.tile(ocp.x_bounds.lower, N), np.tile(ocp.x_bounds.upper, N), np.concatenate(X[1:]))
         if ocp.u_bounds.is_bounded:
             prog.AddBoundingBoxConstraint(np.tile(ocp.u_bounds.lower, N),
                                           np.tile(ocp.u_bounds.upper, N), self.u_all)
@@ -110,7 +113,8 @@ class SparseProgram:
 
     def linearize_at(self, Xg, Ug, reference):
         """RTI: dynamics rows (and, for a nonlinear output map, output costs and rows) replaced by
-        their first-order models about the guess ``(Xg, Ug)``."""
+        their first-order models about the guess ``(Xg, Ug)``; returns the dynamics' ``(A_i, B_i,
+        f(x̄_i, ū_i))``."""
         ocp = self.ocp
         nx, N = ocp.num_states, ocp.horizon
         A, B, fbar = ocp.dynamics.linearize(Xg[:-1], Ug)
@@ -131,6 +135,7 @@ class SparseProgram:
                     off = hbar[i] - Hs[i] @ Xg[i]
                     self.output_rows[i - 1].evaluator().UpdateCoefficients(Hs[i], y_lo - off,
                                                                            y_hi - off)
+        return A, B, fbar
 
     def initial_guess(self, Xg, Ug):
         initial = np.zeros(self.prog.num_vars())

@@ -1,0 +1,92 @@
+"""Cautious MPC (Hewing, Kabzan and Zeilinger 2019): RTI with the state box tightened by the
+learned model's propagated uncertainty.
+
+Each step linearises the prediction model about the guess (the previous plan shifted, as in
+:class:`~drake_pigp.control.RealTimeIteration`), takes the model's torque covariance
+``Σ_τ,k = Σ_τ(x̄_k, ū_k)`` (an L-GP's posterior covariance of the torque at
+``(q̄_k, v̄_k, a(q̄_k, v̄_k, ū_k))``; :meth:`~drake_pigp.control.ModelDynamics.torque_covariance`),
+maps it to the additive state disturbance of the discrete step through the step's Jacobian with
+respect to the torque,
+
+    Σ_w,k = B_k Σ_τ,k B_kᵀ,   B_k = ∂Φ_h/∂τ (x̄_k, ū_k)
+
+(a torque error ``δτ`` held over the period enters the discrete map exactly as an input change
+``δu`` does, so this is the first-order effect of the model's torque error over the period,
+the integrator's own chain rule included), propagates ``Σ_{k+1} = A_k Σ_k A_kᵀ + Σ_w,k`` from
+``Σ_0 = 0`` and tightens each state-box row at stage ``k = 1..N`` by
+``Φ⁻¹(level) sqrt(Σ_k[j, j])`` (:func:`~drake_pigp.control.tightening.tighten_box`), set in
+place on the program's state box (``set_bounds``). The QP is then RTI's. The covariance is
+evaluated about the guess, not optimised over (the paper's "cautious" constraints with the
+variance of the previous plan; an uncertainty cost is not included).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .rti import RealTimeIteration
+from .strategy import failure_code, iterations_of
+from .tightening import _level, propagate_covariance, tighten_box
+
+__all__ = ["CautiousRealTimeIteration"]
+
+
+class CautiousRealTimeIteration(RealTimeIteration):
+    """RTI on the OCP with its state box tightened per stage at ``level`` (module docstring).
+
+    Args:
+        ocp: an :class:`~drake_pigp.control.OptimalControlProblem` whose dynamics have
+            ``torque_covariance(X, U)`` (a :class:`~drake_pigp.control.ModelDynamics`) and
+            whose ``x_bounds`` is bounded.
+        level: one-sided per-row satisfaction probability in (0, 1).
+        solver, solver_options, initial_iterations: :class:`RealTimeIteration`'s.
+
+    After each solve, ``last_state_std`` is not kept (strategies keep nothing between steps);
+    :meth:`tightened_bounds` gives the bounds for any plan.
+    """
+
+    def __init__(self, ocp, level=0.95, solver=None, solver_options=None, initial_iterations=10):
+        super().__init__(ocp, solver, solver_options, initial_iterations=initial_iterations)
+        if not callable(getattr(ocp.dynamics, "torque_covariance", None)):
+            raise TypeError("ocp: expected dynamics with torque_covariance(X, U) (a ModelDynamics), found "
+                            f"{type(ocp.dynamics).__name__}")
+        if not ocp.x_bounds.is_bounded:
+            raise ValueError("ocp: the cautious MPC tightens x_bounds; expected a bounded state box, found none")
+        self.level = _level(level)
+
+    def state_covariances(self, Xg, Ug, A=None, B=None):
+        """``Σ_0..Σ_N`` (N+1, nx, nx) along the plan ``(Xg, Ug)`` (``A``, ``B`` its Jacobians,
+        computed when not given)."""
+        dyn = self.ocp.dynamics
+        if A is None or B is None:
+            A, B, _ = dyn.linearize(Xg[:-1], Ug)
+        S_tau = dyn.torque_covariance(Xg[:-1], Ug)
+        W = np.einsum("kij,kjl,kml->kim", B, S_tau, B)
+        return propagate_covariance(A, W)
+
+    def tightened_bounds(self, Xg, Ug, A=None, B=None):
+        """``(lower, upper)`` (N, nx) of the state box on ``x_1..x_N`` for the plan ``(Xg, Ug)``."""
+        S = self.state_covariances(Xg, Ug, A, B)
+        return tighten_box(self.ocp.x_bounds.lower, self.ocp.x_bounds.upper, S[1:], self.level)
+
+    def _solve(self, x0, reference, input_reference, guess):
+        program = self.program
+        if guess is None:
+            guess = self.cold_start(x0)
+            iterations = self.initial_iterations
+        else:
+            iterations = 1
+        program.set_initial_state(x0)
+        program.set_references(reference, input_reference)
+        total_iterations = 0
+        for k in range(iterations):
+            A, B, _ = program.linearize_at(*guess, reference)
+            lo, hi = self.tightened_bounds(*guess, A, B)
+            program.state_bounds.evaluator().set_bounds(lo.ravel(), hi.ravel())
+            result = self._solver.Solve(program.prog, None, self._options)
+            total_iterations += iterations_of(result)
+            X, U = program.plan(result)
+            if not result.is_success():
+                return failure_code(result), X, U, total_iterations, k + 1, None
+            guess = (X, U)
+        return 0, X, U, total_iterations, iterations, None

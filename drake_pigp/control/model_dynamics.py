@@ -1,0 +1,221 @@
+"""A model of the project's protocol as the MPC's discrete prediction model.
+
+Seed ``000_c2f4b77adebde257.txt`` is titled "Integrating Physics in Learning for Model Based
+Control": the learned model predicts. Any model of the protocol (``LagrangianGP``, its compiled
+evaluator, ``MultibodyModel``, ``ModelWithFriction``, ...) gives the forward dynamics
+
+    vdot = a(q, v, tau) = M̂(q)⁻¹ (tau - Ĉ(q, v) v - ĝ(q) - τ̂_f(q, v)),
+
+with state ``x = [q; v]`` and input ``u = tau``; :class:`ModelDynamics` discretises it over the
+period ``h`` with a zero-order hold on ``tau``:
+
+* ``"rk4"`` (default): classical Runge-Kutta 4 with ``substeps`` steps of ``h / substeps``;
+* ``"semi_implicit"``: semi-implicit (symplectic) Euler per substep,
+  ``v⁺ = v + dt a(q, v, tau)``, ``q⁺ = q + dt v⁺`` -- one model evaluation per substep.
+
+Jacobians for RTI's linearisation are exact (no finite differences), from the model:
+
+* ``forward_dynamics_jacobian(q, v, tau) -> (∂a/∂q, ∂a/∂v, ∂a/∂tau)`` where the model has it
+  (``MultibodyModel``: Drake AutoDiffXd);
+* else from ``inverse_dynamics_jacobian(q, v, vdot) -> (∂τ/∂q, ∂τ/∂v)`` and ``M̂`` by the implicit
+  function theorem: ``τ(q, v, a(q, v, tau)) = tau`` gives
+  ``∂a/∂q = -M̂⁻¹ ∂τ/∂q``, ``∂a/∂v = -M̂⁻¹ ∂τ/∂v`` (at ``vdot = a``), ``∂a/∂tau = M̂⁻¹``
+  (``LagrangianGP``: ``jax.jacfwd`` of its closed-form posterior means; a compiled evaluator
+  without Jacobians takes them from the ``LagrangianGP`` of its posterior);
+* a :class:`~drake_pigp.plants.friction.ModelWithFriction` adds the friction law's closed-form
+  derivative to ``∂a/∂v``.
+
+The discrete Jacobians chain those through the integrator's stages (the exact derivative of the
+discrete map). :meth:`ModelDynamics.torque_covariance` is the model's torque covariance
+``Σ_τ(q, v, a(q, v, tau))`` at stage points (zeros for a model without ``torque_variance``):
+what the cautious MPC (:mod:`.cautious`) propagates.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .dynamics import NonlinearDynamics
+
+__all__ = ["ModelDynamics", "INTEGRATORS"]
+
+INTEGRATORS = ("rk4", "semi_implicit")
+
+
+def _friction_derivative(friction, v):
+    """``d tau_fc / dv`` (per joint) of ``StribeckCoulombFriction``'s law
+    ``(F_c + (F_s - F_c) e^{-(v/v_s)²}) tanh(v/ε)``, in closed form."""
+    Fc, Fs, vs, eps = friction.coulomb, friction.stribeck, friction.stribeck_velocity, friction.width
+    e = np.exp(-(v / vs) ** 2)
+    level = Fc + (Fs - Fc) * e
+    th = np.tanh(v / eps)
+    return level * (1.0 - th ** 2) / eps + (Fs - Fc) * e * (-2.0 * v / vs ** 2) * th
+
+
+class _AccelerationJacobian:
+    """``(a, ∂a/∂q, ∂a/∂v, ∂a/∂tau)`` of a protocol model at one state (module docstring)."""
+
+    def __init__(self, model, jacobian_model=None):
+        from drake_pigp.plants.friction import ModelWithFriction
+
+        self.friction = None
+        inner = model
+        if isinstance(model, ModelWithFriction):
+            self.friction, inner = model.friction, model.model
+            if not hasattr(self.friction, "stribeck_velocity"):
+                raise TypeError("model: a ModelWithFriction's Jacobian needs a StribeckCoulombFriction, "
+                                f"found {type(self.friction).__name__}")
+        self.model = inner
+        source = inner if jacobian_model is None else jacobian_model
+        if not (callable(getattr(source, "forward_dynamics_jacobian", None))
+                or callable(getattr(source, "inverse_dynamics_jacobian", None))):
+            posterior = getattr(source, "posterior", None)
+            if posterior is None:
+                raise TypeError(f"model: expected forward_dynamics_jacobian or inverse_dynamics_jacobian "
+                                f"(or jacobian_model=...), found neither on {type(source).__name__}")
+            from drake_pigp.models import LagrangianGP
+
+            source = LagrangianGP(posterior)  # the compiled evaluator's JAX model
+        self.source = source
+        self.forward = callable(getattr(source, "forward_dynamics_jacobian", None))
+
+    def __call__(self, q, v, tau):
+        tau_eff = tau if self.friction is None else tau - self.friction.torque(v)
+        a = np.asarray(self.model.forward_dynamics(q, v, tau_eff), dtype=float)
+        if self.forward:
+            Aq, Av, Atau = (np.asarray(J, dtype=float) for J in self.source.forward_dynamics_jacobian(q, v, tau_eff))
+        else:
+            Minv = np.linalg.inv(np.asarray(self.model.mass_matrix(q), dtype=float))
+            Jq, Jv = self.source.inverse_dynamics_jacobian(q, v, a)
+            Aq, Av, Atau = -Minv @ np.asarray(Jq), -Minv @ np.asarray(Jv), Minv
+        if self.friction is not None:
+            Av = Av - Atau * _friction_derivative(self.friction, v)[None, :]
+        return a, Aq, Av, Atau
+
+
+class ModelDynamics(NonlinearDynamics):
+    """``x_{k+1} = Φ_h(x_k, tau_k)`` of a protocol model's forward dynamics (module docstring).
+
+    Args:
+        model: a model of the protocol with ``num_dof``, ``forward_dynamics(q, v, tau)``,
+            ``mass_matrix(q)`` and a Jacobian (module docstring).
+        period: ``h`` (s), the MPC's period.
+        integrator: ``"rk4"`` or ``"semi_implicit"``.
+        substeps: integrator steps per period (>= 1).
+        jacobian_model: where the Jacobians come from (default: ``model``).
+
+    A :class:`~drake_pigp.control.NonlinearDynamics` (``step``, ``linearize`` batched over the
+    stages, ``affine = None``): plugs into :class:`~drake_pigp.control.OptimalControlProblem`
+    and :class:`~drake_pigp.control.RealTimeIteration` as it stands.
+    """
+
+    def __init__(self, model, period, *, integrator="rk4", substeps=1, jacobian_model=None):
+        n = getattr(model, "num_dof", None)
+        if not isinstance(n, (int, np.integer)) or n < 1:
+            raise TypeError(f"model: expected a protocol model with num_dof >= 1, found {type(model).__name__}")
+        if not callable(getattr(model, "forward_dynamics", None)):
+            raise TypeError(f"model: expected forward_dynamics(q, v, tau), found none on {type(model).__name__}")
+        if not (np.isfinite(period) and period > 0):
+            raise ValueError(f"period: expected a finite number > 0, found {period}")
+        if integrator not in INTEGRATORS:
+            raise ValueError(f"integrator: expected one of {INTEGRATORS}, found {integrator!r}")
+        if isinstance(substeps, bool) or int(substeps) != substeps or substeps < 1:
+            raise ValueError(f"substeps: expected an integer >= 1, found {substeps!r}")
+        self.model, self.period, self.integrator, self.substeps = model, float(period), integrator, int(substeps)
+        self.jacobian_model = jacobian_model
+        self.num_dof = int(n)
+        self._acc = _AccelerationJacobian(model, jacobian_model)
+        self._has_covariance = callable(getattr(model, "torque_variance", None))
+        super().__init__(self._step_numpy, 2 * self.num_dof, self.num_dof, jacobian=self._jacobian)
+
+    # ------------------------------------------------------------------ continuous time
+    def _vector_field(self, x, u):
+        n = self.num_dof
+        a = np.asarray(self.model.forward_dynamics(x[:n], x[n:], u), dtype=float)
+        return np.concatenate([x[n:], a])
+
+    def _vector_field_jacobian(self, x, u):
+        n = self.num_dof
+        a, Aq, Av, Atau = self._acc(x[:n], x[n:], u)
+        Jx = np.zeros((2 * n, 2 * n))
+        Jx[:n, n:] = np.eye(n)
+        Jx[n:, :n], Jx[n:, n:] = Aq, Av
+        Ju = np.zeros((2 * n, n))
+        Ju[n:] = Atau
+        return np.concatenate([x[n:], a]), Jx, Ju
+
+    # ------------------------------------------------------------------ the discrete map
+    def _step_numpy(self, x, u):
+        x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
+        n, dt = self.num_dof, self.period / self.substeps
+        for _ in range(self.substeps):
+            if self.integrator == "rk4":
+                k1 = self._vector_field(x, u)
+                k2 = self._vector_field(x + 0.5 * dt * k1, u)
+                k3 = self._vector_field(x + 0.5 * dt * k2, u)
+                k4 = self._vector_field(x + dt * k3, u)
+                x = x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            else:
+                v_next = x[n:] + dt * self._vector_field(x, u)[n:]
+                x = np.concatenate([x[:n] + dt * v_next, v_next])
+        return x
+
+    def _step_and_jacobian(self, x, u):
+        """``(Φ(x, u), ∂Φ/∂x, ∂Φ/∂u)``: the stages' Jacobians chained (exact for the discrete map)."""
+        x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
+        n, nx, dt = self.num_dof, 2 * self.num_dof, self.period / self.substeps
+        I = np.eye(nx)
+        Phi_x, Phi_u = I, np.zeros((nx, n))
+        for _ in range(self.substeps):
+            if self.integrator == "rk4":
+                # k_j and its derivatives w.r.t. (x, u) at the start of the substep
+                k1, J1x, J1u = self._vector_field_jacobian(x, u)
+                k2, J2x, J2u = self._vector_field_jacobian(x + 0.5 * dt * k1, u)
+                d2x, d2u = J2x @ (I + 0.5 * dt * J1x), J2x @ (0.5 * dt * J1u) + J2u
+                k3, J3x, J3u = self._vector_field_jacobian(x + 0.5 * dt * k2, u)
+                d3x, d3u = J3x @ (I + 0.5 * dt * d2x), J3x @ (0.5 * dt * d2u) + J3u
+                k4, J4x, J4u = self._vector_field_jacobian(x + dt * k3, u)
+                d4x, d4u = J4x @ (I + dt * d3x), J4x @ (dt * d3u) + J4u
+                x = x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+                Sx = I + dt / 6.0 * (J1x + 2.0 * d2x + 2.0 * d3x + d4x)
+                Su = dt / 6.0 * (J1u + 2.0 * d2u + 2.0 * d3u + d4u)
+            else:
+                f, Jx, Ju = self._vector_field_jacobian(x, u)
+                v_next = x[n:] + dt * f[n:]
+                dv_x = I[n:] + dt * Jx[n:]
+                dv_u = dt * Ju[n:]
+                x = np.concatenate([x[:n] + dt * v_next, v_next])
+                Sx = np.vstack([I[:n] + dt * dv_x, dv_x])
+                Su = np.vstack([dt * dv_u, dv_u])
+            Phi_x, Phi_u = Sx @ Phi_x, Sx @ Phi_u + Su
+        return x, Phi_x, Phi_u
+
+    def _jacobian(self, x, u):
+        _, A, B = self._step_and_jacobian(x, u)
+        return A, B
+
+    def linearize(self, X, U):
+        """``(A_i, B_i, Φ(x_i, u_i))`` at the rows of ``X (n, nx)``, ``U (n, nu)``, one pass per stage."""
+        out = [self._step_and_jacobian(x, u) for x, u in zip(np.asarray(X, float), np.asarray(U, float))]
+        return (np.array([o[1] for o in out]), np.array([o[2] for o in out]), np.array([o[0] for o in out]))
+
+    # ------------------------------------------------------------------ uncertainty
+    @property
+    def has_covariance(self):
+        """Whether the model reports a torque covariance (``torque_variance``)."""
+        return self._has_covariance
+
+    def torque_covariance(self, X, U):
+        """``Σ_τ`` (n, nu, nu) at the stage points: the model's ``torque_variance(q, v, vdot)``
+        with ``vdot = a(q, v, tau)`` at the start of the stage (zeros without one)."""
+        X, U = np.atleast_2d(np.asarray(X, float)), np.atleast_2d(np.asarray(U, float))
+        n = self.num_dof
+        if not self._has_covariance:
+            return np.zeros((len(X), n, n))
+        q, v = X[:, :n], X[:, n:]
+        a = np.array([self.model.forward_dynamics(qi, vi, ui) for qi, vi, ui in zip(q, v, U)])
+        return np.asarray(self.model.torque_variance(q, v, a), dtype=float).reshape(len(X), n, n)
+
+    def __repr__(self):
+        return (f"ModelDynamics({type(self.model).__name__}, period={self.period:g}, "
+                f"integrator={self.integrator!r}, substeps={self.substeps})")

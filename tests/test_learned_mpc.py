@@ -1,0 +1,268 @@
+"""Learned prediction models in the MPC (``ModelDynamics``) and the cautious MPC
+(``CautiousRealTimeIteration``, ``drake_pigp.control.tightening``): issue 15, items 1-2."""
+
+import numpy as np
+import pytest
+import scipy.stats
+
+from drake_pigp.control import (
+    CautiousRealTimeIteration, ModelDynamics, OptimalControlProblem, RealTimeIteration, discretize_dynamics,
+)
+from drake_pigp.control.tightening import propagate_covariance, tighten_box, tightening_margin
+from drake_pigp.plants import MultibodyModel, StribeckCoulombFriction, make_two_link_plant
+
+PERIOD = 0.1
+HORIZON = 8
+Q_LIMIT = 0.5  # upper limit on q1 (rad); the reference asks for more
+X_BOUNDS = (np.array([-np.inf, -np.inf, -np.inf, -np.inf]), np.array([Q_LIMIT, np.inf, np.inf, np.inf]))
+U_BOUNDS = (-30.0 * np.ones(2), 30.0 * np.ones(2))
+WEIGHTS = dict(Q=np.diag([100.0, 100.0, 1.0, 1.0]), R=1e-3 * np.eye(2))
+
+
+@pytest.fixture(scope="module")
+def exact_model():
+    return MultibodyModel(make_two_link_plant())
+
+
+class _ConstantCovariance:
+    """A protocol model double: ``MultibodyModel``'s dynamics with the torque covariance
+    ``Σ_τ(q, v, vdot) = diag(s²) (1 + |v|²)`` (state dependent, known in closed form)."""
+
+    def __init__(self, model, std):
+        self.model, self.std, self.num_dof = model, np.asarray(std, float), model.num_dof
+
+    def forward_dynamics(self, q, v, tau):
+        return self.model.forward_dynamics(q, v, tau)
+
+    def forward_dynamics_jacobian(self, q, v, tau):
+        return self.model.forward_dynamics_jacobian(q, v, tau)
+
+    def mass_matrix(self, q):
+        return self.model.mass_matrix(q)
+
+    def torque_variance(self, q, v, vdot):
+        v = np.atleast_2d(v)
+        return np.einsum("b,ij->bij", 1.0 + np.sum(v * v, axis=1), np.diag(self.std ** 2))
+
+
+class _InverseOnly:
+    """``MultibodyModel`` without ``forward_dynamics_jacobian``: Jacobians through the implicit
+    function theorem from ``inverse_dynamics_jacobian`` (the L-GP's path)."""
+
+    def __init__(self, model):
+        self.model, self.num_dof = model, model.num_dof
+
+    def forward_dynamics(self, q, v, tau):
+        return self.model.forward_dynamics(q, v, tau)
+
+    def mass_matrix(self, q):
+        return self.model.mass_matrix(q)
+
+    def inverse_dynamics_jacobian(self, q, v, vdot):
+        return self.model.inverse_dynamics_jacobian(q, v, vdot)
+
+
+def _closed_loop(controller, x0, duration, reference):
+    """Controller on the true two-link plant (Drake, continuous); the logged inputs and states."""
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput
+
+    builder = DiagramBuilder()
+    plant = builder.AddSystem(make_two_link_plant())
+    mpc = builder.AddSystem(controller)
+    ref = builder.AddSystem(ConstantVectorSource(np.tile(reference, HORIZON + 1)))
+    builder.Connect(plant.get_state_output_port(), mpc.get_state_input_port())
+    builder.Connect(ref.get_output_port(), mpc.get_reference_input_port())
+    builder.Connect(mpc.GetOutputPort("u"), plant.get_actuation_input_port())
+    u_log = LogVectorOutput(mpc.GetOutputPort("u"), builder, PERIOD)
+    s_log = LogVectorOutput(mpc.GetOutputPort("status"), builder, PERIOD)
+    diagram = builder.Build()
+    sim = Simulator(diagram)
+    ctx = sim.get_mutable_context()
+    plant.SetPositionsAndVelocities(plant.GetMyMutableContextFromRoot(ctx), x0)
+    sim.AdvanceTo(duration)
+    return u_log.FindLog(ctx).data().T, s_log.FindLog(ctx).data().T
+
+
+def _inputs_of(dynamics, x0=np.array([0.2, 0.1, 0.0, 0.0]), reference=np.array([0.8, -0.3, 0.0, 0.0]),
+               duration=1.0):
+    from drake_pigp.systems import ModelPredictiveController
+
+    ocp = OptimalControlProblem(dynamics, HORIZON, PERIOD, **WEIGHTS, x_bounds=X_BOUNDS, u_bounds=U_BOUNDS)
+    inputs, status = _closed_loop(ModelPredictiveController(ocp, RealTimeIteration(ocp)), x0, duration, reference)
+    assert np.all(status[1:, 0] == 0.0), status[:, 0]  # every step solved
+    assert len(inputs) >= 6 and np.abs(inputs).max() > 1.0  # the loop acts
+    return inputs
+
+
+@pytest.mark.slow  # JAX compiles jacfwd through the closed form's RK4 (~40 s on the shared machine)
+def test_learned_model_mpc_with_the_exact_model_equals_the_exact_model_mpc(exact_model):
+    """ModelDynamics(MultibodyModel) against the closed-form JAX two-link stepped by the same RK4
+    (jax.jacfwd Jacobians): the same RTI gives the same inputs on the true plant, the state box
+    active, to 1e-8."""
+    from drake_pigp.models.pinc import TwoLinkArm
+
+    substeps = 2
+    arm = TwoLinkArm.create(input_matrix=((1.0, 0.0), (0.0, 1.0)))
+    exact = _inputs_of(discretize_dynamics(arm.vector_field, 4, 2, PERIOD, substeps))
+    learned = _inputs_of(ModelDynamics(exact_model, PERIOD, integrator="rk4", substeps=substeps))
+    np.testing.assert_allclose(learned, exact, rtol=0, atol=1e-8)
+
+
+def test_learned_model_path_with_the_exact_model_equals_the_exact_model_mpc(exact_model):
+    """The fast twin: the exact MultibodyModel through the L-GP's path (forward dynamics and the
+    implicit-function Jacobian from inverse_dynamics_jacobian and M) against the exact-model MPC
+    (Drake's AutoDiffXd forward-dynamics Jacobian): the same inputs on the true plant to 1e-8."""
+    exact = _inputs_of(ModelDynamics(exact_model, PERIOD, integrator="rk4"), duration=0.6)
+    learned = _inputs_of(ModelDynamics(_InverseOnly(exact_model), PERIOD, integrator="rk4"), duration=0.6)
+    np.testing.assert_allclose(learned, exact, rtol=0, atol=1e-8)
+
+
+@pytest.mark.parametrize("integrator", ["rk4", "semi_implicit"])
+def test_model_dynamics_jacobians_match_finite_differences(exact_model, integrator):
+    """The chained stage Jacobians (both sources: forward_dynamics_jacobian, and the implicit
+    function theorem from inverse_dynamics_jacobian; with a Stribeck friction law) against
+    central differences of the discrete map."""
+    friction = StribeckCoulombFriction(0.5, 0.3, stribeck=0.8, stribeck_velocity=0.4)
+    x, u = np.array([0.3, -0.7, 0.4, -0.2]), np.array([3.0, -1.0])
+    for model in (exact_model, _InverseOnly(exact_model), friction.wrap(exact_model)):
+        dyn = ModelDynamics(model, PERIOD, integrator=integrator, substeps=3)
+        A, B, f = (a[0] for a in dyn.linearize(x[None], u[None]))
+        np.testing.assert_allclose(f, dyn.step(x, u), rtol=0, atol=1e-14)
+        eps = 1e-6
+        A_fd = np.array([(dyn.step(x + eps * e, u) - dyn.step(x - eps * e, u)) / (2 * eps) for e in np.eye(4)]).T
+        B_fd = np.array([(dyn.step(x, u + eps * e) - dyn.step(x, u - eps * e)) / (2 * eps) for e in np.eye(2)]).T
+        np.testing.assert_allclose(A, A_fd, rtol=0, atol=1e-7)
+        np.testing.assert_allclose(B, B_fd, rtol=0, atol=1e-7)
+
+
+def test_model_dynamics_rk4_converges_to_the_plant(exact_model):
+    """RK4 over the period against Drake's error-controlled integration of the plant: 4th order
+    (halving the substep divides the error by about 16)."""
+    from pydrake.systems.analysis import Simulator
+
+    plant = make_two_link_plant()
+    ctx = plant.CreateDefaultContext()
+    x, u = np.array([0.3, -0.7, 0.4, -0.2]), np.array([3.0, -1.0])
+    plant.get_actuation_input_port().FixValue(ctx, u)
+    plant.SetPositionsAndVelocities(ctx, x)
+    sim = Simulator(plant, ctx)
+    sim.get_mutable_integrator().set_target_accuracy(1e-12)
+    sim.AdvanceTo(PERIOD)
+    truth = plant.GetPositionsAndVelocities(ctx)
+    errs = [np.abs(ModelDynamics(exact_model, PERIOD, substeps=s).step(x, u) - truth).max() for s in (2, 4)]
+    assert errs[0] < 3e-5, errs
+    assert 8.0 < errs[0] / errs[1] < 24.0, errs
+
+
+def test_tightening_margin_formula_and_propagation():
+    """Φ⁻¹(level) sqrt(aᵀΣa) per row; Σ_{k+1} = A Σ_k Aᵀ + W; box rows on the diagonal; crossed
+    margins meet at the middle; bad input raises."""
+    rng = np.random.default_rng(0)
+    L = rng.normal(size=(3, 3))
+    S = L @ L.T
+    rows = rng.normal(size=(2, 3))
+    expected = scipy.stats.norm.ppf(0.9) * np.sqrt(np.einsum("mi,ij,mj->m", rows, S, rows))
+    np.testing.assert_allclose(tightening_margin(S, rows, 0.9), expected, rtol=1e-13)
+    np.testing.assert_allclose(tightening_margin(S, None, 0.9), scipy.stats.norm.ppf(0.9) * np.sqrt(np.diag(S)),
+                               rtol=1e-13)
+    A = rng.normal(size=(4, 3, 3)) * 0.5
+    W = np.stack([S * (k + 1) for k in range(4)])
+    P = propagate_covariance(A, W)
+    ref = np.zeros((3, 3))
+    for k in range(4):
+        ref = A[k] @ ref @ A[k].T + W[k]
+        np.testing.assert_allclose(P[k + 1], ref, rtol=1e-12)
+    small = 1e-3 * P[1:2]
+    lo, hi = tighten_box([-1.0, -np.inf, 0.0], [1.0, 2.0, 0.1], small, 0.95)
+    m = tightening_margin(small[0], None, 0.95)
+    assert m[2] > 0.05  # the third row's margins cross
+    assert lo[0, 0] == pytest.approx(-1.0 + m[0]) and hi[0, 1] == pytest.approx(2.0 - m[1])
+    assert lo[0, 1] == -np.inf
+    assert lo[0, 2] == hi[0, 2] == pytest.approx(0.05)  # crossed: the midpoint
+    with pytest.raises(ValueError, match="level"):
+        tightening_margin(S, rows, 1.0)
+    with pytest.raises(ValueError, match="rows"):
+        tightening_margin(S, np.ones((2, 4)))
+
+
+LEVEL = 0.9
+
+
+@pytest.fixture(scope="module")
+def cautious_plan(exact_model):
+    """The cautious RTI's converged plan against the q1 limit, its Jacobians and Σ_τ."""
+    model = _ConstantCovariance(exact_model, [0.8, 0.5])
+    dyn = ModelDynamics(model, PERIOD, integrator="rk4")
+    ocp = OptimalControlProblem(dyn, HORIZON, PERIOD, **WEIGHTS, x_bounds=X_BOUNDS, u_bounds=U_BOUNDS)
+    strategy = CautiousRealTimeIteration(ocp, LEVEL, initial_iterations=15)
+    x0 = np.array([0.2, 0.1, 0.0, 0.0])
+    sol = strategy.solve(x0, np.tile([0.8, -0.3, 0.0, 0.0], (HORIZON + 1, 1)))
+    assert sol.success
+    A, B, _ = dyn.linearize(sol.states[:-1], sol.inputs)
+    return strategy, sol, A, B, dyn.torque_covariance(sol.states[:-1], sol.inputs)
+
+
+def test_cautious_plan_meets_its_tightened_box(cautious_plan):
+    """The plan keeps q1 below the limit minus Φ⁻¹(level) σ_k at every stage (the margins of its own
+    converged linearisation), touches it, and is more cautious than the plain limit."""
+    strategy, sol, A, B, S_tau = cautious_plan
+    lo, hi = strategy.tightened_bounds(sol.states, sol.inputs, A, B)
+    assert np.all(sol.states[1:, 0] <= hi[:, 0] + 1e-5), sol.states[1:, 0] - hi[:, 0]
+    assert np.min(hi[:, 0] - sol.states[1:, 0]) < 1e-4  # the tightened limit is active
+    assert np.all(hi[1:, 0] < Q_LIMIT - 0.01)  # a real margin
+
+
+def test_tightened_constraints_hold_at_the_level_in_monte_carlo(cautious_plan):
+    """Monte-Carlo rollouts of the linearised model about the plan, x_{k+1} = x̄_{k+1} + A_k δx_k +
+    B_k w_k, w_k ~ N(0, Σ_τ,k), 10⁴ samples: at each stage q1 <= limit with empirical probability
+    >= level - 3 binomial std; where the tightened row is active, also <= level + 3 std (the
+    Gaussian margin is exact, not just safe)."""
+    strategy, sol, A, B, S_tau = cautious_plan
+    n_samples = 10_000
+    rng = np.random.default_rng(1)
+    chol = np.linalg.cholesky(S_tau)
+    dx = np.zeros((n_samples, 4))
+    _, hi = strategy.tightened_bounds(sol.states, sol.inputs, A, B)
+    std = 3.0 * np.sqrt(LEVEL * (1.0 - LEVEL) / n_samples)
+    active = 0
+    for k in range(HORIZON):
+        w = rng.standard_normal((n_samples, 2)) @ chol[k].T
+        dx = dx @ A[k].T + w @ B[k].T
+        q1 = sol.states[k + 1, 0] + dx[:, 0]
+        frac = np.mean(q1 <= Q_LIMIT)
+        assert frac >= LEVEL - std, (k, frac)
+        if hi[k, 0] - sol.states[k + 1, 0] < 1e-4:
+            active += 1
+            assert frac <= LEVEL + std, (k, frac)
+    assert active >= 2
+
+
+def test_cautious_strategy_rejects_a_model_without_covariance_or_box(exact_model):
+    linear = (np.eye(4), PERIOD * np.vstack([np.zeros((2, 2)), np.eye(2)]))
+    ocp = OptimalControlProblem(linear, HORIZON, PERIOD, **WEIGHTS, P=np.eye(4), x_bounds=X_BOUNDS)
+    with pytest.raises(TypeError, match="torque_covariance"):
+        CautiousRealTimeIteration(ocp)
+    ocp = OptimalControlProblem(ModelDynamics(exact_model, PERIOD), HORIZON, PERIOD, **WEIGHTS)
+    with pytest.raises(ValueError, match="x_bounds"):
+        CautiousRealTimeIteration(ocp)
+    with pytest.raises(ValueError, match="integrator"):
+        ModelDynamics(exact_model, PERIOD, integrator="euler")
+
+
+def test_cautious_mpc_falls_back_when_the_tightened_problem_is_infeasible(exact_model):
+    """A limit the arm is already moving through with too little torque to stop: the QP is
+    infeasible, the controller applies the safe input and says so on its status port."""
+    from drake_pigp.systems import ModelPredictiveController, MpcStatus
+
+    dyn = ModelDynamics(_ConstantCovariance(exact_model, [0.8, 0.5]), PERIOD)
+    ocp = OptimalControlProblem(dyn, HORIZON, PERIOD, **WEIGHTS, x_bounds=X_BOUNDS, u_bounds=(-0.1, 0.1))
+    mpc = ModelPredictiveController(ocp, CautiousRealTimeIteration(ocp, 0.95))
+    ctx = mpc.CreateDefaultContext()
+    mpc.get_state_input_port().FixValue(ctx, np.array([Q_LIMIT - 0.01, 0.0, 3.0, 0.0]))
+    mpc.get_reference_input_port().FixValue(ctx, np.zeros((HORIZON + 1) * 4))
+    state = mpc.EvalUniquePeriodicDiscreteUpdate(ctx)
+    status = state.get_vector(1).value()
+    assert status[MpcStatus.CODE] != 0.0
+    assert status[MpcStatus.FALLBACK] == MpcStatus.SAFE_INPUT
