@@ -266,3 +266,34 @@ def test_cautious_mpc_falls_back_when_the_tightened_problem_is_infeasible(exact_
     status = state.get_vector(1).value()
     assert status[MpcStatus.CODE] != 0.0
     assert status[MpcStatus.FALLBACK] == MpcStatus.SAFE_INPUT
+
+
+REQUIRED = [f"{kind}_{m}_{arm}" for kind in ("violations", "tracking_rms", "solve_median_ms", "solve_p99_ms")
+            for m in ("nominal", "lgp", "lgp_cautious", "exact") for arm in ("n2", "n7")]
+
+
+def test_learned_mpc_diagram_plumbing_on_a_short_two_link_run():
+    """The diagram's closed loops and report on 0.3 s of the two-link, the exact model standing in
+    for the L-GP (no fit): every method runs on the true plant and gets its figures."""
+    from diagrams import learned_mpc as diagram
+    from drake_pigp.plants import make_two_link_plant
+
+    exact = MultibodyModel(make_two_link_plant())
+    model_set = {"nominal": MultibodyModel(make_two_link_plant(**diagram.N2_PRIOR)), "lgp": exact, "exact": exact}
+    runs = {m: [diagram.closed_loop("n2", m, model_set, 0.3, seed=7)] for m in diagram.METHODS}
+    figures = diagram.report({"n2": {"runs": runs, "fit_s": 0.0, "num_samples": 0}}, 0.3, (7,))
+    for key in REQUIRED:
+        if key.endswith("_n2"):
+            assert figures[key] is not None, key
+    assert all(figures[f"solve_median_ms_{m}_n2"] > 0 for m in diagram.METHODS)
+    assert all(len(runs[m][0]["cpu_s"]) >= 3 for m in diagram.METHODS)
+
+
+@pytest.mark.slow  # two L-GP fits and eight closed loops: about two minutes on the shared machine
+def test_learned_mpc_quick_mode_writes_the_issue_figures(tmp_path):
+    from diagrams import learned_mpc as diagram
+
+    figures = diagram.main(["--quick", "--out", str(tmp_path)])
+    assert (tmp_path / "learned_mpc.json").exists() and (tmp_path / "learned_mpc.png").exists()
+    for key in REQUIRED:
+        assert figures[key] is not None, key

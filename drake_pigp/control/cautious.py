@@ -13,7 +13,7 @@ respect to the torque,
 (a torque error ``δτ`` held over the period enters the discrete map exactly as an input change
 ``δu`` does, so this is the first-order effect of the model's torque error over the period,
 the integrator's own chain rule included), propagates ``Σ_{k+1} = A_k Σ_k A_kᵀ + Σ_w,k`` from
-``Σ_0 = 0`` and tightens each state-box row at stage ``k = 1..N`` by
+``Σ_0`` (zero for an exact measurement, else the measurement's covariance) and tightens each state-box row at stage ``k = 1..N`` by
 ``Φ⁻¹(level) sqrt(Σ_k[j, j])`` (:func:`~drake_pigp.control.tightening.tighten_box`), set in
 place on the program's state box (``set_bounds``). The QP is then RTI's. The covariance is
 evaluated about the guess, not optimised over (the paper's "cautious" constraints with the
@@ -40,13 +40,33 @@ class CautiousRealTimeIteration(RealTimeIteration):
             whose ``x_bounds`` is bounded.
         level: one-sided per-row satisfaction probability in (0, 1).
         solver, solver_options, initial_iterations: :class:`RealTimeIteration`'s.
+        torque_noise_covariance: ``(nu, nu)`` a known input (process) noise covariance added to
+            the model's ``Σ_τ`` at every stage (``None``: none).
+        initial_covariance: ``(nx, nx)`` ``Σ_0``, the measurement's error covariance (``None``:
+            zeros, a noise-free measurement).
 
-    After each solve, ``last_state_std`` is not kept (strategies keep nothing between steps);
-    :meth:`tightened_bounds` gives the bounds for any plan.
+    Nothing is kept between steps (the margins depend on the guess only); :meth:`tightened_bounds`
+    gives the bounds for any plan.
     """
 
-    def __init__(self, ocp, level=0.95, solver=None, solver_options=None, initial_iterations=10):
+    def __init__(self, ocp, level=0.95, solver=None, solver_options=None, initial_iterations=10, *,
+                 torque_noise_covariance=None, initial_covariance=None):
         super().__init__(ocp, solver, solver_options, initial_iterations=initial_iterations)
+        nu = ocp.num_inputs
+        if torque_noise_covariance is None:
+            noise = np.zeros((nu, nu))
+        else:
+            noise = np.asarray(torque_noise_covariance, dtype=float)
+            if noise.shape != (nu, nu) or not np.all(np.isfinite(noise)) or \
+                    np.linalg.eigvalsh(0.5 * (noise + noise.T)).min() < -1e-12:
+                raise ValueError(f"torque_noise_covariance: expected a finite PSD ({nu}, {nu}) matrix, found "
+                                 f"shape {noise.shape}")
+        self.torque_noise_covariance = noise
+        nx = ocp.num_states
+        S0 = np.zeros((nx, nx)) if initial_covariance is None else np.asarray(initial_covariance, dtype=float)
+        if S0.shape != (nx, nx) or not np.all(np.isfinite(S0)) or np.linalg.eigvalsh(0.5 * (S0 + S0.T)).min() < -1e-12:
+            raise ValueError(f"initial_covariance: expected a finite PSD ({nx}, {nx}) matrix, found shape {S0.shape}")
+        self.initial_covariance = S0
         if not callable(getattr(ocp.dynamics, "torque_covariance", None)):
             raise TypeError("ocp: expected dynamics with torque_covariance(X, U) (a ModelDynamics), found "
                             f"{type(ocp.dynamics).__name__}")
@@ -60,9 +80,9 @@ class CautiousRealTimeIteration(RealTimeIteration):
         dyn = self.ocp.dynamics
         if A is None or B is None:
             A, B, _ = dyn.linearize(Xg[:-1], Ug)
-        S_tau = dyn.torque_covariance(Xg[:-1], Ug)
+        S_tau = dyn.torque_covariance(Xg[:-1], Ug) + self.torque_noise_covariance
         W = np.einsum("kij,kjl,kml->kim", B, S_tau, B)
-        return propagate_covariance(A, W)
+        return propagate_covariance(A, W, self.initial_covariance)
 
     def tightened_bounds(self, Xg, Ug, A=None, B=None):
         """``(lower, upper)`` (N, nx) of the state box on ``x_1..x_N`` for the plan ``(Xg, Ug)``."""
