@@ -348,7 +348,7 @@ def plot(results):
         ax.axhline(q_max, color="tab:orange", ls="--", label="limit")
         ax.set_xlabel("t (s)")
         ax.set_ylabel(f"q{j + 1} (rad)")
-        ax.set_title(f"{arm}: joint {j + 1} against its limit (first reported seed)")
+        ax.set_title(f"{arm}: joint {j + 1} against its limit (first seed of the run)")
         ax.legend(fontsize=7, ncol=3)
         ax = axes[row, 1]
         for m in METHODS:
