@@ -37,8 +37,16 @@ number of plant-state samples (logged at ``PERIOD / 4``, all Monte-Carlo runs to
 ``solve_p99_ms_<m>_<a>`` over every MPC update of every run (the controller's whole update, from
 its status port), against ``period_ms_<a>``; ``fallback_steps_<m>_<a>`` (steps that did not apply a
 fresh solution); plus the setup (``num_runs``, ``seeds``, ``num_samples_<a>``, ``level``, ...).
-Seeds ``REPORTED_SEEDS`` are reported; ``TUNING_SEEDS`` (disjoint) were used to choose
-the noise levels, the period, the horizon and the level.
+Seeds ``REPORTED_SEEDS`` are reported; ``TUNING_SEEDS`` (disjoint) were used to choose the
+period, the horizon and the nominal iiwa's error direction (seed 100 too, in an early quick run; it
+is therefore not reported); ``--quick`` runs a tuning seed. The L-GP's training data use their own
+seed (``fit_seed = 0``).
+
+Period and horizon: 100 ms and 8 stages (0.8 s) for both arms, semi-implicit Euler with one
+substep -- the L-GP's per-stage Jacobian (JAX ``jacfwd`` of its posterior means plus the prior's
+AutoDiffXd) is what a step costs, and the cautious step's CPU time at p99 must stay under the
+period. ``solve_cpu_*`` is that CPU time (the machine is shared: the status port's wall time also
+counts waiting for a core, ``steps_within_period_*`` is the share of wall times within the period).
 
     python -m diagrams.learned_mpc --out benchmarks/results/learned_mpc
 """
@@ -57,7 +65,7 @@ LEVEL = 0.99
 VIOLATION_TOL = 1e-4  # rad
 METRIC_START = 1.0  # s: tracking error after the initial transient
 TUNING_SEEDS = (0, 1, 2)
-REPORTED_SEEDS = (100, 101, 102, 103, 104)
+REPORTED_SEEDS = (200, 201, 202, 203, 204)
 ARMATURE = 0.3  # kg m^2 per iiwa joint
 N7_SCALE = (1.25, 0.75, 0.75, 0.75, 0.75, 0.75, 0.75)
 N7_FRICTION = dict(coulomb=0.5, width=0.5, stribeck=0.8, stribeck_velocity=0.3)
@@ -76,7 +84,7 @@ ARMS = {
                sigma_q=1e-3, sigma_v=1e-2, sigma_u=0.5, num_samples=60, torque_noise=0.1,
                accel_noise=np.pi / 180),
 }
-QUICK = dict(duration=1.0, seeds=(100,), num_samples={"n2": 12, "n7": 16}, maxiter=5)
+QUICK = dict(duration=1.0, seeds=(0,), num_samples={"n2": 12, "n7": 16}, maxiter=5)
 
 
 # ----------------------------------------------------------------------------------- scenario
