@@ -137,6 +137,53 @@ def test_model_dynamics_jacobians_match_finite_differences(exact_model, integrat
         np.testing.assert_allclose(B, B_fd, rtol=0, atol=1e-7)
 
 
+@pytest.fixture(scope="module")
+def two_link_lgp(exact_model):
+    """An L-GP on 20 noisy two-link samples with the ±50 % prior (its hyperparameters' initial
+    point, conditioned: no training)."""
+    from drake_pigp.models import LagrangianGP
+
+    rng = np.random.default_rng(0)
+    prior = MultibodyModel(make_two_link_plant(masses=(1.5, 0.5), lengths=(1.5, 0.5), damping=(0.5, 1.5)))
+    q, v, a = (rng.uniform(-1.5, 1.5, (20, 2)) for _ in range(3))
+    tau = exact_model.inverse_dynamics(q, v, a)[0] + 0.1 * rng.standard_normal((20, 2))
+    hp = LagrangianGP.initial_hyperparameters(q, v, a, tau, prior=prior, dissipation="viscous")
+    return LagrangianGP.condition(hp, q, v, a, tau, prior=prior)
+
+
+@pytest.mark.slow  # JAX compiles the nested jacfwd twice (per state and vmapped): ~12 s CPU
+def test_lgp_batched_jacobian_equals_the_per_state_loop(two_link_lgp):
+    """LagrangianGP.inverse_dynamics_jacobian on a batch (one vmapped jacfwd, the prior's AutoDiffXd
+    per state) equals the per-state loop it replaced (jacfwd at each state plus the prior's
+    Jacobian) to 1e-12; ModelDynamics.linearize over the stages at once keeps each stage its own
+    (the stages reversed give the same rows) and its next states are the step's."""
+    import jax.numpy as jnp
+
+    from drake_pigp.models.lgp import _torque_gp_jacobian
+    from drake_pigp.models.lgp_posterior import has_prior_dissipation
+
+    lgp = two_link_lgp
+    rng = np.random.default_rng(3)
+    q, v, a = (rng.uniform(-1.0, 1.0, (6, 2)) for _ in range(3))
+    Jq, Jv = lgp.inverse_dynamics_jacobian(q, v, a)
+    assert Jq.shape == Jv.shape == (6, 2, 2)
+    include = has_prior_dissipation(lgp.prior, lgp.dissipation_kind)
+    for i in range(6):
+        gq, gv = (np.asarray(j) for j in _torque_gp_jacobian(lgp.hyperparameters, lgp._tr, jnp.asarray(q[i]),
+                                                             jnp.asarray(v[i]), jnp.asarray(a[i]),
+                                                             with_gradient=lgp.equilibrium))
+        pq, pv = lgp.prior.inverse_dynamics_jacobian(q[i], v[i], a[i], include_dissipation=include)
+        np.testing.assert_allclose(Jq[i], gq + pq, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(Jv[i], gv + pv, rtol=0, atol=1e-12)
+    dyn = ModelDynamics(lgp.compile(), PERIOD, integrator="semi_implicit", jacobian_model=lgp)
+    X, U = np.c_[q, v], rng.uniform(-3.0, 3.0, (6, 2))
+    A, B, F = dyn.linearize(X, U)
+    Ar, Br, Fr = (o[::-1] for o in dyn.linearize(X[::-1], U[::-1]))  # the same batch size: no new compile
+    np.testing.assert_allclose(A, Ar, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(B, Br, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(F, np.array([dyn.step(x, u) for x, u in zip(X, U)]), rtol=0, atol=1e-12)
+
+
 def test_model_dynamics_rk4_converges_to_the_plant(exact_model):
     """RK4 over the period against Drake's error-controlled integration of the plant: 4th order
     (halving the substep divides the error by about 16)."""

@@ -76,20 +76,33 @@ class _AccelerationJacobian:
             from drake_pigp.models import LagrangianGP
 
             source = LagrangianGP(posterior)  # the compiled evaluator's JAX model
+        from drake_pigp.models import LagrangianGP
+
         self.source = source
         self.forward = callable(getattr(source, "forward_dynamics_jacobian", None))
+        self.batched = isinstance(source, LagrangianGP)  # its inverse_dynamics_jacobian takes batches
 
-    def __call__(self, q, v, tau):
-        tau_eff = tau if self.friction is None else tau - self.friction.torque(v)
-        a = np.asarray(self.model.forward_dynamics(q, v, tau_eff), dtype=float)
+    def __call__(self, Q, V, T):
+        """``(a, ∂a/∂q, ∂a/∂v, ∂a/∂tau)`` at the rows of ``Q, V, T`` (b, N): (b, N) and (b, N, N) each.
+
+        A model's ``forward_dynamics_jacobian`` (Drake AutoDiffXd) is taken one state at a time; an
+        ``inverse_dynamics_jacobian`` source gets the whole batch in one call where it is a
+        ``LagrangianGP`` (one ``jax.vmap`` ped call), else one state at a time."""
+        T_eff = T if self.friction is None else T - np.array([self.friction.torque(v) for v in V])
+        a = np.array([self.model.forward_dynamics(q, v, t) for q, v, t in zip(Q, V, T_eff)], dtype=float)
         if self.forward:
-            Aq, Av, Atau = (np.asarray(J, dtype=float) for J in self.source.forward_dynamics_jacobian(q, v, tau_eff))
+            J = [self.source.forward_dynamics_jacobian(q, v, t) for q, v, t in zip(Q, V, T_eff)]
+            Aq, Av, Atau = (np.array([j[i] for j in J], dtype=float) for i in range(3))
         else:
-            Minv = np.linalg.inv(np.asarray(self.model.mass_matrix(q), dtype=float))
-            Jq, Jv = self.source.inverse_dynamics_jacobian(q, v, a)
-            Aq, Av, Atau = -Minv @ np.asarray(Jq), -Minv @ np.asarray(Jv), Minv
+            Minv = np.linalg.inv(np.array([self.model.mass_matrix(q) for q in Q], dtype=float))
+            if self.batched:
+                Jq, Jv = (np.asarray(J, float).reshape(Minv.shape) for J in self.source.inverse_dynamics_jacobian(Q, V, a))
+            else:
+                J = [self.source.inverse_dynamics_jacobian(q, v, ai) for q, v, ai in zip(Q, V, a)]
+                Jq, Jv = (np.array([j[i] for j in J], dtype=float) for i in range(2))
+            Aq, Av, Atau = -Minv @ Jq, -Minv @ Jv, Minv
         if self.friction is not None:
-            Av = Av - Atau * _friction_derivative(self.friction, v)[None, :]
+            Av = Av - Atau * _friction_derivative(self.friction, V)[:, None, :]
         return a, Aq, Av, Atau
 
 
@@ -134,15 +147,16 @@ class ModelDynamics(NonlinearDynamics):
         a = np.asarray(self.model.forward_dynamics(x[:n], x[n:], u), dtype=float)
         return np.concatenate([x[n:], a])
 
-    def _vector_field_jacobian(self, x, u):
-        n = self.num_dof
-        a, Aq, Av, Atau = self._acc(x[:n], x[n:], u)
-        Jx = np.zeros((2 * n, 2 * n))
-        Jx[:n, n:] = np.eye(n)
-        Jx[n:, :n], Jx[n:, n:] = Aq, Av
-        Ju = np.zeros((2 * n, n))
-        Ju[n:] = Atau
-        return np.concatenate([x[n:], a]), Jx, Ju
+    def _vector_field_jacobian(self, X, U):
+        """``(f, ∂f/∂x, ∂f/∂u)`` of ``f = [v; a]`` at the rows of ``X (b, nx)``, ``U (b, nu)``."""
+        n, b = self.num_dof, len(X)
+        a, Aq, Av, Atau = self._acc(X[:, :n], X[:, n:], U)
+        Jx = np.zeros((b, 2 * n, 2 * n))
+        Jx[:, :n, n:] = np.eye(n)
+        Jx[:, n:, :n], Jx[:, n:, n:] = Aq, Av
+        Ju = np.zeros((b, 2 * n, n))
+        Ju[:, n:] = Atau
+        return np.concatenate([X[:, n:], a], axis=1), Jx, Ju
 
     # ------------------------------------------------------------------ the discrete map
     def _step_numpy(self, x, u):
@@ -160,44 +174,45 @@ class ModelDynamics(NonlinearDynamics):
                 x = np.concatenate([x[:n] + dt * v_next, v_next])
         return x
 
-    def _step_and_jacobian(self, x, u):
-        """``(Φ(x, u), ∂Φ/∂x, ∂Φ/∂u)``: the stages' Jacobians chained (exact for the discrete map)."""
-        x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
-        n, nx, dt = self.num_dof, 2 * self.num_dof, self.period / self.substeps
+    def _step_and_jacobian(self, X, U):
+        """``(Φ(x, u), ∂Φ/∂x, ∂Φ/∂u)`` at the rows of ``X (b, nx)``, ``U (b, nu)``: the stages'
+        Jacobians chained (exact for the discrete map), every row's substep evaluated in one batch."""
+        X, U = np.asarray(X, dtype=float), np.asarray(U, dtype=float)
+        n, nx, dt, b = self.num_dof, 2 * self.num_dof, self.period / self.substeps, len(X)
         I = np.eye(nx)
-        Phi_x, Phi_u = I, np.zeros((nx, n))
+        Phi_x, Phi_u = np.broadcast_to(I, (b, nx, nx)), np.zeros((b, nx, n))
         for _ in range(self.substeps):
             if self.integrator == "rk4":
                 # k_j and its derivatives w.r.t. (x, u) at the start of the substep
-                k1, J1x, J1u = self._vector_field_jacobian(x, u)
-                k2, J2x, J2u = self._vector_field_jacobian(x + 0.5 * dt * k1, u)
+                k1, J1x, J1u = self._vector_field_jacobian(X, U)
+                k2, J2x, J2u = self._vector_field_jacobian(X + 0.5 * dt * k1, U)
                 d2x, d2u = J2x @ (I + 0.5 * dt * J1x), J2x @ (0.5 * dt * J1u) + J2u
-                k3, J3x, J3u = self._vector_field_jacobian(x + 0.5 * dt * k2, u)
+                k3, J3x, J3u = self._vector_field_jacobian(X + 0.5 * dt * k2, U)
                 d3x, d3u = J3x @ (I + 0.5 * dt * d2x), J3x @ (0.5 * dt * d2u) + J3u
-                k4, J4x, J4u = self._vector_field_jacobian(x + dt * k3, u)
+                k4, J4x, J4u = self._vector_field_jacobian(X + dt * k3, U)
                 d4x, d4u = J4x @ (I + dt * d3x), J4x @ (dt * d3u) + J4u
-                x = x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+                X = X + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
                 Sx = I + dt / 6.0 * (J1x + 2.0 * d2x + 2.0 * d3x + d4x)
                 Su = dt / 6.0 * (J1u + 2.0 * d2u + 2.0 * d3u + d4u)
             else:
-                f, Jx, Ju = self._vector_field_jacobian(x, u)
-                v_next = x[n:] + dt * f[n:]
-                dv_x = I[n:] + dt * Jx[n:]
-                dv_u = dt * Ju[n:]
-                x = np.concatenate([x[:n] + dt * v_next, v_next])
-                Sx = np.vstack([I[:n] + dt * dv_x, dv_x])
-                Su = np.vstack([dt * dv_u, dv_u])
+                f, Jx, Ju = self._vector_field_jacobian(X, U)
+                v_next = X[:, n:] + dt * f[:, n:]
+                dv_x = I[n:] + dt * Jx[:, n:]
+                dv_u = dt * Ju[:, n:]
+                X = np.concatenate([X[:, :n] + dt * v_next, v_next], axis=1)
+                Sx = np.concatenate([I[:n] + dt * dv_x, dv_x], axis=1)
+                Su = np.concatenate([dt * dv_u, dv_u], axis=1)
             Phi_x, Phi_u = Sx @ Phi_x, Sx @ Phi_u + Su
-        return x, Phi_x, Phi_u
+        return X, Phi_x, Phi_u
 
     def _jacobian(self, x, u):
-        _, A, B = self._step_and_jacobian(x, u)
-        return A, B
+        _, A, B = self._step_and_jacobian(np.atleast_2d(x), np.atleast_2d(u))
+        return A[0], B[0]
 
     def linearize(self, X, U):
-        """``(A_i, B_i, Φ(x_i, u_i))`` at the rows of ``X (n, nx)``, ``U (n, nu)``, one pass per stage."""
-        out = [self._step_and_jacobian(x, u) for x, u in zip(np.asarray(X, float), np.asarray(U, float))]
-        return (np.array([o[1] for o in out]), np.array([o[2] for o in out]), np.array([o[0] for o in out]))
+        """``(A_i, B_i, Φ(x_i, u_i))`` at the rows of ``X (n, nx)``, ``U (n, nu)``, all stages at once."""
+        X1, A, B = self._step_and_jacobian(X, U)
+        return A, B, X1
 
     # ------------------------------------------------------------------ uncertainty
     @property

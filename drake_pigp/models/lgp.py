@@ -234,6 +234,13 @@ def _torque_gp_jacobian(hp, tr, q, v, a, *, with_gradient):
 
 
 @partial(jax.jit, static_argnames=("with_gradient",))
+def _torque_gp_jacobian_batch(hp, tr, q, v, a, *, with_gradient):
+    """:func:`_torque_gp_jacobian` at each row of ``(q, v, a)`` (b, N): ``jax.vmap`` ped, (b, N, N) each."""
+    one = partial(_torque_gp_jacobian, with_gradient=with_gradient)
+    return jax.vmap(one, in_axes=(None, None, 0, 0, 0))(hp, tr, q, v, a)
+
+
+@partial(jax.jit, static_argnames=("with_gradient",))
 def _cross_cov(hp, tr, q, v, a, *, with_gradient):
     """``Cov(τ(x*), [τ_train; anchor])`` (b N, n N + n_e) and the prior block ``k_τ(x*, x*)`` (b, N, N)."""
     Xs = (q, v, a)
@@ -581,28 +588,27 @@ class LagrangianGP:
         return _unbatch(np.asarray(Kss), single)
 
     def inverse_dynamics_jacobian(self, q, v, vdot):
-        """``(∂τ̂/∂q, ∂τ̂/∂q̇)`` (N, N) each, of the posterior-mean torque at one state.
+        """``(∂τ̂/∂q, ∂τ̂/∂q̇)`` (N, N) each -- (batch, N, N) for a batch -- of the posterior-mean torque.
 
-        The GP part by ``jax.jacfwd`` of the closed-form posterior means; a prior's part by its own
+        The GP part by ``jax.jacfwd`` of the closed-form posterior means, ``jax.vmap`` ped over a
+        batch (one compiled call); a prior's part by its own
         ``inverse_dynamics_jacobian(q, v, vdot, include_dissipation=...)`` (``MultibodyModel``:
-        Drake AutoDiffXd), which a prior must then provide.
+        Drake AutoDiffXd, one state at a time), which a prior must then provide.
         """
         (q, v, vdot), single = _states(self.num_dof, q=q, v=v, vdot=vdot)
-        if not single:
-            outs = [self.inverse_dynamics_jacobian(*row) for row in zip(q, v, vdot)]
-            return tuple(np.stack(o) for o in zip(*outs))
-        q, v, vdot = q[0], v[0], vdot[0]
-        Jq, Jv = (np.asarray(j) for j in _torque_gp_jacobian(self.hyperparameters, self._tr, jnp.asarray(q),
-                                                            jnp.asarray(v), jnp.asarray(vdot),
-                                                            with_gradient=self.equilibrium))
+        Jq, Jv = (np.asarray(j) for j in _torque_gp_jacobian_batch(
+            self.hyperparameters, self._tr, jnp.asarray(q), jnp.asarray(v), jnp.asarray(vdot),
+            with_gradient=self.equilibrium))
         if self.prior is not None:
             fn = getattr(self.prior, "inverse_dynamics_jacobian", None)
             if not callable(fn):
                 raise AttributeError("prior: inverse_dynamics_jacobian(q, v, vdot) is needed for the Jacobian of a "
                                      f"model with a prior; {type(self.prior).__name__} has none")
-            Pq, Pv = fn(q, v, vdot, include_dissipation=has_prior_dissipation(self.prior, self.dissipation_kind))
-            Jq, Jv = Jq + Pq, Jv + Pv
-        return Jq, Jv
+            include = has_prior_dissipation(self.prior, self.dissipation_kind)
+            prior = [fn(qi, vi, ai, include_dissipation=include) for qi, vi, ai in zip(q, v, vdot)]
+            Jq = Jq + np.stack([p[0] for p in prior])
+            Jv = Jv + np.stack([p[1] for p in prior])
+        return (Jq[0], Jv[0]) if single else (Jq, Jv)
 
     def forward_dynamics(self, q, v, tau):
         """``q̈ = M̂⁻¹ (τ - Ĉ q̇ - ĝ - τ̂_f)`` (N,)."""
