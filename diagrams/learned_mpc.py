@@ -65,7 +65,9 @@ LEVEL = 0.99
 VIOLATION_TOL = 1e-4  # rad
 METRIC_START = 1.0  # s: tracking error after the initial transient
 TUNING_SEEDS = (0, 1, 2)
-REPORTED_SEEDS = (200, 201, 202, 203, 204)
+REPORTED_SEEDS = tuple(range(300, 310))
+FIRST_SEEDS = (200, 201, 202, 203, 204)  # the first measurement (semi-implicit Euler, no intersample margin)
+INTEGRATOR = "taylor2"
 ARMATURE = 0.3  # kg m^2 per iiwa joint
 N7_SCALE = (1.25, 0.75, 0.75, 0.75, 0.75, 0.75, 0.75)
 N7_FRICTION = dict(coulomb=0.5, width=0.5, stribeck=0.8, stribeck_velocity=0.3)
@@ -164,7 +166,7 @@ def make_controller(arm, method, model_set):
         model, jac = lgp.compile(), lgp
     else:
         model, jac = model_set[method], None
-    dyn = ModelDynamics(model, c["period"], integrator="semi_implicit", jacobian_model=jac)
+    dyn = ModelDynamics(model, c["period"], integrator=INTEGRATOR, jacobian_model=jac)
     j, q_max = limit(arm)
     upper = np.full(2 * N, np.inf)
     upper[j] = q_max
@@ -175,7 +177,7 @@ def make_controller(arm, method, model_set):
                                 u_bounds=(-u_max, u_max))
     if method == "lgp_cautious":
         strategy = CautiousRealTimeIteration(
-            ocp, LEVEL, torque_noise_covariance=c["sigma_u"] ** 2 * np.eye(N),
+            ocp, LEVEL, torque_noise_covariance=c["sigma_u"] ** 2 * np.eye(N), intersample=True,
             initial_covariance=np.diag(np.r_[np.full(N, c["sigma_q"] ** 2), np.full(N, c["sigma_v"] ** 2)]))
     else:
         strategy = RealTimeIteration(ocp)

@@ -119,7 +119,7 @@ def test_learned_model_path_with_the_exact_model_equals_the_exact_model_mpc(exac
     np.testing.assert_allclose(learned, exact, rtol=0, atol=1e-8)
 
 
-@pytest.mark.parametrize("integrator", ["rk4", "semi_implicit"])
+@pytest.mark.parametrize("integrator", ["rk4", "semi_implicit", "taylor2"])
 def test_model_dynamics_jacobians_match_finite_differences(exact_model, integrator):
     """The chained stage Jacobians (both sources: forward_dynamics_jacobian, and the implicit
     function theorem from inverse_dynamics_jacobian; with a Stribeck friction law) against
@@ -284,6 +284,34 @@ def test_tightened_constraints_hold_at_the_level_in_monte_carlo(cautious_plan):
             active += 1
             assert frac <= LEVEL + std, (k, frac)
     assert active >= 2
+
+
+def test_intersample_margin_keeps_the_continuous_motion_inside_the_box(cautious_plan):
+    """intersample=True: the position rows tightened further by h² max(|a_{k-1}|, |a_k|) / 8 (the
+    plan's accelerations); a motion that is parabolic between samples (constant acceleration per
+    period, peaking mid-period) and meets the tightened box at the samples stays under the limit
+    at every instant, while the box without the margin lets it over by h² |a| / 8."""
+    strategy, sol, A, B, _ = cautious_plan
+    ocp = strategy.ocp
+    with_margin = CautiousRealTimeIteration(ocp, LEVEL, intersample=True)
+    lo0, hi0 = strategy.tightened_bounds(sol.states, sol.inputs, A, B)
+    lo1, hi1 = with_margin.tightened_bounds(sol.states, sol.inputs, A, B)
+    a = np.diff(sol.states[:, 2:], axis=0) / PERIOD
+    want = PERIOD ** 2 * np.maximum(np.abs(a), np.abs(np.vstack([a[1:], np.zeros((1, 2))]))) / 8
+    np.testing.assert_allclose(hi0[:, 0] - hi1[:, 0], want[:, 0], rtol=0, atol=1e-14)
+    np.testing.assert_array_equal(hi1[:, 1:], hi0[:, 1:])  # unbounded rows stay unbounded
+    np.testing.assert_array_equal(lo1, lo0)
+    # a parabola peaking at mid-period, q(s) = top - acc (s - h/2)² / 2, samples at s = 0 and h
+    acc, h = 2.0, PERIOD
+    s = np.linspace(0.0, h, 201)
+    q = lambda top: top - 0.5 * acc * (s - 0.5 * h) ** 2
+    endpoint_at_limit = q(Q_LIMIT + 0.5 * acc * (0.5 * h) ** 2)  # samples exactly at the limit
+    assert endpoint_at_limit.max() - Q_LIMIT == pytest.approx(h * h * acc / 8, rel=1e-12)
+    X = np.zeros((2, 4))
+    X[:, 2] = [0.5 * acc * h, -0.5 * acc * h]  # v across the period: a = -acc
+    margin = with_margin.intersample_margins(X)[0, 0]
+    tightened = q(Q_LIMIT - margin + 0.5 * acc * (0.5 * h) ** 2)
+    assert tightened[0] == pytest.approx(Q_LIMIT - margin) and tightened.max() <= Q_LIMIT + 1e-15
 
 
 def test_cautious_strategy_rejects_a_model_without_covariance_or_box(exact_model):

@@ -18,6 +18,15 @@ the integrator's own chain rule included), propagates ``Σ_{k+1} = A_k Σ_k A_k�
 place on the program's state box (``set_bounds``). The QP is then RTI's. The covariance is
 evaluated about the guess, not optimised over (the paper's "cautious" constraints with the
 variance of the previous plan; an uncertainty cost is not included).
+
+Intersample (``intersample=True``): the box holds at the sample times, the plant moves between
+them. Over a period the position is ``q(t_k + s) = q_k + s v_k + s² a / 2`` for an acceleration
+``a`` held over it, whose excess over the chord between ``q_k`` and ``q_{k+1}`` is
+``a s (h - s) / 2 ≤ h² |a| / 8``. With ``a_k = (v̄_{k+1} - v̄_k) / h`` the plan's acceleration
+over stage ``k`` (joint ``j``), each position row ``j`` at stage ``k = 1..N`` is tightened further by
+``h² max(|a_{k-1,j}|, |a_{k,j}|) / 8`` (the intervals on either side of the sample; stage ``N``
+has only the first), a deterministic margin added to the probabilistic one. The system's
+state is ``x = [q; v]`` with ``nq = nx / 2`` positions (a ``ModelDynamics``).
 """
 
 from __future__ import annotations
@@ -44,13 +53,15 @@ class CautiousRealTimeIteration(RealTimeIteration):
             the model's ``Σ_τ`` at every stage (``None``: none).
         initial_covariance: ``(nx, nx)`` ``Σ_0``, the measurement's error covariance (``None``:
             zeros, a noise-free measurement).
+        intersample: add the intersample margin ``h² |a| / 8`` to the position rows (module
+            docstring).
 
     Nothing is kept between steps (the margins depend on the guess only); :meth:`tightened_bounds`
     gives the bounds for any plan.
     """
 
     def __init__(self, ocp, level=0.95, solver=None, solver_options=None, initial_iterations=10, *,
-                 torque_noise_covariance=None, initial_covariance=None):
+                 torque_noise_covariance=None, initial_covariance=None, intersample=False):
         super().__init__(ocp, solver, solver_options, initial_iterations=initial_iterations)
         nu = ocp.num_inputs
         if torque_noise_covariance is None:
@@ -73,6 +84,9 @@ class CautiousRealTimeIteration(RealTimeIteration):
         if not ocp.x_bounds.is_bounded:
             raise ValueError("ocp: the cautious MPC tightens x_bounds; expected a bounded state box, found none")
         self.level = _level(level)
+        if not isinstance(intersample, (bool, np.bool_)):
+            raise TypeError(f"intersample: expected a bool, found {type(intersample).__name__}")
+        self.intersample = bool(intersample)
 
     def state_covariances(self, Xg, Ug, A=None, B=None):
         """``Σ_0..Σ_N`` (N+1, nx, nx) along the plan ``(Xg, Ug)`` (``A``, ``B`` its Jacobians,
@@ -87,7 +101,25 @@ class CautiousRealTimeIteration(RealTimeIteration):
     def tightened_bounds(self, Xg, Ug, A=None, B=None):
         """``(lower, upper)`` (N, nx) of the state box on ``x_1..x_N`` for the plan ``(Xg, Ug)``."""
         S = self.state_covariances(Xg, Ug, A, B)
-        return tighten_box(self.ocp.x_bounds.lower, self.ocp.x_bounds.upper, S[1:], self.level)
+        lo, hi = tighten_box(self.ocp.x_bounds.lower, self.ocp.x_bounds.upper, S[1:], self.level)
+        if not self.intersample:
+            return lo, hi
+        extra = self.intersample_margins(Xg)
+        nq = extra.shape[1]
+        lo_q, hi_q = lo[:, :nq] + extra, hi[:, :nq] - extra
+        crossed = lo_q > hi_q
+        mid = 0.5 * (lo[:, :nq] + hi[:, :nq])
+        lo[:, :nq] = np.where(crossed, mid, lo_q)  # infinite bounds stay infinite
+        hi[:, :nq] = np.where(crossed, mid, hi_q)
+        return lo, hi
+
+    def intersample_margins(self, Xg):
+        """``h² max(|a_{k-1}|, |a_k|) / 8`` (N, nq) for the positions at stages ``1..N`` of the plan
+        ``Xg`` (N+1, nx), ``a_k = (v̄_{k+1} - v̄_k) / h`` (module docstring)."""
+        Xg = np.asarray(Xg, dtype=float)
+        nq, h = Xg.shape[1] // 2, float(self.ocp.period)
+        excess = h * h * np.abs(np.diff(Xg[:, nq:], axis=0) / h) / 8.0  # per interval k = 0..N-1
+        return np.maximum(excess, np.vstack([excess[1:], np.zeros((1, nq))]))
 
     def _solve(self, x0, reference, input_reference, guess):
         program = self.program

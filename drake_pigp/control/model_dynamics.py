@@ -11,7 +11,12 @@ period ``h`` with a zero-order hold on ``tau``:
 
 * ``"rk4"`` (default): classical Runge-Kutta 4 with ``substeps`` steps of ``h / substeps``;
 * ``"semi_implicit"``: semi-implicit (symplectic) Euler per substep,
-  ``v⁺ = v + dt a(q, v, tau)``, ``q⁺ = q + dt v⁺`` -- one model evaluation per substep.
+  ``v⁺ = v + dt a(q, v, tau)``, ``q⁺ = q + dt v⁺`` -- one model evaluation per substep; its
+  position is off by ``dt² a / 2`` per substep against the continuous motion (a bias, against
+  the acceleration: at a decelerating peak the truth overshoots the prediction);
+* ``"taylor2"``: the same one evaluation, the position by the second-order Taylor step,
+  ``v⁺ = v + dt a``, ``q⁺ = q + dt v + dt² a / 2`` -- exact while the acceleration is constant over
+  the substep (the local position error is ``O(dt³ ȧ)``).
 
 Jacobians for RTI's linearisation are exact (no finite differences), from the model:
 
@@ -39,7 +44,7 @@ from .dynamics import NonlinearDynamics
 
 __all__ = ["ModelDynamics", "INTEGRATORS"]
 
-INTEGRATORS = ("rk4", "semi_implicit")
+INTEGRATORS = ("rk4", "semi_implicit", "taylor2")
 
 
 def _friction_derivative(friction, v):
@@ -113,7 +118,7 @@ class ModelDynamics(NonlinearDynamics):
         model: a model of the protocol with ``num_dof``, ``forward_dynamics(q, v, tau)``,
             ``mass_matrix(q)`` and a Jacobian (module docstring).
         period: ``h`` (s), the MPC's period.
-        integrator: ``"rk4"`` or ``"semi_implicit"``.
+        integrator: ``"rk4"``, ``"semi_implicit"`` or ``"taylor2"`` (module docstring).
         substeps: integrator steps per period (>= 1).
         jacobian_model: where the Jacobians come from (default: ``model``).
 
@@ -170,8 +175,11 @@ class ModelDynamics(NonlinearDynamics):
                 k4 = self._vector_field(x + dt * k3, u)
                 x = x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
             else:
-                v_next = x[n:] + dt * self._vector_field(x, u)[n:]
-                x = np.concatenate([x[:n] + dt * v_next, v_next])
+                a = self._vector_field(x, u)[n:]
+                v_next = x[n:] + dt * a
+                q_next = x[:n] + dt * v_next if self.integrator == "semi_implicit" else \
+                    x[:n] + dt * x[n:] + 0.5 * dt * dt * a
+                x = np.concatenate([q_next, v_next])
         return x
 
     def _step_and_jacobian(self, X, U):
@@ -199,9 +207,14 @@ class ModelDynamics(NonlinearDynamics):
                 v_next = X[:, n:] + dt * f[:, n:]
                 dv_x = I[n:] + dt * Jx[:, n:]
                 dv_u = dt * Ju[:, n:]
-                X = np.concatenate([X[:, :n] + dt * v_next, v_next], axis=1)
-                Sx = np.concatenate([I[:n] + dt * dv_x, dv_x], axis=1)
-                Su = np.concatenate([dt * dv_u, dv_u], axis=1)
+                if self.integrator == "semi_implicit":  # q⁺ = q + dt v⁺
+                    X = np.concatenate([X[:, :n] + dt * v_next, v_next], axis=1)
+                    Sx = np.concatenate([I[:n] + dt * dv_x, dv_x], axis=1)
+                    Su = np.concatenate([dt * dv_u, dv_u], axis=1)
+                else:  # taylor2: q⁺ = q + dt (v + v⁺) / 2
+                    X = np.concatenate([X[:, :n] + 0.5 * dt * (X[:, n:] + v_next), v_next], axis=1)
+                    Sx = np.concatenate([I[:n] + 0.5 * dt * (I[n:] + dv_x), dv_x], axis=1)
+                    Su = np.concatenate([0.5 * dt * dv_u, dv_u], axis=1)
             Phi_x, Phi_u = Sx @ Phi_x, Sx @ Phi_u + Su
         return X, Phi_x, Phi_u
 
