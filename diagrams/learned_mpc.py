@@ -2,9 +2,9 @@
 seed ``000_c2f4b77adebde257.txt``, "Integrating Physics in Learning for Model Based Control").
 
 Four ``ModelPredictiveController`` s on the TRUE Drake plant, the same OCP but for the prediction
-model (:class:`~drake_pigp.control.ModelDynamics`: the model's forward dynamics by semi-implicit
-Euler over the period, exact Jacobians, RTI with one OSQP QP per step, built once and updated in
-place):
+model (:class:`~drake_pigp.control.ModelDynamics`: the model's forward dynamics by the ``taylor2``
+step over the period, ``v⁺ = v + h a``, ``q⁺ = q + h v + h² a / 2``, exact Jacobians, RTI with one
+OSQP QP per step, built once and updated in place):
 
 * ``nominal`` -- a parametric model with wrong parameters (``MultibodyModel``);
 * ``lgp`` -- ``LagrangianGP.fit(..., prior=<nominal>)`` on ``NUM_SAMPLES[arm]`` noisy samples of
@@ -13,7 +13,8 @@ place):
 * ``lgp_cautious`` -- the same L-GP with :class:`~drake_pigp.control.CautiousRealTimeIteration`:
   the torque covariance (the L-GP's posterior covariance plus the known process-noise torque
   covariance) propagated along the horizon from the measurement-noise covariance, the joint limit tightened by
-  ``norm.ppf(LEVEL) sqrt(Σ_k[j, j])`` (:mod:`drake_pigp.control.tightening`);
+  ``norm.ppf(LEVEL) sqrt(Σ_k[j, j])`` (:mod:`drake_pigp.control.tightening`) plus the
+  intersample margin ``h² |a| / 8`` (``intersample=True``);
 * ``exact`` -- the true model (``MultibodyModel`` of the truth, with its friction law).
 
 Arms: ``n2``, the unit two-link (:func:`~drake_pigp.plants.make_two_link_plant`, viscous damping
@@ -37,14 +38,22 @@ number of plant-state samples (logged at ``PERIOD / 4``, all Monte-Carlo runs to
 ``solve_p99_ms_<m>_<a>`` over every MPC update of every run (the controller's whole update, from
 its status port), against ``period_ms_<a>``; ``fallback_steps_<m>_<a>`` (steps that did not apply a
 fresh solution); plus the setup (``num_runs``, ``seeds``, ``num_samples_<a>``, ``level``, ...).
-Seeds ``REPORTED_SEEDS`` are reported; ``TUNING_SEEDS`` (disjoint) were used to choose the
-period, the horizon and the nominal iiwa's error direction (seed 100 too, in an early quick run; it
-is therefore not reported); ``--quick`` runs a tuning seed. The L-GP's training data use their own
-seed (``fit_seed = 0``).
+Seeds ``REPORTED_SEEDS`` (300-309) are reported; ``TUNING_SEEDS`` (disjoint) were used to choose
+the period, the horizon and the nominal iiwa's error direction (seed 100 too, in an early quick
+run). ``FIRST_SEEDS`` (200-204) gave the first measurement, with semi-implicit Euler
+(``q⁺ = q + h v⁺``) and no intersample margin: the cautious iiwa MPC violated its limit (README).
+That told us a fix was needed, so those seeds are not reported again; the first measurement's
+figures are kept in the JSON with the suffix ``_first`` (:func:`add_first_measurement`). The fix
+came from a seed-free open-loop diagnosis along the reference (one period from the reference
+state, the true plant against the models' steps): semi-implicit Euler's position lags the
+continuous motion by ``h² a / 2`` (at the limited joint's decelerating peak, comparable to the
+L-GP's own standard deviation there), a bias that is not in ``Σ``; ``taylor2`` removes
+the constant-acceleration part of it at the same cost (one model evaluation per stage). The
+L-GP's training data use their own seed (``fit_seed = 0``).
 
-Period and horizon: 100 ms and 8 stages (0.8 s) for both arms, semi-implicit Euler with one
-substep -- the L-GP's per-stage Jacobian (JAX ``jacfwd`` of its posterior means plus the prior's
-AutoDiffXd) is what a step costs, and the cautious step's CPU time at p99 must stay under the
+Period and horizon: 100 ms and 8 stages (0.8 s) for both arms, one substep -- the L-GP's Jacobians
+(one ``jax.vmap`` ped ``jacfwd`` of its posterior means over the 8 stages plus the prior's AutoDiffXd
+per stage) are what a step costs, and the cautious step's CPU time at p99 must stay under the
 period. ``solve_cpu_*`` is that CPU time (the machine is shared: the status port's wall time also
 counts waiting for a core, ``steps_within_period_*`` is the share of wall times within the period).
 
@@ -378,6 +387,19 @@ def plot(results):
     return plots
 
 
+def add_first_measurement(figures, path):
+    """``figures`` plus ``<key>_first`` for each key of the first measurement's JSON at ``path``
+    (seeds ``FIRST_SEEDS``, module docstring); unchanged when there is no such file."""
+    import json
+    import os
+
+    if os.path.exists(path):
+        with open(path) as f:
+            first = json.load(f)
+        figures.update({f"{k}_first": v for k, v in first.items()})
+    return figures
+
+
 def main(argv=None):
     parser = make_parser(NAME, 10.0, __doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="one short run per method, tiny fits (tests)")
@@ -392,6 +414,10 @@ def main(argv=None):
         results = run(duration, seeds, arms=args.arms)
     figures = report(results, duration, seeds)
     figures["quick"] = bool(args.quick)
+    if not args.quick and not args.tuning:
+        import os
+
+        add_first_measurement(figures, os.path.join(args.out, f"{NAME}_first.json"))
     write_report(args.out, NAME, figures, plot(results))
     return figures
 
