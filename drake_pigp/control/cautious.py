@@ -108,7 +108,8 @@ class CautiousRealTimeIteration(RealTimeIteration):
         nq = extra.shape[1]
         lo_q, hi_q = lo[:, :nq] + extra, hi[:, :nq] - extra
         crossed = lo_q > hi_q
-        mid = 0.5 * (lo[:, :nq] + hi[:, :nq])
+        with np.errstate(invalid="ignore"):  # -inf + inf on unbounded rows: never crossed, never used
+            mid = 0.5 * (lo[:, :nq] + hi[:, :nq])
         lo[:, :nq] = np.where(crossed, mid, lo_q)  # infinite bounds stay infinite
         hi[:, :nq] = np.where(crossed, mid, hi_q)
         return lo, hi
