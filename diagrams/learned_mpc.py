@@ -292,6 +292,69 @@ def closed_loop(arm, method, model_set, duration, seed):
     return {"t": xl.sample_times(), "x": xl.data().T, "status": sl.data().T, "cpu_s": np.array(cpu_times)}
 
 
+# ----------------------------------------------------------------------------------- diagnosis
+def diagnose_discretisation(arm="n7", offsets=range(-5, 5), duration=10.0):
+    """Seed-free open-loop check of the prediction's discretisation against the true plant.
+
+    From the reference state at the MPC's sample times ``t_0 = k h`` around each upper peak of the
+    limited joint within ``duration`` (``k = floor(t_peak / h) + i``, ``i`` in ``offsets``), the true plant (Drake, continuous, with its friction) runs
+    one period under the exact model's reference torque held; per start: the limited joint's
+    position error ``q_true(t_0 + h) - q̄_1`` of the exact model's step for each integrator, the
+    intersample excess ``max_t q_true - max(q_true(t_0), q_true(t_0 + h))``, and the process
+    noise's one-step standard deviation ``sqrt((B Σ_u Bᵀ)[j, j])`` (rad each)."""
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput
+
+    from drake_pigp.control import ModelDynamics
+    from drake_pigp.control.model_dynamics import INTEGRATORS
+    from drake_pigp.plants import StribeckCoulombFriction, make_iiwa14_plant, set_rotor_inertia
+    from drake_pigp.systems import JointFriction
+
+    c = ARMS[arm]
+    N, h = len(c["home"]), c["period"]
+    j, _ = limit(arm)
+    if arm == "n7":
+        exact = StribeckCoulombFriction(**N7_FRICTION).wrap(_model_of(make_iiwa14_plant(friction=True), arm))
+    else:
+        exact = _model_of(true_plant(arm), arm)
+    builder = DiagramBuilder()
+    plant = builder.AddSystem(true_plant(arm))
+    torque = builder.AddSystem(ConstantVectorSource(np.zeros(N)))
+    builder.Connect(torque.get_output_port(), plant.get_actuation_input_port())
+    if arm == "n7":
+        friction = builder.AddSystem(JointFriction(StribeckCoulombFriction(**N7_FRICTION), N))
+        builder.Connect(plant.get_state_output_port(), friction.get_input_port())
+        builder.Connect(friction.get_output_port(), plant.get_applied_generalized_force_input_port())
+    log = LogVectorOutput(plant.get_state_output_port(), builder, h / 40)
+    simulator = Simulator(builder.Build())
+    context = simulator.get_mutable_context()
+    plant_context = plant.GetMyMutableContextFromRoot(context)
+    if arm == "n7":
+        set_rotor_inertia(plant, plant_context, np.full(N, ARMATURE))
+    steps = {name: ModelDynamics(exact, h, integrator=name) for name in INTEGRATORS}
+    first_peak = (np.pi / 2 - c["phase"][j]) % (2 * np.pi) / c["omega"]
+    peaks = first_peak + 2 * np.pi / c["omega"] * np.arange(int(duration * c["omega"] / (2 * np.pi)) + 1)
+    rows = []
+    for t0 in [h * (np.floor(t / h) + i) for t in peaks[peaks < duration] for i in offsets]:
+        q, v, a = (x[0] for x in reference(arm, np.array([t0])))
+        x0, u = np.r_[q, v], np.asarray(exact.inverse_dynamics(q, v, a)[0], dtype=float)
+        torque.get_mutable_source_value(torque.GetMyMutableContextFromRoot(context)).set_value(u)
+        context.SetTime(0.0)
+        plant.SetPositionsAndVelocities(plant_context, x0)
+        log.FindMutableLog(context).Clear()
+        simulator.Initialize()
+        simulator.AdvanceTo(h)
+        qj = log.FindLog(context).data()[j]
+        _, _, B = steps["taylor2"]._step_and_jacobian(x0[None], u[None])
+        row = {"t0_s": float(t0), "vdot_d_j": float(a[j]),
+               "intersample_excess_rad": float(qj.max() - max(qj[0], qj[-1])),
+               "process_noise_std_rad": float(np.sqrt(c["sigma_u"] ** 2 * (B[0] @ B[0].T)[j, j]))}
+        row.update({f"step_error_rad_{name}": float(qj[-1] - dyn.step(x0, u)[j]) for name, dyn in steps.items()})
+        rows.append(row)
+    return rows
+
+
 # ----------------------------------------------------------------------------------- study
 def run(duration, seeds, *, num_samples=None, maxiter=30, arms=("n2", "n7"), fit_seed=0):
     """Fit once per arm (seed ``fit_seed``), then every method on every seed; the runs and fits."""
@@ -405,7 +468,19 @@ def main(argv=None):
     parser.add_argument("--quick", action="store_true", help="one short run per method, tiny fits (tests)")
     parser.add_argument("--tuning", action="store_true", help="run on the tuning seeds (not reported)")
     parser.add_argument("--arms", nargs="*", default=["n2", "n7"], help="arms to run (default n2 n7)")
+    parser.add_argument("--diagnose", action="store_true",
+                        help="only the seed-free discretisation check (diagnose_discretisation) -> <NAME>_diagnosis.json")
     args = parser.parse_args(argv)
+    if args.diagnose:
+        import json
+        import os
+
+        rows = diagnose_discretisation()
+        summary = {f"max_abs_{k}": max(abs(r[k]) for r in rows) for k in rows[0] if k != "t0_s"}
+        os.makedirs(args.out, exist_ok=True)
+        with open(os.path.join(args.out, f"{NAME}_diagnosis.json"), "w") as f:
+            json.dump({"arm": "n7", "summary": summary, "rows": rows}, f, indent=2)
+        return summary
     if args.quick:
         duration, seeds = QUICK["duration"], QUICK["seeds"]
         results = run(duration, seeds, num_samples=QUICK["num_samples"], maxiter=QUICK["maxiter"], arms=args.arms)
