@@ -356,7 +356,7 @@ def diagnose_discretisation(arm="n7", offsets=range(-5, 5), duration=10.0):
 
 
 # ----------------------------------------------------------------------------------- study
-def run(duration, seeds, *, num_samples=None, maxiter=30, arms=("n2", "n7"), fit_seed=0):
+def run(duration, seeds, *, num_samples=None, maxiter=30, arms=("n2", "n7"), fit_seed=0, methods=METHODS):
     """Fit once per arm (seed ``fit_seed``), then every method on every seed; the runs and fits."""
     results = {}
     for arm in arms:
@@ -364,8 +364,8 @@ def run(duration, seeds, *, num_samples=None, maxiter=30, arms=("n2", "n7"), fit
         progress(f"{arm}: fitting the L-GP ...")
         model_set, fit_s = models(arm, num_samples=n, seed=fit_seed, maxiter=maxiter)
         progress(f"{arm}: fitted in {fit_s:.1f} s: {model_set['lgp']}")
-        runs = {m: [] for m in METHODS}
-        for method in METHODS:
+        runs = {m: [] for m in methods}
+        for method in methods:
             for seed in seeds:
                 with Timer() as timer:
                     runs[method].append(closed_loop(arm, method, model_set, duration, seed))
@@ -388,7 +388,7 @@ def report(results, duration, seeds):
         figures[f"horizon_{arm}"] = c["horizon"]
         figures[f"num_samples_{arm}"] = res["num_samples"]
         figures[f"fit_s_{arm}"] = res["fit_s"]
-        for m in METHODS:
+        for m in res["runs"]:
             runs = res["runs"][m]
             viol, err, solve, fallback, overshoot, cpu = 0, [], [], 0, 0.0, []
             for r in runs:
@@ -409,6 +409,11 @@ def report(results, duration, seeds):
             cpu = 1e3 * np.concatenate(cpu)
             figures[f"solve_cpu_median_ms_{m}_{arm}"] = float(np.median(cpu))
             figures[f"solve_cpu_p99_ms_{m}_{arm}"] = float(np.percentile(cpu, 99))
+            # each run's first step is the cold start (initial_iterations QPs from a cold guess)
+            warm = 1e3 * np.concatenate([r["cpu_s"][1:] for r in runs])
+            figures[f"solve_cpu_p99_ms_warm_{m}_{arm}"] = float(np.percentile(warm, 99))
+            figures[f"solve_cpu_max_ms_warm_{m}_{arm}"] = float(np.max(warm))
+            figures[f"solve_cpu_max_ms_first_{m}_{arm}"] = float(max(1e3 * r["cpu_s"][0] for r in runs))
             figures[f"steps_within_period_{m}_{arm}"] = float(np.mean(solve <= 1e3 * c["period"]))
             figures[f"max_overshoot_rad_{m}_{arm}"] = overshoot
             figures[f"fallback_steps_{m}_{arm}"] = fallback
@@ -422,10 +427,10 @@ def plot(results):
     for row, (arm, res) in enumerate(results.items()):
         j, q_max = limit(arm)
         ax = axes[row, 0]
-        for m in METHODS:
+        for m in res["runs"]:
             r = res["runs"][m][0]
             ax.plot(r["t"], r["x"][:, j], color=colors[m], lw=1.0, label=m)
-        t = res["runs"]["exact"][0]["t"]
+        t = next(iter(res["runs"].values()))[0]["t"]
         ax.plot(t, reference(arm, t)[0][:, j], color="0.6", ls=":", label="reference")
         ax.axhline(q_max, color="tab:orange", ls="--", label="limit")
         ax.set_xlabel("t (s)")
@@ -433,7 +438,7 @@ def plot(results):
         ax.set_title(f"{arm}: joint {j + 1} against its limit (first seed of the run)")
         ax.legend(fontsize=7, ncol=3)
         ax = axes[row, 1]
-        for m in METHODS:
+        for m in res["runs"]:
             s = 1e3 * np.concatenate([r["status"][1:, 1] for r in res["runs"][m]])
             cpu = 1e3 * np.concatenate([r["cpu_s"] for r in res["runs"][m]])
             bins = np.geomspace(max(0.5, min(s.min(), cpu.min())), max(s.max(), cpu.max()) * 1.01, 40)
@@ -468,6 +473,7 @@ def main(argv=None):
     parser.add_argument("--quick", action="store_true", help="one short run per method, tiny fits (tests)")
     parser.add_argument("--tuning", action="store_true", help="run on the tuning seeds (not reported)")
     parser.add_argument("--arms", nargs="*", default=["n2", "n7"], help="arms to run (default n2 n7)")
+    parser.add_argument("--methods", nargs="*", default=list(METHODS), help="methods to run (default all)")
     parser.add_argument("--diagnose", action="store_true",
                         help="only the seed-free discretisation check (diagnose_discretisation) -> <NAME>_diagnosis.json")
     args = parser.parse_args(argv)
@@ -486,7 +492,7 @@ def main(argv=None):
         results = run(duration, seeds, num_samples=QUICK["num_samples"], maxiter=QUICK["maxiter"], arms=args.arms)
     else:
         duration, seeds = args.duration, TUNING_SEEDS if args.tuning else REPORTED_SEEDS
-        results = run(duration, seeds, arms=args.arms)
+        results = run(duration, seeds, arms=args.arms, methods=tuple(args.methods))
     figures = report(results, duration, seeds)
     figures["quick"] = bool(args.quick)
     if not args.quick and not args.tuning:
