@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from drake_pigp.control.tightening import tightening_margin
 from drake_pigp.models.breathing import HARD_PATIENT, QUANTITIES
 from diagrams._common import Timer, make_parser, new_figure, progress, start_meshcat, write_report
 
@@ -249,16 +250,6 @@ def dense_grid(problem):
     return np.linspace(problem.grid.min(), problem.grid.max(), 10 * problem.grid.size)
 
 
-def _tightening_margin(std, level):
-    """Cautious constraint tightening ``Phi^-1(level) * std`` (one-sided, per constraint row).
-
-    The margin COMMON to the project (``drake_pigp.control.tightening``, written in parallel by
-    the learned-MPC work, will replace this private helper)."""
-    import scipy.stats
-
-    return scipy.stats.norm.ppf(level) * np.asarray(std)
-
-
 # --------------------------------------------------------------------------------------------
 # Coupling constraint: the needle shaft crosses the skin near the (moving) entry point
 # --------------------------------------------------------------------------------------------
@@ -370,7 +361,7 @@ def _make_systems():
         def __init__(self, L, level, horizon=HORIZON):
             super().__init__()
             self.L, self.level, self.N = np.asarray(L), level, horizon
-            self.NL2 = (COUPLING_DIRECTIONS @ self.L) ** 2
+            self.rows = COUPLING_DIRECTIONS @ self.L
             self._x = self.DeclareVectorInputPort("task_state", 12)
             self._d = self.DeclareVectorInputPort("reference_derivatives", 3 * (horizon + 1) * 6)
             self._s = self.DeclareVectorInputPort("reference_std", (horizon + 1) * 6)
@@ -379,8 +370,10 @@ def _make_systems():
         def margins(self, std):
             if self.level is None:
                 return np.zeros(len(COUPLING_DIRECTIONS))
-            row_std = np.sqrt(self.NL2 @ (np.asarray(std).reshape(self.N + 1, 6) ** 2).T)
-            return _tightening_margin(row_std.max(axis=1), self.level)
+            # one GP per quantity: independent, so each stage's covariance is diagonal
+            variance = np.asarray(std).reshape(self.N + 1, 6) ** 2
+            covariance = variance[:, :, None] * np.eye(6)
+            return tightening_margin(covariance, self.rows, self.level).max(axis=0)
 
         def _calc(self, context, output):
             D = self._d.Eval(context).reshape(3, self.N + 1, 6)
