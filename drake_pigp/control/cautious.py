@@ -34,7 +34,6 @@ from __future__ import annotations
 import numpy as np
 
 from .rti import RealTimeIteration
-from .strategy import failure_code, iterations_of
 from .tightening import _level, propagate_covariance, tighten_box
 
 __all__ = ["CautiousRealTimeIteration"]
@@ -122,24 +121,8 @@ class CautiousRealTimeIteration(RealTimeIteration):
         excess = h * h * np.abs(np.diff(Xg[:, nq:], axis=0) / h) / 8.0  # per interval k = 0..N-1
         return np.maximum(excess, np.vstack([excess[1:], np.zeros((1, nq))]))
 
-    def _solve(self, x0, reference, input_reference, guess):
-        program = self.program
-        if guess is None:
-            guess = self.cold_start(x0)
-            iterations = self.initial_iterations
-        else:
-            iterations = 1
-        program.set_initial_state(x0)
-        program.set_references(reference, input_reference)
-        total_iterations = 0
-        for k in range(iterations):
-            A, B, _ = program.linearize_at(*guess, reference)
-            lo, hi = self.tightened_bounds(*guess, A, B)
-            program.state_bounds.evaluator().set_bounds(lo.ravel(), hi.ravel())
-            result = self._solver.Solve(program.prog, None, self._options)
-            total_iterations += iterations_of(result)
-            X, U = program.plan(result)
-            if not result.is_success():
-                return failure_code(result), X, U, total_iterations, k + 1, None
-            guess = (X, U)
-        return 0, X, U, total_iterations, iterations, None
+    def _update_constraints(self, guess, A, B):
+        """The state box tightened along the linearisation about ``guess`` (:meth:`tightened_bounds`),
+        set in place on the program's state-bound constraint."""
+        lo, hi = self.tightened_bounds(*guess, A, B)
+        self.program.state_bounds.evaluator().set_bounds(lo.ravel(), hi.ravel())

@@ -34,6 +34,11 @@ class RealTimeIteration(Strategy):
         self.initial_iterations = int(initial_iterations)
         self.program = SparseProgram(ocp, conic=self.solver != "osqp")
 
+    def _update_constraints(self, guess, A, B):
+        """Hook run after each linearisation about ``guess = (X, U)`` with its stage Jacobians
+        ``A``, ``B``, before the QP is solved (plain RTI: nothing; the cautious variant tightens
+        the state box here)."""
+
     def _solve(self, x0, reference, input_reference, guess):
         program = self.program
         if guess is None:
@@ -45,7 +50,8 @@ class RealTimeIteration(Strategy):
         program.set_references(reference, input_reference)
         total_iterations = 0
         for k in range(iterations):
-            program.linearize_at(*guess, reference)
+            A, B, _ = program.linearize_at(*guess, reference)
+            self._update_constraints(guess, A, B)
             result = self._solver.Solve(program.prog, None, self._options)
             total_iterations += iterations_of(result)
             X, U = program.plan(result)

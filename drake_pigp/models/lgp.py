@@ -56,7 +56,7 @@ from drake_pigp.gp.linalg import posterior_covariance
 from drake_pigp.models import error_bound as _eb
 from drake_pigp.models import lgp_hyperparameters as _hyper
 from drake_pigp.models.lgp_fit import (
-    fit_subsample, legacy_bounds, legacy_initial, restart_points, train,
+    fit_subsample, fixed_names, legacy_bounds, legacy_initial, restart_points, train,
 )
 from drake_pigp.models.lgp_hyperparameters import LagrangianGPHyperparameters, initial_hyperparameters
 from drake_pigp.models.lgp_kernels import DISSIPATIONS, anchor_cross, se, torque_gram
@@ -394,11 +394,7 @@ class LagrangianGP:
             hp = cls.initial_hyperparameters(q, v, vdot, tau, prior, dissipation, **options)
             if initial:
                 hp = legacy_initial(initial, hp)
-        fixed = tuple((fixed,) if isinstance(fixed, str) else fixed)
-        if hp.noise_tau is not None and options.get("torque_noise") is not None:
-            fixed += ("noise_tau",)
-        if hp.noise_acc is not None and (options.get("accel_noise") is not None or prior is None):
-            fixed += ("noise_acc",)  # without a prior, σ_α² m0² I would duplicate σ_τ² I
+        fixed = fixed_names(hp, fixed, options, prior)
         bounds = legacy_bounds(bounds, hp)
 
         rng = np.random.default_rng(seed)

@@ -405,6 +405,18 @@ _LEGACY_BOUNDS = {"len_T": "kinetic.lengthscale", "len_G": "potential.lengthscal
 _LEGACY_SIGMA = {"Sigma_T": "kinetic.factor", "Sigma_U": "elastic.factor", "Sigma_D": "dissipation.factor"}
 
 
+def fixed_names(hyperparameters, fixed, options, prior):
+    """The hyperparameters held fixed in training: ``fixed`` (a name or names) plus the noises the
+    caller specified in ``options`` (``torque_noise``, ``accel_noise``); without a prior the
+    acceleration noise is always fixed (``σ_α² m0² I`` would duplicate ``σ_τ² I``)."""
+    fixed = tuple((fixed,) if isinstance(fixed, str) else fixed)
+    if hyperparameters.noise_tau is not None and options.get("torque_noise") is not None:
+        fixed += ("noise_tau",)
+    if hyperparameters.noise_acc is not None and (options.get("accel_noise") is not None or prior is None):
+        fixed += ("noise_acc",)
+    return fixed
+
+
 def legacy_bounds(bounds, hyperparameters):
     """``bounds`` with the format-1 keys (``len_T``, ``Sigma_T`` ...) translated to globs over
     ``hyperparameters.vector_names()``; other keys pass through. ``Sigma_*: (None, hi)`` becomes the

@@ -71,7 +71,7 @@ from drake_pigp._npz import read_npz_with_header
 from drake_pigp.gp.linalg import cholesky
 from drake_pigp.gp.regression import train_hyperparameters
 from drake_pigp.models.lgp import LagrangianGP, _torque_prior_blocks, _tree_from_arrays
-from drake_pigp.models.lgp_fit import fit_subsample, legacy_bounds, restart_points
+from drake_pigp.models.lgp_fit import fit_subsample, fixed_names, legacy_bounds, restart_points
 from drake_pigp.models.lgp_hyperparameters import LagrangianGPHyperparameters
 from drake_pigp.models.lgp_kernels import DISSIPATIONS, anchor_cross, anchor_gram, torque_gram
 from drake_pigp.models.lgp_posterior import (
@@ -361,11 +361,7 @@ class SparseLagrangianGP(LagrangianGP):
         hp = hyperparameters
         if hp is None:
             hp = cls.initial_hyperparameters(q, v, vdot, tau, prior, dissipation, **options)
-            fixed = tuple((fixed,) if isinstance(fixed, str) else fixed)
-            if hp.noise_tau is not None and options.get("torque_noise") is not None:
-                fixed += ("noise_tau",)
-            if hp.noise_acc is not None and (options.get("accel_noise") is not None or prior is None):
-                fixed += ("noise_acc",)  # without a prior, σ_α² m0² I would duplicate σ_τ² I
+            fixed = fixed_names(hp, fixed, options, prior)
             bounds = legacy_bounds(bounds, hp)
             fit_inducing = inducing[: min(M, _check_num_inducing(num_fit_inducing, n))]
             sub = np.union1d(fit_subsample(n, int(max_fit_samples), rng), fit_inducing)
