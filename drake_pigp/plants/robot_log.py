@@ -91,8 +91,8 @@ def log_excitation(seed, *, period=600.0, band=(0.1, 1.0), amplitude=AMPLITUDE, 
 
     Base frequency ``w_f = 2 pi / period``; harmonics ``l`` with ``l / period`` in ``band`` (Hz) get
     velocity coefficients ``a_l, b_l ~ N(0, 1) / l`` (the others zero); each joint is then scaled so
-    that ``max |q - q0| = amplitude`` and ``max |v| <= velocity_limit`` over one period (evaluated on
-    a 50 Hz grid, finer than a fiftieth of the shortest harmonic's period for the default band).
+    that ``max |q - q0| = amplitude`` and ``max |v| <= velocity_limit`` over one period (evaluated by an
+    inverse FFT on a grid of at least 32 points per period of the highest harmonic).
 
     Args:
       seed: seeds the coefficients (a ``numpy.random.Generator`` or an int).
@@ -113,12 +113,21 @@ def log_excitation(seed, *, period=600.0, band=(0.1, 1.0), amplitude=AMPLITUDE, 
     a = rng.standard_normal((NUM_DOF, harmonics.size)) / harmonics * active
     b = rng.standard_normal((NUM_DOF, harmonics.size)) / harmonics * active
     q0 = np.asarray(q0, dtype=float)
-    trajectory = FourierTrajectory(q0, a, b, 2 * np.pi / period)
-    t = np.arange(0.0, period, 0.02)
-    q, v, _ = trajectory(t)
-    gain = np.broadcast_to(np.asarray(amplitude, dtype=float), (NUM_DOF,)) / np.abs(q - q0).max(0)
-    gain = np.minimum(gain, float(velocity_limit) / np.abs(v).max(0))
-    return FourierTrajectory(q0, a * gain[:, None], b * gain[:, None], trajectory.base_frequency)
+    w = 2 * np.pi / period * harmonics
+    q, v = _series_on_grid(-b / w, -a / w), _series_on_grid(a, b)  # q - q0 and v over one period
+    gain = np.broadcast_to(np.asarray(amplitude, dtype=float), (NUM_DOF,)) / np.abs(q).max(1)
+    gain = np.minimum(gain, float(velocity_limit) / np.abs(v).max(1))
+    return FourierTrajectory(q0, a * gain[:, None], b * gain[:, None], 2 * np.pi / period)
+
+
+def _series_on_grid(alpha, beta):
+    """``sum_l alpha_l cos(2 pi l j / M) + beta_l sin(2 pi l j / M)``, ``l = 1..L``, on ``j = 0..M-1``
+    (``M`` a power of two >= 32 L) by ``numpy.fft.irfft``: (N, M) for (N, L) coefficients."""
+    L = alpha.shape[1]
+    M = 1 << int(np.ceil(np.log2(32 * L)))
+    spectrum = np.zeros((alpha.shape[0], M // 2 + 1), dtype=complex)
+    spectrum[:, 1:L + 1] = 0.5 * M * (alpha - 1j * beta)
+    return np.fft.irfft(spectrum, n=M, axis=1)
 
 
 @dataclass(frozen=True)
@@ -170,6 +179,11 @@ class SavitzkyGolay:
             raise ValueError(f"window_length: expected an odd positive integer, found {w!r}")
         if not (isinstance(p, (int, np.integer)) and 2 <= p < w):
             raise ValueError(f"polyorder: expected an integer in [2, window_length), found {p!r}")
+
+    @property
+    def half_window(self):
+        """Samples at each end whose estimate is not centred (``window_length // 2``)."""
+        return self.window_length // 2
 
     def derivatives(self, q, dt):
         """``(v, vdot)`` (n, N) estimated from positions ``q`` (n, N) sampled every ``dt`` s."""
@@ -313,7 +327,9 @@ def simulate_robot_log(duration, seed=0, *, trajectory=None, sensors=Sensors(), 
     """Simulate the arm (module docstring) tracking an excitation for ``duration`` s, logged every ``dt``.
 
     Args:
-      duration: simulated time (s); the log has ``floor(duration / dt) + 1`` rows.
+      duration: logged time (s); the log has ``floor(duration / dt) + 1`` rows. The simulation runs
+        ``half_window`` steps of the differentiator longer at each end, which are dropped, so every
+        row's ``v``, ``vdot`` is a centred estimate (the log's ``t`` starts at ``half_window * dt``).
       seed: seeds the excitation (``log_excitation(seed)`` unless ``trajectory`` is given) and the
         sensor noise (``numpy.random.default_rng([seed, 1])``).
       trajectory: a callable ``t -> (q, v, vdot)`` to track instead (e.g. a ``FourierTrajectory``).
@@ -355,8 +371,9 @@ def simulate_robot_log(duration, seed=0, *, trajectory=None, sensors=Sensors(), 
     builder.Connect(friction.get_output_port(), plant.get_applied_generalized_force_input_port())
 
     # The reference [q_d; v_d; vdot_d], first-order hold between 2 ms knots.
-    knots = np.arange(0.0, duration + 4 * dt + 2e-3, 2e-3)
-    q_d, v_d, vdot_d = trajectory(knots)
+    knots = np.arange(0.0, duration + (2 * int(getattr(differentiator, "half_window", 0)) + 4) * dt + 2e-3, 2e-3)
+    q_d, v_d, vdot_d = (np.concatenate(parts) for parts in
+                        zip(*(trajectory(knots[i:i + 10_000]) for i in range(0, knots.size, 10_000))))
     reference = builder.AddSystem(TrajectorySource(
         PiecewisePolynomial.FirstOrderHold(knots, np.hstack([q_d, v_d, vdot_d]).T)))
     demux = builder.AddSystem(Demultiplexer([2 * n, n]))
@@ -386,8 +403,9 @@ def simulate_robot_log(duration, seed=0, *, trajectory=None, sensors=Sensors(), 
     integrator = ResetIntegratorFromFlags(simulator, "runge_kutta3", dt)
     integrator.set_fixed_step_mode(True)
     simulator.Initialize()
-    num_steps = int(np.floor(duration / dt + 1e-9))
-    simulator.AdvanceTo(num_steps * dt)
+    num_rows = int(np.floor(duration / dt + 1e-9)) + 1
+    margin = int(getattr(differentiator, "half_window", 0))
+    simulator.AdvanceTo((num_rows - 1 + 2 * margin) * dt)
 
     logs = {key: sink.FindLog(context) for key, sink in sinks.items()}
     K = min(log.num_samples() for log in logs.values())
@@ -401,25 +419,37 @@ def simulate_robot_log(duration, seed=0, *, trajectory=None, sensors=Sensors(), 
     q = sensors.encoder(q_true, rng)
     tau = sensors.torque(tau_true, rng)
     v, vdot = differentiator.derivatives(q, dt)
-    info = {"seed": int(seed), "duration": duration, "dt": dt, "kp": float(kp), "kd": float(kd),
-            "sensors": {k: float(getattr(sensors, k)) for k in ("encoder_resolution", "encoder_noise", "torque_noise")},
-            "differentiator": repr(differentiator), "generation_s": generation_s,
-            "excitation": excitation}
+    keep = slice(margin, margin + num_rows)  # centred estimates only: the filter's ends are dropped
+    t, q, v, vdot, tau, q_true, v_true, vdot_true, tau_true = (
+        x[keep] for x in (t, q, v, vdot, tau, q_true, v_true, vdot_true, tau_true))
+    info = {"seed": int(seed), "duration": duration, "generation_s": generation_s, "excitation": excitation,
+            "settings": _settings(duration, seed, sensors=sensors, differentiator=differentiator, dt=dt, kp=kp, kd=kd)}
     return RobotLog(t, q, v, vdot, tau, q_true, v_true, vdot_true, tau_true, info=info)
 
 
 def cached_robot_log(path, duration, seed=0, **options):
-    """The log at ``path`` if it holds one of this ``duration`` and ``seed``; else simulate, save, return it.
+    """The log at ``path`` if it was written with these settings; else simulate it, save it, return it.
 
-    A corrupt or foreign file at ``path`` raises the ``ValueError`` of :meth:`RobotLog.load` (delete
-    it to regenerate); a valid log of other settings is regenerated and overwritten.
+    ``options`` are those of :func:`simulate_robot_log` but ``trajectory`` (a log of the default
+    excitation of ``seed`` only). A corrupt or foreign file at ``path`` raises the ``ValueError`` of
+    :meth:`RobotLog.load` (delete it to regenerate); a valid log of other settings is regenerated and
+    overwritten.
     """
+    if "trajectory" in options:
+        raise TypeError("trajectory: cached_robot_log caches logs of log_excitation(seed) only")
     path = pathlib.Path(path)
+    wanted = _settings(duration, seed, **options)
     if path.exists():
         log = RobotLog.load(path)
-        if log.info.get("duration") == float(duration) and log.info.get("seed") == int(seed) and not options:
+        if log.info.get("settings") == wanted:
             return log
     log = simulate_robot_log(duration, seed, **options)
     path.parent.mkdir(parents=True, exist_ok=True)
     log.save(path)
     return log
+
+
+def _settings(duration, seed, *, sensors=Sensors(), differentiator=SavitzkyGolay(), dt=1e-3, kp=400.0, kd=40.0):
+    """The settings a log is a function of, as JSON-able values (what :func:`cached_robot_log` compares)."""
+    return {"duration": float(duration), "seed": int(seed), "dt": float(dt), "kp": float(kp), "kd": float(kd),
+            "sensors": repr(sensors), "differentiator": repr(differentiator), "format_version": FORMAT_VERSION}
