@@ -339,7 +339,8 @@ def simulate_robot_log(duration, seed=0, *, trajectory=None, sensors=Sensors(), 
       kp, kd: the controller's per-joint gains.
 
     Returns:
-      a :class:`RobotLog`; ``info["generation_s"]`` is the wall time of the simulation.
+      a :class:`RobotLog`; ``info["generation_s"]`` and ``info["generation_cpu_s"]`` are the wall and
+      process CPU time of building and simulating the diagram (the sensors and the filter excluded).
     """
     from pydrake.systems.analysis import ResetIntegratorFromFlags, Simulator
     from pydrake.systems.controllers import InverseDynamicsController
@@ -362,7 +363,7 @@ def simulate_robot_log(duration, seed=0, *, trajectory=None, sensors=Sensors(), 
     elif not callable(trajectory):
         raise TypeError(f"trajectory: expected a callable t -> (q, v, vdot), found {type(trajectory).__name__}")
     n = NUM_DOF
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
 
     builder = DiagramBuilder()
     plant = builder.AddSystem(make_iiwa14_plant(friction=True, damping=DRIVE_VISCOUS))
@@ -413,7 +414,7 @@ def simulate_robot_log(duration, seed=0, *, trajectory=None, sensors=Sensors(), 
     state = logs["state"].data().T[:K]
     q_true, v_true = state[:, :n], state[:, n:]
     vdot_true, tau_true = logs["vdot"].data().T[:K], logs["tau"].data().T[:K]
-    generation_s = time.perf_counter() - t0
+    generation_s, generation_cpu_s = time.perf_counter() - t0, time.process_time() - c0
 
     rng = np.random.default_rng([int(seed), 1])
     q = sensors.encoder(q_true, rng)
@@ -422,7 +423,8 @@ def simulate_robot_log(duration, seed=0, *, trajectory=None, sensors=Sensors(), 
     keep = slice(margin, margin + num_rows)  # centred estimates only: the filter's ends are dropped
     t, q, v, vdot, tau, q_true, v_true, vdot_true, tau_true = (
         x[keep] for x in (t, q, v, vdot, tau, q_true, v_true, vdot_true, tau_true))
-    info = {"seed": int(seed), "duration": duration, "generation_s": generation_s, "excitation": excitation,
+    info = {"seed": int(seed), "duration": duration, "generation_s": generation_s,
+            "generation_cpu_s": generation_cpu_s, "excitation": excitation,
             "settings": _settings(duration, seed, sensors=sensors, differentiator=differentiator, dt=dt, kp=kp, kd=kd)}
     return RobotLog(t, q, v, vdot, tau, q_true, v_true, vdot_true, tau_true, info=info)
 
