@@ -17,8 +17,9 @@ user must. Every part is stated here and seeded:
   ``band`` Hz, scaled to per-joint position amplitudes and a velocity limit about :data:`HOME`.
 * **The controller.** Drake's ``InverseDynamicsController`` on the manufacturer model (the published
   inertials and the drives' rotor inertias; no damping, no friction), ``kp = 400``, ``kd = 40`` per
-  joint (critically damped at 20 rad/s), tracking the excitation; it acts on the simulated state (the encoders' quantisation is far below
-  its tracking error). ``tau`` in the log is its commanded torque.
+  joint (critically damped at 20 rad/s), tracking the excitation; it acts on the simulated state
+  (the encoder's quantisation is far below its tracking error). ``tau`` in the log is its commanded
+  torque plus the torque sensor's noise.
 * **Integration.** Runge-Kutta 3 with a fixed 1 ms step (``dt``, the logging period; error
   control off), the VectorLogSinks publish at every step: at each logged instant ``t_k`` the state,
   the plant's generalized acceleration and the commanded torque satisfy the continuous-time
@@ -33,10 +34,12 @@ user must. Every part is stated here and seeded:
   (least-squares polynomial of degree ``polyorder`` over ``window_length`` samples, its derivative
   at the centre; ``mode="interp"`` at the ends). Default ``window_length = 101`` (0.1 s at 1 kHz),
   ``polyorder = 4``: the smallest acceleration error against the simulated truth among windows
-  31-201 and orders 3-5 on a 10-s log of seed 0 (a tuning seed the benchmarks do not use). On ``A sin(w t)`` the estimate of derivative
-  ``d`` is exactly ``A |H_d(w)|`` with the filter's frequency response
-  ``H_d(w) = sum_k c_k e^{i w k dt}`` (coefficients ``c_k`` from ``scipy.signal.savgol_coeffs``):
-  :meth:`SavitzkyGolay.sinusoid_error` gives the bias ``A |H_d(w) - (i w)^d|``.
+  31-201 and orders 3-5 on a 10-s log of seed 0 (a tuning seed the benchmarks do not use). The
+  filter is linear and shift-invariant: on ``A sin(w t)`` its estimate of the ``d``-th derivative is
+  ``A Im(H_d(w) e^{i w t})`` with the frequency response ``H_d(w) = sum_k c_k e^{i w k dt}``
+  (coefficients ``c_k`` from ``scipy.signal.savgol_coeffs``), so the error peaks at the bias
+  ``A |H_d(w) - (i w)^d|`` (:meth:`SavitzkyGolay.sinusoid_error`); on white position noise of std
+  ``sigma`` its estimate has std ``sigma sqrt(sum_k c_k^2)`` (:meth:`SavitzkyGolay.noise_gain`).
 
 :func:`simulate_robot_log` returns a :class:`RobotLog`; :meth:`RobotLog.save` /
 :meth:`RobotLog.load` cache it to an ``.npz`` (bit-exact round trip; a corrupt or foreign file gets
