@@ -3,7 +3,7 @@
     python -m benchmarks.lgp_scale --out out/lgp_scale            # the issue's sizes
     python -m benchmarks.lgp_scale --quick --out out/lgp_quick    # tiny sizes (the test suite's run)
 
-**Data** (:mod:`drake_pigp.plants.robot_log`, cached in ``DIR/logs/``): the 7-DoF arm with viscous
+**Data** (:mod:`drake_pigp.plants.robot_log`, cached in ``--logs`` (default ``DIR/logs/``)): the 7-DoF arm with viscous
 damping, rotor inertia and Stribeck-Coulomb drive friction, tracking a band-limited excitation,
 logged at 1 kHz with a quantised, noisy encoder and a noisy torque; ``v``, ``vdot`` estimated from
 the encoder by Savitzky-Golay. Training: a :data:`TRAIN_DURATION` log of excitation seed
@@ -243,8 +243,7 @@ def exact_job(n, logs_dir, models_dir, quick, seed):
         t0, c0 = time.perf_counter(), time.process_time()
         model = LagrangianGP.fit(*train.arrays(), prior=None, seed=seed, **options)
         fit_s, fit_cpu_s = time.perf_counter() - t0, time.process_time() - c0
-    pathlib.Path(models_dir).mkdir(parents=True, exist_ok=True)
-    model.save(pathlib.Path(models_dir) / f"exact_n{n}.npz")
+    save_hyperparameters(model.hyperparameters, pathlib.Path(models_dir) / f"exact_hp_n{n}.npz")
     rms, rms_measured = torque_rms(model, test)
     out = {f"exact_fit_s_n7_n{n}": fit_s, f"exact_fit_cpu_s_n7_n{n}": fit_cpu_s,
            f"exact_peak_mb_n7_n{n}": peak.rise_mb, f"exact_peak_total_mb_n7_n{n}": peak.total_mb,
@@ -256,6 +255,22 @@ def exact_job(n, logs_dir, models_dir, quick, seed):
     out[f"exact_query_us_n7_n{m}"] = query_us(small, test, p["num_queries"])
     out[f"exact_query_us_n7_n{n}"] = query_us(model, test, p["num_queries"])
     return out
+
+
+def save_hyperparameters(hyperparameters, path):
+    """The tree's ``vector_names`` and ``to_vector()`` (the exact model's, for the sparse job)."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, names=np.array(hyperparameters.vector_names()), vector=np.asarray(hyperparameters.to_vector()))
+
+
+def load_hyperparameters(structure, path):
+    """``structure.from_vector`` of a vector written by :func:`save_hyperparameters` (names checked)."""
+    with np.load(path, allow_pickle=False) as data:
+        names, vector = list(data["names"]), data["vector"]
+    if names != list(structure.vector_names()):
+        raise ValueError(f"path: {path} holds hyperparameters {names[:3]}..., expected {structure.vector_names()[:3]}...")
+    return structure.from_vector(vector)
 
 
 def sparse_available():
@@ -288,9 +303,11 @@ def sparse_job(n, logs_dir, models_dir, quick, seed):
            f"sparse_query_us_n7_n{n}": query_us(model, test, p["num_queries"])}
     if n == max(p["sparse_sizes"]):
         out.update(guarantee_residuals(model, test, "sparse", p["energy_duration"]))
-    exact_path = pathlib.Path(models_dir) / f"exact_n{n}.npz"
+    exact_path = pathlib.Path(models_dir) / f"exact_hp_n{n}.npz"
     if exact_path.exists():
-        hp = LagrangianGP.load(exact_path).hyperparameters
+        structure = LagrangianGP.initial_hyperparameters(*train.arrays(), None, options["dissipation"],
+                                                         coulomb_width=options["coulomb_width"])
+        hp = load_hyperparameters(structure, exact_path)
         fixed = SparseLagrangianGP.fit(*train.arrays(), prior=None, seed=seed, hyperparameters=hp,
                                        num_inducing=options["num_inducing"], equilibrium=options["equilibrium"])
         out[f"sparse_exact_hp_rms_n7_n{n}"] = torque_rms(fixed, test)[0]
@@ -352,13 +369,17 @@ def main(argv=None):
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("out/lgp_scale"))
     parser.add_argument("--quick", action="store_true", help="a 4-s log and tiny sizes (seconds per fit)")
+    parser.add_argument("--logs", type=pathlib.Path, default=None,
+                        help="folder of the cached logs (default OUT/logs; the 10-min log is ~0.3 GB)")
+    parser.add_argument("--logs", type=pathlib.Path, default=None,
+                        help="folder of the cached logs (default OUT/logs; the 10-min log is ~0.3 GB)")
     parser.add_argument("--only", nargs="+", choices=["exact", "sparse"], default=["exact", "sparse"])
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     p = plan(args.quick)
-    logs_dir, models_dir = args.out / "logs", args.out / "models"
+    logs_dir, models_dir = args.logs or args.out / "logs", args.out / "models"
     t0 = time.perf_counter()
     train, test = make_logs(logs_dir, args.quick)
     print(f"[lgp_scale] logs ready in {time.perf_counter() - t0:.1f} s ({train.num_samples} training rows)",
