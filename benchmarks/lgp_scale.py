@@ -371,8 +371,6 @@ def main(argv=None):
     parser.add_argument("--quick", action="store_true", help="a 4-s log and tiny sizes (seconds per fit)")
     parser.add_argument("--logs", type=pathlib.Path, default=None,
                         help="folder of the cached logs (default OUT/logs; the 10-min log is ~0.3 GB)")
-    parser.add_argument("--logs", type=pathlib.Path, default=None,
-                        help="folder of the cached logs (default OUT/logs; the 10-min log is ~0.3 GB)")
     parser.add_argument("--only", nargs="+", choices=["exact", "sparse"], default=["exact", "sparse"])
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
