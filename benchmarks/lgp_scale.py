@@ -29,7 +29,7 @@ results stored per job in ``DIR/lgp_scale_jobs/``, a rerun skips finished jobs),
 * ``<m>_fit_s_n7_n<n>`` / ``<m>_fit_cpu_s_n7_n<n>``: wall / process-CPU time of ``fit`` in the
   fresh process (JIT compilation included); ``<m>_peak_mb_n7_n<n>``: the rise of the resident set's
   high-water mark during the fit (``PeakMemory``).
-* ``<m>_rms_n7_n<n>``: held-out torque RMS (N m, all joints) of the mean ``inverse_dynamics`` at the
+* ``<m>_rms_n7_n<n>``: held-out torque RMS (N m, all joints) of the mean torque (:func:`mean_torque`) at the
   test rows' *true* states against their true torques (the model's error); ``<m>_rms_measured_n7_n<n>``
   the same at the estimated states against the logged torques (what a user can measure; it contains
   the torque noise and the estimates' errors).
@@ -195,18 +195,27 @@ def guarantee_residuals(model, test, prefix, energy_duration):
 
 
 # --- timing and accuracy -------------------------------------------------------------------------
+def mean_torque(model):
+    """``(q, v, vdot) -> tau`` (batched): the compiled evaluator's ``torque_mean`` where there is one
+    (the mean alone; ``inverse_dynamics`` also computes the covariance, an ``nN``-sized solve per state),
+    else ``inverse_dynamics(...)[0]``."""
+    fast = model.compile() if callable(getattr(model, "compile", None)) else model
+    mean = getattr(fast, "torque_mean", None)
+    return mean if callable(mean) else (lambda q, v, vdot: fast.inverse_dynamics(q, v, vdot)[0])
+
+
 def torque_rms(model, rows):
     """``(rms at true states vs true torque, rms at estimated states vs logged torque)`` (N m)."""
-    tau_true = np.asarray(model.inverse_dynamics(rows.q_true, rows.v_true, rows.vdot_true)[0])
-    tau_meas = np.asarray(model.inverse_dynamics(rows.q, rows.v, rows.vdot)[0])
+    mean = mean_torque(model)
+    tau_true = np.asarray(mean(rows.q_true, rows.v_true, rows.vdot_true))
+    tau_meas = np.asarray(mean(rows.q, rows.v, rows.vdot))
     return (float(np.sqrt(np.mean((tau_true - rows.tau_true) ** 2))),
             float(np.sqrt(np.mean((tau_meas - rows.tau) ** 2))))
 
 
 def query_us(model, rows, num_queries):
     """Median wall time (µs) of one single-state mean-torque query of the compiled evaluator."""
-    fast = model.compile()
-    query = getattr(fast, "torque_mean", None) or (lambda q, v, a: fast.inverse_dynamics(q, v, a)[0])
+    query = mean_torque(model)
     query(rows.q_true[0], rows.v_true[0], rows.vdot_true[0])  # warm-up (JIT, caches)
     times = np.empty(num_queries)
     for i in range(num_queries):
