@@ -74,7 +74,7 @@ EXACT_OPTIONS = {"dissipation": "viscous_coulomb", "coulomb_width": COULOMB_WIDT
                  "restarts": 1, "maxiter": 60, "max_fit_samples": 200}
 SPARSE_OPTIONS = {"dissipation": "viscous_coulomb", "coulomb_width": COULOMB_WIDTH, "equilibrium": True,
                   "restarts": 1, "num_inducing": 256}
-QUICK = {"train_duration": 4.0, "test_duration": 2.0, "exact_size": 60, "sparse_sizes": (60, 400),
+QUICK = {"train_duration": 4.0, "test_duration": 2.0, "exact_size": 80, "sparse_sizes": (80, 400),
          "exact_query_size": 30, "num_test": 200, "num_queries": 20,
          "exact": {"maxiter": 5, "max_fit_samples": 30}, "sparse": {"maxiter": 5, "max_fit_samples": 40,
                                                                     "num_inducing": 20},
