@@ -363,7 +363,10 @@ class SparseLagrangianGP(LagrangianGP):
             hp = cls.initial_hyperparameters(q, v, vdot, tau, prior, dissipation, **options)
             fixed = fixed_names(hp, fixed, options, prior)
             bounds = legacy_bounds(bounds, hp)
-            fit_inducing = inducing[: min(M, _check_num_inducing(num_fit_inducing, n))]
+            if (isinstance(num_fit_inducing, bool) or not isinstance(num_fit_inducing, (int, np.integer))
+                    or num_fit_inducing < 1):
+                raise ValueError(f"num_fit_inducing: expected a positive int, found {num_fit_inducing!r}")
+            fit_inducing = inducing[: min(M, int(num_fit_inducing))]  # the first of the M, at most all
             sub = np.union1d(fit_subsample(n, int(max_fit_samples), rng), fit_inducing)
             data = sparse_data(hp, q[sub], v[sub], vdot[sub], tau[sub], np.searchsorted(sub, fit_inducing), prior=prior,
                                anchor=anchor, equilibrium=equilibrium, chunk=chunk)
