@@ -319,6 +319,7 @@ def test_fit_trains_the_bound_and_predicts_held_out_torques(truth):
 
 
 # --- N = 7 ------------------------------------------------------------------------------------------
+@pytest.mark.slow  # 7 s of JAX compilation; benchmarks.lgp_scale runs the sparse model at N = 7
 def test_seven_dof_smoke():
     arm = plants.MultibodyModel(plants.make_iiwa14_plant(friction=False))
     q, v, a, tau = _samples(arm, 40, np.random.default_rng(6), noise=0.01)
