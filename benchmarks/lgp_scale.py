@@ -266,20 +266,31 @@ def exact_job(n, logs_dir, models_dir, quick, seed):
     return out
 
 
+HYPERPARAMETER_FORMAT, HYPERPARAMETER_VERSION = "drake_pigp.lgp_scale.hyperparameters", 1
+
+
 def save_hyperparameters(hyperparameters, path):
-    """The tree's ``vector_names`` and ``to_vector()`` (the exact model's, for the sparse job)."""
+    """The tree's ``vector_names`` and ``to_vector()`` (the exact model's, for the sparse job), in the
+    project's save-file layout (a JSON header read by :func:`drake_pigp._npz.read_npz_with_header`)."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(path, names=np.array(hyperparameters.vector_names()), vector=np.asarray(hyperparameters.to_vector()))
+    header = {"format": HYPERPARAMETER_FORMAT, "version": HYPERPARAMETER_VERSION,
+              "names": list(hyperparameters.vector_names())}
+    np.savez(path, header=np.array(json.dumps(header)), vector=np.asarray(hyperparameters.to_vector()))
 
 
 def load_hyperparameters(structure, path):
-    """``structure.from_vector`` of a vector written by :func:`save_hyperparameters` (names checked)."""
-    with np.load(path, allow_pickle=False) as data:
-        names, vector = list(data["names"]), data["vector"]
+    """``structure.from_vector`` of a vector written by :func:`save_hyperparameters` (names checked; a
+    corrupt or foreign file is a ``ValueError`` naming it)."""
+    from drake_pigp._npz import read_npz_with_header
+
+    header, arrays = read_npz_with_header(path, HYPERPARAMETER_FORMAT, HYPERPARAMETER_VERSION,
+                                          "lgp_scale hyperparameter")
+    names = header.get("names")
     if names != list(structure.vector_names()):
-        raise ValueError(f"path: {path} holds hyperparameters {names[:3]}..., expected {structure.vector_names()[:3]}...")
-    return structure.from_vector(vector)
+        raise ValueError(f"path: {path} holds hyperparameters {names[:3] if names else names}..., "
+                         f"expected {structure.vector_names()[:3]}...")
+    return structure.from_vector(arrays["vector"])
 
 
 def sparse_available():

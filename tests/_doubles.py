@@ -35,3 +35,11 @@ class SineReference(LeafSystem):
 
     def _accel(self, context, out):
         out.SetFromVector(-self.a * np.sin(context.get_time()) * np.ones(2))
+
+
+def inverse_dynamics_samples(model, n, rng, box=1.0, noise=0.0):
+    """``(q, v, vdot, tau)``: ``n`` states uniform in ``[-box, box]`` and the model's torques plus
+    Gaussian noise of std ``noise`` (the L-GP tests' training and test data)."""
+    q, v, a = (rng.uniform(-box, box, (n, model.num_dof)) for _ in range(3))
+    tau = np.stack([model.inverse_dynamics(*x)[0] for x in zip(q, v, a)])
+    return q, v, a, tau + noise * rng.standard_normal(tau.shape)

@@ -25,25 +25,17 @@ from drake_pigp.models.lgp_kernels import autodiff_torque_gram, torque_gram
 jax.config.update("jax_enable_x64", True)
 
 plants = pytest.importorskip("drake_pigp.plants")
-
-
-def _samples(model, n, rng, box=1.0, noise=0.0):
-    q, v, a = (rng.uniform(-box, box, (n, model.num_dof)) for _ in range(3))
-    tau = np.stack([model.inverse_dynamics(*x)[0] for x in zip(q, v, a)])
-    return q, v, a, tau + noise * rng.standard_normal(tau.shape)
-
+from _doubles import inverse_dynamics_samples  # noqa: E402
 
 @pytest.fixture(scope="module")
 def truth():
     return plants.MultibodyModel(plants.make_two_link_plant(damping=(0.0, 0.0)))
 
-
 @pytest.fixture(scope="module")
 def conservative(truth):
     rng = np.random.default_rng(0)
-    data = _samples(truth, 30, rng, noise=0.01)
+    data = inverse_dynamics_samples(truth, 30, rng, noise=0.01)
     return LagrangianGP.fit(*data, seed=0, restarts=1, maxiter=80), data
-
 
 @pytest.fixture(scope="module")
 def dissipative():
@@ -51,9 +43,8 @@ def dissipative():
     prior = plants.MultibodyModel(plants.make_two_link_plant(masses=(1.5, 0.5), lengths=(0.5, 1.5),
                                                              damping=(1.5, 0.5)))
     rng = np.random.default_rng(1)
-    data = _samples(true, 30, rng, noise=0.05)
+    data = inverse_dynamics_samples(true, 30, rng, noise=0.05)
     return LagrangianGP.fit(*data, prior=prior, dissipation="viscous", seed=0, restarts=1, maxiter=80), true
-
 
 # --- kernel: closed form = autodiff ---------------------------------------------------------------
 @pytest.mark.parametrize("dissipation,elastic", [(None, False), (None, True), ("viscous_coulomb", False),
@@ -81,7 +72,6 @@ def test_closed_form_gram_equals_autodiff(dissipation, elastic):
     assert np.max(np.abs(Kself - Kself.T)) < 1e-12
     assert np.linalg.eigvalsh(Kself).min() > -1e-10
 
-
 # --- the seed's guarantees -----------------------------------------------------------------------
 @settings(max_examples=20, deadline=None)
 @given(alpha=st.floats(-5, 5), seed=st.integers(0, 10_000))
@@ -93,14 +83,12 @@ def test_kinetic_energy_is_quadratic_in_velocity(conservative, alpha, seed):
     T2 = model.kinetic_energy(q, alpha * v)
     assert abs(T2 - alpha ** 2 * T1) <= 1e-12 * max(1.0, abs(T2))
 
-
 @pytest.mark.parametrize("which", ["conservative", "dissipative"])
 def test_equilibrium_at_origin(which, request):
     model = request.getfixturevalue(which)[0]
     assert abs(model.potential_energy(np.zeros(2))) < 1e-10
     assert np.max(np.abs(model.gravity(np.zeros(2)))) < 1e-10
     assert np.max(np.abs(model.compile().gravity(np.zeros(2)))) < 1e-10
-
 
 @pytest.mark.parametrize("which", ["conservative", "dissipative"])
 def test_mass_matrix_symmetric_and_christoffel_skew(which, request):
@@ -121,7 +109,6 @@ def test_mass_matrix_symmetric_and_christoffel_skew(which, request):
         np.testing.assert_allclose(C @ v, model.bias_term(q, v), atol=1e-12)
     print(f"max |S + Sᵀ| of S = dM̂/dt - 2Ĉ ({which}): {worst:.2e}")
     assert worst < 1e-9
-
 
 def test_energy_conservation_and_passivity(conservative):
     model, _ = conservative
@@ -158,7 +145,6 @@ def test_energy_conservation_and_passivity(conservative):
         _, dE = jax.jvp(E, (jnp.asarray(q), jnp.asarray(v)), (jnp.asarray(v), jnp.asarray(qdd)))
         assert abs(float(dE) - v @ tau) < 1e-9 * max(1.0, abs(v @ tau))
 
-
 def test_mass_matrix_positive_definite_on_dense_grid(conservative, dissipative):
     """Fraction of grid points with M̂ ≻ 0 (seed: PD with high probability, not by construction)."""
     g = np.linspace(-np.pi, np.pi, 41)
@@ -174,7 +160,6 @@ def test_mass_matrix_positive_definite_on_dense_grid(conservative, dissipative):
         # defended level is 1.0 too; we allow 1 % for the transition region.
         assert frac_in == 1.0
         assert frac_all >= 0.99
-
 
 def test_compiled_matches_model(dissipative, request):
     model, _ = dissipative
@@ -196,7 +181,6 @@ def test_compiled_matches_model(dissipative, request):
     # batched = looped single states
     np.testing.assert_allclose(model.mass_matrix(q)[2], model.mass_matrix(q[2]), atol=1e-14)
 
-
 @pytest.mark.parametrize("dissipation,elastic,with_prior", [(None, False, False), ("viscous", False, True),
                                                             ("viscous_coulomb", False, True), ("rayleigh", False, False),
                                                             ("black_box", True, False)])
@@ -208,7 +192,7 @@ def test_every_compiled_quantity_matches_the_jax_model(truth, dissipation, elast
     prior = plants.MultibodyModel(plants.make_two_link_plant(masses=(1.5, 0.5), damping=(0.5, 0.5))) \
         if with_prior else None
     extra = {"coulomb_width": 0.1} if dissipation == "viscous_coulomb" else {}
-    model = LagrangianGP.fit(*_samples(truth, 10, rng, noise=0.05), prior=prior, dissipation=dissipation,
+    model = LagrangianGP.fit(*inverse_dynamics_samples(truth, 10, rng, noise=0.05), prior=prior, dissipation=dissipation,
                              elastic=elastic, restarts=1, maxiter=3, **extra)
     fast = model.compile()
     assert fast.posterior is model.posterior
@@ -228,7 +212,6 @@ def test_every_compiled_quantity_matches_the_jax_model(truth, dissipation, elast
     M, Cw, g = fast.control_terms(q[0], v[0], a[0])
     np.testing.assert_allclose(Cw, model.coriolis_matrix(q[0], v[0]) @ a[0], rtol=0, atol=1e-9 * max(1.0, np.max(np.abs(Cw))))
 
-
 def test_training_inputs_are_copies_of_the_posterior_samples(conservative):
     model, (q, v, a, _) = conservative
     tq, tv, ta = model.training_inputs()
@@ -237,7 +220,6 @@ def test_training_inputs_are_copies_of_the_posterior_samples(conservative):
     assert np.array_equal(model.training_inputs()[0], q)
     with pytest.raises(ValueError):  # the posterior's arrays are read-only
         model.posterior.q[0, 0] = 0.0
-
 
 def test_compiled_control_terms_match_model(conservative, dissipative):
     """``control_terms(q, v, w) = (M̂, Ĉ(q, v) w, ĝ)``: one fused pass (bilinear Christoffel form)
@@ -261,7 +243,6 @@ def test_compiled_control_terms_match_model(conservative, dissipative):
         with pytest.raises(ValueError, match="w"):
             fast.control_terms(q, v, np.r_[np.nan, 0.0])
 
-
 def test_compiled_torque_variance_matches_model(conservative, dissipative, truth):
     """NumPy ``k** - k*ᵀ (K + Σ_n)⁻¹ k*`` (ported kernel, BLAS trsm on the cached Cholesky factor)
     against the JAX model's ``torque_variance``. Both form the same difference of O(prior-variance)
@@ -269,7 +250,7 @@ def test_compiled_torque_variance_matches_model(conservative, dissipative, truth
     ~3e-13 here, ~4e-11 at N = 7, n = 500)."""
     rng = np.random.default_rng(22)
     # the Coulomb branch too (a few optimiser steps: only the kernel's algebra is under test)
-    coulomb = LagrangianGP.fit(*_samples(truth, 15, rng, noise=0.05), dissipation="viscous_coulomb", seed=0,
+    coulomb = LagrangianGP.fit(*inverse_dynamics_samples(truth, 15, rng, noise=0.05), dissipation="viscous_coulomb", seed=0,
                                restarts=1, maxiter=3)
     for model in (conservative[0], dissipative[0], coulomb):
         fast = model.compile()
@@ -286,7 +267,7 @@ def test_compiled_torque_variance_matches_model(conservative, dissipative, truth
 def test_accuracy_against_drake_ground_truth(dissipative):
     model, true = dissipative
     rng = np.random.default_rng(12)
-    q, v, a, tau = _samples(true, 40, rng)
+    q, v, a, tau = inverse_dynamics_samples(true, 40, rng)
     mean, cov = model.inverse_dynamics(q, v, a)
     rms = np.sqrt(np.mean((mean - tau) ** 2))
     prior_rms = np.sqrt(np.mean((np.stack([model.prior.inverse_dynamics(*x)[0] for x in zip(q, v, a)]) - tau) ** 2))
@@ -296,7 +277,6 @@ def test_accuracy_against_drake_ground_truth(dissipative):
     std = np.sqrt(np.mean(np.diagonal(cov, axis1=1, axis2=2)))
     assert std / 3 < rms < 3 * std, (rms, std)
     assert np.all(np.linalg.eigvalsh(cov) > -1e-10)
-
 
 # --- error bound -------------------------------------------------------------------------------
 def test_beta_matches_its_definition():
@@ -315,7 +295,6 @@ def test_beta_matches_its_definition():
                - (beta(0.05, 2, 100) * 0.2 + 0.3)) < 1e-14
     with pytest.raises(ValueError, match="cov"):
         uniform_error_bound(np.zeros(3), 0.05, 10)
-
 
 def test_error_bound_coverage_on_prior_samples():
     """Draw torque functions from the L-GP prior, condition on noisy samples, check the bound."""
@@ -350,7 +329,6 @@ def test_error_bound_coverage_on_prior_samples():
     coverage = covered / draws
     print(f"uniform coverage at δ = {delta}: {coverage:.3f} (pointwise {np.mean(pointwise):.4f})")
     assert coverage >= 1 - delta
-
 
 # --- persistence ---------------------------------------------------------------------------------
 def test_save_load_round_trip(tmp_path, conservative, dissipative):
@@ -405,7 +383,6 @@ def test_save_load_round_trip(tmp_path, conservative, dissipative):
     with pytest.raises(ValueError, match="cholesky"):
         LagrangianGP.load(tmp_path / "bad.npz")
 
-
 # --- bad input -------------------------------------------------------------------------------------
 def test_bad_input_names_the_argument(conservative):
     model, (q, v, a, tau) = conservative
@@ -432,7 +409,6 @@ def test_bad_input_names_the_argument(conservative):
     with pytest.raises(ValueError, match="q"):
         model.compile().mass_matrix(np.zeros(7))
 
-
 def test_inverse_dynamics_jacobian_matches_finite_differences(dissipative):
     model, _ = dissipative
     rng = np.random.default_rng(8)
@@ -450,7 +426,6 @@ def test_inverse_dynamics_jacobian_matches_finite_differences(dissipative):
             fd[:, j] = (model.inverse_dynamics(*args_p)[0] - model.inverse_dynamics(*args_m)[0]) / (2 * h)
         # central differences of a smooth function: error O(h²) + round-off O(eps/h) ≈ 1e-8
         np.testing.assert_allclose(J, fd, atol=1e-6)
-
 
 def test_fit_from_dataset_and_validation_selection(conservative):
     from drake_pigp.data import Dataset
@@ -475,12 +450,11 @@ def test_fit_from_dataset_and_validation_selection(conservative):
     best = runs[int(np.argmin([r.nlml for r in runs]))]
     assert np.array_equal(fitted.hyperparameters.to_vector(), best.hyperparameters.to_vector())
 
-
 def test_elastic_energy(truth):
     """Two-link plus joint springs τ_s = K q: U = 1/2 qᵀ S(q) q is learned and stays a quadratic form."""
     K = np.diag([6.0, 3.0])
     rng = np.random.default_rng(4)
-    q, v, a, tau = _samples(truth, 30, rng)
+    q, v, a, tau = inverse_dynamics_samples(truth, 30, rng)
     tau = tau + q @ K.T + 0.01 * rng.standard_normal(tau.shape)
     model = LagrangianGP.fit(q, v, a, tau, elastic=True, seed=0, restarts=1, maxiter=80)
     assert model.elastic
@@ -501,7 +475,7 @@ def test_elastic_energy(truth):
                    for e in np.eye(2)])
     np.testing.assert_allclose(model.gravity(x[0]), fd, atol=1e-4)
     # accuracy on held-out states: the spring torque is captured
-    qt, vt, at, tt = _samples(truth, 40, rng)
+    qt, vt, at, tt = inverse_dynamics_samples(truth, 40, rng)
     tt = tt + qt @ K.T
     rms = np.sqrt(np.mean((model.inverse_dynamics(qt, vt, at)[0] - tt) ** 2))
     print(f"two-link + springs, 30 samples: torque RMS {rms:.4f} N·m (torque std {tt.std():.2f})")

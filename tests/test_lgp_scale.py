@@ -63,6 +63,24 @@ def test_figures_carry_the_issues_names():
     assert not {"key", "name", "n", "seed"} & set(figures)
 
 
+def test_hyperparameters_handed_to_the_sparse_job_load_back_exactly(tmp_path):
+    from drake_pigp.models import LagrangianGP
+
+    rng = np.random.default_rng(0)
+    q, v, a, tau = (rng.uniform(-1, 1, (6, 2)) for _ in range(4))
+    hp = LagrangianGP.initial_hyperparameters(q, v, a, tau)
+    path = tmp_path / "hp.npz"
+    lgp_scale.save_hyperparameters(hp, path)
+    back = lgp_scale.load_hyperparameters(hp, path)
+    assert np.array_equal(np.asarray(back.to_vector()), np.asarray(hp.to_vector()))
+    path.write_bytes(b"not an npz")
+    with pytest.raises(ValueError, match="corrupt"):
+        lgp_scale.load_hyperparameters(hp, path)
+    np.savez(tmp_path / "foreign.npz", vector=np.zeros(3))
+    with pytest.raises(ValueError, match="not a lgp_scale hyperparameter file"):
+        lgp_scale.load_hyperparameters(hp, tmp_path / "foreign.npz")
+
+
 @pytest.mark.slow
 def test_quick_run_writes_the_figures(tmp_path):
     figures = lgp_scale.main(["--quick", "--out", str(tmp_path), "--no-progress"])

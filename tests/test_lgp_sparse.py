@@ -24,35 +24,25 @@ from drake_pigp.models.lgp_posterior import prior_mass_matrices, prior_torque_me
 jax.config.update("jax_enable_x64", True)
 
 plants = pytest.importorskip("drake_pigp.plants")
+from _doubles import inverse_dynamics_samples  # noqa: E402
 
 N_SAMPLES, M_INDUCING = 30, 10
-
-
-def _samples(model, n, rng, box=1.0, noise=0.0):
-    q, v, a = (rng.uniform(-box, box, (n, model.num_dof)) for _ in range(3))
-    tau = np.stack([model.inverse_dynamics(*x)[0] for x in zip(q, v, a)])
-    return q, v, a, tau + noise * rng.standard_normal(tau.shape)
-
 
 @pytest.fixture(scope="module")
 def truth():
     return plants.MultibodyModel(plants.make_two_link_plant(damping=(0.0, 0.0)))
 
-
 @pytest.fixture(scope="module")
 def data(truth):
-    return _samples(truth, N_SAMPLES, np.random.default_rng(0), noise=0.01)
-
+    return inverse_dynamics_samples(truth, N_SAMPLES, np.random.default_rng(0), noise=0.01)
 
 @pytest.fixture(scope="module")
 def hp(data):
     return LagrangianGP.initial_hyperparameters(*data)
 
-
 @pytest.fixture(scope="module")
 def sparse(hp, data):
     return SparseLagrangianGP.condition(hp, *data, num_inducing=M_INDUCING, seed=0)
-
 
 @pytest.fixture(scope="module")
 def dissipative():
@@ -60,14 +50,12 @@ def dissipative():
     true = plants.MultibodyModel(plants.make_two_link_plant(damping=(1.0, 1.0)))
     prior = plants.MultibodyModel(plants.make_two_link_plant(masses=(1.5, 0.5), lengths=(0.5, 1.5),
                                                              damping=(1.5, 0.5)))
-    d = _samples(true, N_SAMPLES, np.random.default_rng(1), noise=0.05)
+    d = inverse_dynamics_samples(true, N_SAMPLES, np.random.default_rng(1), noise=0.05)
     h = LagrangianGP.initial_hyperparameters(*d, prior=prior, dissipation="viscous")
     return SparseLagrangianGP.condition(h, *d, prior=prior, num_inducing=M_INDUCING, seed=0)
 
-
 def _states(rng, b=6, box=1.0):
     return tuple(rng.uniform(-box, box, (b, 2)) for _ in range(3))
-
 
 # --- Z = X: the exact posterior ------------------------------------------------------------------
 def test_inducing_at_every_sample_reproduces_the_exact_posterior(hp, data):
@@ -89,7 +77,6 @@ def test_inducing_at_every_sample_reproduces_the_exact_posterior(hp, data):
     assert np.max(np.abs(full.posterior.tau - data[3])) <= 1e-6 * np.max(np.abs(data[3]))
     assert full.num_samples == full.num_inducing == M_INDUCING
 
-
 # --- the seed's guarantees (tolerances of tests/test_lgp.py) -------------------------------------
 @settings(max_examples=20, deadline=None)
 @given(alpha=st.floats(-5, 5), seed=st.integers(0, 10_000))
@@ -100,14 +87,12 @@ def test_kinetic_energy_is_quadratic_in_velocity(sparse, alpha, seed):
     T2 = sparse.kinetic_energy(q, alpha * v)
     assert abs(T2 - alpha ** 2 * T1) <= 1e-12 * max(1.0, abs(T2))
 
-
 @pytest.mark.parametrize("which", ["sparse", "dissipative"])
 def test_equilibrium_at_origin(which, request):
     model = request.getfixturevalue(which)
     assert abs(model.potential_energy(np.zeros(2))) < 1e-10
     assert np.max(np.abs(model.gravity(np.zeros(2)))) < 1e-10
     assert np.max(np.abs(model.compile().gravity(np.zeros(2)))) < 1e-10
-
 
 @pytest.mark.parametrize("which", ["sparse", "dissipative"])
 def test_mass_matrix_symmetric_and_christoffel_skew(which, request):
@@ -126,7 +111,6 @@ def test_mass_matrix_symmetric_and_christoffel_skew(which, request):
         worst = max(worst, np.max(np.abs(S + S.T)))
     print(f"max |S + Sᵀ| of S = dM̂/dt - 2Ĉ ({which}): {worst:.2e}")
     assert worst < 1e-9
-
 
 def test_energy_conservation_and_passivity(sparse):
     fast = sparse.compile()
@@ -159,7 +143,6 @@ def test_energy_conservation_and_passivity(sparse):
         _, dE = jax.jvp(E, (jnp.asarray(q), jnp.asarray(v)), (jnp.asarray(v), jnp.asarray(qdd)))
         assert abs(float(dE) - v @ tau) < 1e-9 * max(1.0, abs(v @ tau))
 
-
 # --- the compiled evaluator and persistence -------------------------------------------------------
 @pytest.mark.parametrize("which", ["sparse", "dissipative"])
 def test_compiled_matches_the_jax_model(which, request):
@@ -175,7 +158,6 @@ def test_compiled_matches_the_jax_model(which, request):
     np.testing.assert_allclose(fast.inverse_dynamics(q, v, a)[0], model.inverse_dynamics(q, v, a)[0], rtol=1e-10,
                                atol=1e-10)
     assert fast.posterior.num_samples == model.num_inducing  # its cost is set by M, not n
-
 
 def test_save_load_round_trip(tmp_path, sparse, dissipative):
     sparse.save(tmp_path / "s.npz")
@@ -211,7 +193,6 @@ def test_save_load_round_trip(tmp_path, sparse, dissipative):
     with pytest.raises(ValueError, match="cholesky"):
         SparseLagrangianGP.load(tmp_path / "bad.npz")
 
-
 def test_bad_arguments_name_the_argument(hp, data):
     q, v, a, tau = data
     with pytest.raises(ValueError, match="num_inducing"):
@@ -235,7 +216,6 @@ def test_bad_arguments_name_the_argument(hp, data):
     with pytest.raises(TypeError, match="prior"):
         SparseLagrangianGP.fit(q, v, a, tau, prior=object())
 
-
 # --- the collapsed bound -------------------------------------------------------------------------
 def _exact_log_marginal_likelihood(hp, q, v, a, tau):
     N = q.shape[1]
@@ -243,9 +223,7 @@ def _exact_log_marginal_likelihood(hp, q, v, a, tau):
               np.zeros(N), virtual_observations(None, np.zeros(N), True))
     return -float(lgp_fit.negative_log_marginal_likelihood(hp, tuple(jnp.asarray(x) for x in arrays)))
 
-
 _bound = jax.jit(lgp_sparse.collapsed_bound)  # one compilation per (M, chunk); the tests share two
-
 
 def test_chunked_bound_equals_unchunked(hp, data):
     inducing = lgp_sparse.inducing_states(*data[:3], M_INDUCING, np.random.default_rng(0))
@@ -256,7 +234,6 @@ def test_chunked_bound_equals_unchunked(hp, data):
     # the same sums in another order: round-off of terms ~1e4 (rᵀΣ⁻¹r, |c|²) cancelling to the bound
     assert abs(b1 - b2) <= 1e-10 * max(1.0, abs(b1)), (b1, b2)
 
-
 def test_bound_is_below_the_exact_likelihood_and_equal_at_z_equal_x(hp, data):
     exact = _exact_log_marginal_likelihood(hp, *data)
     at_x = float(_bound(hp, lgp_sparse.sparse_data(hp, *data, np.arange(N_SAMPLES), chunk=N_SAMPLES, jitter=0.0)))
@@ -266,7 +243,6 @@ def test_bound_is_below_the_exact_likelihood_and_equal_at_z_equal_x(hp, data):
         inducing = lgp_sparse.inducing_states(*data[:3], M_INDUCING, np.random.default_rng(seed))
         bound = float(_bound(hp, lgp_sparse.sparse_data(hp, *data, inducing, chunk=7)))
         assert bound <= exact, (seed, bound, exact)
-
 
 # --- systems take it ------------------------------------------------------------------------------
 def test_systems_accept_the_sparse_model(sparse):
@@ -290,7 +266,6 @@ def test_systems_accept_the_sparse_model(sparse):
     sigma = sparse.torque_variance(x[:2], x[2:], vdot)
     np.testing.assert_allclose(K, 5.0 * np.linalg.inv(np.eye(2) + sigma / 0.01), rtol=1e-10)
 
-
 # --- fitting ---------------------------------------------------------------------------------------
 def test_fit_with_given_hyperparameters_conditions_on_every_sample(hp, data):
     model = SparseLagrangianGP.fit(*data, num_inducing=M_INDUCING, hyperparameters=hp, seed=0)
@@ -300,12 +275,11 @@ def test_fit_with_given_hyperparameters_conditions_on_every_sample(hp, data):
     assert np.array_equal(model.posterior.q, ref.posterior.q)
     assert np.array_equal(model.posterior.alpha, ref.posterior.alpha)
 
-
 @pytest.mark.slow
 def test_fit_trains_the_bound_and_predicts_held_out_torques(truth):
     rng = np.random.default_rng(3)
-    train = _samples(truth, 200, rng, noise=0.01)
-    test = _samples(truth, 200, rng)
+    train = inverse_dynamics_samples(truth, 200, rng, noise=0.01)
+    test = inverse_dynamics_samples(truth, 200, rng)
     model = SparseLagrangianGP.fit(*train, num_inducing=40, max_fit_samples=120, maxiter=60, seed=0)
     # the same seed, the same inducing states: the bound on all samples rose from the initial point
     start = SparseLagrangianGP.fit(*train, num_inducing=40, seed=0,
@@ -317,12 +291,11 @@ def test_fit_trains_the_bound_and_predicts_held_out_torques(truth):
     print(f"sparse L-GP (n = 200, M = 40) held-out torque RMS {rms:.4f} of {scale:.2f}")
     assert rms < 0.01 * scale  # measured ~5e-4 of the torque scale
 
-
 # --- N = 7 ------------------------------------------------------------------------------------------
 @pytest.mark.slow  # 7 s of JAX compilation; benchmarks.lgp_scale runs the sparse model at N = 7
 def test_seven_dof_smoke():
     arm = plants.MultibodyModel(plants.make_iiwa14_plant(friction=False))
-    q, v, a, tau = _samples(arm, 40, np.random.default_rng(6), noise=0.01)
+    q, v, a, tau = inverse_dynamics_samples(arm, 40, np.random.default_rng(6), noise=0.01)
     h = LagrangianGP.initial_hyperparameters(q, v, a, tau)
     model = SparseLagrangianGP.condition(h, q, v, a, tau, num_inducing=12, seed=0)
     assert model.num_dof == 7 and model.num_inducing == 12 and model.num_samples == 40
