@@ -302,6 +302,11 @@ def sparse_available():
     return True
 
 
+def sparse_model_path(models_dir, n):
+    """Where the sparse job writes its model fitted on ``n`` log rows (:meth:`SparseLagrangianGP.save`)."""
+    return pathlib.Path(models_dir) / f"sparse_n{n}.npz"
+
+
 def sparse_job(n, logs_dir, models_dir, quick, seed):
     """Fit the sparse L-GP on ``n`` training rows in this (fresh) process; time, memory, accuracy,
     guarantees, query time; at the exact model's ``n`` also the sparse model conditioned with the
@@ -323,6 +328,7 @@ def sparse_job(n, logs_dir, models_dir, quick, seed):
            f"sparse_query_us_n7_n{n}": query_us(model, test, p["num_queries"])}
     if n == max(p["sparse_sizes"]):
         out.update(guarantee_residuals(model, test, "sparse", p["energy_duration"]))
+        model.save(sparse_model_path(models_dir, n))  # the log-scale model the observer and efficiency rows load
     exact_path = pathlib.Path(models_dir) / f"exact_hp_n{n}.npz"
     if exact_path.exists():
         structure = LagrangianGP.initial_hyperparameters(*train.arrays(), None, options["dissipation"],
