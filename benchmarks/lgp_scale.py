@@ -42,7 +42,11 @@ results stored per job in ``DIR/lgp_scale_jobs/``, a rerun skips finished jobs),
 * Guarantee residuals of the largest model of each kind (:func:`quadratic_form_error`,
   :func:`potential_at_anchor`, :func:`gravity_at_anchor`, :func:`energy_drift`):
   ``<m>_quadratic_form_err``, ``<m>_V0``, ``<m>_gradV0``, ``<m>_energy_drift`` (and
-  ``<m>_energy_drift_rtol1e-6``: integrator error falls with the tolerance).
+  ``<m>_energy_drift_rtol1e-6``: integrator error falls with the tolerance); for the largest sparse
+  model, loaded back from its file, the same guarantees on the vector field by autodiff
+  (:func:`structure_residuals`): ``sparse_skew_err`` (``dM̂/dt - 2Ĉ`` skew), ``sparse_power_residual``
+  (``dÊ/dt = 0`` of the unforced undamped model) and ``sparse_V_evaluation_err`` (the rounding of one
+  evaluation of ``V̂``, against which ``sparse_V0`` is judged).
 * ``log_generation_s`` / ``log_generation_cpu_s``: time to simulate the training log (when this run
   generated it; from the cache's record otherwise), ``log_*``: the log's size and the filter's errors.
 
@@ -192,6 +196,51 @@ def guarantee_residuals(model, test, prefix, energy_duration):
     for rtol, name in ((1e-9, f"{prefix}_energy_drift"), (1e-6, f"{prefix}_energy_drift_rtol1e-6")):
         out[name], out[f"{prefix}_energy_E0"] = energy_drift(fast, q0, v0, energy_duration, rtol)
     return out
+
+
+def structure_residuals(model, q, v, prefix):
+    """The guarantees on the vector field itself, by JAX autodiff of the model's energies
+    (:meth:`~drake_pigp.models.LagrangianGP.gp_energy_functions`; a model without a prior), no
+    integrator involved, over the states ``(q, v)`` (K, N):
+
+    * ``<prefix>_skew_err``: ``max |S + Sᵀ| / max |dM̂/dt|``, ``S = dM̂/dt - 2Ĉ``, ``dM̂/dt`` a JVP of ``M̂``;
+    * ``<prefix>_power_residual``: ``max |q̇ᵀ(M̂ q̈ + ½ dM̂/dt q̇) + ∇V̂ᵀ q̇| / max |term|`` along the unforced
+      undamped model ``q̈ = forward_dynamics(q, q̇, τ̂_f)``: ``dÊ/dt = 0`` up to rounding (the energy drift
+      of :func:`energy_drift` is then the integrator's);
+    * ``<prefix>_V_evaluation_err``: ``max |V̂_compiled(q) - V̂_jax(q)|``, the rounding of one evaluation
+      of ``V̂`` (sums of ``n`` large weighted terms): the scale against which ``<prefix>_V0`` is judged.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    mass_matrix, potential_energy = model.gp_energy_functions()
+    mass_matrix_rate = jax.jit(lambda x, w: jax.jvp(mass_matrix, (x,), (w,))[1])
+    gravity, potential = jax.jit(jax.grad(potential_energy)), jax.jit(potential_energy)
+    fast = model.compile() if callable(getattr(model, "compile", None)) else model
+    skew, power, v_err = 0.0, 0.0, 0.0
+    for qi, vi in zip(np.asarray(q, dtype=float), np.asarray(v, dtype=float)):
+        Mdot = np.asarray(mass_matrix_rate(jnp.asarray(qi), jnp.asarray(vi)))
+        S = Mdot - 2.0 * np.asarray(fast.coriolis_matrix(qi, vi))
+        skew = max(skew, float(np.max(np.abs(S + S.T)) / max(np.max(np.abs(Mdot)), 1e-300)))
+        vdot = np.asarray(fast.forward_dynamics(qi, vi, np.asarray(fast.dissipation(qi, vi))))
+        terms = np.array([vi @ np.asarray(fast.mass_matrix(qi)) @ vdot, 0.5 * vi @ Mdot @ vi,
+                          np.asarray(gravity(jnp.asarray(qi))) @ vi])
+        power = max(power, abs(float(terms.sum())) / max(float(np.max(np.abs(terms))), 1e-300))
+        v_err = max(v_err, abs(float(fast.potential_energy(qi)) - float(potential(jnp.asarray(qi)))))
+    return {f"{prefix}_skew_err": skew, f"{prefix}_power_residual": power, f"{prefix}_V_evaluation_err": v_err}
+
+
+def sparse_structure_residuals(models_dir, test, n):
+    """:func:`structure_residuals` of the saved sparse model fitted on ``n`` rows, at the guarantee rows
+    of :func:`guarantee_residuals` (``{}`` when the model file is missing)."""
+    path = sparse_model_path(models_dir, n)
+    if not path.exists():
+        return {}
+    _setup_jax()
+    from drake_pigp.models import SparseLagrangianGP
+
+    rows = derive_rng(SEED, "guarantees").choice(test.num_samples, size=20, replace=False)
+    return structure_residuals(SparseLagrangianGP.load(path), test.q_true[rows], test.v_true[rows], "sparse")
 
 
 # --- timing and accuracy -------------------------------------------------------------------------
@@ -432,6 +481,7 @@ def main(argv=None):
                    num_jobs=len(jobs), num_run=report.num_run, num_stored=len(rows))
     if has_sparse:
         figures["sparse_num_inducing"] = int({**SPARSE_OPTIONS, **p["sparse"]}["num_inducing"])
+        figures.update(sparse_structure_residuals(models_dir, test_rows(test, p["num_test"]), max(p["sparse_sizes"])))
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "lgp_scale.json").write_text(json.dumps(figures, indent=1, sort_keys=True))
     print("\nmodel      n     fit [s]  fit CPU [s]  peak [MB]  held-out RMS [N m]  query [µs]")
@@ -444,7 +494,8 @@ def main(argv=None):
                   f"{figures.get(f'{m}_query_us_n7_n{n}', float('nan')):11.3g}")
     for name in sorted(figures):
         if name.startswith(("exact_query", "sparse_over", "sparse_exact_hp_over")) or name.endswith(
-                ("_quadratic_form_err", "_V0", "_gradV0", "_energy_drift")) or name.startswith("log_generation"):
+                ("_quadratic_form_err", "_V0", "_gradV0", "_energy_drift", "_skew_err", "_power_residual",
+                 "_V_evaluation_err")) or name.startswith("log_generation"):
             print(f"{name}: {figures[name]:.4g}")
     plot(figures, p, train, args.out)
     print(f"wrote {args.out / 'lgp_scale.json'} and lgp_scale.png ({report.num_run} of {len(jobs)} jobs run)")

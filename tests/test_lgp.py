@@ -485,3 +485,20 @@ def test_elastic_energy(truth):
     assert rms < 0.02 * tt.std()
     with pytest.raises(ValueError, match="anchor"):
         LagrangianGP.fit(q, v, a, tau, elastic=True, anchor=np.ones(2))
+
+
+def test_gp_energy_functions_give_the_benchmark_structure_residuals_at_rounding(conservative):
+    """``gp_energy_functions`` are the model's own ``M̂`` and ``V̂`` (JAX-traceable), and the benchmark's
+    autodiff checks of the vector field (``benchmarks.lgp_scale.structure_residuals``) read rounding on
+    this model: ``dM̂/dt - 2Ĉ`` skew, ``dÊ/dt = 0`` along the unforced model, compiled-vs-JAX ``V̂``."""
+    from benchmarks import lgp_scale
+
+    model = conservative[0]
+    mass_matrix, potential_energy = model.gp_energy_functions()
+    rng = np.random.default_rng(11)
+    q, v = rng.uniform(-1, 1, (2, 5, 2))
+    for qi in q:
+        np.testing.assert_allclose(np.asarray(mass_matrix(jnp.asarray(qi))), model.mass_matrix(qi), rtol=1e-12, atol=1e-12)
+        assert float(potential_energy(jnp.asarray(qi))) == pytest.approx(float(model.potential_energy(qi)), rel=1e-10)
+    out = lgp_scale.structure_residuals(model, q, v, "m")
+    assert out["m_skew_err"] < 1e-9 and out["m_power_residual"] < 1e-9 and out["m_V_evaluation_err"] < 1e-10, out

@@ -108,3 +108,4 @@ def test_quick_run_writes_the_figures(tmp_path):
     else:
         assert not any(name.startswith("sparse_") for name in stored if name != "sparse_available")
     assert set(figures) == set(stored)
+

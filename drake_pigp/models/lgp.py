@@ -534,6 +534,25 @@ class LagrangianGP:
         (q, v), single = _states(self.num_dof, q=q, v=v)
         return _unbatch(self._prior_dissipation(q, v) + self._gp(q, v)[4], single)
 
+    def gp_energy_functions(self):
+        """JAX-traceable posterior means of the GP's energy terms, for autodiff through the learned
+        model: ``(mass_matrix, potential_energy)``, ``q (N,) -> M̃(q) (N, N)`` (with ``m0 I`` when the
+        model has no prior) and ``q -> Ṽ(q)`` (data and anchor terms, the elastic energy included).
+        A prior's terms (a NumPy model) are not included: with a prior they are the GP's part alone.
+        E.g. ``dM̂/dt = jax.jvp(mass_matrix, (q,), (v,))[1]`` checks ``dM̂/dt - 2Ĉ`` skew, and
+        ``jax.grad(potential_energy)`` the gravity ``ĝ = ∇V̂``."""
+        hp, tr = self.hyperparameters, self._tr
+        m0 = 0.0 if hp.m0 is None else hp.m0
+        with_gradient = bool(self.equilibrium)
+
+        def mass_matrix(q):
+            return m0 * jnp.eye(self.num_dof) + _mass_gp(hp, tr, q)
+
+        def potential_energy(q):
+            return _potential_gp(hp, tr, q, with_gradient)
+
+        return mass_matrix, potential_energy
+
     def _parts(self, q, v):
         M, C, g, _, f = self._gp(q, v)
         M = self._prior_mass(q) + M
