@@ -24,6 +24,13 @@ plan (fallback level 1) and, when that is used up or missing, the saturated safe
 A non-finite value on an input port (the project's non-finite policy) holds the previous input
 (``MpcStatus.NON_FINITE_INPUT``, level 3) and counts the step. The simulation goes on; the
 ``"status"`` port says what happened.
+
+``solve_at_initialization=True``: the OCP is solved once, cold (the strategy's first-step
+iterations; a JAX model compiles its functions here), in an initialization event
+(``Simulator.Initialize``) from the ports' values at the initial time, and that plan goes to the
+Context as the previous plan, marked as made for the first update (it is not shifted). The first
+periodic update is then an ordinary warm step, and the cold solve's cost is not one of the
+controller's periodic steps.
 """
 
 from __future__ import annotations
@@ -44,7 +51,7 @@ _log = logging.getLogger("drake_pigp.systems")
 
 class MpcStatus:
     """Layout of the ``"status"`` output port:
-    ``[code, solve_time_s, iterations, fallback_level, qp_solves, non_finite_count]``.
+    ``[code, solve_time_s, iterations, fallback_level, qp_solves, non_finite_count, cpu_time_s]``.
 
     ``code`` is Drake's ``SolutionResult`` as an int (0 = solved, -2 infeasible, -6 iteration
     limit, ...), ``NOT_RUN`` before the first update, or ``NON_FINITE_INPUT`` on a step whose
@@ -54,10 +61,12 @@ class MpcStatus:
     inequality-constrained solver (OSQP/Clarabel/...) this step; on the condensed path a block
     whose unconstrained minimiser is feasible needs none, so 0 means no constraint was active
     anywhere in the plan. ``non_finite_count``: steps with a non-finite input so far.
+    ``solve_time_s`` is the wall time of the whole update, ``cpu_time_s`` its process CPU time
+    (``time.process_time``): on a shared machine the wall time also counts waiting for a core.
     """
 
-    CODE, SOLVE_TIME, ITERATIONS, FALLBACK, QP_SOLVES, NON_FINITE_COUNT = range(6)
-    SIZE = 6
+    CODE, SOLVE_TIME, ITERATIONS, FALLBACK, QP_SOLVES, NON_FINITE_COUNT, CPU_TIME = range(7)
+    SIZE = 7
     NOT_RUN = 1.0
     NON_FINITE_INPUT = 2.0
     SOLVED, SHIFTED_PLAN, SAFE_INPUT, HELD_INPUT = 0, 1, 2, 3
@@ -78,6 +87,8 @@ class ModelPredictiveController(LeafSystem):
         delay_compensation: solve from the predicted ``f(x_k, u_applied)`` (module docstring).
         initial_input: the input held before the first update (default: the safe input).
         offset: time of the first update (s).
+        solve_at_initialization: solve the OCP once in an initialization event and keep that plan
+            in the Context as the first update's warm start (module docstring).
 
     Ports: ``"state"`` ``(nx,)``, ``"reference"`` ``((N+1) ny,)`` stage-major, optional
     ``"input_reference"`` ``(N nu,)``; ``"u"`` ``(nu,)``, ``"status"`` ``(MpcStatus.SIZE,)``,
@@ -86,7 +97,8 @@ class ModelPredictiveController(LeafSystem):
     """
 
     def __init__(self, ocp, strategy=None, *, input_reference=False, safe_input=None,
-                 delay_compensation=False, initial_input=None, offset=0.0):
+                 delay_compensation=False, initial_input=None, offset=0.0,
+                 solve_at_initialization=False):
         super().__init__()
         if not isinstance(ocp, OptimalControlProblem):
             raise TypeError(f"ocp: expected an OptimalControlProblem, found {type(ocp).__name__}")
@@ -104,6 +116,7 @@ class ModelPredictiveController(LeafSystem):
         self.input_reference = bool(input_reference)
         self.delay_compensation = bool(delay_compensation)
         self.offset = float(offset)
+        self.solve_at_initialization = bool(solve_at_initialization)
         nx, nu, ny, N = ocp.num_states, ocp.num_inputs, ocp.num_outputs, ocp.horizon
         u_lo, u_hi = ocp.u_bounds.lower, ocp.u_bounds.upper
         safe = np.zeros(nu) if safe_input is None else np.asarray(safe_input, dtype=float)
@@ -126,12 +139,15 @@ class ModelPredictiveController(LeafSystem):
         self._g_u = self.DeclareDiscreteState(BasicVector(init_u))
         self._g_status = self.DeclareDiscreteState(BasicVector(status0))
         self._g_xplan = self.DeclareDiscreteState((N + 1) * nx)
-        # input plan, then [steps since the plan was computed, plan valid]
+        # input plan, then [steps since the plan was computed (-1: made at initialization for the
+        # first update), plan valid]
         self._g_uplan = self.DeclareDiscreteState(N * nu + 2)
         self.DeclareStateOutputPort("u", self._g_u)
         self.DeclareStateOutputPort("status", self._g_status)
         self.DeclareStateOutputPort("predicted_trajectory", self._g_xplan)
         self.DeclarePeriodicDiscreteUpdateEvent(ocp.period, self.offset, self._update)
+        if self.solve_at_initialization:
+            self.DeclareInitializationDiscreteUpdateEvent(self._initial_plan)
 
     @classmethod
     def from_dynamics(cls, dynamics, num_states, num_inputs, horizon, period, Q, R, *,
@@ -165,8 +181,26 @@ class ModelPredictiveController(LeafSystem):
                    offset=offset)
 
     # ------------------------------------------------------------------ the update
+    def _initial_plan(self, context, discrete_state):
+        """Initialization: a cold solve from the ports' values; its plan, when it succeeds, is kept
+        as the previous plan of the first update (``-1`` steps old: used unshifted)."""
+        ocp = self.ocp
+        N, nu = ocp.horizon, ocp.num_inputs
+        x = np.asarray(self._state_port.Eval(context), dtype=float)
+        ref = np.asarray(self._ref_port.Eval(context), dtype=float)
+        uref = np.asarray(self._uref_port.Eval(context), dtype=float) if self._uref_port is not None else None
+        if not (np.isfinite(x).all() and np.isfinite(ref).all() and (uref is None or np.isfinite(uref).all())):
+            return  # the first update sees the same inputs and reports them
+        u_applied = np.asarray(context.get_discrete_state(self._g_u).value())
+        x0 = ocp.dynamics.step(x, u_applied) if self.delay_compensation else x
+        sol = self.strategy.solve(x0, ref, uref, None)
+        if sol.success:
+            discrete_state.get_mutable_vector(self._g_xplan).SetFromVector(sol.states.ravel())
+            discrete_state.get_mutable_vector(self._g_uplan).SetFromVector(
+                np.concatenate([sol.inputs.reshape(N * nu), [-1.0, 1.0]]))
+
     def _update(self, context, discrete_state):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         ocp = self.ocp
         N, nx, nu = ocp.horizon, ocp.num_states, ocp.num_inputs
         x = np.asarray(self._state_port.Eval(context), dtype=float)
@@ -188,7 +222,7 @@ class ModelPredictiveController(LeafSystem):
             s = shift + 1
             discrete_state.get_mutable_vector(self._g_status).SetFromVector(np.array(
                 [MpcStatus.NON_FINITE_INPUT, time.perf_counter() - t0, 0.0,
-                 MpcStatus.HELD_INPUT, 0.0, count + 1]))
+                 MpcStatus.HELD_INPUT, 0.0, count + 1, time.process_time() - c0]))
             discrete_state.get_mutable_vector(self._g_uplan).SetFromVector(np.concatenate(
                 [U_prev.ravel(), [float(s), float(plan_valid and s < N)]]))
             return  # "u" and "predicted_trajectory" keep their values
@@ -196,7 +230,8 @@ class ModelPredictiveController(LeafSystem):
         x0 = ocp.dynamics.step(x, u_applied) if self.delay_compensation else x
         guess = None
         if plan_valid:
-            # the previous plan shifted by the steps elapsed since it was computed (+1)
+            # the previous plan shifted by the steps elapsed since it was computed (+1; 0 for the
+            # plan made at initialization)
             s = min(shift + 1, N)
             Ug = np.vstack([U_prev[s:], np.tile(U_prev[-1], (s, 1))])
             Xg = np.vstack([X_prev[s:], np.tile(X_prev[-1], (s, 1))])
@@ -221,7 +256,7 @@ class ModelPredictiveController(LeafSystem):
         # tolerance: a larger excess means the solve failed and was caught above).
         u = np.clip(u, ocp.u_bounds.lower, ocp.u_bounds.upper)
         status = np.array([sol.code, time.perf_counter() - t0, sol.iterations, fallback,
-                           sol.qp_solves, count], dtype=float)
+                           sol.qp_solves, count, time.process_time() - c0], dtype=float)
         discrete_state.get_mutable_vector(self._g_u).SetFromVector(u)
         discrete_state.get_mutable_vector(self._g_status).SetFromVector(status)
         discrete_state.get_mutable_vector(self._g_xplan).SetFromVector(xplan)
