@@ -111,13 +111,13 @@ class SparseProgram:
             np.concatenate([g_x.ravel(), g_u.ravel()]), 0.0)
         self._reference = reference
 
-    def linearize_at(self, Xg, Ug, reference):
+    def linearize_at(self, Xg, Ug, reference, linearization=None):
         """RTI: dynamics rows (and, for a nonlinear output map, output costs and rows) replaced by
         their first-order models about the guess ``(Xg, Ug)``; returns the dynamics' ``(A_i, B_i,
-        f(x̄_i, ū_i))``."""
+        f(x̄_i, ū_i))`` (``linearization``: those, already computed by the caller)."""
         ocp = self.ocp
         nx, N = ocp.num_states, ocp.horizon
-        A, B, fbar = ocp.dynamics.linearize(Xg[:-1], Ug)
+        A, B, fbar = ocp.dynamics.linearize(Xg[:-1], Ug) if linearization is None else linearization
         minus_I = -np.eye(nx)
         for i in range(N):
             c = fbar[i] - A[i] @ Xg[i] - B[i] @ Ug[i]

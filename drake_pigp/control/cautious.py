@@ -87,19 +87,23 @@ class CautiousRealTimeIteration(RealTimeIteration):
             raise TypeError(f"intersample: expected a bool, found {type(intersample).__name__}")
         self.intersample = bool(intersample)
 
-    def state_covariances(self, Xg, Ug, A=None, B=None):
-        """``Σ_0..Σ_N`` (N+1, nx, nx) along the plan ``(Xg, Ug)`` (``A``, ``B`` its Jacobians,
-        computed when not given)."""
+    def state_covariances(self, Xg, Ug, A=None, B=None, torque_covariance=None):
+        """``Σ_0..Σ_N`` (N+1, nx, nx) along the plan ``(Xg, Ug)`` (``A``, ``B`` its Jacobians and
+        ``torque_covariance`` the model's ``Σ_τ,k`` (N, nu, nu) at its stages, computed when not
+        given)."""
         dyn = self.ocp.dynamics
         if A is None or B is None:
             A, B, _ = dyn.linearize(Xg[:-1], Ug)
-        S_tau = dyn.torque_covariance(Xg[:-1], Ug) + self.torque_noise_covariance
+        if torque_covariance is None:
+            torque_covariance = dyn.torque_covariance(Xg[:-1], Ug)
+        S_tau = torque_covariance + self.torque_noise_covariance
         W = np.einsum("kij,kjl,kml->kim", B, S_tau, B)
         return propagate_covariance(A, W, self.initial_covariance)
 
-    def tightened_bounds(self, Xg, Ug, A=None, B=None):
-        """``(lower, upper)`` (N, nx) of the state box on ``x_1..x_N`` for the plan ``(Xg, Ug)``."""
-        S = self.state_covariances(Xg, Ug, A, B)
+    def tightened_bounds(self, Xg, Ug, A=None, B=None, torque_covariance=None):
+        """``(lower, upper)`` (N, nx) of the state box on ``x_1..x_N`` for the plan ``(Xg, Ug)``
+        (the optional arguments: :meth:`state_covariances`')."""
+        S = self.state_covariances(Xg, Ug, A, B, torque_covariance)
         lo, hi = tighten_box(self.ocp.x_bounds.lower, self.ocp.x_bounds.upper, S[1:], self.level)
         if not self.intersample:
             return lo, hi
@@ -121,8 +125,20 @@ class CautiousRealTimeIteration(RealTimeIteration):
         excess = h * h * np.abs(np.diff(Xg[:, nq:], axis=0) / h) / 8.0  # per interval k = 0..N-1
         return np.maximum(excess, np.vstack([excess[1:], np.zeros((1, nq))]))
 
-    def _update_constraints(self, guess, A, B):
-        """The state box tightened along the linearisation about ``guess`` (:meth:`tightened_bounds`),
-        set in place on the program's state-bound constraint."""
-        lo, hi = self.tightened_bounds(*guess, A, B)
+    def _linearize(self, Xg, Ug):
+        """RTI's linearisation and the model's ``Σ_τ,k`` at the same stage points, the forward
+        dynamics evaluated once for both (:meth:`~drake_pigp.control.ModelDynamics.linearize_with_torque_covariance`
+        where the dynamics have it)."""
+        dyn = self.ocp.dynamics
+        both = getattr(dyn, "linearize_with_torque_covariance", None)
+        if both is None:
+            return dyn.linearize(Xg[:-1], Ug), dyn.torque_covariance(Xg[:-1], Ug)
+        A, B, X1, S_tau = both(Xg[:-1], Ug)
+        return (A, B, X1), S_tau
+
+    def _update_constraints(self, guess, A, B, torque_covariance):
+        """The state box tightened along the linearisation about ``guess`` (:meth:`tightened_bounds`,
+        with the torque covariance of :meth:`_linearize`), set in place on the program's
+        state-bound constraint."""
+        lo, hi = self.tightened_bounds(*guess, A, B, torque_covariance)
         self.program.state_bounds.evaluator().set_bounds(lo.ravel(), hi.ravel())

@@ -182,17 +182,20 @@ class ModelDynamics(NonlinearDynamics):
                 x = np.concatenate([q_next, v_next])
         return x
 
-    def _step_and_jacobian(self, X, U):
+    def _step_and_jacobian(self, X, U, with_acceleration=False):
         """``(Φ(x, u), ∂Φ/∂x, ∂Φ/∂u)`` at the rows of ``X (b, nx)``, ``U (b, nu)``: the stages'
-        Jacobians chained (exact for the discrete map), every row's substep evaluated in one batch."""
+        Jacobians chained (exact for the discrete map), every row's substep evaluated in one batch.
+        ``with_acceleration``: also ``a(q, v, tau)`` (b, N) at the rows (the first substep's)."""
         X, U = np.asarray(X, dtype=float), np.asarray(U, dtype=float)
         n, nx, dt, b = self.num_dof, 2 * self.num_dof, self.period / self.substeps, len(X)
         I = np.eye(nx)
         Phi_x, Phi_u = np.broadcast_to(I, (b, nx, nx)), np.zeros((b, nx, n))
+        acceleration = None
         for _ in range(self.substeps):
             if self.integrator == "rk4":
                 # k_j and its derivatives w.r.t. (x, u) at the start of the substep
                 k1, J1x, J1u = self._vector_field_jacobian(X, U)
+                acceleration = k1[:, n:] if acceleration is None else acceleration
                 k2, J2x, J2u = self._vector_field_jacobian(X + 0.5 * dt * k1, U)
                 d2x, d2u = J2x @ (I + 0.5 * dt * J1x), J2x @ (0.5 * dt * J1u) + J2u
                 k3, J3x, J3u = self._vector_field_jacobian(X + 0.5 * dt * k2, U)
@@ -204,6 +207,7 @@ class ModelDynamics(NonlinearDynamics):
                 Su = dt / 6.0 * (J1u + 2.0 * d2u + 2.0 * d3u + d4u)
             else:
                 f, Jx, Ju = self._vector_field_jacobian(X, U)
+                acceleration = f[:, n:] if acceleration is None else acceleration
                 v_next = X[:, n:] + dt * f[:, n:]
                 dv_x = I[n:] + dt * Jx[:, n:]
                 dv_u = dt * Ju[:, n:]
@@ -216,7 +220,7 @@ class ModelDynamics(NonlinearDynamics):
                     Sx = np.concatenate([I[:n] + 0.5 * dt * (I[n:] + dv_x), dv_x], axis=1)
                     Su = np.concatenate([0.5 * dt * dv_u, dv_u], axis=1)
             Phi_x, Phi_u = Sx @ Phi_x, Sx @ Phi_u + Su
-        return X, Phi_x, Phi_u
+        return (X, Phi_x, Phi_u, acceleration) if with_acceleration else (X, Phi_x, Phi_u)
 
     def _jacobian(self, x, u):
         _, A, B = self._step_and_jacobian(np.atleast_2d(x), np.atleast_2d(u))
@@ -226,6 +230,14 @@ class ModelDynamics(NonlinearDynamics):
         """``(A_i, B_i, Φ(x_i, u_i))`` at the rows of ``X (n, nx)``, ``U (n, nu)``, all stages at once."""
         X1, A, B = self._step_and_jacobian(X, U)
         return A, B, X1
+
+    def linearize_with_torque_covariance(self, X, U):
+        """``(A_i, B_i, Φ(x_i, u_i), Σ_τ,i)``: :meth:`linearize` and :meth:`torque_covariance` at the
+        same rows, the forward dynamics ``a(q_i, v_i, tau_i)`` evaluated once for both (what the
+        cautious RTI needs per iteration)."""
+        X, U = np.atleast_2d(np.asarray(X, float)), np.atleast_2d(np.asarray(U, float))
+        X1, A, B, a = self._step_and_jacobian(X, U, with_acceleration=True)
+        return A, B, X1, self._torque_covariance_at(X, a)
 
     # ------------------------------------------------------------------ uncertainty
     @property
@@ -240,9 +252,15 @@ class ModelDynamics(NonlinearDynamics):
         n = self.num_dof
         if not self._has_covariance:
             return np.zeros((len(X), n, n))
-        q, v = X[:, :n], X[:, n:]
-        a = np.array([self.model.forward_dynamics(qi, vi, ui) for qi, vi, ui in zip(q, v, U)])
-        return np.asarray(self.model.torque_variance(q, v, a), dtype=float).reshape(len(X), n, n)
+        a = np.array([self.model.forward_dynamics(qi, vi, ui) for qi, vi, ui in zip(X[:, :n], X[:, n:], U)])
+        return self._torque_covariance_at(X, a)
+
+    def _torque_covariance_at(self, X, a):
+        """``Σ_τ(q, v, a)`` (b, N, N) at the rows of ``X`` and the accelerations ``a`` (b, N)."""
+        n = self.num_dof
+        if not self._has_covariance:
+            return np.zeros((len(X), n, n))
+        return np.asarray(self.model.torque_variance(X[:, :n], X[:, n:], a), dtype=float).reshape(len(X), n, n)
 
     def __repr__(self):
         return (f"ModelDynamics({type(self.model).__name__}, period={self.period:g}, "

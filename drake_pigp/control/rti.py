@@ -34,10 +34,16 @@ class RealTimeIteration(Strategy):
         self.initial_iterations = int(initial_iterations)
         self.program = SparseProgram(ocp, conic=self.solver != "osqp")
 
-    def _update_constraints(self, guess, A, B):
+    def _linearize(self, Xg, Ug):
+        """The dynamics' ``(A_i, B_i, f(x̄_i, ū_i))`` about the guess ``(Xg, Ug)``, and what
+        :meth:`_update_constraints` needs besides (plain RTI: ``None``; the cautious variant: the
+        model's torque covariance at the same stage points, from the same model evaluations)."""
+        return self.ocp.dynamics.linearize(Xg[:-1], Ug), None
+
+    def _update_constraints(self, guess, A, B, extra):
         """Hook run after each linearisation about ``guess = (X, U)`` with its stage Jacobians
-        ``A``, ``B``, before the QP is solved (plain RTI: nothing; the cautious variant tightens
-        the state box here)."""
+        ``A``, ``B`` (and :meth:`_linearize`'s ``extra``), before the QP is solved (plain RTI:
+        nothing; the cautious variant tightens the state box here)."""
 
     def _solve(self, x0, reference, input_reference, guess):
         program = self.program
@@ -50,8 +56,9 @@ class RealTimeIteration(Strategy):
         program.set_references(reference, input_reference)
         total_iterations = 0
         for k in range(iterations):
-            A, B, _ = program.linearize_at(*guess, reference)
-            self._update_constraints(guess, A, B)
+            linearization, extra = self._linearize(*guess)
+            A, B, _ = program.linearize_at(*guess, reference, linearization)
+            self._update_constraints(guess, A, B, extra)
             result = self._solver.Solve(program.prog, None, self._options)
             total_iterations += iterations_of(result)
             X, U = program.plan(result)
