@@ -35,9 +35,12 @@ Figures (``learned_mpc.json``), per model ``m`` and arm ``a``: ``violations_<m>_
 number of plant-state samples (logged at ``PERIOD / 4``, all Monte-Carlo runs together) with
 ``q_j > q_max + VIOLATION_TOL``; ``tracking_rms_<m>_<a>`` = RMS over runs, time and joints of
 ``q - q_d`` (logged samples, after ``METRIC_START``); ``solve_median_ms_<m>_<a>``,
-``solve_p99_ms_<m>_<a>`` over every MPC update of every run (the controller's whole update, from
-its status port), against ``period_ms_<a>``; ``fallback_steps_<m>_<a>`` (steps that did not apply a
-fresh solution); plus the setup (``num_runs``, ``seeds``, ``num_samples_<a>``, ``level``, ...).
+``solve_p99_ms_<m>_<a>`` over every MPC update of every run (the controller's whole update, wall
+time from its status port), against ``period_ms_<a>``; ``solve_cpu_*`` the same updates' process
+CPU time (``MpcStatus.CPU_TIME``, also from the status port); ``fallback_steps_<m>_<a>`` (steps
+that did not apply a fresh solution); ``initialization_s_max_<m>_<a>`` (the longest
+``Simulator.Initialize``: the controller's cold solve, below); plus the setup (``num_runs``,
+``seeds``, ``num_samples_<a>``, ``level``, ``qp_solver``, ...).
 Seeds ``REPORTED_SEEDS`` (300-309) are reported; ``TUNING_SEEDS`` (disjoint) were used to choose
 the period, the horizon and the nominal iiwa's error direction (seed 100 too, in an early quick
 run). ``FIRST_SEEDS`` (200-204) gave the first measurement, with semi-implicit Euler
@@ -53,16 +56,21 @@ L-GP's training data use their own seed (``fit_seed = 0``).
 
 Period and horizon: 100 ms and 8 stages (0.8 s) for both arms, one substep -- the L-GP's Jacobians
 (one ``jax.vmap`` ped ``jacfwd`` of its posterior means over the 8 stages plus the prior's AutoDiffXd
-per stage) are what a step costs, and the cautious step's CPU time at p99 must stay under the
-period. ``solve_cpu_*`` is that CPU time (the machine is shared: the status port's wall time also
-counts waiting for a core, ``steps_within_period_*`` is the share of wall times within the period).
+per stage) are most of what a step costs, and the cautious step's CPU time at p99 must stay under
+the period. ``solve_cpu_*`` is that CPU time (the machine is shared: the status port's wall time
+also counts waiting for a core, ``steps_within_period_*`` is the share of wall times within the
+period). Every statistic is over ALL periodic updates of the runs. The cold start is not one of
+them: each controller solves the OCP once in an initialization event
+(``solve_at_initialization=True``: RTI's ``initial_iterations`` from a cold guess, and the first
+call of the JAX Jacobian compiles), and keeps that plan in its Context as the first update's
+warm start. RTI's QP goes to ``QP_SOLVER`` (``--qp-solver``) for every method; the input
+reference is each model's mean torque (``torque_mean`` where it has one), its covariance unused.
 
     python -m diagrams.learned_mpc --out benchmarks/results/learned_mpc
 """
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 
@@ -77,6 +85,8 @@ TUNING_SEEDS = (0, 1, 2)
 REPORTED_SEEDS = tuple(range(300, 310))
 FIRST_SEEDS = (200, 201, 202, 203, 204)  # the first measurement (semi-implicit Euler, no intersample margin)
 INTEGRATOR = "taylor2"
+QP_SOLVER = "clarabel"  # RTI's QP solver, every method (interior point: a bounded iteration count; OSQP's ADMM
+# took thousands of iterations on the steps where the active set changes)
 ARMATURE = 0.3  # kg m^2 per iiwa joint
 N7_SCALE = (1.25, 0.75, 0.75, 0.75, 0.75, 0.75, 0.75)
 N7_FRICTION = dict(coulomb=0.5, width=0.5, stribeck=0.8, stribeck_velocity=0.3)
@@ -161,8 +171,9 @@ def models(arm, *, num_samples=None, seed=0, maxiter=30):
     return {"nominal": nominal, "lgp": lgp, "exact": exact}, timer.seconds
 
 
-def make_controller(arm, method, model_set):
-    """The ``ModelPredictiveController`` of ``method`` (module docstring)."""
+def make_controller(arm, method, model_set, qp_solver=QP_SOLVER):
+    """The ``ModelPredictiveController`` of ``method`` (module docstring), RTI's QP solved by
+    ``qp_solver``, the cold first solve at initialization (``solve_at_initialization``)."""
     from drake_pigp.control import (
         CautiousRealTimeIteration, ModelDynamics, OptimalControlProblem, RealTimeIteration,
     )
@@ -186,37 +197,22 @@ def make_controller(arm, method, model_set):
                                 u_bounds=(-u_max, u_max))
     if method == "lgp_cautious":
         strategy = CautiousRealTimeIteration(
-            ocp, LEVEL, torque_noise_covariance=c["sigma_u"] ** 2 * np.eye(N), intersample=True,
+            ocp, LEVEL, solver=qp_solver, torque_noise_covariance=c["sigma_u"] ** 2 * np.eye(N), intersample=True,
             initial_covariance=np.diag(np.r_[np.full(N, c["sigma_q"] ** 2), np.full(N, c["sigma_v"] ** 2)]))
     else:
-        strategy = RealTimeIteration(ocp)
-    cpu_times = _record_cpu_time(strategy)
-    return ModelPredictiveController(ocp, strategy, input_reference=True), model, cpu_times
-
-
-def _record_cpu_time(strategy):
-    """Instrumentation: the process CPU time of each ``strategy.solve`` (s), appended to the returned
-    list. On a shared machine the status port's wall time includes waiting for a core; the CPU time
-    is what the step costs."""
-    times, solve = [], strategy.solve
-
-    def timed(*args, **kwargs):
-        t0 = time.process_time()
-        out = solve(*args, **kwargs)
-        times.append(time.process_time() - t0)
-        return out
-
-    strategy.solve = timed
-    return times
+        strategy = RealTimeIteration(ocp, solver=qp_solver)
+    return ModelPredictiveController(ocp, strategy, input_reference=True, solve_at_initialization=True), model
 
 
 def _reference_source(arm, model):
     """``"reference"`` ``[q_d; v_d]`` at ``t + i h`` (i = 0..N), ``"input_reference"`` the model's
-    inverse dynamics along it (i = 0..N-1)."""
+    inverse dynamics along it (i = 0..N-1): its mean torque only (``torque_mean`` where the model has
+    one; the covariance is not used here)."""
     from pydrake.systems.framework import LeafSystem
 
     c = ARMS[arm]
     N, H, h = len(c["home"]), c["horizon"], c["period"]
+    torque_mean = getattr(model, "torque_mean", None) or (lambda q, v, a: model.inverse_dynamics(q, v, a)[0])
 
     class HorizonReference(LeafSystem):
         def __init__(self):
@@ -232,13 +228,12 @@ def _reference_source(arm, model):
 
         def _uref(self, context, output):
             q, v, a = reference(arm, context.get_time() + h * np.arange(H))
-            tau = np.array([model.inverse_dynamics(q[i], v[i], a[i])[0] for i in range(H)])
-            output.SetFromVector(tau.ravel())
+            output.SetFromVector(np.array([torque_mean(q[i], v[i], a[i]) for i in range(H)], dtype=float).ravel())
 
     return HorizonReference()
 
 
-def closed_loop(arm, method, model_set, duration, seed):
+def closed_loop(arm, method, model_set, duration, seed, qp_solver=QP_SOLVER):
     """One run on the true plant: times, plant states (logged at ``PERIOD / 4``) and the
     controller's status at its updates."""
     from pydrake.common import RandomDistribution, RandomGenerator
@@ -247,11 +242,11 @@ def closed_loop(arm, method, model_set, duration, seed):
     from pydrake.systems.primitives import Adder, Gain, LogVectorOutput, RandomSource
 
     from drake_pigp.plants import StribeckCoulombFriction, set_rotor_inertia
-    from drake_pigp.systems import JointFriction
+    from drake_pigp.systems import JointFriction, MpcStatus
 
     c = ARMS[arm]
     N, h = len(c["home"]), c["period"]
-    controller, model, cpu_times = make_controller(arm, method, model_set)
+    controller, model = make_controller(arm, method, model_set, qp_solver)
     builder = DiagramBuilder()
     plant = builder.AddSystem(true_plant(arm))
     mpc = builder.AddSystem(controller)
@@ -287,9 +282,13 @@ def closed_loop(arm, method, model_set, duration, seed):
         set_rotor_inertia(plant, plant_context, np.full(N, ARMATURE))
     q0, v0, _ = reference(arm, 0.0)
     plant.SetPositionsAndVelocities(plant_context, np.r_[q0[0], v0[0]])
+    with Timer() as initialization:  # the controller's cold solve (solve_at_initialization)
+        simulator.Initialize()
     simulator.AdvanceTo(duration)
     xl, sl = x_log.FindLog(context), s_log.FindLog(context)
-    return {"t": xl.sample_times(), "x": xl.data().T, "status": sl.data().T, "cpu_s": np.array(cpu_times)}
+    status = sl.data().T
+    return {"t": xl.sample_times(), "x": xl.data().T, "status": status,
+            "cpu_s": status[1:, MpcStatus.CPU_TIME], "initialization_s": initialization.seconds}
 
 
 # ----------------------------------------------------------------------------------- diagnosis
@@ -356,7 +355,8 @@ def diagnose_discretisation(arm="n7", offsets=range(-5, 5), duration=10.0):
 
 
 # ----------------------------------------------------------------------------------- study
-def run(duration, seeds, *, num_samples=None, maxiter=30, arms=("n2", "n7"), fit_seed=0, methods=METHODS):
+def run(duration, seeds, *, num_samples=None, maxiter=30, arms=("n2", "n7"), fit_seed=0, methods=METHODS,
+        qp_solver=QP_SOLVER):
     """Fit once per arm (seed ``fit_seed``), then every method on every seed; the runs and fits."""
     results = {}
     for arm in arms:
@@ -368,7 +368,7 @@ def run(duration, seeds, *, num_samples=None, maxiter=30, arms=("n2", "n7"), fit
         for method in methods:
             for seed in seeds:
                 with Timer() as timer:
-                    runs[method].append(closed_loop(arm, method, model_set, duration, seed))
+                    runs[method].append(closed_loop(arm, method, model_set, duration, seed, qp_solver))
                 progress(f"  {arm} {method} seed {seed}: {timer.seconds:.1f} s wall")
         results[arm] = {"runs": runs, "fit_s": fit_s, "num_samples": model_set["lgp"].num_samples}
     return results
@@ -409,11 +409,11 @@ def report(results, duration, seeds):
             cpu = 1e3 * np.concatenate(cpu)
             figures[f"solve_cpu_median_ms_{m}_{arm}"] = float(np.median(cpu))
             figures[f"solve_cpu_p99_ms_{m}_{arm}"] = float(np.percentile(cpu, 99))
-            # each run's first step is the cold start (initial_iterations QPs from a cold guess)
-            warm = 1e3 * np.concatenate([r["cpu_s"][1:] for r in runs])
-            figures[f"solve_cpu_p99_ms_warm_{m}_{arm}"] = float(np.percentile(warm, 99))
-            figures[f"solve_cpu_max_ms_warm_{m}_{arm}"] = float(np.max(warm))
+            figures[f"solve_cpu_max_ms_{m}_{arm}"] = float(np.max(cpu))
+            # the first periodic step of each run: warm too (the cold solve ran at initialization)
             figures[f"solve_cpu_max_ms_first_{m}_{arm}"] = float(max(1e3 * r["cpu_s"][0] for r in runs))
+            figures[f"initialization_s_max_{m}_{arm}"] = float(max(r["initialization_s"] for r in runs))
+            figures[f"steps_{m}_{arm}"] = int(cpu.size)
             figures[f"steps_within_period_{m}_{arm}"] = float(np.mean(solve <= 1e3 * c["period"]))
             figures[f"max_overshoot_rad_{m}_{arm}"] = overshoot
             figures[f"fallback_steps_{m}_{arm}"] = fallback
@@ -474,6 +474,10 @@ def main(argv=None):
     parser.add_argument("--tuning", action="store_true", help="run on the tuning seeds (not reported)")
     parser.add_argument("--arms", nargs="*", default=["n2", "n7"], help="arms to run (default n2 n7)")
     parser.add_argument("--methods", nargs="*", default=list(METHODS), help="methods to run (default all)")
+    parser.add_argument("--qp-solver", default=QP_SOLVER, choices=("osqp", "clarabel"),
+                        help=f"RTI's QP solver (default {QP_SOLVER})")
+    parser.add_argument("--seeds", nargs="*", type=int, default=None,
+                        help="run only these of the reported (or, with --tuning, tuning) seeds (a reduced check)")
     parser.add_argument("--diagnose", action="store_true",
                         help="only the seed-free discretisation check (diagnose_discretisation) -> <NAME>_diagnosis.json")
     args = parser.parse_args(argv)
@@ -489,12 +493,19 @@ def main(argv=None):
         return summary
     if args.quick:
         duration, seeds = QUICK["duration"], QUICK["seeds"]
-        results = run(duration, seeds, num_samples=QUICK["num_samples"], maxiter=QUICK["maxiter"], arms=args.arms)
+        results = run(duration, seeds, num_samples=QUICK["num_samples"], maxiter=QUICK["maxiter"], arms=args.arms,
+                      qp_solver=args.qp_solver)
     else:
         duration, seeds = args.duration, TUNING_SEEDS if args.tuning else REPORTED_SEEDS
-        results = run(duration, seeds, arms=args.arms, methods=tuple(args.methods))
+        if args.seeds is not None:
+            unknown = sorted(set(args.seeds) - set(seeds))
+            if unknown:
+                raise ValueError(f"--seeds: expected a subset of {seeds}, found {unknown}")
+            seeds = tuple(s for s in seeds if s in args.seeds)
+        results = run(duration, seeds, arms=args.arms, methods=tuple(args.methods), qp_solver=args.qp_solver)
     figures = report(results, duration, seeds)
     figures["quick"] = bool(args.quick)
+    figures["qp_solver"] = args.qp_solver
     if not args.quick and not args.tuning:
         import os
 

@@ -348,20 +348,27 @@ REQUIRED = [f"{kind}_{m}_{arm}" for kind in ("violations", "tracking_rms", "solv
 
 
 def test_learned_mpc_diagram_plumbing_on_a_short_two_link_run():
-    """The diagram's closed loops and report on 0.3 s of the two-link, the exact model standing in
-    for the L-GP (no fit): every method runs on the true plant and gets its figures."""
+    """The diagram's closed loops and report on 0.35 s of the two-link, the exact model standing in
+    for the L-GP (no fit): every method runs on the true plant and gets its figures; each update's
+    CPU time comes from the controller's status port, the cold solve ran at initialization (every
+    periodic update, the first included, is one warm RTI iteration)."""
     from diagrams import learned_mpc as diagram
     from drake_pigp.plants import make_two_link_plant
+    from drake_pigp.systems import MpcStatus
 
     exact = MultibodyModel(make_two_link_plant())
     model_set = {"nominal": MultibodyModel(make_two_link_plant(**diagram.N2_PRIOR)), "lgp": exact, "exact": exact}
-    runs = {m: [diagram.closed_loop("n2", m, model_set, 0.3, seed=7)] for m in diagram.METHODS}
-    figures = diagram.report({"n2": {"runs": runs, "fit_s": 0.0, "num_samples": 0}}, 0.3, (7,))
+    runs = {m: [diagram.closed_loop("n2", m, model_set, 0.35, seed=7)] for m in diagram.METHODS}
+    figures = diagram.report({"n2": {"runs": runs, "fit_s": 0.0, "num_samples": 0}}, 0.35, (7,))
     for key in REQUIRED:
         if key.endswith("_n2"):
             assert figures[key] is not None, key
     assert all(figures[f"solve_median_ms_{m}_n2"] > 0 for m in diagram.METHODS)
-    assert all(len(runs[m][0]["cpu_s"]) >= 3 for m in diagram.METHODS)
+    assert all(len(runs[m][0]["cpu_s"]) >= 3 and np.all(runs[m][0]["cpu_s"] > 0) for m in diagram.METHODS)
+    assert all(runs[m][0]["initialization_s"] > 0 for m in diagram.METHODS)
+    for m in diagram.METHODS:
+        status = runs[m][0]["status"][1:]
+        assert np.all(status[:, MpcStatus.CODE] == 0) and np.all(status[:, MpcStatus.QP_SOLVES] == 1), (m, status)
 
 
 @pytest.mark.slow  # two L-GP fits and eight closed loops: about two minutes on the shared machine
@@ -372,3 +379,64 @@ def test_learned_mpc_quick_mode_writes_the_issue_figures(tmp_path):
     assert (tmp_path / "learned_mpc.json").exists() and (tmp_path / "learned_mpc.png").exists()
     for key in REQUIRED:
         assert figures[key] is not None, key
+
+
+@pytest.mark.parametrize("integrator", ["rk4", "taylor2"])
+def test_linearize_with_torque_covariance_is_linearize_and_torque_covariance(exact_model, integrator):
+    """The cautious RTI's one-pass linearisation (the forward dynamics evaluated once for the
+    Jacobians and Σ_τ) gives exactly ModelDynamics.linearize and torque_covariance, and the
+    tightened box from it is the one computed from scratch."""
+    model = _ConstantCovariance(exact_model, [0.8, 0.5])
+    dyn = ModelDynamics(model, PERIOD, integrator=integrator, substeps=2)
+    rng = np.random.default_rng(4)
+    X, U = rng.uniform(-1.0, 1.0, (HORIZON + 1, 4)), rng.uniform(-3.0, 3.0, (HORIZON, 2))
+    A, B, X1, S = dyn.linearize_with_torque_covariance(X[:-1], U)
+    for got, want in zip((A, B, X1, S), (*dyn.linearize(X[:-1], U), dyn.torque_covariance(X[:-1], U))):
+        np.testing.assert_array_equal(got, want)
+    assert np.all(S[:, 0, 0] > 0.8 ** 2)  # the state-dependent covariance, not zeros
+    ocp = OptimalControlProblem(dyn, HORIZON, PERIOD, **WEIGHTS, x_bounds=X_BOUNDS, u_bounds=U_BOUNDS)
+    strategy = CautiousRealTimeIteration(ocp, LEVEL, intersample=True)
+    (A2, B2, _), S2 = strategy._linearize(X, U)
+    for got, want in zip(strategy.tightened_bounds(X, U, A2, B2, S2), strategy.tightened_bounds(X, U)):
+        np.testing.assert_array_equal(got, want)
+
+
+def test_solve_at_initialization_makes_the_first_update_a_warm_step(exact_model):
+    """solve_at_initialization=True: Simulator.Initialize solves the OCP cold and keeps the plan in
+    the Context (two contexts: two plans); the first periodic update is then one RTI iteration from
+    it, and its input is the cold controller's (which runs its initial_iterations in that update)
+    to the RTI's convergence."""
+    from pydrake.systems.analysis import Simulator
+
+    from drake_pigp.systems import ModelPredictiveController, MpcStatus
+
+    dyn = ModelDynamics(exact_model, PERIOD, integrator="taylor2")
+    ocp = OptimalControlProblem(dyn, HORIZON, PERIOD, **WEIGHTS, x_bounds=X_BOUNDS, u_bounds=U_BOUNDS)
+    reference = np.tile([0.8, -0.3, 0.0, 0.0], HORIZON + 1)
+
+    def first_update(solve_at_initialization, x0):
+        mpc = ModelPredictiveController(ocp, RealTimeIteration(ocp, initial_iterations=10),
+                                        solve_at_initialization=solve_at_initialization)
+        context = mpc.CreateDefaultContext()
+        mpc.get_state_input_port().FixValue(context, x0)
+        mpc.get_reference_input_port().FixValue(context, reference)
+        simulator = Simulator(mpc, context)
+        simulator.Initialize()
+        plan = context.get_discrete_state(3).value().copy()  # the input plan, [steps, valid]
+        status = context.get_discrete_state(1).value()
+        assert status[MpcStatus.CODE] == MpcStatus.NOT_RUN  # no periodic update yet
+        simulator.AdvanceTo(0.5 * PERIOD)
+        return plan, context.get_discrete_state(0).value().copy(), context.get_discrete_state(1).value().copy()
+
+    x0 = np.array([0.2, 0.1, 0.0, 0.0])
+    plan, u_warm, status_warm = first_update(True, x0)
+    assert plan[-2:].tolist() == [-1.0, 1.0]  # made for the first update, valid
+    other_plan, _, _ = first_update(True, np.array([-0.4, 0.3, 0.5, 0.0]))
+    assert np.abs(other_plan[:-2] - plan[:-2]).max() > 1e-2  # each context its own plan
+    cold_plan, u_cold, status_cold = first_update(False, x0)
+    assert cold_plan[-1] == 0.0  # no plan before the first update
+    assert status_warm[MpcStatus.QP_SOLVES] == 1 and status_cold[MpcStatus.QP_SOLVES] == 10
+    assert status_warm[MpcStatus.CODE] == status_cold[MpcStatus.CODE] == 0
+    assert status_warm[MpcStatus.CPU_TIME] > 0
+    np.testing.assert_allclose(u_warm, plan[:2], rtol=0, atol=1e-6 * np.abs(plan[:2]).max())
+    np.testing.assert_allclose(u_warm, u_cold, rtol=0, atol=1e-6 * np.abs(u_cold).max())
