@@ -1,6 +1,7 @@
 """The momentum-observer study: excitation, identification, observers against Drake ground truth."""
 
 import json
+import pathlib
 
 import numpy as np
 import pytest
@@ -160,13 +161,15 @@ def test_contact_pulses_are_smooth_and_bounded():
     assert np.abs(np.diff(tau, axis=0)).max() < 12 * np.pi / (2 * 0.06) * 1e-3 + 1e-9
 
 
-def test_diagram_smoke(tmp_path):
+@pytest.mark.slow  # ~35 s: the L-GP fit and compilation (fast twins: the exact_study tests, test_sparse_rows_replay_...)
+def test_diagram_smoke(tmp_path, quick_sparse_model):
     from diagrams import momentum_observer as mo
 
     mo.main(["--duration", "1.5", "--train-duration", "3", "--samples", "60", "--fit-samples", "40",
-             "--restarts", "1", "--maxiter", "15", "--out", str(tmp_path)])
+             "--restarts", "1", "--maxiter", "15", "--sparse-model", str(quick_sparse_model), "--out", str(tmp_path)])
     data = json.loads((tmp_path / "momentum_observer.json").read_text())
-    for key in ("std_nominal", "std_parametric", "std_lgp_static", "std_lgp_adaptive", "std_lgp_median_gain"):
+    for key in ("std_nominal", "std_parametric", "std_lgp_static", "std_lgp_adaptive", "std_lgp_median_gain",
+                "std_lgp_sparse_log_static", "std_lgp_sparse_log_adaptive"):
         for suffix in ("", "_ext"):
             assert np.isfinite(data[key + suffix]) and data[key + suffix] >= 0
     # the control row holds, per joint, the adaptive gain's median outside contacts as a constant
@@ -219,3 +222,139 @@ def test_tuning_chooses_the_lowest_mean_relative_error_std():
         grid_variants({"reference_std": (0.1,)})
     with pytest.raises(ValueError, match="per_seed_figures"):
         select_settings([], variants)
+
+
+# --- the tuning's settings, the report's seeds, the robot-log sparse L-GP rows ------------------
+def test_tuning_settings_round_trip_and_refuse_the_reported_seeds(tmp_path):
+    from diagrams import momentum_observer as mo
+    from diagrams.momentum_observer.tuning import (REPORTED_SEEDS, grid_variants, load_settings, save_settings,
+                                                   select_settings, tune)
+
+    variants = grid_variants({"reference_std": (0.05, 0.1), "contact_gain": (80.0,),
+                              "acceleration_time_constant": (0.05,)})
+    a, b = sorted(variants)
+    figures = {"std_lgp_static": 0.1, "std_lgp_static_ext": 1.0,
+               f"std_{a}": 0.05, f"std_{a}_ext": 0.6, f"std_{b}": 0.07, f"std_{b}_ext": 0.7}
+    setting, table = select_settings([figures], variants)
+    study = {"duration": 8.0, "train_duration": 15.0, "num_samples": 300, "gain": 20.0}
+    path = tmp_path / "momentum_observer_tuning.json"
+    written = save_settings(path, setting, table, [100, 101], study)
+    assert written[f"score_{a}"] == pytest.approx(0.5 + 0.6)
+    loaded, seeds, loaded_study = load_settings(path)
+    assert loaded == {"reference_std": 0.05, "contact_gain": 80.0, "acceleration_time_constant": 0.05}
+    assert seeds == [100, 101] and loaded_study == study
+    # the report refuses a seed the settings were chosen on, before simulating anything
+    with pytest.raises(ValueError, match="tuned on"):
+        mo.main(["--settings", str(path), "--seeds", "3", "101", "--out", str(tmp_path / "x")])
+    with pytest.raises(ValueError, match="reported"):
+        tune(seeds=(100, REPORTED_SEEDS[0]))
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"chosen_reference_std": 0.05}))
+    with pytest.raises(ValueError, match="bad.json"):
+        load_settings(bad)
+    with pytest.raises(ValueError, match="could not read"):
+        load_settings(tmp_path / "missing.json")
+
+
+def test_seeds_are_space_or_comma_separated_and_dropped_from_the_per_seed_argv():
+    from diagrams.momentum_observer import _drop_option
+    from diagrams.momentum_observer.tuning import parse_seeds
+
+    assert parse_seeds(["3", "4,5", "6, 7"]) == [3, 4, 5, 6, 7]
+    with pytest.raises(ValueError, match="seeds"):
+        parse_seeds(["3", "x"])
+    argv = ["--seeds", "3", "4", "--out", "d", "--settings", "f.json", "--seed=2", "--gain", "20"]
+    assert _drop_option(_drop_option(_drop_option(argv, "--seeds", nargs="+"), "--out"), "--seed") == \
+        ["--settings", "f.json", "--gain", "20"]
+
+
+def test_table_and_statement_report_means_spreads_and_paired_ratios():
+    from diagrams.momentum_observer import adaptive_statement, aggregate, markdown_table
+
+    per_seed = {}
+    for seed, (static, adaptive, control) in {3: (0.12, 0.06, 0.061), 4: (0.13, 0.07, 0.069),
+                                              5: (0.11, 0.05, 0.051)}.items():
+        figures = {"seed": seed, "validation": "nearby"}
+        for suffix in ("", "_ext"):
+            figures.update({f"std_lgp_static{suffix}": static, f"std_lgp_adaptive{suffix}": adaptive,
+                            f"std_lgp_median_gain{suffix}": control,
+                            f"ratio_lgp_adaptive_over_lgp_static{suffix}": adaptive / static,
+                            f"ratio_lgp_adaptive_over_lgp_median_gain{suffix}": adaptive / control,
+                            f"ratio_lgp_median_gain_over_lgp_static{suffix}": control / static})
+        per_seed[seed] = figures
+    figures = aggregate(per_seed)
+    assert figures["std_lgp_static"] == pytest.approx(0.12)
+    assert figures["std_lgp_static_spread"] == pytest.approx(0.01)  # ddof 1
+    table = markdown_table(figures)
+    assert "| static L-GP-MO | 0.120 ± 0.010 | 0.120 ± 0.010 |" in table and "seeds 3,4,5" in table
+    text = adaptive_statement(figures)
+    # adaptive / static ~ 0.5 on every seed: lower; adaptive / control = 0.98, 1.01, 0.98: within 2 SE of 1
+    lines = text.splitlines()
+    assert "(lower)" in lines[0] and "no clear difference" in lines[2]
+    assert "sparse" not in text  # no sparse rows, no sentence about them
+
+
+def test_robot_log_arm_is_the_study_truth():
+    """The sparse L-GP of the robot log (drake_pigp.plants.robot_log) models the study's "real" arm:
+    the same damping, rotor inertia and drive friction on the same plant."""
+    from diagrams.momentum_observer.scenario import RobotTruth
+    from drake_pigp.plants import robot_log
+
+    truth = RobotTruth()
+    np.testing.assert_array_equal(truth.viscous, robot_log.DRIVE_VISCOUS)
+    np.testing.assert_array_equal(truth.armature, robot_log.DRIVE_ROTOR_INERTIA)
+    ours, log = truth.drive_friction(), robot_log.drive_friction()
+    for name in ("coulomb", "stribeck", "width", "stribeck_velocity"):
+        np.testing.assert_array_equal(getattr(ours, name), getattr(log, name))
+
+
+def test_default_sparse_model_is_where_lgp_scale_saves_it():
+    from benchmarks import lgp_scale
+    from diagrams.momentum_observer import DEFAULT_SPARSE_MODEL
+
+    results = pathlib.Path(lgp_scale.__file__).parent / "results" / "lgp_scale" / "models"
+    assert DEFAULT_SPARSE_MODEL == lgp_scale.sparse_model_path(results, max(lgp_scale.SPARSE_SIZES))
+
+
+@pytest.fixture(scope="module")
+def quick_sparse_model(tmp_path_factory):
+    """A tiny SparseLagrangianGP of a short robot log (initial hyperparameters, 12 inducing states;
+    no training), saved like benchmarks.lgp_scale's."""
+    from drake_pigp.models import LagrangianGP, SparseLagrangianGP
+    from drake_pigp.plants.robot_log import simulate_robot_log
+
+    log = simulate_robot_log(0.3, seed=0)
+    hp = LagrangianGP.initial_hyperparameters(*log.arrays(), None, "viscous_coulomb", coulomb_width=0.02)
+    model = SparseLagrangianGP.condition(hp, *log.arrays(), num_inducing=12)
+    path = tmp_path_factory.mktemp("sparse") / "sparse_n301.npz"
+    model.save(path)
+    return path
+
+
+def test_sparse_rows_replay_the_same_records_with_the_same_gains():
+    """The sparse-model rows with a stand-in of known behaviour, the manufacturer model with a
+    constant ``Σ_τ = σ_ref^2 I``: its static row is the nominal row, and its Σ-adaptive gain outside
+    contacts is the gain law's ``K_0 / 2``."""
+    from diagrams import momentum_observer as mo
+    from diagrams.momentum_observer.models import nominal_model
+    from drake_pigp.systems.evaluators import FrozenVariance
+
+    scenario = mo.make_scenario(0)
+    stand_in = FrozenVariance(nominal_model(scenario.nominal_scale), np.full(7, 0.05**2))
+    results = mo.run(scenario, duration=0.5, train_duration=1.0, include_lgp=False, include_exact=False,
+                     sparse_model=stand_in, reference_std=0.05)
+    figures = mo.report(results)
+    for suffix in ("", "_ext"):
+        assert figures[f"std_lgp_sparse_log_static{suffix}"] == pytest.approx(figures[f"std_nominal{suffix}"],
+                                                                              rel=1e-12)
+        for j in range(1, 8):
+            assert figures[f"lgp_sparse_log_adaptive_free_gain_median_joint{j}{suffix}"] == pytest.approx(
+                figures["observer_gain"] / 2, rel=1e-9)
+        assert figures[f"ratio_lgp_sparse_log_adaptive_over_lgp_sparse_log_static{suffix}"] == pytest.approx(
+            figures[f"std_lgp_sparse_log_adaptive{suffix}"] / figures[f"std_lgp_sparse_log_static{suffix}"])
+    assert all(figures[f"contact_free_residual_rms_lgp_sparse_log_joint{j}"] > 0 for j in range(1, 8))
+    assert "std_lgp_static" not in figures and "torque_rms_lgp_sparse_log_adaptive" not in figures
+    assert figures["torque_rms_lgp_sparse_log_static"] == pytest.approx(figures["torque_rms_nominal"], rel=1e-12)
+    assert "static sparse L-GP-MO (log)" in mo.markdown_table(figures)
+    with pytest.raises(ValueError, match="no file"):
+        mo.load_sparse_model("/nonexistent/sparse_n100000.npz")

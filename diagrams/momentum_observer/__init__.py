@@ -71,28 +71,35 @@ true ``tau_ext``), ``momentum_observer_gain_*.png`` (the test and the gains at w
 
 from __future__ import annotations
 
+import pathlib
 import sys
 
 import numpy as np
 
 from diagrams._common import Timer, make_parser, start_meshcat, write_report
 
+from .models import DEFAULT_SPARSE_MODEL, load_sparse_model
 from .plots import plot
 from .scenario import CONTACT_PEAK, HOME, NUM_DOF, Noise, RobotTruth, Scenario, excitation, make_scenario
-from .study import LABELS, OBSERVERS, StudyResults, model_quality, report, run, sweep_name
+from .study import LABELS, OBSERVERS, PAIRED_RATIOS, StudyResults, model_quality, report, run, sweep_name
 
-__all__ = ["CONTACT_PEAK", "HOME", "LABELS", "NUM_DOF", "Noise", "OBSERVERS", "RobotTruth", "Scenario",
-           "StudyResults", "aggregate", "excitation", "main", "make_scenario", "model_quality", "plot", "print_table",
+__all__ = ["CONTACT_PEAK", "DEFAULT_SPARSE_MODEL", "HOME", "LABELS", "NUM_DOF", "Noise", "OBSERVERS", "PAIRED_RATIOS",
+           "RobotTruth", "Scenario", "StudyResults", "adaptive_statement", "aggregate", "excitation",
+           "load_sparse_model", "main", "make_scenario", "markdown_table", "model_quality", "plot", "print_table",
            "report", "run", "sweep_name"]
 
 
-def _drop_option(argv, name):
-    """``argv`` without ``name VALUE`` / ``name=VALUE``."""
+def _drop_option(argv, name, nargs=1):
+    """``argv`` without ``name VALUE`` / ``name=VALUE`` (``nargs="+"``: every value up to the next option)."""
     out, skip = [], False
     for a in argv:
         if skip:
+            if nargs == "+" and not a.startswith("--"):
+                continue
             skip = False
-        elif a == name:
+            if nargs != "+":
+                continue
+        if a == name:
             skip = True
         elif not a.startswith(name + "="):
             out.append(a)
@@ -100,12 +107,14 @@ def _drop_option(argv, name):
 
 
 def print_table(figures):
-    """The observers' table: ``std`` without and with contact (N m)."""
-    print("\nobserver                      τ_ext = 0   τ_ext(t)")
+    """The observers' table: ``std`` without and with contact (N m), with the spread over seeds if any."""
+    print("\nobserver                              τ_ext = 0              τ_ext(t)")
     for name in OBSERVERS:
         a, b = figures.get(f"std_{name}"), figures.get(f"std_{name}_ext")
         if a is not None:
-            print(f"{LABELS[name]:<28}  {a:9.4f}  {b:9.4f}")
+            sa, sb = figures.get(f"std_{name}_spread"), figures.get(f"std_{name}_ext_spread")
+            cells = [f"{x:9.4f}" + (f" ± {sx:.4f}" if sx is not None else "") for x, sx in ((a, sa), (b, sb))]
+            print(f"{LABELS[name]:<34}  {cells[0]:<20}  {cells[1]}")
 
 
 def aggregate(per_seed):
@@ -125,12 +134,113 @@ def aggregate(per_seed):
     return out
 
 
+def markdown_table(figures):
+    """The README's table (Markdown): per observer the error std without and with contact pulses,
+    mean ± spread over the seeds (N m)."""
+    seeds = figures.get("seeds", str(figures.get("seed", "")))
+    rows = [f"| observer (seeds {seeds}) | std(r − τ_ext), τ_ext = 0 (N m) | std(r − τ_ext), contact pulses (N m) |",
+            "|---|---|---|"]
+    for name in OBSERVERS:
+        if f"std_{name}" not in figures:
+            continue
+        cells = []
+        for suffix in ("", "_ext"):
+            mean, spread = figures[f"std_{name}{suffix}"], figures.get(f"std_{name}{suffix}_spread")
+            cells.append(f"{mean:.3f}" + (f" ± {spread:.3f}" if spread is not None else ""))
+        rows.append(f"| {LABELS[name]} | {cells[0]} | {cells[1]} |")
+    return "\n".join(rows) + "\n"
+
+
+def _ratio_sentence(figures, num, den, what):
+    """One sentence on the paired ratio ``std_num / std_den`` over the seeds (both validations)."""
+    parts, verdicts = [], []
+    n = max(int(figures.get("num_seeds", 1)), 1)
+    for suffix, where in (("", "without contact"), ("_ext", "with contact pulses")):
+        key = f"ratio_{num}_over_{den}{suffix}"
+        if key not in figures:
+            return None
+        mean, spread = figures[key], figures.get(f"{key}_spread", 0.0)
+        # a difference counts where the mean ratio is more than two standard errors from 1
+        clear = n > 1 and abs(mean - 1.0) > 2.0 * spread / np.sqrt(n)
+        parts.append(f"{mean:.3f} ± {spread:.3f} {where}")
+        verdicts.append(("lower" if mean < 1 else "higher") if clear else "no clear difference")
+    return (f"{what}: the ratio of the error stds (per seed, paired on the same records; mean ± std over "
+            f"{n} seeds) is {parts[0]} ({verdicts[0]}) and {parts[1]} ({verdicts[1]}).")
+
+
+def adaptive_statement(figures):
+    """What the Σ-adaptive gain buys, in words, from the paired ratios of :func:`~.study.report`
+    (``ratio_<num>_over_<den>``, aggregated): over the static gain, over its own median gain held
+    constant (the control) and, with the robot-log sparse L-GP, the same comparisons for it. A ratio
+    counts as a difference where its mean over the seeds is more than two standard errors from 1."""
+    sentences = [_ratio_sentence(figures, "lgp_adaptive", "lgp_static",
+                                 "Σ-adaptive against static L-GP-MO (what the adaptive observer buys)"),
+                 _ratio_sentence(figures, "lgp_median_gain", "lgp_static",
+                                 "median-gain control against static L-GP-MO (what a lower constant gain alone buys)"),
+                 _ratio_sentence(figures, "lgp_adaptive", "lgp_median_gain",
+                                 "Σ-adaptive against the median-gain control (what the gain's variation with Σ_τ "
+                                 "buys beyond its level)"),
+                 _ratio_sentence(figures, "lgp_sparse_log_static", "lgp_static",
+                                 "static sparse L-GP (robot log) against static L-GP"),
+                 _ratio_sentence(figures, "lgp_sparse_log_adaptive", "lgp_sparse_log_static",
+                                 "Σ-adaptive against static sparse L-GP (robot log)")]
+    return "\n".join(f"- {s}" for s in sentences if s) + "\n"
+
+
+def _resolve_settings(args, seeds):
+    """The Σ-adaptive settings of this run: the tuning file's (``--settings``) or the options'."""
+    if args.settings is None:
+        return {"reference_std": args.reference_std if args.reference_std in ("auto", "residual")
+                else float(args.reference_std),
+                "contact_gain": args.contact_gain, "acceleration_time_constant": args.acceleration_time_constant}, {}
+    from .tuning import load_settings
+
+    setting, tuning_seeds, study = load_settings(args.settings)
+    overlap = sorted(set(seeds) & set(tuning_seeds))
+    if overlap:
+        raise ValueError(f"seeds: expected seeds the settings were not tuned on (tuned on {tuning_seeds}), "
+                         f"found {overlap}")
+    mine = {"duration": args.duration, "train_duration": args.train_duration, "num_samples": args.samples,
+            "gain": args.gain}
+    differ = {k: (study[k], mine[k]) for k in mine if float(study[k]) != float(mine[k])}
+    if differ:
+        print(f"note: the settings were tuned with other sizes (tuned, now): {differ}", file=sys.stderr)
+    recorded = {"settings_file": str(args.settings), "tuning_seeds": ",".join(map(str, tuning_seeds))}
+    return setting, recorded
+
+
+def _sparse_model(args):
+    """The robot-log sparse L-GP to add as rows, or None (said on stderr)."""
+    if args.no_sparse:
+        return None
+    path = args.sparse_model if args.sparse_model is not None else DEFAULT_SPARSE_MODEL
+    if args.sparse_model is None and not path.is_file():
+        print(f"note: no sparse L-GP of the robot log at {path} (benchmarks.lgp_scale writes it): the rows "
+              "lgp_sparse_log_* are left out", file=sys.stderr)
+        return None
+    return load_sparse_model(path)
+
+
 def main(argv=None):
     parser = make_parser("momentum_observer", default_duration=8.0, description=__doc__)
-    parser.add_argument("--seeds", default="",
-                        help="comma-separated seeds, run one after another: the JSON then holds the means over "
-                             "them (the same keys) and <key>_spread (std over seeds, ddof 1); each seed's own "
-                             "report goes to OUT/seed<k>/ (default: --seed alone)")
+    parser.add_argument("--seeds", nargs="+", default=None,
+                        help="seeds, space- or comma-separated (3 4 5 6 7), run one after another: the JSON then "
+                             "holds the means over them (the same keys) and <key>_spread (std over seeds, ddof 1), "
+                             "momentum_observer_table.md the README's table and statement; each seed's own report "
+                             "goes to OUT/seed<k>/ (default: --seed alone)")
+    parser.add_argument("--settings", type=pathlib.Path, default=None,
+                        help="momentum_observer_tuning.json of python -m diagrams.momentum_observer.tuning: its "
+                             "chosen sigma_ref, contact gain and acceleration filter replace --reference-std, "
+                             "--contact-gain and --acceleration-time-constant (a seed it was tuned on is refused)")
+    parser.add_argument("--sparse-model", type=pathlib.Path, default=None,
+                        help="a SparseLagrangianGP .npz fitted on the robot log (benchmarks.lgp_scale) for the rows "
+                             "lgp_sparse_log_static / _adaptive (default: "
+                             "benchmarks/results/lgp_scale/models/sparse_n100000.npz if it exists; the rows are "
+                             "left out otherwise)")
+    parser.add_argument("--no-sparse", action="store_true", help="leave out the sparse L-GP rows")
+    parser.add_argument("--no-lgp", action="store_true",
+                        help="leave out the L-GP fitted here and its rows (static, Σ-adaptive, control): the "
+                             "parametric, exact and sparse rows only")
     parser.add_argument("--train-duration", type=float, default=15.0,
                         help="length of the training excitation in s (default 15)")
     parser.add_argument("--samples", type=int, default=300, help="L-GP training samples (default 300)")
@@ -165,17 +275,23 @@ def main(argv=None):
                         help="comma-separated sigma_ref values (N m) of extra Σ-adaptive observers, e.g. "
                              "0.5,1,2,4,8: the gain-strength trade-off, plotted in momentum_observer_sweep.png")
     args = parser.parse_args(argv)
-    if args.seeds.strip():
-        seeds = [int(v) for v in args.seeds.split(",") if v.strip()]
+    from .tuning import parse_seeds
+
+    seeds = parse_seeds(args.seeds) if args.seeds else None
+    setting, recorded = _resolve_settings(args, seeds or [args.seed])
+    if seeds:
         rest = [a for a in (argv if argv is not None else sys.argv[1:])]
-        rest = _drop_option(_drop_option(_drop_option(rest, "--seeds"), "--out"), "--seed")
+        rest = _drop_option(_drop_option(_drop_option(rest, "--seeds", nargs="+"), "--out"), "--seed")
         per_seed = {}
         for seed in seeds:
             per_seed[seed] = main(rest + ["--seed", str(seed), "--out", str(args.out / f"seed{seed}")])
         figures = aggregate(per_seed)
         write_report(args.out, "momentum_observer", figures,
                      title=f"momentum observers, mean over seeds {figures['seeds']} (spread: std over seeds)")
+        (args.out / "momentum_observer_table.md").write_text(
+            markdown_table(figures) + "\n" + adaptive_statement(figures))
         print_table(figures)
+        print("\n" + adaptive_statement(figures))
         return figures
     sweep = tuple(float(v) for v in args.sweep.split(",") if v.strip())
     import jax
@@ -183,18 +299,25 @@ def main(argv=None):
     jax.config.update("jax_enable_x64", True)
     meshcat = start_meshcat() if args.meshcat else None
     scenario = make_scenario(args.seed, args.validation)
+    sparse = _sparse_model(args)
+    contact_gain = setting["contact_gain"]
     with Timer() as wall:
-        results = run(scenario, duration=args.duration, train_duration=args.train_duration,
+        results = run(scenario, duration=args.duration, include_lgp=not args.no_lgp, train_duration=args.train_duration,
                       num_samples=args.samples, gain=args.gain, meshcat=meshcat,
                       fit_options={"fit_samples": args.fit_samples, "restarts": args.restarts,
                                    "maxiter": args.maxiter, "discrepancy": not args.no_discrepancy},
-                      reference_std=args.reference_std if args.reference_std in ("auto", "residual")
-                      else float(args.reference_std),
+                      reference_std=setting["reference_std"],
                       sweep=sweep, acceleration=args.acceleration, contact_test=not args.no_contact_test,
-                      contact_gain=args.contact_gain if args.contact_gain > 0 else None,
+                      contact_gain=contact_gain if contact_gain > 0 else None,
                       median_gain_control=not args.no_control,
-                      acceleration_time_constant=args.acceleration_time_constant or None)
+                      acceleration_time_constant=setting["acceleration_time_constant"] or None,
+                      sparse_model=sparse)
     figures = report(results)
+    figures.update(recorded)
+    if sparse is not None:
+        figures["sparse_model"] = str(args.sparse_model or DEFAULT_SPARSE_MODEL)
+        figures["sparse_model_num_samples"] = sparse.num_samples
+        figures["sparse_model_num_inducing"] = sparse.num_inducing
     figures["wall_time_s"] = wall.seconds
     write_report(args.out, "momentum_observer", figures, plots=plot(results, figures, sweep),
                  title="momentum observers: STD of r - τ_ext (N m), RMS over joints of per-joint std")

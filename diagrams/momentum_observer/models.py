@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pathlib
+
 import numpy as np
 
 from .scenario import NUM_DOF
@@ -153,3 +155,24 @@ def fit_lgp(meas, prior, *, num_samples, seed, fit_samples=100, restarts=1, maxi
     else:
         held_out = tuple(validation)
     return calibrate_discrepancy(model, held_out, form=discrepancy_form)
+
+
+#: Where ``benchmarks.lgp_scale`` saves its largest sparse L-GP, fitted on the ten-minute 1 kHz
+#: robot log (``sparse_model_path(DIR / "models", 100_000)`` of its committed results folder).
+DEFAULT_SPARSE_MODEL = (pathlib.Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "lgp_scale"
+                        / "models" / "sparse_n100000.npz")
+
+
+def load_sparse_model(path):
+    """The sparse L-GP of the robot log at ``path`` (:meth:`SparseLagrangianGP.load`, no prior:
+    ``benchmarks.lgp_scale`` fits it without one); a missing file is a ``ValueError`` naming it."""
+    from drake_pigp.models import SparseLagrangianGP
+
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise ValueError(f"sparse_model: expected a SparseLagrangianGP file written by benchmarks.lgp_scale, "
+                         f"found no file at {path}")
+    model = SparseLagrangianGP.load(path, prior=None)
+    if model.num_dof != NUM_DOF:
+        raise ValueError(f"sparse_model: expected a {NUM_DOF}-DoF model, found {model.num_dof} DoF in {path}")
+    return model

@@ -14,6 +14,32 @@ DT = 1e-3
 GAIN_UPDATE_RATE = 100.0
 
 
+def _shared_variance(evaluator, size=8):
+    """``evaluator.torque_variance`` remembered for its last ``size`` distinct inputs (in place).
+
+    Σ-adaptive observers of one model that differ only in ``σ_ref`` or the contact gain evaluate
+    ``Σ_τ`` at the same inputs at every gain update (the static residual ``r_0``, hence the
+    acceleration estimate and its filter, do not depend on the adaptive gain), so the tuning's grid
+    costs one evaluation per filter time constant instead of one per grid point. Exact: a hit
+    returns the array computed for identical input bytes."""
+    variance = getattr(evaluator, "torque_variance", None)
+    if variance is None:
+        return evaluator
+    memo = {}
+
+    def torque_variance(q, v, vdot):
+        arrays = [np.asarray(a, dtype=float) for a in (q, v, vdot)]
+        key = b"".join(a.tobytes() for a in arrays)
+        if key not in memo:
+            if len(memo) >= size:
+                memo.pop(next(iter(memo)))  # the oldest
+            memo[key] = variance(q, v, vdot)
+        return memo[key]
+
+    evaluator.torque_variance = torque_variance
+    return evaluator
+
+
 def _advance(label):
     return lambda simulator, t_final: advance_with_progress(simulator, t_final, f"observers {label}")
 
@@ -26,7 +52,7 @@ def run_observers(models: dict, meas, gain, *, adaptive=None, label="", accelera
     L-GP observers (names ``lgp*``; a :class:`~drake_pigp.systems.evaluators.FrozenVariance` of an
     L-GP too) share one :class:`~drake_pigp.systems.evaluators.MemoizingEvaluator` per L-GP: at a
     given integrator stage they all ask for ``M^(q)``, ``g^(q)``, ``C^(q, v)`` at the same held
-    inputs.
+    inputs; and its ``Σ_τ`` at each gain update (:func:`_shared_variance`).
 
     Returns ``(estimates, observers, logs)``: ``{name: r (K, 7)}`` on the measurement times, the
     observers, and the replay's logs (:func:`~drake_pigp.systems.replay.replay_observers`; the
@@ -40,10 +66,13 @@ def run_observers(models: dict, meas, gain, *, adaptive=None, label="", accelera
     observers, periods, evaluators = {}, {}, {}
     for name, model in models.items():
         if isinstance(model, FrozenVariance):  # the same evaluations of the L-GP, a constant Σ_τ
-            shared = evaluators.setdefault(id(model.model), MemoizingEvaluator(model.model))
-            model = FrozenVariance(shared, model.variance)
+            if id(model.model) not in evaluators:
+                evaluators[id(model.model)] = _shared_variance(MemoizingEvaluator(model.model))
+            model = FrozenVariance(evaluators[id(model.model)], model.variance)
         elif name.startswith("lgp"):
-            model = evaluators.setdefault(id(model), MemoizingEvaluator(model))
+            if id(model) not in evaluators:
+                evaluators[id(model)] = _shared_variance(MemoizingEvaluator(model))
+            model = evaluators[id(model)]
         obs = MomentumObserver(model, gain, adaptive=name in adaptive, reference_std=adaptive.get(name, "auto"),
                                gain_update_period=1.0 / GAIN_UPDATE_RATE, acceleration=acceleration,
                                **(options or {}).get(name, {}))

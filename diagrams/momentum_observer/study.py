@@ -14,10 +14,15 @@ from .replay import calibrate_contact_test, observer_info, run_median_gain_contr
 from .scenario import NUM_DOF, Scenario
 from .truth import exact_model, measure, simulate_truth
 
-OBSERVERS = ("nominal", "parametric", "lgp_static", "lgp_adaptive", "lgp_median_gain", "exact")
+OBSERVERS = ("nominal", "parametric", "lgp_static", "lgp_adaptive", "lgp_median_gain",
+             "lgp_sparse_log_static", "lgp_sparse_log_adaptive", "exact")
 LABELS = {"nominal": "nominal (manufacturer)", "parametric": "parametric MO (identified)",
           "lgp_static": "static L-GP-MO", "lgp_adaptive": "Σ-adaptive L-GP-MO",
-          "lgp_median_gain": "control: median gain", "exact": "exact model"}
+          "lgp_median_gain": "control: median gain",
+          "lgp_sparse_log_static": "static sparse L-GP-MO (log)",
+          "lgp_sparse_log_adaptive": "Σ-adaptive sparse L-GP-MO (log)", "exact": "exact model"}
+#: The observers of the sparse L-GP fitted on the robot log (``run(sparse_model=...)``).
+SPARSE_OBSERVERS = ("lgp_sparse_log_static", "lgp_sparse_log_adaptive")
 
 
 def sweep_name(value):
@@ -47,13 +52,14 @@ class StudyResults:
     identification: tuple  # (LinearFit, theta, seconds)
     fit_seconds: float | None = None
     residual_covariance: np.ndarray | None = None
+    sparse_residual_covariance: np.ndarray | None = None
     validations: dict = field(default_factory=dict)  # "" (free motion), "_ext" (contact pulses)
 
 
 def run(scenario: Scenario, *, duration=8.0, train_duration=15.0, num_samples=300, gain=20.0,
         include_lgp=True, include_exact=True, meshcat=None, fit_options=None, reference_std=0.05,
         sweep=(), acceleration="residual", contact_test=True, contact_gain=80.0, median_gain_control=True,
-        acceleration_time_constant=0.05, variants=None):
+        acceleration_time_constant=0.05, variants=None, sparse_model=None):
     """Simulate the arm, identify and fit the models, replay the observers on both validations.
 
     ``sweep``: extra Σ-adaptive observers, one per ``reference_std`` value (N m) (the
@@ -65,6 +71,15 @@ def run(scenario: Scenario, *, duration=8.0, train_duration=15.0, num_samples=30
     acceleration at which they evaluate ``Σ_τ``. ``variants``: ``{name: settings}`` of further
     Σ-adaptive observers (names ``lgp_adaptive_sigma*``, left out of ``model_quality``), each with its
     own ``reference_std``, ``contact_gain`` and ``acceleration_time_constant`` (:mod:`.tuning`).
+
+    ``sparse_model``: a fitted model of the protocol, e.g. the ``SparseLagrangianGP`` trained on the
+    ten-minute 1 kHz robot log of :mod:`drake_pigp.plants.robot_log` (``benchmarks.lgp_scale``; no
+    prior). It adds the rows ``lgp_sparse_log_static`` and ``lgp_sparse_log_adaptive``: the same
+    static gain, and the same Σ-adaptive gain law, ``σ_ref``, contact gain and acceleration filter
+    as ``lgp_adaptive``, with the contact test's ``C_0`` calibrated for this model on the same
+    contact-free record. The log's arm is this study's "real" arm (the same plant, damping, rotor
+    inertia and drive friction), so one model, trained once, serves every seed; it never saw this
+    study's records (another controller, excitation and sensors).
     Returns a :class:`StudyResults`.
     """
     truth, noise, seeds = scenario.truth, scenario.noise, scenario.measurement_seeds
@@ -91,6 +106,17 @@ def run(scenario: Scenario, *, duration=8.0, train_duration=15.0, num_samples=30
     results = StudyResults(scenario, settings, models, (fit, theta, t_id.seconds))
 
     adaptive, options, lgp = {}, {}, None
+    recorded = {}
+    start_up = min(1.0, 0.2 * duration)  # left out of C_0, as of the reported figures
+
+    def calibration_record():  # the contact-free record of the contact test's C_0, simulated once
+        if "calibration" not in recorded:
+            recorded["calibration"] = measure(simulate_truth(scenario.calibration, duration, truth=truth,
+                                                             controller_scale=scenario.nominal_scale,
+                                                             label="calibration"),
+                                              noise, seeds["calibration"])
+        return recorded["calibration"]
+
     if include_lgp:
         fit_kw = {"coulomb_width": truth.coulomb_width, "torque_noise": noise.tau, "accel_noise": noise.vdot,
                   **(fit_options or {})}
@@ -109,10 +135,8 @@ def run(scenario: Scenario, *, duration=8.0, train_duration=15.0, num_samples=30
             models[sweep_name(value)] = lgp
             adaptive[sweep_name(value)] = float(value)
         if contact_test:
-            calibration = measure(simulate_truth(scenario.calibration, duration, truth=truth,
-                                                 controller_scale=scenario.nominal_scale, label="calibration"),
-                                  noise, seeds["calibration"])
-            results.residual_covariance = C0 = calibrate_contact_test(lgp, calibration, gain)
+            calibration = calibration_record()
+            results.residual_covariance = C0 = calibrate_contact_test(lgp, calibration, gain, skip=start_up)
             options = {name: {"residual_covariance": C0, "contact_gain": contact_gain} for name in adaptive}
         for name in adaptive:
             options.setdefault(name, {})["acceleration_time_constant"] = acceleration_time_constant
@@ -125,6 +149,18 @@ def run(scenario: Scenario, *, duration=8.0, train_duration=15.0, num_samples=30
             if contact_test:
                 options[name].update(residual_covariance=results.residual_covariance,
                                      contact_gain=setting["contact_gain"])
+
+    if sparse_model is not None:
+        static, adaptive_name = SPARSE_OBSERVERS
+        models[static] = models[adaptive_name] = sparse_model
+        adaptive[adaptive_name] = reference_std
+        options[adaptive_name] = {"acceleration_time_constant": acceleration_time_constant}
+        if contact_test:
+            progress("sparse L-GP (log): calibrating its contact test ...")
+            results.sparse_residual_covariance = calibrate_contact_test(sparse_model, calibration_record(), gain,
+                                                                      skip=start_up)
+            options[adaptive_name].update(residual_covariance=results.sparse_residual_covariance,
+                                          contact_gain=contact_gain)
 
     for suffix, tau_ext, label, seed in (("", None, "free motion", seeds["free"]),
                                          ("_ext", scenario.contact_pulses, "with contacts", seeds["contact"])):
@@ -166,8 +202,9 @@ def model_quality(models, data, exact, stride=40):
     M_true = [exact.mass_matrix(x) for x in q]
     out = {}
     for name, model in models.items():
-        if name in ("lgp_adaptive", "lgp_median_gain") or name.startswith("lgp_adaptive_sigma"):
-            continue  # the same model as lgp_static
+        if name in ("lgp_adaptive", "lgp_median_gain", "lgp_sparse_log_adaptive") \
+                or name.startswith("lgp_adaptive_sigma"):
+            continue  # the same model as lgp_static (lgp_sparse_log_static)
         ev = model.compile() if hasattr(model, "compile") else model
         mean = getattr(ev, "torque_mean", None) or (lambda *x: ev.inverse_dynamics(*x)[0])  # no covariance
         tau_hat = np.array([mean(q[i], v[i], vdot[i]) for i in range(len(idx))])
@@ -213,6 +250,9 @@ def report(results: StudyResults):
     if results.residual_covariance is not None:
         for j, c in enumerate(np.sqrt(np.diag(results.residual_covariance))):
             figures[f"contact_free_residual_rms_joint{j + 1}"] = float(c)
+    if results.sparse_residual_covariance is not None:
+        for j, c in enumerate(np.sqrt(np.diag(results.sparse_residual_covariance))):
+            figures[f"contact_free_residual_rms_lgp_sparse_log_joint{j + 1}"] = float(c)
     duration = results.settings["duration_s"]
     for suffix, val in results.validations.items():
         if suffix == "":
@@ -230,4 +270,15 @@ def report(results: StudyResults):
                                             skip=min(1.0, 0.2 * duration))
             figures[f"std_{name}{suffix}"] = std
             figures[f"rms_{name}{suffix}"] = rms
+        for num, den in PAIRED_RATIOS:
+            if f"std_{num}{suffix}" in figures and f"std_{den}{suffix}" in figures:
+                figures[f"ratio_{num}_over_{den}{suffix}"] = figures[f"std_{num}{suffix}"] / figures[f"std_{den}{suffix}"]
     return figures
+
+
+#: ``(numerator, denominator)`` observers whose error-std ratio :func:`report` gives per seed
+#: (``ratio_<num>_over_<den>[_ext]``): what the Σ-adaptive gain buys over the static gain and over
+#: its own median gain held constant, paired on the same records.
+PAIRED_RATIOS = (("lgp_adaptive", "lgp_static"), ("lgp_adaptive", "lgp_median_gain"),
+                 ("lgp_median_gain", "lgp_static"), ("lgp_sparse_log_adaptive", "lgp_sparse_log_static"),
+                 ("lgp_sparse_log_static", "lgp_static"))
