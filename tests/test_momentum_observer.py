@@ -227,8 +227,8 @@ def test_tuning_chooses_the_lowest_mean_relative_error_std():
 # --- the tuning's settings, the report's seeds, the robot-log sparse L-GP rows ------------------
 def test_tuning_settings_round_trip_and_refuse_the_reported_seeds(tmp_path):
     from diagrams import momentum_observer as mo
-    from diagrams.momentum_observer.tuning import (REPORTED_SEEDS, grid_variants, load_settings, save_settings,
-                                                   select_settings, tune)
+    from diagrams.momentum_observer.tuning import (GRID, REPORTED_SEEDS, grid_edges, grid_variants, load_settings,
+                                                   save_settings, select_settings, tune)
 
     variants = grid_variants({"reference_std": (0.05, 0.1), "contact_gain": (80.0,),
                               "acceleration_time_constant": (0.05,)})
@@ -243,6 +243,7 @@ def test_tuning_settings_round_trip_and_refuse_the_reported_seeds(tmp_path):
     loaded, seeds, loaded_study = load_settings(path)
     assert loaded == {"reference_std": 0.05, "contact_gain": 80.0, "acceleration_time_constant": 0.05}
     assert seeds == [100, 101] and loaded_study == study
+    assert grid_edges(loaded, GRID) == [] and grid_edges({**loaded, "contact_gain": 160.0}, GRID) == ["contact_gain"]
     # the report refuses a seed the settings were chosen on, before simulating anything
     with pytest.raises(ValueError, match="tuned on"):
         mo.main(["--settings", str(path), "--seeds", "3", "101", "--out", str(tmp_path / "x")])

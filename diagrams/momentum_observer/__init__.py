@@ -48,12 +48,26 @@ zero-order holds, fixed-step RK2 at 1 ms), one per model:
    (:class:`~drake_pigp.systems.evaluators.FrozenVariance`) where the gain law gives, per joint,
    the adaptive gain's median outside contacts on the same record: what the *variation* of the
    gain with ``Σ_τ`` buys;
-6. **exact model** -- the truth's own plant and friction law, the floor of the static gain.
+6. **sparse L-GP of the robot log** ``lgp_sparse_log_static`` / ``lgp_sparse_log_adaptive``
+   (``--sparse-model PATH``; default ``benchmarks/results/lgp_scale/models/sparse_n100000.npz``
+   where ``benchmarks.lgp_scale`` has written it, the rows are left out otherwise, said on stderr)
+   -- the ``SparseLagrangianGP`` fitted, without a prior, on the ten-minute 1 kHz log of
+   :mod:`drake_pigp.plants.robot_log` (encoder ``q``, Savitzky-Golay ``v``, ``vdot``, noisy torque),
+   with the static gain and with the Σ-adaptive gain, contact test (its own ``C_0`` on the same
+   calibration record), ``σ_ref``, ``K_c`` and filter of row 4. The log's arm is this study's "real"
+   arm (the same plant, damping, rotor inertia and drive friction; tested), so the model is the same
+   for every seed: one arm, one log, never any of this study's records;
+7. **exact model** -- the truth's own plant and friction law, the floor of the static gain.
 
-``σ_ref``, ``K_c`` and the acceleration filter's time constant were chosen on seed 2 and the fit
-bounds on seeds 1 and 2 (before the discrepancy term), never on the reported runs: report other
-seeds (``--seeds 3,4,5,6,7`` writes the means over them and ``<key>_spread``, the std over seeds);
-``--sweep 0.02,0.05,0.1,0.2,0.5`` adds Σ-adaptive observers over ``σ_ref``.
+**Tuning and report** (:mod:`.tuning`). ``σ_ref``, ``K_c`` and the acceleration filter's time
+constant are chosen by ``python -m diagrams.momentum_observer.tuning`` on seeds 100-102 (a grid,
+scored by the adaptive observer's error std relative to the static one's), never on the reported
+seeds; ``--settings FILE`` reads its choice (and refuses a seed it was tuned on). The fit bounds
+were chosen on seeds 1 and 2. ``--seeds 3 4 5 6 7`` runs the seeds one after another and writes the
+means over them (the same keys), ``<key>_spread`` (the std over seeds, ddof 1) and
+``momentum_observer_table.md`` (the README's table, and what the Σ-adaptive gain buys, in words, from
+the per-seed paired ratios ``ratio_<a>_over_<b>``); ``--sweep 0.02,0.05,0.1,0.2,0.5`` adds
+Σ-adaptive observers over ``σ_ref``.
 
 **Report** (:func:`~.study.report`). On a validation excitation different from the training one
 (``--validation``: ``nearby``, default, or ``random``), after a 1 s start-up:
@@ -67,6 +81,9 @@ true ``tau_ext``), ``momentum_observer_gain_*.png`` (the test and the gains at w
 ``--sweep``, ``momentum_observer_sweep.png``.
 
     python -m diagrams.momentum_observer --out out/momentum_observer
+    python -m diagrams.momentum_observer.tuning --out out/momentum_observer_tuning
+    python -m diagrams.momentum_observer --settings out/momentum_observer_tuning/momentum_observer_tuning.json \
+        --seeds 3 4 5 6 7 --out out/momentum_observer
 """
 
 from __future__ import annotations

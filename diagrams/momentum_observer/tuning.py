@@ -26,6 +26,7 @@ from __future__ import annotations
 import itertools
 import json
 import pathlib
+import sys
 import time
 
 import numpy as np
@@ -164,13 +165,27 @@ def main(argv=None):
     seeds = parse_seeds(args.seeds)
     study = {"duration": args.duration, "train_duration": args.train_duration, "num_samples": args.samples,
              "gain": args.gain}
-    t0 = time.perf_counter()
-    setting, table, _ = tune(seeds, GRIDS[args.grid], **study)
+    t0, c0 = time.perf_counter(), time.process_time()
+    grid = GRIDS[args.grid]
+    setting, table, _ = tune(seeds, grid, **study)
     out = save_settings(args.out / "momentum_observer_tuning.json", setting, table, seeds, study)
     out["tuning_wall_time_s"] = time.perf_counter() - t0
+    out["tuning_cpu_time_s"] = time.process_time() - c0
+    out["grid"] = args.grid
+    out["num_grid_points"] = len(table)
+    edges = grid_edges(setting, grid)
+    out["chosen_on_grid_edge"] = ",".join(edges)
+    if edges:
+        print(f"note: the choice lies on the grid's edge in {edges}: a wider grid might choose otherwise",
+              file=sys.stderr)
     (args.out / "momentum_observer_tuning.json").write_text(json.dumps(out, indent=1, sort_keys=True) + "\n")
     print(json.dumps({k: v for k, v in out.items() if not k.startswith("score")}, indent=1))
     return out
+
+
+def grid_edges(setting, grid):
+    """The keys of ``setting`` whose value is the smallest or largest of ``grid``'s (more than one) values."""
+    return [k for k in SETTING_KEYS if len(grid[k]) > 1 and setting[k] in (min(grid[k]), max(grid[k]))]
 
 
 def parse_seeds(values):
