@@ -291,7 +291,11 @@ def test_table_and_statement_report_means_spreads_and_paired_ratios():
     text = adaptive_statement(figures)
     # adaptive / static ~ 0.5 on every seed: lower; adaptive / control = 0.98, 1.01, 0.98: within 2 SE of 1
     lines = text.splitlines()
-    assert "(lower)" in lines[0] and "no clear difference" in lines[2]
+    assert "(lower by 5" in lines[0] and "no clear difference" in lines[2]
+    # a consistent but tiny change is called immaterial
+    for seed in per_seed:
+        per_seed[seed]["ratio_lgp_adaptive_over_lgp_median_gain"] = 0.995 + 0.0005 * (seed - 4)
+    assert "immaterial" in adaptive_statement(aggregate(per_seed)).splitlines()[2]
     assert "sparse" not in text  # no sparse rows, no sentence about them
 
 

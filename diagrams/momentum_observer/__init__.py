@@ -168,6 +168,10 @@ def markdown_table(figures):
     return "\n".join(rows) + "\n"
 
 
+#: The smallest change of an error std (relative) that :func:`adaptive_statement` calls material.
+MATERIAL_CHANGE = 0.02
+
+
 def _ratio_sentence(figures, num, den, what):
     """One sentence on the paired ratio ``std_num / std_den`` over the seeds (both validations)."""
     parts, verdicts = [], []
@@ -180,7 +184,13 @@ def _ratio_sentence(figures, num, den, what):
         # a difference counts where the mean ratio is more than two standard errors from 1
         clear = n > 1 and abs(mean - 1.0) > 2.0 * spread / np.sqrt(n)
         parts.append(f"{mean:.3f} ± {spread:.3f} {where}")
-        verdicts.append(("lower" if mean < 1 else "higher") if clear else "no clear difference")
+        change = f"{'lower' if mean < 1 else 'higher'} by {100 * abs(mean - 1.0):.1f} %"
+        if not clear:
+            verdicts.append("no clear difference")
+        elif abs(mean - 1.0) < MATERIAL_CHANGE:
+            verdicts.append(f"{change}: consistent over the seeds but below {100 * MATERIAL_CHANGE:g} %, immaterial")
+        else:
+            verdicts.append(change)
     return (f"{what}: the ratio of the error stds (per seed, paired on the same records; mean ± std over "
             f"{n} seeds) is {parts[0]} ({verdicts[0]}) and {parts[1]} ({verdicts[1]}).")
 
@@ -189,7 +199,8 @@ def adaptive_statement(figures):
     """What the Σ-adaptive gain buys, in words, from the paired ratios of :func:`~.study.report`
     (``ratio_<num>_over_<den>``, aggregated): over the static gain, over its own median gain held
     constant (the control) and, with the robot-log sparse L-GP, the same comparisons for it. A ratio
-    counts as a difference where its mean over the seeds is more than two standard errors from 1."""
+    counts as a difference where its mean over the seeds is more than two standard errors from 1,
+    and as immaterial where that difference is below :data:`MATERIAL_CHANGE`."""
     sentences = [_ratio_sentence(figures, "lgp_adaptive", "lgp_static",
                                  "Σ-adaptive against static L-GP-MO (what the adaptive observer buys)"),
                  _ratio_sentence(figures, "lgp_median_gain", "lgp_static",
