@@ -24,6 +24,13 @@ LABELS = {"nominal": "nominal (manufacturer)", "parametric": "parametric MO (ide
 #: The observers of the sparse L-GP fitted on the robot log (``run(sparse_model=...)``).
 SPARSE_OBSERVERS = ("lgp_sparse_log_static", "lgp_sparse_log_adaptive")
 
+#: ``(numerator, denominator)`` observers whose error-std ratio :func:`report` gives per seed
+#: (``ratio_<num>_over_<den>[_ext]``): what the Σ-adaptive gain buys over the static gain and over
+#: its own median gain held constant, paired on the same records.
+PAIRED_RATIOS = (("lgp_adaptive", "lgp_static"), ("lgp_adaptive", "lgp_median_gain"),
+                 ("lgp_median_gain", "lgp_static"), ("lgp_sparse_log_adaptive", "lgp_sparse_log_static"),
+                 ("lgp_sparse_log_static", "lgp_static"))
+
 
 def sweep_name(value):
     """Observer name of the sweep's Σ-adaptive observer with ``reference_std = value`` N m."""
@@ -234,7 +241,8 @@ def report(results: StudyResults):
     ``std_<observer>[_ext]``: ``sqrt(mean_j std_t(r_j - tau_ext,j)^2)``, the RMS over joints of the
     per-joint standard deviation over time of the estimation error (N m), after a start-up of
     ``min(1 s, 0.2 duration)``; ``rms_*`` the RMS error (bias included); ``_ext``: the validation
-    with contact pulses. Beside them the models' quality (:func:`model_quality`, free validation,
+    with contact pulses; ``ratio_<a>_over_<b>[_ext]`` = ``std_a / std_b`` for the pairs of
+    :data:`PAIRED_RATIOS` (paired on the same record). Beside them the models' quality (:func:`model_quality`, free validation,
     true signals), the identification, the contact test's calibration and what the adaptive
     observers did (:func:`~.replay.observer_info`).
     """
@@ -274,11 +282,3 @@ def report(results: StudyResults):
             if f"std_{num}{suffix}" in figures and f"std_{den}{suffix}" in figures:
                 figures[f"ratio_{num}_over_{den}{suffix}"] = figures[f"std_{num}{suffix}"] / figures[f"std_{den}{suffix}"]
     return figures
-
-
-#: ``(numerator, denominator)`` observers whose error-std ratio :func:`report` gives per seed
-#: (``ratio_<num>_over_<den>[_ext]``): what the Σ-adaptive gain buys over the static gain and over
-#: its own median gain held constant, paired on the same records.
-PAIRED_RATIOS = (("lgp_adaptive", "lgp_static"), ("lgp_adaptive", "lgp_median_gain"),
-                 ("lgp_median_gain", "lgp_static"), ("lgp_sparse_log_adaptive", "lgp_sparse_log_static"),
-                 ("lgp_sparse_log_static", "lgp_static"))
