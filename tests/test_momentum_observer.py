@@ -161,7 +161,7 @@ def test_contact_pulses_are_smooth_and_bounded():
     assert np.abs(np.diff(tau, axis=0)).max() < 12 * np.pi / (2 * 0.06) * 1e-3 + 1e-9
 
 
-@pytest.mark.slow  # ~35 s: the L-GP fit and compilation (fast twins: the exact_study tests, test_sparse_rows_replay_...)
+@pytest.mark.slow  # ~35 s, the L-GP fit and compilation; fast twins: exact_study, test_sparse_rows_replay_*
 def test_diagram_smoke(tmp_path, quick_sparse_model):
     from diagrams import momentum_observer as mo
 

@@ -242,9 +242,9 @@ def report(results: StudyResults):
     per-joint standard deviation over time of the estimation error (N m), after a start-up of
     ``min(1 s, 0.2 duration)``; ``rms_*`` the RMS error (bias included); ``_ext``: the validation
     with contact pulses; ``ratio_<a>_over_<b>[_ext]`` = ``std_a / std_b`` for the pairs of
-    :data:`PAIRED_RATIOS` (paired on the same record). Beside them the models' quality (:func:`model_quality`, free validation,
-    true signals), the identification, the contact test's calibration and what the adaptive
-    observers did (:func:`~.replay.observer_info`).
+    :data:`PAIRED_RATIOS` (paired on the same record). Beside them the models' quality
+    (:func:`model_quality`, free validation, true signals), the identification, the contact test's
+    calibration and what the adaptive observers did (:func:`~.replay.observer_info`).
     """
     figures = dict(results.settings)
     fit, theta, seconds = results.identification
@@ -280,5 +280,6 @@ def report(results: StudyResults):
             figures[f"rms_{name}{suffix}"] = rms
         for num, den in PAIRED_RATIOS:
             if f"std_{num}{suffix}" in figures and f"std_{den}{suffix}" in figures:
-                figures[f"ratio_{num}_over_{den}{suffix}"] = figures[f"std_{num}{suffix}"] / figures[f"std_{den}{suffix}"]
+                ratio = figures[f"std_{num}{suffix}"] / figures[f"std_{den}{suffix}"]
+                figures[f"ratio_{num}_over_{den}{suffix}"] = ratio
     return figures
