@@ -459,21 +459,21 @@ def main(argv=None):
           file=sys.stderr)
 
     common = {"logs_dir": [str(logs_dir)], "models_dir": [str(models_dir)], "quick": [args.quick]}
-    jobs = []
-    if "exact" in args.only:
-        jobs += job_grid(exact_job, seeds=[SEED], name="lgp_scale_exact", n=[p["exact_size"]], **common)
     has_sparse = sparse_available()
-    if "sparse" in args.only and not has_sparse:
+    if not has_sparse:
         print("[lgp_scale] skipping the sparse parts: drake_pigp.models.SparseLagrangianGP is not importable here",
               file=sys.stderr)
-    if "sparse" in args.only and has_sparse:
-        jobs += job_grid(sparse_job, seeds=[SEED], name="lgp_scale_sparse", n=list(p["sparse_sizes"]), **common)
+    planned = {"exact": job_grid(exact_job, seeds=[SEED], name="lgp_scale_exact", n=[p["exact_size"]], **common),
+               "sparse": job_grid(sparse_job, seeds=[SEED], name="lgp_scale_sparse", n=list(p["sparse_sizes"]),
+                                  **common) if has_sparse else []}
+    jobs = [job for part in args.only for job in planned[part]]  # --only picks what runs ...
     directory = args.out / "lgp_scale_jobs"
     with fresh_process_pool(1) as executor:
         report = run_study(jobs, directory, executor=executor, progress=not args.no_progress, raise_on_failure=False)
     for key, error in report.failed.items():
         print(f"[lgp_scale] job {key} failed: {error}", file=sys.stderr)
-    rows = collect(jobs, directory, missing="skip")
+    # ... the figures come from every stored job (a rerun of one part keeps the other's figures)
+    rows = collect(planned["exact"] + planned["sparse"], directory, missing="skip")
     figures = figures_from_rows(rows, p)
     figures.update(log_figures(train, test))
     figures.update(num_dof=7, quick=bool(args.quick), sparse_available=has_sparse, num_test=p["num_test"],
