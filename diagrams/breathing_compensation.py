@@ -327,18 +327,28 @@ def coupled_mpc_problem(R0, center=None, radius=SKIN_RADIUS, depth=NEEDLE_DEPTH,
                                  y_bounds=(y_lo, y_hi))
 
 
-def make_coupled_mpc(R0, solver="osqp", **problem):
+def make_coupled_mpc(R0, solver="osqp", offset=0.0, **problem):
     """:class:`~drake_pigp.systems.ModelPredictiveController` on :func:`coupled_mpc_problem`:
     condensed QPs, one per decoupled block ((x, B) and (y, C) with their entry-point rows, z,
     A), unconstrained minimiser first, OSQP settings of
-    :func:`make_breathing_mpc`."""
+    :func:`make_breathing_mpc`; updates at ``offset + k PERIOD``.
+
+    Fallback after a failed solve (:class:`~drake_pigp.systems.mpc.ModelPredictiveController`):
+    the shifted previous plan, then the relaxed problem (the same tracking cost and acceleration
+    box without the state box and the coupling rows), then zero acceleration. The relaxed
+    problem is what brings a needle that left its box back: a constant acceleration would keep
+    it drifting away (the first 130 s run did that for 20 s, until the arm left its workspace).
+    """
     from drake_pigp.control import choose_strategy
     from drake_pigp.systems.mpc import ModelPredictiveController
 
     ocp = coupled_mpc_problem(R0, **problem)
     options = {"polishing": 0, "scaling": 5, "eps_abs": 3e-7, "eps_rel": 3e-7} \
         if solver == "osqp" else {}
-    return ModelPredictiveController(ocp, choose_strategy(ocp, solver=solver, solver_options=options))
+    relaxed = ocp.replace(x_bounds=None, y_bounds=None)
+    return ModelPredictiveController(
+        ocp, choose_strategy(ocp, solver=solver, solver_options=options), offset=offset,
+        relaxed_strategy=choose_strategy(relaxed, solver=solver, solver_options=options))
 
 
 def _make_systems():
@@ -356,18 +366,30 @@ def _make_systems():
         over the horizon, with independent per-quantity GPs ``std(n^T L y)^2 = sum_j
         (n^T L)_j^2 std_j^2``; ``level=None``: mean only, ``m = 0``. A pure function of its
         inputs (nothing remembered).
+
+        An empty tightened band: when the reference's std has grown so much (a run of rejected
+        data updates leaves the window stale and the prediction reaches further) that
+        ``m_k >= radius``, no shaft position satisfies the tightened pair of rows and the QP is
+        infeasible; that row pair is then left untightened (``m_k = 0``, the mean-only rows) and
+        ``"tightening_status"`` (K) says so (1 where the tightening was dropped).
         """
 
-        def __init__(self, L, level, horizon=HORIZON):
+        def __init__(self, L, level, horizon=HORIZON, radius=SKIN_RADIUS):
             super().__init__()
-            self.L, self.level, self.N = np.asarray(L), level, horizon
+            self.L, self.level, self.N, self.radius = np.asarray(L), level, horizon, radius
             self.rows = COUPLING_DIRECTIONS @ self.L
             self._x = self.DeclareVectorInputPort("task_state", 12)
             self._d = self.DeclareVectorInputPort("reference_derivatives", 3 * (horizon + 1) * 6)
             self._s = self.DeclareVectorInputPort("reference_std", (horizon + 1) * 6)
             self.DeclareVectorOutputPort("mpc_state", 12 + 6 + len(COUPLING_DIRECTIONS), self._calc)
+            self.DeclareVectorOutputPort(
+                "tightening_status", len(COUPLING_DIRECTIONS),
+                lambda context, output: output.SetFromVector(
+                    self.tightened_margins(self._s.Eval(context))[1].astype(float)),
+                {self.input_port_ticket(self._s.get_index())})
 
         def margins(self, std):
+            """Tightening margins ``m_k`` from the reference's std, before the empty-band check."""
             if self.level is None:
                 return np.zeros(len(COUPLING_DIRECTIONS))
             # one GP per quantity: independent, so each stage's covariance is diagonal
@@ -375,11 +397,17 @@ def _make_systems():
             covariance = variance[:, :, None] * np.eye(6)
             return tightening_margin(covariance, self.rows, self.level).max(axis=0)
 
+        def tightened_margins(self, std):
+            """``(m, dropped)``: the margins applied (0 where the band would be empty) and where."""
+            m = self.margins(std)
+            dropped = m >= self.radius
+            return np.where(dropped, 0.0, m), dropped
+
         def _calc(self, context, output):
             D = self._d.Eval(context).reshape(3, self.N + 1, 6)
             e = [self.L @ D[k, 0] for k in range(3)]
             output.SetFromVector(np.concatenate([self._x.Eval(context), *e,
-                                                 self.margins(self._s.Eval(context))]))
+                                                 self.tightened_margins(self._s.Eval(context))[0]]))
 
     class NeedleTaskSpace(LeafSystem):
         """Plant state -> needle task state; MPC task acceleration -> joint accelerations.
@@ -458,10 +486,33 @@ NEEDLE_OFFSET = np.array([0.0, 0.0, 0.15])  # needle tip in the flange (iiwa_lin
 
 
 def run(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False, solver="osqp",
-        time_step=0.001, learned=None, log=progress):
+        time_step=0.001, learned=None, log=progress, mpc_offset=None):
     """Learn the reference (unless ``learned`` = :func:`learn_reference`'s result is given),
     build, simulate and measure one closed loop; ``level=None`` runs mean-only (variances
-    unused). Returns ``(figures, logs)``."""
+    unused); ``mpc_offset``: time of the MPC's first update (default half a plant step before
+    ``PERIOD``, :func:`build_loop`). Returns ``(figures, logs)``."""
+    loop = build_loop(duration=duration, seed=seed, level=level, patient=patient,
+                      meshcat=meshcat, solver=solver, time_step=time_step, learned=learned,
+                      log=log, mpc_offset=mpc_offset)
+    sim, duration = loop["sim"], loop["duration"]
+    sim.Initialize()
+    log("simulating %.1f s (%s; MPC at %.0f Hz, horizon %d) ..."
+        % (duration, "mean only" if level is None else f"cautious, level {level}",
+           1 / PERIOD, HORIZON))
+    with Timer() as t_sim:
+        steps = max(int(np.ceil(duration / 16.0)), 1)
+        for i in range(1, steps + 1):
+            sim.AdvanceTo(duration * i / steps)
+            log("  t = %.1f s" % (duration * i / steps))
+    loop["t_sim"] = t_sim
+    return _measure(loop)
+
+
+def build_loop(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False, solver="osqp",
+               time_step=0.001, learned=None, log=progress, mpc_offset=None):
+    """The closed loop of :func:`run`, built and not simulated: a dict of its parts (``sim``,
+    ``diagram``, ``ctx``, the systems ``mpc``, ``gen``, ``task``, ``state``, the loggers, ...)
+    and settings, which :func:`_measure` reads after the simulation."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -507,7 +558,14 @@ def run(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False, solver=
     nq = plant.num_positions()
     idc = builder.AddSystem(InverseDynamicsController(plant, np.zeros(nq), np.zeros(nq),
                                                       np.zeros(nq), True))
-    mpc = builder.AddSystem(make_coupled_mpc(task.R0, solver=solver))
+    # half a plant step before the loggers' and the plant's instants t_k = k PERIOD: the MPC
+    # reads the state x(t_k) the plant's step at t_k starts from, and that step already applies
+    # the new acceleration, so stage i of the plan is the state at t_k + i PERIOD (at the same
+    # instant as a plant step, Drake's discrete updates all read the pre-update values: the
+    # plant would apply the previous acceleration for one more step, which the ZOH model does
+    # not know). The reference is then evaluated half a plant step early.
+    mpc_offset = PERIOD - 0.5 * time_step if mpc_offset is None else float(mpc_offset)
+    mpc = builder.AddSystem(make_coupled_mpc(task.R0, solver=solver, offset=mpc_offset))
     safe_grid = dense_grid(problem) - problem.grid.min()
     gen = builder.AddSystem(GPReferenceGenerator(
         fit.gps, t_on[before][-W:], y_on[before][-W:], horizon=HORIZON, period=PERIOD,
@@ -551,6 +609,7 @@ def run(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False, solver=
     log_task = LogVectorOutput(task.GetOutputPort("task_state"), builder, PERIOD)
     log_u = LogVectorOutput(mpc.GetOutputPort("u"), builder, PERIOD)
     log_status = LogVectorOutput(mpc.GetOutputPort("status"), builder, PERIOD)
+    log_tightening = LogVectorOutput(state.GetOutputPort("tightening_status"), builder, PERIOD)
     log_ref = LogVectorOutput(first.get_output_port(), builder, PERIOD)
     log_std = LogVectorOutput(first_std.get_output_port(), builder, PERIOD)
     log_margin = LogVectorOutput(state.GetOutputPort("mpc_state"), builder, PERIOD)
@@ -567,16 +626,7 @@ def run(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False, solver=
     yb, xb, ub = trackability_boxes()
     online_violation = max(yb.violation(np.asarray(D0)[0]), xb.violation(np.asarray(x0s)),
                            ub.violation(np.asarray(u0s)))
-    sim.Initialize()
-    log("simulating %.1f s (%s; MPC at %.0f Hz, horizon %d) ..."
-        % (duration, "mean only" if level is None else f"cautious, level {level}",
-           1 / PERIOD, HORIZON))
-    with Timer() as t_sim:
-        steps = max(int(np.ceil(duration / 16.0)), 1)
-        for i in range(1, steps + 1):
-            sim.AdvanceTo(duration * i / steps)
-            log("  t = %.1f s" % (duration * i / steps))
-    return _measure(locals())
+    return dict(locals())
 
 
 def skin_offsets(L, needle6, patient6):
@@ -633,6 +683,8 @@ def _measure(L):
         np.abs(ref0[:, 2] - true_ref_t[:, 2]) / np.maximum(std0[:, 2], 1e-12)))
     st = status[1:]
     ms = st[:, MpcStatus.SOLVE_TIME] * 1e3
+    cpu = st[:, MpcStatus.CPU_TIME] * 1e3
+    tightening = L["log_tightening"].FindLog(ctx).data().T[1:]
     fit = L["fit"]
     figures.update({
         "duration_s": float(duration), "mpc_steps": int(len(st)),
@@ -647,8 +699,18 @@ def _measure(L):
         "solve_max_ms": float(ms.max()),
         "within_budget_share": float(np.mean(ms <= PERIOD * 1e3)),
         "qp_solve_steps_share": float(np.mean(st[:, MpcStatus.QP_SOLVES] > 0)),
+        "solve_cpu_median_ms": float(np.median(cpu)), "solve_cpu_p99_ms": float(np.percentile(cpu, 99)),
+        "solve_cpu_max_ms": float(cpu.max()),
+        "within_budget_share_cpu": float(np.mean(cpu <= PERIOD * 1e3)),
         "fallback_steps": int(np.sum(st[:, MpcStatus.FALLBACK] > 0)),
+        "fallback_shifted_plan_steps": int(np.sum(st[:, MpcStatus.FALLBACK] == MpcStatus.SHIFTED_PLAN)),
+        "fallback_relaxed_steps": int(np.sum(st[:, MpcStatus.FALLBACK] == MpcStatus.RELAXED_PLAN)),
+        "fallback_safe_input_steps": int(np.sum(st[:, MpcStatus.FALLBACK] == MpcStatus.SAFE_INPUT)),
         "failed_solves": int(np.sum(st[:, MpcStatus.CODE] != 0)),
+        "failed_solves_counted": int(st[-1, MpcStatus.FALLBACK_COUNT]),
+        "non_finite_steps": int(st[-1, MpcStatus.NON_FINITE_COUNT]),
+        "tightening_dropped_steps": int(np.sum(np.any(tightening > 0.5, axis=1))),
+        "mpc_offset_ms": float(L["mpc_offset"]) * 1e3,
         "sim_wall_s": float(L["t_sim"].seconds), "horizon": HORIZON, "period_ms": PERIOD * 1e3,
         "level": float("nan") if L["level"] is None else float(L["level"]),
         "skin_radius_mm": SKIN_RADIUS * 1e3, "needle_depth_mm": NEEDLE_DEPTH * 1e3,
@@ -757,7 +819,7 @@ def report(out, figures, logs, mean_only, logs_mo, fit_seconds):
 __all__ = ["HORIZON", "PERIOD", "V_MAX", "A_MAX", "P_BOX", "task_space_model",
            "make_breathing_mpc", "rpy_rate_matrix", "rpy_rate_matrix_dot", "trackability_boxes",
            "learn_reference", "dense_grid", "lateral_map", "coupled_mpc_problem",
-           "make_coupled_mpc", "skin_offsets", "run", "main"]
+           "make_coupled_mpc", "skin_offsets", "build_loop", "run", "main"]
 
 if __name__ == "__main__":
     main()

@@ -226,6 +226,114 @@ def test_infeasible_steps_keep_a_simulation_running():
     assert np.abs(log["x"][1, -1]) <= 0.5 + 1e-6
 
 
+def _position_box_mpc(relaxed):
+    """Double integrator with a position box |p| <= 1, velocity box |v| <= 0.5, |u| <= 1 (delay
+    compensated: the discrete plant below reads the input before the controller updates)."""
+    from drake_pigp.control import choose_strategy
+
+    kw = dict(x_bounds=([-1.0, -0.5], [1.0, 0.5]), u_bounds=(-1.0, 1.0), delay_compensation=True)
+    mpc = from_dynamics(double_integrator, 2, 1, 10, H, np.diag([1.0, 0.1]), [[0.01]], **kw)
+    if not relaxed:
+        return mpc
+    loose = choose_strategy(mpc.ocp.replace(x_bounds=None))
+    return ModelPredictiveController(mpc.ocp, mpc.strategy, relaxed_strategy=loose,
+                                     delay_compensation=True)
+
+
+def test_relaxed_fallback_is_the_relaxed_problems_first_input_and_failures_are_counted():
+    """A state outside its box (p = 3 > 1, at rest): no input sequence brings it back in one
+    step, so every solve fails; without a plan to shift, the controller applies the first input
+    of the problem without the state box (here braking toward the reference p = 0), and
+    counts the failed solves on the status port."""
+    mpc = _position_box_mpc(relaxed=True)
+    x = np.array([3.0, 0.0])
+    ctx, values = first_update(mpc, x)
+    status = values.get_vector(1).value()
+    assert status[MpcStatus.CODE] != 0
+    assert status[MpcStatus.FALLBACK] == MpcStatus.RELAXED_PLAN
+    assert status[MpcStatus.FALLBACK_COUNT] == 1 and status[MpcStatus.NON_FINITE_COUNT] == 0
+    expected = mpc.relaxed_strategy.solve(x, np.zeros((11, 2)))
+    assert expected.success
+    np.testing.assert_allclose(values.get_vector(0).value(), expected.inputs[0], atol=1e-9)
+    assert values.get_vector(0).value()[0] < -0.5       # it brakes (the safe input 0 would not)
+    # the relaxed plan is not kept as a plan: the next failure solves the relaxed problem again
+    assert values.get_vector(3).value()[-1] == 0.0
+    ctx.SetDiscreteState(values)
+    values = mpc.EvalUniquePeriodicDiscreteUpdate(ctx)
+    status = values.get_vector(1).value()
+    assert status[MpcStatus.FALLBACK] == MpcStatus.RELAXED_PLAN
+    assert status[MpcStatus.FALLBACK_COUNT] == 2
+    # a bad relaxed strategy is refused
+    from drake_pigp.control import choose_strategy
+
+    other = from_dynamics(double_integrator, 2, 1, 5, H, np.diag([1.0, 0.1]), [[0.01]])
+    with pytest.raises(ValueError, match="relaxed_strategy: expected a strategy on a problem"):
+        ModelPredictiveController(mpc.ocp, mpc.strategy, relaxed_strategy=choose_strategy(other.ocp))
+    with pytest.raises(TypeError, match="relaxed_strategy: expected None or"):
+        ModelPredictiveController(mpc.ocp, mpc.strategy, relaxed_strategy="osqp")
+
+
+def test_a_state_out_of_its_box_recovers_with_the_relaxed_fallback_not_with_a_safe_input():
+    """Closed loop from p = 3 (outside |p| <= 1): with the constant safe input 0 the plant stays
+    out of the box for ever (every solve fails); with the relaxed fallback it comes back, and
+    the constrained solves succeed again."""
+
+    def loop(relaxed):
+        mpc = _position_box_mpc(relaxed)
+        builder = DiagramBuilder()
+        plant = builder.AddSystem(LinearSystem(A_DI, B_DI, np.eye(2), np.zeros((2, 1)), H))
+        builder.AddSystem(mpc)
+        ref = builder.AddSystem(ConstantVectorSource(np.zeros(22)))
+        builder.Connect(plant.get_output_port(), mpc.GetInputPort("state"))
+        builder.Connect(ref.get_output_port(), mpc.GetInputPort("reference"))
+        builder.Connect(mpc.GetOutputPort("u"), plant.get_input_port())
+        log_x = LogVectorOutput(plant.get_output_port(), builder, H)
+        log_s = LogVectorOutput(mpc.GetOutputPort("status"), builder, H)
+        sim = Simulator(builder.Build())
+        ctx = sim.get_mutable_context()
+        plant.GetMyMutableContextFromRoot(ctx).SetDiscreteState(np.array([3.0, 0.0]))
+        sim.AdvanceTo(8.0)
+        return log_x.FindLog(ctx).data(), log_s.FindLog(ctx).data()
+
+    x, status = loop(relaxed=False)
+    assert np.all(status[MpcStatus.FALLBACK, 1:] == MpcStatus.SAFE_INPUT)
+    np.testing.assert_allclose(x[0], 3.0)                 # stuck outside its box
+    assert status[MpcStatus.FALLBACK_COUNT, -1] == x.shape[1] - 1
+    x, status = loop(relaxed=True)
+    assert np.all(np.isin(status[MpcStatus.FALLBACK, 1:],
+                          [MpcStatus.SOLVED, MpcStatus.RELAXED_PLAN]))
+    assert status[MpcStatus.FALLBACK, 1] == MpcStatus.RELAXED_PLAN
+    assert np.all(status[MpcStatus.FALLBACK, -10:] == MpcStatus.SOLVED)   # solving again
+    assert np.all(status[MpcStatus.CODE, -10:] == 0)
+    assert abs(x[0, -1]) < 1e-2
+    # the relaxed problem has no state box (the velocity went past 0.5 on the way back); once
+    # the solves succeed again, both boxes hold
+    solved = np.flatnonzero(status[MpcStatus.FALLBACK] == MpcStatus.SOLVED)
+    back = solved[solved > 1][0]
+    assert np.all(np.abs(x[0, back + 1:]) <= 1.0 + 1e-6)
+    assert np.all(np.abs(x[1, back + 1:]) <= 0.5 + 1e-6)
+
+
+def test_a_solver_that_raises_is_a_failed_solve_not_an_exception():
+    from drake_pigp.control import Strategy
+
+    mpc = _position_box_mpc(relaxed=False)
+
+    class Raising(Strategy):
+        solvers = ("osqp",)
+
+        def _solve(self, x0, reference, input_reference, guess):
+            raise RuntimeError("the solver crashed")
+
+    broken = ModelPredictiveController(mpc.ocp, Raising(mpc.ocp), safe_input=[0.25])
+    _, values = first_update(broken, np.array([0.0, 0.0]))
+    status = values.get_vector(1).value()
+    assert status[MpcStatus.CODE] != 0 and status[MpcStatus.FALLBACK] == MpcStatus.SAFE_INPUT
+    assert status[MpcStatus.FALLBACK_COUNT] == 1
+    np.testing.assert_allclose(values.get_vector(0).value(), [0.25])
+    assert np.all(np.isfinite(values.get_vector(0).value()))
+
+
 def test_rti_converges_to_the_nlp_solution_and_tracks():
     kw = dict(output_map=lambda x: x[:2], u_bounds=([0.0, -2.0], [2.0, 2.0]), continuous=True,
               rk4_substeps=2)
@@ -367,7 +475,7 @@ def test_non_finite_input_holds_the_input_and_contexts_stay_independent():
         for (u1, st1, plan1), (u2, st2, plan2) in zip(alone, both):
             np.testing.assert_array_equal(u1, u2)
             np.testing.assert_array_equal(plan1, plan2)
-            keep = np.arange(MpcStatus.SIZE) != MpcStatus.SOLVE_TIME
+            keep = ~np.isin(np.arange(MpcStatus.SIZE), [MpcStatus.SOLVE_TIME, MpcStatus.CPU_TIME])
             np.testing.assert_array_equal(st1[keep], st2[keep])
     # the NaN step held the previous input and plan, said so, and counted once
     (u1, _, plan1), (u2, st2, plan2), (_, st3, _) = both_b[1:4]

@@ -19,11 +19,15 @@ instant from the pre-update state), so the input computed at ``t_k`` acts from `
 controller then predicts ``x_{k+1} = f(x_k, u_applied)`` and solves the OCP from it; reference
 stage 0 then belongs to ``t_{k+1}``. This is the usual computational-delay compensation.
 
-When a solve fails (infeasible, iteration limit, ...) the controller applies the shifted previous
-plan (fallback level 1) and, when that is used up or missing, the saturated safe input (level 2).
-A non-finite value on an input port (the project's non-finite policy) holds the previous input
-(``MpcStatus.NON_FINITE_INPUT``, level 3) and counts the step. The simulation goes on; the
-``"status"`` port says what happened.
+When a solve fails (infeasible, iteration limit, non-finite numbers, or the solver raised) the
+controller applies the shifted previous plan (fallback level 1); when that is used up or missing,
+the first input of the *relaxed* problem if a ``relaxed_strategy`` is given (level 4: the same
+OCP without its state, output and terminal constraints, input box kept; a closed-loop law that
+brings a state that left its box back, where a constant input cannot), and otherwise, or when
+that fails too, the saturated safe input (level 2). A non-finite value on an input port (the
+project's non-finite policy) holds the previous input (``MpcStatus.NON_FINITE_INPUT``, level 3)
+and counts the step. The simulation goes on; the ``"status"`` port says what happened and counts
+the failed solves.
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ from pydrake.systems.framework import BasicVector, LeafSystem
 
 from ..control import OptimalControlProblem, Strategy, choose_strategy, discretize
 from ..control.dynamics import as_dynamics, discretize_dynamics
+from ..control.strategy import NON_FINITE_SOLUTION, OcpSolution
 
 __all__ = ["ModelPredictiveController", "MpcStatus", "discretize"]
 
@@ -44,23 +49,29 @@ _log = logging.getLogger("drake_pigp.systems")
 
 class MpcStatus:
     """Layout of the ``"status"`` output port:
-    ``[code, solve_time_s, iterations, fallback_level, qp_solves, non_finite_count]``.
+    ``[code, solve_time_s, iterations, fallback_level, qp_solves, non_finite_count, cpu_time_s,
+    fallback_count]``.
 
     ``code`` is Drake's ``SolutionResult`` as an int (0 = solved, -2 infeasible, -6 iteration
     limit, ...), ``NOT_RUN`` before the first update, or ``NON_FINITE_INPUT`` on a step whose
     inputs held a NaN or an infinity (no solve; the previous input is held). ``fallback_level``:
     0 = the fresh optimal input, 1 = the shifted previous plan, 2 = the saturated safe input,
-    3 = the previous input held. ``qp_solves``: how many programs went to the
+    3 = the previous input held, 4 = the relaxed problem's first input (tried between levels 1
+    and 2, module docstring). ``qp_solves``: how many programs went to the
     inequality-constrained solver (OSQP/Clarabel/...) this step; on the condensed path a block
     whose unconstrained minimiser is feasible needs none, so 0 means no constraint was active
     anywhere in the plan. ``non_finite_count``: steps with a non-finite input so far.
+    ``solve_time_s`` is the wall time of the whole update, ``cpu_time_s`` its process CPU time
+    (``time.process_time``): on a shared machine the wall time also counts waiting for a core.
+    ``fallback_count``: steps so far whose solve failed (fallback levels 1, 2 and 4).
     """
 
-    CODE, SOLVE_TIME, ITERATIONS, FALLBACK, QP_SOLVES, NON_FINITE_COUNT = range(6)
-    SIZE = 6
+    CODE, SOLVE_TIME, ITERATIONS, FALLBACK, QP_SOLVES, NON_FINITE_COUNT, CPU_TIME, \
+        FALLBACK_COUNT = range(8)
+    SIZE = 8
     NOT_RUN = 1.0
     NON_FINITE_INPUT = 2.0
-    SOLVED, SHIFTED_PLAN, SAFE_INPUT, HELD_INPUT = 0, 1, 2, 3
+    SOLVED, SHIFTED_PLAN, SAFE_INPUT, HELD_INPUT, RELAXED_PLAN = 0, 1, 2, 3, 4
 
 
 class ModelPredictiveController(LeafSystem):
@@ -78,6 +89,10 @@ class ModelPredictiveController(LeafSystem):
         delay_compensation: solve from the predicted ``f(x_k, u_applied)`` (module docstring).
         initial_input: the input held before the first update (default: the safe input).
         offset: time of the first update (s).
+        relaxed_strategy: ``None``, or a :class:`~drake_pigp.control.Strategy` on the same
+            problem without its state, output and terminal constraints (e.g.
+            ``choose_strategy(ocp.replace(x_bounds=None, y_bounds=None, terminal_set=None))``):
+            the fallback after the shifted plan (level 4, module docstring).
 
     Ports: ``"state"`` ``(nx,)``, ``"reference"`` ``((N+1) ny,)`` stage-major, optional
     ``"input_reference"`` ``(N nu,)``; ``"u"`` ``(nu,)``, ``"status"`` ``(MpcStatus.SIZE,)``,
@@ -86,7 +101,8 @@ class ModelPredictiveController(LeafSystem):
     """
 
     def __init__(self, ocp, strategy=None, *, input_reference=False, safe_input=None,
-                 delay_compensation=False, initial_input=None, offset=0.0):
+                 delay_compensation=False, initial_input=None, offset=0.0,
+                 relaxed_strategy=None):
         super().__init__()
         if not isinstance(ocp, OptimalControlProblem):
             raise TypeError(f"ocp: expected an OptimalControlProblem, found {type(ocp).__name__}")
@@ -100,7 +116,17 @@ class ModelPredictiveController(LeafSystem):
                              "on another problem")
         if not np.isfinite(offset):
             raise ValueError(f"offset: expected a finite time, found {offset}")
-        self.ocp, self.strategy = ocp, strategy
+        if relaxed_strategy is not None:
+            if not isinstance(relaxed_strategy, Strategy):
+                raise TypeError(f"relaxed_strategy: expected None or a drake_pigp.control.Strategy, "
+                                f"found {type(relaxed_strategy).__name__}")
+            r = relaxed_strategy.ocp
+            same = (r.num_states, r.num_inputs, r.num_outputs, r.horizon, r.period) == (
+                ocp.num_states, ocp.num_inputs, ocp.num_outputs, ocp.horizon, ocp.period)
+            if not same:
+                raise ValueError("relaxed_strategy: expected a strategy on a problem of the same "
+                                 f"sizes, horizon and period as ocp ({ocp!r}), found one on {r!r}")
+        self.ocp, self.strategy, self.relaxed_strategy = ocp, strategy, relaxed_strategy
         self.input_reference = bool(input_reference)
         self.delay_compensation = bool(delay_compensation)
         self.offset = float(offset)
@@ -165,8 +191,23 @@ class ModelPredictiveController(LeafSystem):
                    offset=offset)
 
     # ------------------------------------------------------------------ the update
+    def _try_solve(self, strategy, x0, ref, uref, guess):
+        """``strategy.solve``, with an exception from the solver or the model turned into a failed
+        solve (code ``kSolverSpecificError``): inside a running simulation a solver failure
+        degrades (module docstring) instead of ending the simulation."""
+        try:
+            return strategy.solve(x0, ref, uref, guess)
+        except (RuntimeError, ValueError, ArithmeticError, np.linalg.LinAlgError) as err:
+            _log.warning("ModelPredictiveController: the solve raised %s: %s (reported on the "
+                         "'status' port as a failed solve)", type(err).__name__, err)
+            ocp = self.ocp
+            return OcpSolution(inputs=np.zeros((ocp.horizon, ocp.num_inputs)),
+                               states=np.zeros((ocp.horizon + 1, ocp.num_states)),
+                               code=NON_FINITE_SOLUTION, solve_time=0.0, iterations=0,
+                               qp_solves=0)
+
     def _update(self, context, discrete_state):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         ocp = self.ocp
         N, nx, nu = ocp.horizon, ocp.num_states, ocp.num_inputs
         x = np.asarray(self._state_port.Eval(context), dtype=float)
@@ -174,7 +215,9 @@ class ModelPredictiveController(LeafSystem):
         uref = (np.asarray(self._uref_port.Eval(context), dtype=float)
                 if self._uref_port is not None else np.zeros(N * nu))
         u_applied = np.asarray(context.get_discrete_state(self._g_u).value())
-        count = context.get_discrete_state(self._g_status).value()[MpcStatus.NON_FINITE_COUNT]
+        previous = context.get_discrete_state(self._g_status).value()
+        count = previous[MpcStatus.NON_FINITE_COUNT]
+        failures = previous[MpcStatus.FALLBACK_COUNT]
         meta = np.asarray(context.get_discrete_state(self._g_uplan).value())
         plan_valid, shift = meta[-1] > 0.5, int(meta[-2])
         U_prev = meta[:-2].reshape(N, nu)
@@ -188,7 +231,7 @@ class ModelPredictiveController(LeafSystem):
             s = shift + 1
             discrete_state.get_mutable_vector(self._g_status).SetFromVector(np.array(
                 [MpcStatus.NON_FINITE_INPUT, time.perf_counter() - t0, 0.0,
-                 MpcStatus.HELD_INPUT, 0.0, count + 1]))
+                 MpcStatus.HELD_INPUT, 0.0, count + 1, time.process_time() - c0, failures]))
             discrete_state.get_mutable_vector(self._g_uplan).SetFromVector(np.concatenate(
                 [U_prev.ravel(), [float(s), float(plan_valid and s < N)]]))
             return  # "u" and "predicted_trajectory" keep their values
@@ -201,27 +244,41 @@ class ModelPredictiveController(LeafSystem):
             Ug = np.vstack([U_prev[s:], np.tile(U_prev[-1], (s, 1))])
             Xg = np.vstack([X_prev[s:], np.tile(X_prev[-1], (s, 1))])
             Xg[0] = x0
-            guess = (Xg, Ug)
-        sol = self.strategy.solve(x0, ref, uref if self._uref_port is not None else None, guess)
+            guess = (Xg, Ug) if np.isfinite(x0).all() else None
+        uref_in = uref if self._uref_port is not None else None
+        sol = self._try_solve(self.strategy, x0, ref, uref_in, guess)
+        qp_solves, iterations = sol.qp_solves, sol.iterations
 
         if sol.success:
             u, fallback = sol.inputs[0], MpcStatus.SOLVED
             new_meta = np.concatenate([sol.inputs.ravel(), [0.0, 1.0]])
             xplan = sol.states.ravel()
         else:
+            failures += 1
             s = shift + 1
+            relaxed = None
+            if not (plan_valid and s < N) and self.relaxed_strategy is not None:
+                relaxed = self._try_solve(self.relaxed_strategy, x0, ref, uref_in, None)
+                qp_solves += relaxed.qp_solves
+                iterations += relaxed.iterations
             if plan_valid and s < N:
                 u, fallback = U_prev[s], MpcStatus.SHIFTED_PLAN
                 new_meta = np.concatenate([U_prev.ravel(), [float(s), 1.0]])
+                xplan = X_prev.ravel()
+            elif relaxed is not None and relaxed.success:
+                # not kept as a plan: the next failed step solves the relaxed problem again
+                u, fallback = relaxed.inputs[0], MpcStatus.RELAXED_PLAN
+                new_meta = np.concatenate([relaxed.inputs.ravel(), [0.0, 0.0]])
+                xplan = relaxed.states.ravel()
             else:
                 u, fallback = self.safe_input, MpcStatus.SAFE_INPUT
                 new_meta = np.concatenate([U_prev.ravel(), [float(s), 0.0]])
-            xplan = X_prev.ravel()
+                xplan = X_prev.ravel()
         # Inputs beyond their box by solver tolerance are projected (never more than the solver
         # tolerance: a larger excess means the solve failed and was caught above).
         u = np.clip(u, ocp.u_bounds.lower, ocp.u_bounds.upper)
-        status = np.array([sol.code, time.perf_counter() - t0, sol.iterations, fallback,
-                           sol.qp_solves, count], dtype=float)
+        status = np.array([sol.code, time.perf_counter() - t0, iterations, fallback, qp_solves,
+                           count, time.process_time() - c0, failures], dtype=float)
         discrete_state.get_mutable_vector(self._g_u).SetFromVector(u)
         discrete_state.get_mutable_vector(self._g_status).SetFromVector(status)
         discrete_state.get_mutable_vector(self._g_xplan).SetFromVector(xplan)
