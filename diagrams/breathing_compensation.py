@@ -36,7 +36,16 @@ not (directly) exploited"). Here:
 * MPC: :class:`~drake_pigp.systems.ModelPredictiveController`, horizon 30 at 4 ms, task-space
   double integrators plus the exogenous entry point; the arm (``make_iiwa14_plant``, discrete,
   1 ms) follows the task acceleration through differential IK and Drake's
-  ``InverseDynamicsController``.
+  ``InverseDynamicsController`` plus ``h D vdot_d``: Drake's discrete plant integrates the joint
+  damping ``D`` implicitly, ``(M + h D)(v+ - v) = h (tau - C v + g - D v)``, while the inverse
+  dynamics compensate ``D v`` explicitly, so without that term the arm reaches only
+  ``(M + h D)^-1 M vdot_d`` (for the light wrist, visibly less: the needle's measured yaw rate
+  went past its box while the MPC braked). The MPC updates half a plant step before the
+  plant's steps (:func:`build_loop`), so its zero-order hold is what the plant applies.
+* Graceful degradation: a failed solve falls back to the shifted plan, then to the relaxed
+  problem (no state box or coupling rows: it brings a needle that left its box back), then
+  to zero acceleration, counted per level (``fallback_*_steps``); an empty tightened band
+  (margin >= radius) is left untightened and counted (``tightening_dropped_steps``).
 
 Reported: the seed's mean absolute control errors of the needle against the patient's true
 motion (seed: e_x = 0.97 mm, e_y = 0.20 mm, e_z = 0.78 mm, e_A = 0.23 deg, e_B = 0.10 deg,
@@ -481,6 +490,18 @@ def _make_systems():
     return CoupledMpcState, NeedleTaskSpace
 
 
+def joint_damping(plant):
+    """The viscous damping ``D`` (one per velocity) of the plant's one-DoF joints."""
+    from pydrake.multibody.tree import JointIndex
+
+    D = np.zeros(plant.num_velocities())
+    for i in range(plant.num_joints()):
+        joint = plant.get_joint(JointIndex(i))
+        if joint.num_velocities() == 1:
+            D[joint.velocity_start()] = joint.default_damping_vector()[0]
+    return D
+
+
 Q_NOMINAL = np.array([0.0, 0.55, 0.0, -1.45, 0.0, 1.15, 0.0])
 NEEDLE_OFFSET = np.array([0.0, 0.0, 0.15])  # needle tip in the flange (iiwa_link_7) frame
 
@@ -519,7 +540,7 @@ def build_loop(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False, 
     from pydrake.systems.analysis import Simulator
     from pydrake.systems.controllers import InverseDynamicsController
     from pydrake.systems.framework import DiagramBuilder
-    from pydrake.systems.primitives import LogVectorOutput, MatrixGain, TrajectorySource
+    from pydrake.systems.primitives import Adder, LogVectorOutput, MatrixGain, TrajectorySource
     from pydrake.trajectories import PiecewisePolynomial
 
     from drake_pigp.models.reference import integrator_chain_flatness
@@ -599,7 +620,16 @@ def build_loop(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False, 
     builder.Connect(task.GetOutputPort("vdot_desired"), idc.get_input_port_desired_acceleration())
     builder.Connect(plant.get_state_output_port(), idc.get_input_port_estimated_state())
     builder.Connect(plant.get_state_output_port(), idc.get_input_port_desired_state())
-    builder.Connect(idc.get_output_port_control(), plant.get_actuation_input_port())
+    if time_step > 0:
+        # tau = tau_ID + h D vdot_d: the discrete plant's implicit joint damping (module docstring)
+        damping = builder.AddSystem(MatrixGain(time_step * np.diag(joint_damping(plant))))
+        actuation = builder.AddSystem(Adder(2, nq))
+        builder.Connect(task.GetOutputPort("vdot_desired"), damping.get_input_port())
+        builder.Connect(idc.get_output_port_control(), actuation.get_input_port(0))
+        builder.Connect(damping.get_output_port(), actuation.get_input_port(1))
+        builder.Connect(actuation.get_output_port(), plant.get_actuation_input_port())
+    else:
+        builder.Connect(idc.get_output_port_control(), plant.get_actuation_input_port())
     if meshcat:
         from pydrake.visualization import AddDefaultVisualization
 
