@@ -43,8 +43,8 @@ not (directly) exploited"). Here:
   went past its box while the MPC braked). The MPC updates half a plant step before the
   plant's steps (:func:`build_loop`), so its zero-order hold is what the plant applies.
 * Graceful degradation: a failed solve falls back to the shifted plan, then to the relaxed
-  problem (no state box or coupling rows: it brings a needle that left its box back), then
-  to zero acceleration, counted per level (``fallback_*_steps``); an empty tightened band
+  problems (without the coupling rows; without the state box either: it brings a needle that
+  left its box back), then to zero acceleration, counted per level (``fallback_*_steps``); an empty tightened band
   (margin >= radius) is left untightened and counted (``tightening_dropped_steps``).
 
 Reported: the seed's mean absolute control errors of the needle against the patient's true
@@ -343,10 +343,12 @@ def make_coupled_mpc(R0, solver="osqp", offset=0.0, **problem):
     :func:`make_breathing_mpc`; updates at ``offset + k PERIOD``.
 
     Fallback after a failed solve (:class:`~drake_pigp.systems.mpc.ModelPredictiveController`):
-    the shifted previous plan, then the relaxed problem (the same tracking cost and acceleration
-    box without the state box and the coupling rows), then zero acceleration. The relaxed
-    problem is what brings a needle that left its box back: a constant acceleration would keep
-    it drifting away (the first 130 s run did that for 20 s, until the arm left its workspace).
+    the shifted previous plan, then the relaxed problems -- without the coupling rows (an
+    accepted data update after a stale window can move the reference entry point further than
+    the needle can follow within one stage: the rows are infeasible until it has caught up, and
+    the boxes still hold), then without the state box either (it brings a needle that left its
+    box back: a constant acceleration would keep it drifting away; the first 130 s run did
+    that for 20 s, until the arm left its workspace) -- then zero acceleration.
     """
     from drake_pigp.control import choose_strategy
     from drake_pigp.systems.mpc import ModelPredictiveController
@@ -354,10 +356,11 @@ def make_coupled_mpc(R0, solver="osqp", offset=0.0, **problem):
     ocp = coupled_mpc_problem(R0, **problem)
     options = {"polishing": 0, "scaling": 5, "eps_abs": 3e-7, "eps_rel": 3e-7} \
         if solver == "osqp" else {}
-    relaxed = ocp.replace(x_bounds=None, y_bounds=None)
+    relaxed = [choose_strategy(ocp.replace(**drop), solver=solver, solver_options=options)
+               for drop in (dict(y_bounds=None), dict(y_bounds=None, x_bounds=None))]
     return ModelPredictiveController(
         ocp, choose_strategy(ocp, solver=solver, solver_options=options), offset=offset,
-        relaxed_strategy=choose_strategy(relaxed, solver=solver, solver_options=options))
+        relaxed_strategy=relaxed)
 
 
 def _make_systems():
@@ -502,6 +505,37 @@ def joint_damping(plant):
     return D
 
 
+def add_arm_actuation(builder, plant, task, time_step, implicit_damping=True):
+    """The arm follows ``task``'s ``"vdot_desired"``: Drake's ``InverseDynamicsController``
+    (feedforward only) plus, on a discrete plant, ``h D vdot_d``.
+
+    Drake's discrete plant integrates the joint damping ``D`` implicitly,
+    ``(M + h D)(v+ - v) = h (tau - C v + g - D v+)``, while the inverse dynamics compensate it
+    explicitly (``tau_ID = M vdot_d + C v - g + D v``); with ``tau_ID`` alone the plant reaches
+    ``v+ - v = h (M + h D)^-1 M vdot_d``, and ``tau_ID + h D vdot_d`` gives ``h vdot_d`` exactly.
+    ``implicit_damping=False`` leaves the term out (tests). Returns the controller.
+    """
+    from pydrake.systems.controllers import InverseDynamicsController
+    from pydrake.systems.primitives import Adder, MatrixGain
+
+    nq = plant.num_positions()
+    idc = builder.AddSystem(InverseDynamicsController(plant, np.zeros(nq), np.zeros(nq),
+                                                      np.zeros(nq), True))
+    builder.Connect(task.GetOutputPort("vdot_desired"), idc.get_input_port_desired_acceleration())
+    builder.Connect(plant.get_state_output_port(), idc.get_input_port_estimated_state())
+    builder.Connect(plant.get_state_output_port(), idc.get_input_port_desired_state())
+    if time_step > 0 and implicit_damping:
+        damping = builder.AddSystem(MatrixGain(time_step * np.diag(joint_damping(plant))))
+        actuation = builder.AddSystem(Adder(2, nq))
+        builder.Connect(task.GetOutputPort("vdot_desired"), damping.get_input_port())
+        builder.Connect(idc.get_output_port_control(), actuation.get_input_port(0))
+        builder.Connect(damping.get_output_port(), actuation.get_input_port(1))
+        builder.Connect(actuation.get_output_port(), plant.get_actuation_input_port())
+    else:
+        builder.Connect(idc.get_output_port_control(), plant.get_actuation_input_port())
+    return idc
+
+
 Q_NOMINAL = np.array([0.0, 0.55, 0.0, -1.45, 0.0, 1.15, 0.0])
 NEEDLE_OFFSET = np.array([0.0, 0.0, 0.15])  # needle tip in the flange (iiwa_link_7) frame
 
@@ -538,9 +572,8 @@ def build_loop(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False, 
 
     jax.config.update("jax_enable_x64", True)
     from pydrake.systems.analysis import Simulator
-    from pydrake.systems.controllers import InverseDynamicsController
     from pydrake.systems.framework import DiagramBuilder
-    from pydrake.systems.primitives import Adder, LogVectorOutput, MatrixGain, TrajectorySource
+    from pydrake.systems.primitives import LogVectorOutput, MatrixGain, TrajectorySource
     from pydrake.trajectories import PiecewisePolynomial
 
     from drake_pigp.models.reference import integrator_chain_flatness
@@ -577,8 +610,7 @@ def build_loop(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False, 
     task = builder.AddSystem(NeedleTaskSpace(plant, flange, NEEDLE_OFFSET, Q_NOMINAL))
     L = lateral_map(task.R0)
     nq = plant.num_positions()
-    idc = builder.AddSystem(InverseDynamicsController(plant, np.zeros(nq), np.zeros(nq),
-                                                      np.zeros(nq), True))
+    idc = add_arm_actuation(builder, plant, task, time_step)
     # half a plant step before the loggers' and the plant's instants t_k = k PERIOD: the MPC
     # reads the state x(t_k) the plant's step at t_k starts from, and that step already applies
     # the new acceleration, so stage i of the plan is the state at t_k + i PERIOD (at the same
@@ -617,19 +649,6 @@ def build_loop(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False, 
     builder.Connect(gen.GetOutputPort("state_reference"), first.get_input_port())
     builder.Connect(gen.GetOutputPort("reference_std"), first_std.get_input_port())
     builder.Connect(mpc.GetOutputPort("u"), task.GetInputPort("task_acceleration"))
-    builder.Connect(task.GetOutputPort("vdot_desired"), idc.get_input_port_desired_acceleration())
-    builder.Connect(plant.get_state_output_port(), idc.get_input_port_estimated_state())
-    builder.Connect(plant.get_state_output_port(), idc.get_input_port_desired_state())
-    if time_step > 0:
-        # tau = tau_ID + h D vdot_d: the discrete plant's implicit joint damping (module docstring)
-        damping = builder.AddSystem(MatrixGain(time_step * np.diag(joint_damping(plant))))
-        actuation = builder.AddSystem(Adder(2, nq))
-        builder.Connect(task.GetOutputPort("vdot_desired"), damping.get_input_port())
-        builder.Connect(idc.get_output_port_control(), actuation.get_input_port(0))
-        builder.Connect(damping.get_output_port(), actuation.get_input_port(1))
-        builder.Connect(actuation.get_output_port(), plant.get_actuation_input_port())
-    else:
-        builder.Connect(idc.get_output_port_control(), plant.get_actuation_input_port())
     if meshcat:
         from pydrake.visualization import AddDefaultVisualization
 
@@ -836,7 +855,9 @@ def report(out, figures, logs, mean_only, logs_mo, fit_seconds):
     figures = dict(figures)
     for key in [k for k in figures if k.startswith("e_") and not k.endswith("_max")] + [
             "violations", "coupling_violations", "coupling_max_offset_mm", "solve_median_ms",
-            "solve_p99_ms", "within_budget_share", "updates_accepted", "updates_rejected"]:
+            "solve_p99_ms", "within_budget_share", "updates_accepted", "updates_rejected",
+            "solve_cpu_median_ms", "solve_cpu_p99_ms", "fallback_steps", "failed_solves",
+            "tightening_dropped_steps", "velocity_box_use"]:
         figures[f"{key}_mean_only"] = mean_only[key]
     for key, value in SEED_TABLE.items():
         figures[f"seed_{key}"] = value
@@ -849,7 +870,8 @@ def report(out, figures, logs, mean_only, logs_mo, fit_seconds):
 __all__ = ["HORIZON", "PERIOD", "V_MAX", "A_MAX", "P_BOX", "task_space_model",
            "make_breathing_mpc", "rpy_rate_matrix", "rpy_rate_matrix_dot", "trackability_boxes",
            "learn_reference", "dense_grid", "lateral_map", "coupled_mpc_problem",
-           "make_coupled_mpc", "skin_offsets", "build_loop", "run", "main"]
+           "make_coupled_mpc", "skin_offsets", "joint_damping", "add_arm_actuation", "build_loop", "run",
+           "main"]
 
 if __name__ == "__main__":
     main()

@@ -238,3 +238,74 @@ def test_coupled_mpc_meets_the_coupling_constraint_in_a_short_run(online_referen
     assert figures["coupling_violations"] == 0
     assert np.all(logs["margins"] > 0)                      # cautious: the std tightens the rows
     assert np.all(np.abs(logs["u"]) <= A_MAX + 1e-12)
+
+
+def test_arm_follows_the_task_acceleration_on_the_discrete_plant_with_joint_damping():
+    """The needle's task acceleration over one MPC period (4 plant steps of 1 ms) against the
+    commanded one: exact up to the Euler steps' kinematics with ``h D vdot_d`` added; without it
+    Drake's implicit joint damping takes a visible share of the light wrist's acceleration."""
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import ConstantVectorSource
+
+    from diagrams import breathing_compensation as bc
+    from drake_pigp.plants import make_iiwa14_plant
+
+    _, NeedleTaskSpace = bc._make_systems()
+    a = np.array([0.0, 0.0, -0.1, -0.066, 0.0, 0.0])   # z braking, yaw braking (m/s^2, rad/s^2)
+
+    def measured(implicit_damping):
+        builder = DiagramBuilder()
+        plant = builder.AddSystem(make_iiwa14_plant(friction=True, time_step=1e-3))
+        task = builder.AddSystem(NeedleTaskSpace(plant, plant.GetFrameByName("iiwa_link_7"),
+                                                 bc.NEEDLE_OFFSET, bc.Q_NOMINAL))
+        bc.add_arm_actuation(builder, plant, task, 1e-3, implicit_damping=implicit_damping)
+        src = builder.AddSystem(ConstantVectorSource(a))
+        builder.Connect(src.get_output_port(), task.GetInputPort("task_acceleration"))
+        builder.Connect(plant.get_state_output_port(), task.GetInputPort("plant_state"))
+        sim = Simulator(builder.Build())
+        ctx = sim.get_mutable_context()
+        pc = plant.GetMyMutableContextFromRoot(ctx)
+        plant.SetPositions(pc, bc.Q_NOMINAL)
+        J = task.kinematics(np.concatenate([bc.Q_NOMINAL, np.zeros(7)]))[4]
+        # a breathing-like needle velocity: 12 mm/s down, 1.5 deg/s of yaw
+        V = np.concatenate([task.R0 @ [0.0, 0.0, bc.V_MAX[3]], [0.0, 0.0, 0.012]])
+        plant.SetVelocities(pc, np.linalg.pinv(J) @ V)
+        tc = task.GetMyContextFromRoot(ctx)
+        x0 = task.GetOutputPort("task_state").Eval(tc).copy()
+        sim.AdvanceTo(bc.PERIOD)
+        return (task.GetOutputPort("task_state").Eval(tc)[6:] - x0[6:]) / bc.PERIOD
+
+    np.testing.assert_array_equal(bc.joint_damping(make_iiwa14_plant(friction=True)), 0.5)
+    np.testing.assert_allclose(measured(True), a, atol=1e-4 * np.abs(a).max())
+    without = measured(False)
+    assert abs(without[3] - a[3]) > 0.1 * abs(a[3])   # the yaw brakes > 10 % less
+
+
+def test_an_empty_tightened_band_is_left_untightened_and_reported():
+    """Margins ``Phi^-1(level) std(n^T L y)``; one at or past the skin radius would leave no
+    feasible shaft position: that pair of rows is not tightened and the status port says so."""
+    import scipy.stats
+
+    from diagrams import breathing_compensation as bc
+
+    CoupledMpcState, _ = bc._make_systems()
+    L = bc.lateral_map(np.eye(3))
+    system = CoupledMpcState(L, bc.LEVEL)
+    ctx = system.CreateDefaultContext()
+    N1 = bc.HORIZON + 1
+    system.GetInputPort("task_state").FixValue(ctx, np.zeros(12))
+    system.GetInputPort("reference_derivatives").FixValue(ctx, np.zeros(3 * N1 * 6))
+    z = scipy.stats.norm.ppf(bc.LEVEL)
+    # x only (row 0 = x + depth B: std of x alone): 0.5 r in x, 1.2 r in y
+    std = np.zeros((N1, 6))
+    std[:, 0], std[:, 1] = 0.5 * bc.SKIN_RADIUS / z, 1.2 * bc.SKIN_RADIUS / z
+    system.GetInputPort("reference_std").FixValue(ctx, std.ravel())
+    m = system.GetOutputPort("mpc_state").Eval(ctx)[18:]
+    np.testing.assert_allclose(m, [0.5 * bc.SKIN_RADIUS, 0.0], rtol=1e-12)
+    np.testing.assert_array_equal(system.GetOutputPort("tightening_status").Eval(ctx), [0.0, 1.0])
+    # mean only: never tightened, nothing dropped
+    mean_only = CoupledMpcState(L, None)
+    ctx2 = mean_only.CreateDefaultContext()
+    mean_only.GetInputPort("reference_std").FixValue(ctx2, std.ravel())
+    np.testing.assert_array_equal(mean_only.GetOutputPort("tightening_status").Eval(ctx2), [0.0, 0.0])

@@ -252,7 +252,7 @@ def test_relaxed_fallback_is_the_relaxed_problems_first_input_and_failures_are_c
     assert status[MpcStatus.CODE] != 0
     assert status[MpcStatus.FALLBACK] == MpcStatus.RELAXED_PLAN
     assert status[MpcStatus.FALLBACK_COUNT] == 1 and status[MpcStatus.NON_FINITE_COUNT] == 0
-    expected = mpc.relaxed_strategy.solve(x, np.zeros((11, 2)))
+    expected = mpc.relaxed_strategy[0].solve(x, np.zeros((11, 2)))
     assert expected.success
     np.testing.assert_allclose(values.get_vector(0).value(), expected.inputs[0], atol=1e-9)
     assert values.get_vector(0).value()[0] < -0.5       # it brakes (the safe input 0 would not)
@@ -269,8 +269,15 @@ def test_relaxed_fallback_is_the_relaxed_problems_first_input_and_failures_are_c
     other = from_dynamics(double_integrator, 2, 1, 5, H, np.diag([1.0, 0.1]), [[0.01]])
     with pytest.raises(ValueError, match="relaxed_strategy: expected a strategy on a problem"):
         ModelPredictiveController(mpc.ocp, mpc.strategy, relaxed_strategy=choose_strategy(other.ocp))
-    with pytest.raises(TypeError, match="relaxed_strategy: expected None or"):
+    with pytest.raises(TypeError, match="relaxed_strategy: expected None, a drake_pigp"):
         ModelPredictiveController(mpc.ocp, mpc.strategy, relaxed_strategy="osqp")
+    # a sequence is tried in order: one that fails (the same constrained problem), then the loose
+    tried = ModelPredictiveController(mpc.ocp, mpc.strategy,
+                                      relaxed_strategy=[mpc.strategy, mpc.relaxed_strategy[0]],
+                                      delay_compensation=True)
+    _, values = first_update(tried, x)
+    assert values.get_vector(1).value()[MpcStatus.FALLBACK] == MpcStatus.RELAXED_PLAN
+    np.testing.assert_allclose(values.get_vector(0).value(), expected.inputs[0], atol=1e-9)
 
 
 def test_a_state_out_of_its_box_recovers_with_the_relaxed_fallback_not_with_a_safe_input():

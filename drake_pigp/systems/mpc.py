@@ -21,10 +21,11 @@ stage 0 then belongs to ``t_{k+1}``. This is the usual computational-delay compe
 
 When a solve fails (infeasible, iteration limit, non-finite numbers, or the solver raised) the
 controller applies the shifted previous plan (fallback level 1); when that is used up or missing,
-the first input of the *relaxed* problem if a ``relaxed_strategy`` is given (level 4: the same
-OCP without its state, output and terminal constraints, input box kept; a closed-loop law that
-brings a state that left its box back, where a constant input cannot), and otherwise, or when
-that fails too, the saturated safe input (level 2). A non-finite value on an input port (the
+the first input of a *relaxed* problem if ``relaxed_strategy`` gives one or more (level 4: the
+same OCP with some constraints left out, the input box kept, e.g. first without the output rows,
+then without the state box either; tried in order, the first that solves is applied: a
+closed-loop law that brings a state that left its box back, where a constant input cannot), and
+otherwise, or when they fail too, the saturated safe input (level 2). A non-finite value on an input port (the
 project's non-finite policy) holds the previous input (``MpcStatus.NON_FINITE_INPUT``, level 3)
 and counts the step. The simulation goes on; the ``"status"`` port says what happened and counts
 the failed solves.
@@ -89,10 +90,10 @@ class ModelPredictiveController(LeafSystem):
         delay_compensation: solve from the predicted ``f(x_k, u_applied)`` (module docstring).
         initial_input: the input held before the first update (default: the safe input).
         offset: time of the first update (s).
-        relaxed_strategy: ``None``, or a :class:`~drake_pigp.control.Strategy` on the same
-            problem without its state, output and terminal constraints (e.g.
-            ``choose_strategy(ocp.replace(x_bounds=None, y_bounds=None, terminal_set=None))``):
-            the fallback after the shifted plan (level 4, module docstring).
+        relaxed_strategy: ``None``, a :class:`~drake_pigp.control.Strategy` on the same
+            problem with constraints left out (e.g.
+            ``choose_strategy(ocp.replace(y_bounds=None))``), or a sequence of them, tried in
+            order: the fallback after the shifted plan (level 4, module docstring).
 
     Ports: ``"state"`` ``(nx,)``, ``"reference"`` ``((N+1) ny,)`` stage-major, optional
     ``"input_reference"`` ``(N nu,)``; ``"u"`` ``(nu,)``, ``"status"`` ``(MpcStatus.SIZE,)``,
@@ -116,17 +117,19 @@ class ModelPredictiveController(LeafSystem):
                              "on another problem")
         if not np.isfinite(offset):
             raise ValueError(f"offset: expected a finite time, found {offset}")
-        if relaxed_strategy is not None:
-            if not isinstance(relaxed_strategy, Strategy):
-                raise TypeError(f"relaxed_strategy: expected None or a drake_pigp.control.Strategy, "
-                                f"found {type(relaxed_strategy).__name__}")
-            r = relaxed_strategy.ocp
+        relaxed = () if relaxed_strategy is None else (
+            (relaxed_strategy,) if isinstance(relaxed_strategy, Strategy)
+            else tuple(relaxed_strategy) if isinstance(relaxed_strategy, (list, tuple)) else None)
+        if relaxed is None or not all(isinstance(r, Strategy) for r in relaxed):
+            raise TypeError("relaxed_strategy: expected None, a drake_pigp.control.Strategy or a "
+                            f"sequence of them, found {relaxed_strategy!r}")
+        for r in (r.ocp for r in relaxed):
             same = (r.num_states, r.num_inputs, r.num_outputs, r.horizon, r.period) == (
                 ocp.num_states, ocp.num_inputs, ocp.num_outputs, ocp.horizon, ocp.period)
             if not same:
                 raise ValueError("relaxed_strategy: expected a strategy on a problem of the same "
                                  f"sizes, horizon and period as ocp ({ocp!r}), found one on {r!r}")
-        self.ocp, self.strategy, self.relaxed_strategy = ocp, strategy, relaxed_strategy
+        self.ocp, self.strategy, self.relaxed_strategy = ocp, strategy, relaxed
         self.input_reference = bool(input_reference)
         self.delay_compensation = bool(delay_compensation)
         self.offset = float(offset)
@@ -257,10 +260,13 @@ class ModelPredictiveController(LeafSystem):
             failures += 1
             s = shift + 1
             relaxed = None
-            if not (plan_valid and s < N) and self.relaxed_strategy is not None:
-                relaxed = self._try_solve(self.relaxed_strategy, x0, ref, uref_in, None)
-                qp_solves += relaxed.qp_solves
-                iterations += relaxed.iterations
+            if not (plan_valid and s < N):
+                for strategy in self.relaxed_strategy:
+                    relaxed = self._try_solve(strategy, x0, ref, uref_in, None)
+                    qp_solves += relaxed.qp_solves
+                    iterations += relaxed.iterations
+                    if relaxed.success:
+                        break
             if plan_valid and s < N:
                 u, fallback = U_prev[s], MpcStatus.SHIFTED_PLAN
                 new_meta = np.concatenate([U_prev.ravel(), [float(s), 1.0]])
