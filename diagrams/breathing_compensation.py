@@ -573,7 +573,8 @@ def build_loop(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False, 
     jax.config.update("jax_enable_x64", True)
     from pydrake.systems.analysis import Simulator
     from pydrake.systems.framework import DiagramBuilder
-    from pydrake.systems.primitives import LogVectorOutput, MatrixGain, TrajectorySource
+    from pydrake.systems.primitives import (LogVectorOutput, MatrixGain, TrajectorySource,
+                                            ZeroOrderHold)
     from pydrake.trajectories import PiecewisePolynomial
 
     from drake_pigp.models.reference import integrator_chain_flatness
@@ -658,10 +659,18 @@ def build_loop(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False, 
     log_task = LogVectorOutput(task.GetOutputPort("task_state"), builder, PERIOD)
     log_u = LogVectorOutput(mpc.GetOutputPort("u"), builder, PERIOD)
     log_status = LogVectorOutput(mpc.GetOutputPort("status"), builder, PERIOD)
-    log_tightening = LogVectorOutput(state.GetOutputPort("tightening_status"), builder, PERIOD)
-    log_ref = LogVectorOutput(first.get_output_port(), builder, PERIOD)
-    log_std = LogVectorOutput(first_std.get_output_port(), builder, PERIOD)
-    log_margin = LogVectorOutput(state.GetOutputPort("mpc_state"), builder, PERIOD)
+    # what the MPC read at its update (t_k - half a plant step), held for the loggers at t_k:
+    # logging the reference ports at t_k directly would evaluate the GPs a second time per period
+    held = {}
+    for name, port in [("tightening", state.GetOutputPort("tightening_status")),
+                       ("ref", first.get_output_port()), ("std", first_std.get_output_port()),
+                       ("margin", state.GetOutputPort("mpc_state"))]:
+        held[name] = builder.AddSystem(ZeroOrderHold(PERIOD, port.size(), mpc_offset))
+        builder.Connect(port, held[name].get_input_port())
+    log_tightening = LogVectorOutput(held["tightening"].get_output_port(), builder, PERIOD)
+    log_ref = LogVectorOutput(held["ref"].get_output_port(), builder, PERIOD)
+    log_std = LogVectorOutput(held["std"].get_output_port(), builder, PERIOD)
+    log_margin = LogVectorOutput(held["margin"].get_output_port(), builder, PERIOD)
     log_data = LogVectorOutput(gen.GetOutputPort("data_status"), builder, 1.0 / ONLINE_RATE)
     diagram = builder.Build()
 
@@ -669,6 +678,11 @@ def build_loop(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False, 
     sim = Simulator(diagram)
     ctx = sim.get_mutable_context()
     plant.SetPositions(plant.GetMyMutableContextFromRoot(ctx), Q_NOMINAL)
+    for name, port in [("tightening", state.GetOutputPort("tightening_status")),
+                       ("ref", first.get_output_port()), ("std", first_std.get_output_port()),
+                       ("margin", state.GetOutputPort("mpc_state"))]:   # the holds start at t = 0
+        held[name].GetMyMutableContextFromRoot(ctx).SetDiscreteState(
+            port.Eval(port.get_system().GetMyContextFromRoot(ctx)))
     gen_ctx = gen.GetMyContextFromRoot(ctx)
     D0, x0s, u0s = gen._evaluate(np.asarray(safe_grid), *(np.asarray(a) for a in (
         gen.window_data(gen_ctx)[0], gen.weights(gen_ctx))))
