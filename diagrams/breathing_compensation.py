@@ -277,7 +277,10 @@ def lateral_map(R0, depth=NEEDLE_DEPTH):
     horizontal position, up to a constant, ``[x, y] - depth (B R0[:2, 0] - C R0[:2, 1])``:
     linear in ``(x, y, z, A, B, C)``, coupling each position with an angle. The patient's
     entry point ``e`` is the same map of the patient's motion."""
-    R0 = np.asarray(R0)
+    R0 = np.asarray(R0, dtype=float)
+    # the nominal pose's exact zeros come out of the kinematics as round-off (~1e-16): kept, they
+    # would couple the (x, B) and (y, C) rows into one QP of twice the size (4x the OSQP time)
+    R0 = np.where(np.abs(R0) < 1e-12, 0.0, R0)
     L = np.zeros((2, 6))
     L[:, :2] = np.eye(2)
     L[:, 4], L[:, 5] = -depth * R0[:2, 0], depth * R0[:2, 1]
