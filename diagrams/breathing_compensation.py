@@ -750,6 +750,7 @@ def _measure(L):
     st = status[1:]
     ms = st[:, MpcStatus.SOLVE_TIME] * 1e3
     cpu = st[:, MpcStatus.CPU_TIME] * 1e3
+    level = st[:, MpcStatus.FALLBACK]
     tightening = L["log_tightening"].FindLog(ctx).data().T[1:]
     fit = L["fit"]
     figures.update({
@@ -765,13 +766,14 @@ def _measure(L):
         "solve_max_ms": float(ms.max()),
         "within_budget_share": float(np.mean(ms <= PERIOD * 1e3)),
         "qp_solve_steps_share": float(np.mean(st[:, MpcStatus.QP_SOLVES] > 0)),
-        "solve_cpu_median_ms": float(np.median(cpu)), "solve_cpu_p99_ms": float(np.percentile(cpu, 99)),
+        "solve_cpu_median_ms": float(np.median(cpu)),
+        "solve_cpu_p99_ms": float(np.percentile(cpu, 99)),
         "solve_cpu_max_ms": float(cpu.max()),
         "within_budget_share_cpu": float(np.mean(cpu <= PERIOD * 1e3)),
         "fallback_steps": int(np.sum(st[:, MpcStatus.FALLBACK] > 0)),
-        "fallback_shifted_plan_steps": int(np.sum(st[:, MpcStatus.FALLBACK] == MpcStatus.SHIFTED_PLAN)),
-        "fallback_relaxed_steps": int(np.sum(st[:, MpcStatus.FALLBACK] == MpcStatus.RELAXED_PLAN)),
-        "fallback_safe_input_steps": int(np.sum(st[:, MpcStatus.FALLBACK] == MpcStatus.SAFE_INPUT)),
+        "fallback_shifted_plan_steps": int(np.sum(level == MpcStatus.SHIFTED_PLAN)),
+        "fallback_relaxed_steps": int(np.sum(level == MpcStatus.RELAXED_PLAN)),
+        "fallback_safe_input_steps": int(np.sum(level == MpcStatus.SAFE_INPUT)),
         "failed_solves": int(np.sum(st[:, MpcStatus.CODE] != 0)),
         "failed_solves_counted": int(st[-1, MpcStatus.FALLBACK_COUNT]),
         "non_finite_steps": int(st[-1, MpcStatus.NON_FINITE_COUNT]),
@@ -887,8 +889,8 @@ def report(out, figures, logs, mean_only, logs_mo, fit_seconds):
 __all__ = ["HORIZON", "PERIOD", "V_MAX", "A_MAX", "P_BOX", "task_space_model",
            "make_breathing_mpc", "rpy_rate_matrix", "rpy_rate_matrix_dot", "trackability_boxes",
            "learn_reference", "dense_grid", "lateral_map", "coupled_mpc_problem",
-           "make_coupled_mpc", "skin_offsets", "joint_damping", "add_arm_actuation", "build_loop", "run",
-           "main"]
+           "make_coupled_mpc", "skin_offsets", "joint_damping", "add_arm_actuation", "build_loop",
+           "run", "main"]
 
 if __name__ == "__main__":
     main()

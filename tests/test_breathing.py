@@ -308,4 +308,5 @@ def test_an_empty_tightened_band_is_left_untightened_and_reported():
     mean_only = CoupledMpcState(L, None)
     ctx2 = mean_only.CreateDefaultContext()
     mean_only.GetInputPort("reference_std").FixValue(ctx2, std.ravel())
-    np.testing.assert_array_equal(mean_only.GetOutputPort("tightening_status").Eval(ctx2), [0.0, 0.0])
+    np.testing.assert_array_equal(mean_only.GetOutputPort("tightening_status").Eval(ctx2),
+                                  [0.0, 0.0])

@@ -268,7 +268,8 @@ def test_relaxed_fallback_is_the_relaxed_problems_first_input_and_failures_are_c
 
     other = from_dynamics(double_integrator, 2, 1, 5, H, np.diag([1.0, 0.1]), [[0.01]])
     with pytest.raises(ValueError, match="relaxed_strategy: expected a strategy on a problem"):
-        ModelPredictiveController(mpc.ocp, mpc.strategy, relaxed_strategy=choose_strategy(other.ocp))
+        ModelPredictiveController(mpc.ocp, mpc.strategy,
+                                  relaxed_strategy=choose_strategy(other.ocp))
     with pytest.raises(TypeError, match="relaxed_strategy: expected None, a drake_pigp"):
         ModelPredictiveController(mpc.ocp, mpc.strategy, relaxed_strategy="osqp")
     # a sequence is tried in order: one that fails (the same constrained problem), then the loose

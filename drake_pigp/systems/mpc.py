@@ -25,10 +25,10 @@ the first input of a *relaxed* problem if ``relaxed_strategy`` gives one or more
 same OCP with some constraints left out, the input box kept, e.g. first without the output rows,
 then without the state box either; tried in order, the first that solves is applied: a
 closed-loop law that brings a state that left its box back, where a constant input cannot), and
-otherwise, or when they fail too, the saturated safe input (level 2). A non-finite value on an input port (the
-project's non-finite policy) holds the previous input (``MpcStatus.NON_FINITE_INPUT``, level 3)
-and counts the step. The simulation goes on; the ``"status"`` port says what happened and counts
-the failed solves.
+otherwise, or when they fail too, the saturated safe input (level 2). A non-finite value on an
+input port (the project's non-finite policy) holds the previous input
+(``MpcStatus.NON_FINITE_INPUT``, level 3) and counts the step. The simulation goes on; the
+``"status"`` port says what happened and counts the failed solves.
 """
 
 from __future__ import annotations
@@ -194,15 +194,17 @@ class ModelPredictiveController(LeafSystem):
                    offset=offset)
 
     # ------------------------------------------------------------------ the update
-    def _try_solve(self, strategy, x0, ref, uref, guess):
+    def _try_solve(self, strategy, x0, ref, uref, guess, warn):
         """``strategy.solve``, with an exception from the solver or the model turned into a failed
         solve (code ``kSolverSpecificError``): inside a running simulation a solver failure
-        degrades (module docstring) instead of ending the simulation."""
+        degrades (module docstring) instead of ending the simulation. ``warn``: log it (the
+        context's first failure)."""
         try:
             return strategy.solve(x0, ref, uref, guess)
         except (RuntimeError, ValueError, ArithmeticError, np.linalg.LinAlgError) as err:
-            _log.warning("ModelPredictiveController: the solve raised %s: %s (reported on the "
-                         "'status' port as a failed solve)", type(err).__name__, err)
+            if warn:
+                _log.warning("ModelPredictiveController: the solve raised %s: %s (reported on "
+                             "the 'status' port as a failed solve)", type(err).__name__, err)
             ocp = self.ocp
             return OcpSolution(inputs=np.zeros((ocp.horizon, ocp.num_inputs)),
                                states=np.zeros((ocp.horizon + 1, ocp.num_states)),
@@ -249,7 +251,7 @@ class ModelPredictiveController(LeafSystem):
             Xg[0] = x0
             guess = (Xg, Ug) if np.isfinite(x0).all() else None
         uref_in = uref if self._uref_port is not None else None
-        sol = self._try_solve(self.strategy, x0, ref, uref_in, guess)
+        sol = self._try_solve(self.strategy, x0, ref, uref_in, guess, warn=failures == 0)
         qp_solves, iterations = sol.qp_solves, sol.iterations
 
         if sol.success:
@@ -262,7 +264,7 @@ class ModelPredictiveController(LeafSystem):
             relaxed = None
             if not (plan_valid and s < N):
                 for strategy in self.relaxed_strategy:
-                    relaxed = self._try_solve(strategy, x0, ref, uref_in, None)
+                    relaxed = self._try_solve(strategy, x0, ref, uref_in, None, warn=False)
                     qp_solves += relaxed.qp_solves
                     iterations += relaxed.iterations
                     if relaxed.success:
