@@ -36,7 +36,16 @@ not (directly) exploited"). Here:
 * MPC: :class:`~drake_pigp.systems.ModelPredictiveController`, horizon 30 at 4 ms, task-space
   double integrators plus the exogenous entry point; the arm (``make_iiwa14_plant``, discrete,
   1 ms) follows the task acceleration through differential IK and Drake's
-  ``InverseDynamicsController``.
+  ``InverseDynamicsController`` plus ``h D vdot_d``: Drake's discrete plant integrates the joint
+  damping ``D`` implicitly, ``(M + h D)(v+ - v) = h (tau - C v + g - D v)``, while the inverse
+  dynamics compensate ``D v`` explicitly, so without that term the arm reaches only
+  ``(M + h D)^-1 M vdot_d`` (for the light wrist, visibly less: the needle's measured yaw rate
+  went past its box while the MPC braked). The MPC updates half a plant step before the
+  plant's steps (:func:`build_loop`), so its zero-order hold is what the plant applies.
+* Graceful degradation: a failed solve falls back to the shifted plan, then to the relaxed
+  problems (without the coupling rows; without the state box either: it brings a needle that
+  left its box back), then to zero acceleration, counted per level (``fallback_*_steps``); an empty tightened band
+  (margin >= radius) is left untightened and counted (``tightening_dropped_steps``).
 
 Reported: the seed's mean absolute control errors of the needle against the patient's true
 motion (seed: e_x = 0.97 mm, e_y = 0.20 mm, e_z = 0.78 mm, e_A = 0.23 deg, e_B = 0.10 deg,
@@ -268,7 +277,10 @@ def lateral_map(R0, depth=NEEDLE_DEPTH):
     horizontal position, up to a constant, ``[x, y] - depth (B R0[:2, 0] - C R0[:2, 1])``:
     linear in ``(x, y, z, A, B, C)``, coupling each position with an angle. The patient's
     entry point ``e`` is the same map of the patient's motion."""
-    R0 = np.asarray(R0)
+    R0 = np.asarray(R0, dtype=float)
+    # the nominal pose's exact zeros come out of the kinematics as round-off (~1e-16): kept, they
+    # would couple the (x, B) and (y, C) rows into one QP of twice the size (4x the OSQP time)
+    R0 = np.where(np.abs(R0) < 1e-12, 0.0, R0)
     L = np.zeros((2, 6))
     L[:, :2] = np.eye(2)
     L[:, 4], L[:, 5] = -depth * R0[:2, 0], depth * R0[:2, 1]
@@ -327,18 +339,31 @@ def coupled_mpc_problem(R0, center=None, radius=SKIN_RADIUS, depth=NEEDLE_DEPTH,
                                  y_bounds=(y_lo, y_hi))
 
 
-def make_coupled_mpc(R0, solver="osqp", **problem):
+def make_coupled_mpc(R0, solver="osqp", offset=0.0, **problem):
     """:class:`~drake_pigp.systems.ModelPredictiveController` on :func:`coupled_mpc_problem`:
     condensed QPs, one per decoupled block ((x, B) and (y, C) with their entry-point rows, z,
     A), unconstrained minimiser first, OSQP settings of
-    :func:`make_breathing_mpc`."""
+    :func:`make_breathing_mpc`; updates at ``offset + k PERIOD``.
+
+    Fallback after a failed solve (:class:`~drake_pigp.systems.mpc.ModelPredictiveController`):
+    the shifted previous plan, then the relaxed problems -- without the coupling rows (an
+    accepted data update after a stale window can move the reference entry point further than
+    the needle can follow within one stage: the rows are infeasible until it has caught up, and
+    the boxes still hold), then without the state box either (it brings a needle that left its
+    box back: a constant acceleration would keep it drifting away; the first 130 s run did
+    that for 20 s, until the arm left its workspace) -- then zero acceleration.
+    """
     from drake_pigp.control import choose_strategy
     from drake_pigp.systems.mpc import ModelPredictiveController
 
     ocp = coupled_mpc_problem(R0, **problem)
     options = {"polishing": 0, "scaling": 5, "eps_abs": 3e-7, "eps_rel": 3e-7} \
         if solver == "osqp" else {}
-    return ModelPredictiveController(ocp, choose_strategy(ocp, solver=solver, solver_options=options))
+    relaxed = [choose_strategy(ocp.replace(**drop), solver=solver, solver_options=options)
+               for drop in (dict(y_bounds=None), dict(y_bounds=None, x_bounds=None))]
+    return ModelPredictiveController(
+        ocp, choose_strategy(ocp, solver=solver, solver_options=options), offset=offset,
+        relaxed_strategy=relaxed)
 
 
 def _make_systems():
@@ -356,18 +381,30 @@ def _make_systems():
         over the horizon, with independent per-quantity GPs ``std(n^T L y)^2 = sum_j
         (n^T L)_j^2 std_j^2``; ``level=None``: mean only, ``m = 0``. A pure function of its
         inputs (nothing remembered).
+
+        An empty tightened band: when the reference's std has grown so much (a run of rejected
+        data updates leaves the window stale and the prediction reaches further) that
+        ``m_k >= radius``, no shaft position satisfies the tightened pair of rows and the QP is
+        infeasible; that row pair is then left untightened (``m_k = 0``, the mean-only rows) and
+        ``"tightening_status"`` (K) says so (1 where the tightening was dropped).
         """
 
-        def __init__(self, L, level, horizon=HORIZON):
+        def __init__(self, L, level, horizon=HORIZON, radius=SKIN_RADIUS):
             super().__init__()
-            self.L, self.level, self.N = np.asarray(L), level, horizon
+            self.L, self.level, self.N, self.radius = np.asarray(L), level, horizon, radius
             self.rows = COUPLING_DIRECTIONS @ self.L
             self._x = self.DeclareVectorInputPort("task_state", 12)
             self._d = self.DeclareVectorInputPort("reference_derivatives", 3 * (horizon + 1) * 6)
             self._s = self.DeclareVectorInputPort("reference_std", (horizon + 1) * 6)
             self.DeclareVectorOutputPort("mpc_state", 12 + 6 + len(COUPLING_DIRECTIONS), self._calc)
+            self.DeclareVectorOutputPort(
+                "tightening_status", len(COUPLING_DIRECTIONS),
+                lambda context, output: output.SetFromVector(
+                    self.tightened_margins(self._s.Eval(context))[1].astype(float)),
+                {self.input_port_ticket(self._s.get_index())})
 
         def margins(self, std):
+            """Tightening margins ``m_k`` from the reference's std, before the empty-band check."""
             if self.level is None:
                 return np.zeros(len(COUPLING_DIRECTIONS))
             # one GP per quantity: independent, so each stage's covariance is diagonal
@@ -375,11 +412,17 @@ def _make_systems():
             covariance = variance[:, :, None] * np.eye(6)
             return tightening_margin(covariance, self.rows, self.level).max(axis=0)
 
+        def tightened_margins(self, std):
+            """``(m, dropped)``: the margins applied (0 where the band would be empty) and where."""
+            m = self.margins(std)
+            dropped = m >= self.radius
+            return np.where(dropped, 0.0, m), dropped
+
         def _calc(self, context, output):
             D = self._d.Eval(context).reshape(3, self.N + 1, 6)
             e = [self.L @ D[k, 0] for k in range(3)]
             output.SetFromVector(np.concatenate([self._x.Eval(context), *e,
-                                                 self.margins(self._s.Eval(context))]))
+                                                 self.tightened_margins(self._s.Eval(context))[0]]))
 
     class NeedleTaskSpace(LeafSystem):
         """Plant state -> needle task state; MPC task acceleration -> joint accelerations.
@@ -453,22 +496,88 @@ def _make_systems():
     return CoupledMpcState, NeedleTaskSpace
 
 
+def joint_damping(plant):
+    """The viscous damping ``D`` (one per velocity) of the plant's one-DoF joints."""
+    from pydrake.multibody.tree import JointIndex
+
+    D = np.zeros(plant.num_velocities())
+    for i in range(plant.num_joints()):
+        joint = plant.get_joint(JointIndex(i))
+        if joint.num_velocities() == 1:
+            D[joint.velocity_start()] = joint.default_damping_vector()[0]
+    return D
+
+
+def add_arm_actuation(builder, plant, task, time_step, implicit_damping=True):
+    """The arm follows ``task``'s ``"vdot_desired"``: Drake's ``InverseDynamicsController``
+    (feedforward only) plus, on a discrete plant, ``h D vdot_d``.
+
+    Drake's discrete plant integrates the joint damping ``D`` implicitly,
+    ``(M + h D)(v+ - v) = h (tau - C v + g - D v+)``, while the inverse dynamics compensate it
+    explicitly (``tau_ID = M vdot_d + C v - g + D v``); with ``tau_ID`` alone the plant reaches
+    ``v+ - v = h (M + h D)^-1 M vdot_d``, and ``tau_ID + h D vdot_d`` gives ``h vdot_d`` exactly.
+    ``implicit_damping=False`` leaves the term out (tests). Returns the controller.
+    """
+    from pydrake.systems.controllers import InverseDynamicsController
+    from pydrake.systems.primitives import Adder, MatrixGain
+
+    nq = plant.num_positions()
+    idc = builder.AddSystem(InverseDynamicsController(plant, np.zeros(nq), np.zeros(nq),
+                                                      np.zeros(nq), True))
+    builder.Connect(task.GetOutputPort("vdot_desired"), idc.get_input_port_desired_acceleration())
+    builder.Connect(plant.get_state_output_port(), idc.get_input_port_estimated_state())
+    builder.Connect(plant.get_state_output_port(), idc.get_input_port_desired_state())
+    if time_step > 0 and implicit_damping:
+        damping = builder.AddSystem(MatrixGain(time_step * np.diag(joint_damping(plant))))
+        actuation = builder.AddSystem(Adder(2, nq))
+        builder.Connect(task.GetOutputPort("vdot_desired"), damping.get_input_port())
+        builder.Connect(idc.get_output_port_control(), actuation.get_input_port(0))
+        builder.Connect(damping.get_output_port(), actuation.get_input_port(1))
+        builder.Connect(actuation.get_output_port(), plant.get_actuation_input_port())
+    else:
+        builder.Connect(idc.get_output_port_control(), plant.get_actuation_input_port())
+    return idc
+
+
 Q_NOMINAL = np.array([0.0, 0.55, 0.0, -1.45, 0.0, 1.15, 0.0])
 NEEDLE_OFFSET = np.array([0.0, 0.0, 0.15])  # needle tip in the flange (iiwa_link_7) frame
 
 
 def run(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False, solver="osqp",
-        time_step=0.001, learned=None, log=progress):
+        time_step=0.001, learned=None, log=progress, mpc_offset=None):
     """Learn the reference (unless ``learned`` = :func:`learn_reference`'s result is given),
     build, simulate and measure one closed loop; ``level=None`` runs mean-only (variances
-    unused). Returns ``(figures, logs)``."""
+    unused); ``mpc_offset``: time of the MPC's first update (default half a plant step before
+    ``PERIOD``, :func:`build_loop`). Returns ``(figures, logs)``."""
+    loop = build_loop(duration=duration, seed=seed, level=level, patient=patient,
+                      meshcat=meshcat, solver=solver, time_step=time_step, learned=learned,
+                      log=log, mpc_offset=mpc_offset)
+    sim, duration = loop["sim"], loop["duration"]
+    sim.Initialize()
+    log("simulating %.1f s (%s; MPC at %.0f Hz, horizon %d) ..."
+        % (duration, "mean only" if level is None else f"cautious, level {level}",
+           1 / PERIOD, HORIZON))
+    with Timer() as t_sim:
+        steps = max(int(np.ceil(duration / 16.0)), 1)
+        for i in range(1, steps + 1):
+            sim.AdvanceTo(duration * i / steps)
+            log("  t = %.1f s" % (duration * i / steps))
+    loop["t_sim"] = t_sim
+    return _measure(loop)
+
+
+def build_loop(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False, solver="osqp",
+               time_step=0.001, learned=None, log=progress, mpc_offset=None):
+    """The closed loop of :func:`run`, built and not simulated: a dict of its parts (``sim``,
+    ``diagram``, ``ctx``, the systems ``mpc``, ``gen``, ``task``, ``state``, the loggers, ...)
+    and settings, which :func:`_measure` reads after the simulation."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
     from pydrake.systems.analysis import Simulator
-    from pydrake.systems.controllers import InverseDynamicsController
     from pydrake.systems.framework import DiagramBuilder
-    from pydrake.systems.primitives import LogVectorOutput, MatrixGain, TrajectorySource
+    from pydrake.systems.primitives import (LogVectorOutput, MatrixGain, TrajectorySource,
+                                            ZeroOrderHold)
     from pydrake.trajectories import PiecewisePolynomial
 
     from drake_pigp.models.reference import integrator_chain_flatness
@@ -505,9 +614,15 @@ def run(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False, solver=
     task = builder.AddSystem(NeedleTaskSpace(plant, flange, NEEDLE_OFFSET, Q_NOMINAL))
     L = lateral_map(task.R0)
     nq = plant.num_positions()
-    idc = builder.AddSystem(InverseDynamicsController(plant, np.zeros(nq), np.zeros(nq),
-                                                      np.zeros(nq), True))
-    mpc = builder.AddSystem(make_coupled_mpc(task.R0, solver=solver))
+    idc = add_arm_actuation(builder, plant, task, time_step)
+    # half a plant step before the loggers' and the plant's instants t_k = k PERIOD: the MPC
+    # reads the state x(t_k) the plant's step at t_k starts from, and that step already applies
+    # the new acceleration, so stage i of the plan is the state at t_k + i PERIOD (at the same
+    # instant as a plant step, Drake's discrete updates all read the pre-update values: the
+    # plant would apply the previous acceleration for one more step, which the ZOH model does
+    # not know). The reference is then evaluated half a plant step early.
+    mpc_offset = PERIOD - 0.5 * time_step if mpc_offset is None else float(mpc_offset)
+    mpc = builder.AddSystem(make_coupled_mpc(task.R0, solver=solver, offset=mpc_offset))
     safe_grid = dense_grid(problem) - problem.grid.min()
     gen = builder.AddSystem(GPReferenceGenerator(
         fit.gps, t_on[before][-W:], y_on[before][-W:], horizon=HORIZON, period=PERIOD,
@@ -538,10 +653,6 @@ def run(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False, solver=
     builder.Connect(gen.GetOutputPort("state_reference"), first.get_input_port())
     builder.Connect(gen.GetOutputPort("reference_std"), first_std.get_input_port())
     builder.Connect(mpc.GetOutputPort("u"), task.GetInputPort("task_acceleration"))
-    builder.Connect(task.GetOutputPort("vdot_desired"), idc.get_input_port_desired_acceleration())
-    builder.Connect(plant.get_state_output_port(), idc.get_input_port_estimated_state())
-    builder.Connect(plant.get_state_output_port(), idc.get_input_port_desired_state())
-    builder.Connect(idc.get_output_port_control(), plant.get_actuation_input_port())
     if meshcat:
         from pydrake.visualization import AddDefaultVisualization
 
@@ -551,9 +662,18 @@ def run(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False, solver=
     log_task = LogVectorOutput(task.GetOutputPort("task_state"), builder, PERIOD)
     log_u = LogVectorOutput(mpc.GetOutputPort("u"), builder, PERIOD)
     log_status = LogVectorOutput(mpc.GetOutputPort("status"), builder, PERIOD)
-    log_ref = LogVectorOutput(first.get_output_port(), builder, PERIOD)
-    log_std = LogVectorOutput(first_std.get_output_port(), builder, PERIOD)
-    log_margin = LogVectorOutput(state.GetOutputPort("mpc_state"), builder, PERIOD)
+    # what the MPC read at its update (t_k - half a plant step), held for the loggers at t_k:
+    # logging the reference ports at t_k directly would evaluate the GPs a second time per period
+    held = {}
+    for name, port in [("tightening", state.GetOutputPort("tightening_status")),
+                       ("ref", first.get_output_port()), ("std", first_std.get_output_port()),
+                       ("margin", state.GetOutputPort("mpc_state"))]:
+        held[name] = builder.AddSystem(ZeroOrderHold(PERIOD, port.size(), mpc_offset))
+        builder.Connect(port, held[name].get_input_port())
+    log_tightening = LogVectorOutput(held["tightening"].get_output_port(), builder, PERIOD)
+    log_ref = LogVectorOutput(held["ref"].get_output_port(), builder, PERIOD)
+    log_std = LogVectorOutput(held["std"].get_output_port(), builder, PERIOD)
+    log_margin = LogVectorOutput(held["margin"].get_output_port(), builder, PERIOD)
     log_data = LogVectorOutput(gen.GetOutputPort("data_status"), builder, 1.0 / ONLINE_RATE)
     diagram = builder.Build()
 
@@ -561,22 +681,18 @@ def run(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False, solver=
     sim = Simulator(diagram)
     ctx = sim.get_mutable_context()
     plant.SetPositions(plant.GetMyMutableContextFromRoot(ctx), Q_NOMINAL)
+    for name, port in [("tightening", state.GetOutputPort("tightening_status")),
+                       ("ref", first.get_output_port()), ("std", first_std.get_output_port()),
+                       ("margin", state.GetOutputPort("mpc_state"))]:   # the holds start at t = 0
+        held[name].GetMyMutableContextFromRoot(ctx).SetDiscreteState(
+            port.Eval(port.get_system().GetMyContextFromRoot(ctx)))
     gen_ctx = gen.GetMyContextFromRoot(ctx)
     D0, x0s, u0s = gen._evaluate(np.asarray(safe_grid), *(np.asarray(a) for a in (
         gen.window_data(gen_ctx)[0], gen.weights(gen_ctx))))
     yb, xb, ub = trackability_boxes()
     online_violation = max(yb.violation(np.asarray(D0)[0]), xb.violation(np.asarray(x0s)),
                            ub.violation(np.asarray(u0s)))
-    sim.Initialize()
-    log("simulating %.1f s (%s; MPC at %.0f Hz, horizon %d) ..."
-        % (duration, "mean only" if level is None else f"cautious, level {level}",
-           1 / PERIOD, HORIZON))
-    with Timer() as t_sim:
-        steps = max(int(np.ceil(duration / 16.0)), 1)
-        for i in range(1, steps + 1):
-            sim.AdvanceTo(duration * i / steps)
-            log("  t = %.1f s" % (duration * i / steps))
-    return _measure(locals())
+    return dict(locals())
 
 
 def skin_offsets(L, needle6, patient6):
@@ -633,6 +749,9 @@ def _measure(L):
         np.abs(ref0[:, 2] - true_ref_t[:, 2]) / np.maximum(std0[:, 2], 1e-12)))
     st = status[1:]
     ms = st[:, MpcStatus.SOLVE_TIME] * 1e3
+    cpu = st[:, MpcStatus.CPU_TIME] * 1e3
+    level = st[:, MpcStatus.FALLBACK]
+    tightening = L["log_tightening"].FindLog(ctx).data().T[1:]
     fit = L["fit"]
     figures.update({
         "duration_s": float(duration), "mpc_steps": int(len(st)),
@@ -647,8 +766,19 @@ def _measure(L):
         "solve_max_ms": float(ms.max()),
         "within_budget_share": float(np.mean(ms <= PERIOD * 1e3)),
         "qp_solve_steps_share": float(np.mean(st[:, MpcStatus.QP_SOLVES] > 0)),
+        "solve_cpu_median_ms": float(np.median(cpu)),
+        "solve_cpu_p99_ms": float(np.percentile(cpu, 99)),
+        "solve_cpu_max_ms": float(cpu.max()),
+        "within_budget_share_cpu": float(np.mean(cpu <= PERIOD * 1e3)),
         "fallback_steps": int(np.sum(st[:, MpcStatus.FALLBACK] > 0)),
+        "fallback_shifted_plan_steps": int(np.sum(level == MpcStatus.SHIFTED_PLAN)),
+        "fallback_relaxed_steps": int(np.sum(level == MpcStatus.RELAXED_PLAN)),
+        "fallback_safe_input_steps": int(np.sum(level == MpcStatus.SAFE_INPUT)),
         "failed_solves": int(np.sum(st[:, MpcStatus.CODE] != 0)),
+        "failed_solves_counted": int(st[-1, MpcStatus.FALLBACK_COUNT]),
+        "non_finite_steps": int(st[-1, MpcStatus.NON_FINITE_COUNT]),
+        "tightening_dropped_steps": int(np.sum(np.any(tightening > 0.5, axis=1))),
+        "mpc_offset_ms": float(L["mpc_offset"]) * 1e3,
         "sim_wall_s": float(L["t_sim"].seconds), "horizon": HORIZON, "period_ms": PERIOD * 1e3,
         "level": float("nan") if L["level"] is None else float(L["level"]),
         "skin_radius_mm": SKIN_RADIUS * 1e3, "needle_depth_mm": NEEDLE_DEPTH * 1e3,
@@ -744,7 +874,9 @@ def report(out, figures, logs, mean_only, logs_mo, fit_seconds):
     figures = dict(figures)
     for key in [k for k in figures if k.startswith("e_") and not k.endswith("_max")] + [
             "violations", "coupling_violations", "coupling_max_offset_mm", "solve_median_ms",
-            "solve_p99_ms", "within_budget_share", "updates_accepted", "updates_rejected"]:
+            "solve_p99_ms", "within_budget_share", "updates_accepted", "updates_rejected",
+            "solve_cpu_median_ms", "solve_cpu_p99_ms", "fallback_steps", "failed_solves",
+            "tightening_dropped_steps", "velocity_box_use"]:
         figures[f"{key}_mean_only"] = mean_only[key]
     for key, value in SEED_TABLE.items():
         figures[f"seed_{key}"] = value
@@ -757,7 +889,8 @@ def report(out, figures, logs, mean_only, logs_mo, fit_seconds):
 __all__ = ["HORIZON", "PERIOD", "V_MAX", "A_MAX", "P_BOX", "task_space_model",
            "make_breathing_mpc", "rpy_rate_matrix", "rpy_rate_matrix_dot", "trackability_boxes",
            "learn_reference", "dense_grid", "lateral_map", "coupled_mpc_problem",
-           "make_coupled_mpc", "skin_offsets", "run", "main"]
+           "make_coupled_mpc", "skin_offsets", "joint_damping", "add_arm_actuation", "build_loop",
+           "run", "main"]
 
 if __name__ == "__main__":
     main()
