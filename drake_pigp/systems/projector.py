@@ -82,12 +82,15 @@ def projected_compensation(x, force, epsilon=EPSILON):
     """``(I - H(x^T f) x x^T / (eps + ||x||^2)) f``: the part of ``f`` the projector law compensates.
 
     ``H`` is the Heaviside step with ``H(0) = 1/2``. ``x`` (N,) the error (``e`` or ``edot``),
-    ``force`` (N,) the model's force along it (gravity or dissipation).
+    ``force`` (N,) the model's force along it (gravity or dissipation). Where ``x^T f <= 0`` the
+    projected part ``H(x^T f) (x^T f) x / (eps + ||x||^2)`` is zero (at ``x^T f = 0`` because
+    ``x^T f`` is), so ``f`` comes back unchanged (a copy).
     """
     x, force = np.asarray(x), np.asarray(force)
-    s = float(x @ force)
-    h = 1.0 if s > 0.0 else (0.0 if s < 0.0 else 0.5)
-    return force - (h * s / (epsilon + float(x @ x))) * x
+    s = x @ force
+    if s > 0.0:
+        return force - (s / (epsilon + x @ x)) * x
+    return force.copy()
 
 
 class VarianceAdaptiveGain:
@@ -118,8 +121,11 @@ class VarianceAdaptiveGain:
         self.k3 = np.real(U @ np.diag(w.real ** -0.5) @ np.linalg.inv(U))
 
     def gain(self, cov):
-        """``K(Sigma)`` (N, N) for the torque covariance ``cov`` (N, N)."""
-        return self.apply(cov, np.eye(self.num_dof))
+        """``K(Sigma)`` (N, N) for the torque covariance ``cov`` (N, N): :meth:`apply` to ``x = I``
+        (one solve with ``K_1`` as right-hand side)."""
+        k1, k3 = self.k1, self.k3
+        a = k3 @ (self.k2 + np.asarray(cov)) @ k3 + k1
+        return k1 - k1 @ np.linalg.solve(a, k1)
 
     def apply(self, cov, x):
         """``K(Sigma) x`` as ``K_1 x - K_1 (K_3 (K_2 + Sigma) K_3 + K_1)^-1 K_1 x`` (one solve)."""
@@ -202,18 +208,17 @@ class ProjectorPDController(LeafSystem):
         self._gain_index = None
         if gain_update_period is None:
             self._tau = self._policy.hold_law("tau", n, self.control_law)
-            tau_tickets = self._tau.tickets
-        else:  # the static part held by the policy; K_held (e + edot) from the Context's gain
+            self.DeclareVectorOutputPort("tau", n, self._calc_tau, prerequisites_of_calc=self._tau.tickets)
+            if adaptive_gain is not None:
+                self.DeclareVectorOutputPort("gain", n * n, self._calc_gain,
+                                             prerequisites_of_calc=self._policy.input_tickets())
+        else:  # [law without the gain; e + edot] held by the policy; K_held from the Context
             self._gain_index = self.DeclareDiscreteState(adaptive_gain.gain(np.zeros((n, n))).reshape(-1))
             self.DeclarePeriodicDiscreteUpdateEvent(gain_update_period, 0.0, self._update_gain)
-            self._tau = self._policy.hold_law("tau", n, lambda x, x_d, a: self.control_law(x, x_d, a, gain=0.0))
-            tau_tickets = (self._tau.tickets | self._policy.input_tickets()
-                           | {self.discrete_state_ticket(self._gain_index)})
-        self.DeclareVectorOutputPort("tau", n, self._calc_tau, prerequisites_of_calc=tau_tickets)
-        if adaptive_gain is not None:
-            self.DeclareVectorOutputPort("gain", n * n, self._calc_gain, prerequisites_of_calc=(
-                {self.discrete_state_ticket(self._gain_index)} if self._gain_index is not None
-                else self._policy.input_tickets()))
+            self._tau = self._policy.hold_law("tau", 2 * n, lambda *inputs: np.concatenate(self._static_law(*inputs)))
+            self.DeclareVectorOutputPort("tau", n, self._calc_tau, prerequisites_of_calc=(
+                self._tau.tickets | {self.discrete_state_ticket(self._gain_index)}))
+            self.DeclareStateOutputPort("gain", self._gain_index)  # vec(K_held): no callback
         self._policy.declare_status_port()
 
     @property
@@ -224,38 +229,53 @@ class ProjectorPDController(LeafSystem):
         """The steps with a non-finite input (or model torque) so far in this system's ``context``."""
         return self._policy.count(context)
 
+    def _model_terms_at(self, q, v, v_d, e, de):
+        """``(M^(q), C^(q, v) v_d, g^(q), g^(e), d^(q, v), d^(q, edot))`` by the cheapest path the model
+        offers (a compiled L-GP's ``projector_terms``: one pass); the last two None without dissipation."""
+        if self._projector_terms is not None:
+            M, c_v_d, g, g_e, d, d_e = self._projector_terms(q, v, v_d, e, de)
+        else:
+            M, c_v_d, g = self._model_terms(q, v, v_d)
+            g_e = self._evaluator.gravity(e)
+            d = d_e = None
+            if self._dissipation is not None:
+                d, d_e = self._dissipation(q, v), self._dissipation(q, de)
+        if self._dissipation is None:
+            d = d_e = None
+        return M, c_v_d, g, g_e, d, d_e
+
     def feedback_terms(self, x, x_d, vdot_d):
         """The law's pieces as a dict: ``feedforward`` (``M^ vdot_d + C^ v_d``), ``gravity``
         (``Pi g^(q) - g^(e)``), ``damping`` (``Pi d^(q, v) - d^(q, edot)``, zeros without a
         dissipation), ``pd`` (``-K_p e - K_d edot``) and the model's ``M`` (for the predicted
         acceleration)."""
-        n, ev, eps = self._n, self._evaluator, self.epsilon
+        n, eps = self._n, self.epsilon
         q, v = x[:n], x[n:]
         q_d, v_d = x_d[:n], x_d[n:]
         e, de = q - q_d, v - v_d
-        if self._projector_terms is not None:
-            M, c_v_d, g, g_e, d, d_e = self._projector_terms(q, v, v_d, e, de)
-            terms = {"M": M, "feedforward": M @ vdot_d + c_v_d,
-                     "gravity": projected_compensation(e, g, eps) - g_e,
-                     "pd": -self.kp @ e - self.kd @ de, "g": g}
-            if self._dissipation is not None:
-                terms["damping"] = projected_compensation(de, d, eps) - d_e
-                terms["d"] = d
-            else:
-                terms["damping"] = terms["d"] = np.zeros(n)
-            return terms
-        M, c_v_d, g = self._model_terms(q, v, v_d)
+        M, c_v_d, g, g_e, d, d_e = self._model_terms_at(q, v, v_d, e, de)
         terms = {"M": M, "feedforward": M @ vdot_d + c_v_d,
-                 "gravity": projected_compensation(e, g, eps) - ev.gravity(e),
+                 "gravity": projected_compensation(e, g, eps) - g_e,
                  "pd": -self.kp @ e - self.kd @ de, "g": g}
-        if self._dissipation is not None:
-            d = self._dissipation(q, v)
-            terms["damping"] = projected_compensation(de, d, eps) - self._dissipation(q, de)
+        if d is not None:
+            terms["damping"] = projected_compensation(de, d, eps) - d_e
             terms["d"] = d
         else:
             terms["damping"] = np.zeros(n)
             terms["d"] = np.zeros(n)
         return terms
+
+    def _static_law(self, x, x_d, vdot_d):
+        """``(tau_static, e + edot)``: the law without the adaptive gain (:meth:`feedback_terms`
+        summed in the same order, without building the dict) and the error the gain multiplies."""
+        n, eps = self._n, self.epsilon
+        q, v = x[:n], x[n:]
+        e, de = q - x_d[:n], v - x_d[n:]
+        M, c_v_d, g, g_e, d, d_e = self._model_terms_at(q, v, x_d[n:], e, de)
+        tau = (M @ vdot_d + c_v_d) + (projected_compensation(e, g, eps) - g_e)
+        if d is not None:
+            tau = tau + (projected_compensation(de, d, eps) - d_e)
+        return tau + (-self.kp @ e - self.kd @ de), e + v - x_d[n:]
 
     def torque_covariance(self, x, x_d, vdot_d, terms=None):
         """``Sigma``: the model's torque covariance at the state and the chosen acceleration
@@ -264,18 +284,15 @@ class ProjectorPDController(LeafSystem):
         q, v = x[:n], x[n:]
         if self.variance_at == "desired":
             return self._covariance(q, v, vdot_d)
-        t = self.feedback_terms(x, x_d, vdot_d) if terms is None else terms
-        e, de = q - x_d[:n], v - x_d[n:]
+        if terms is None:
+            tau_static, err = self._static_law(x, x_d, vdot_d)
+        else:
+            tau_static = terms["feedforward"] + terms["gravity"] + terms["damping"] + terms["pd"]
+            err = (q - x_d[:n]) + (v - x_d[n:])
         cov0 = self._covariance(q, v, np.zeros(n))
-        tau0 = self._law_from_terms(t, cov0, e, de)
+        tau0 = tau_static - self.adaptive_gain.apply(cov0, err)
         vdot = self._evaluator.forward_dynamics(q, v, tau0)
         return self._covariance(q, v, vdot)
-
-    def _law_from_terms(self, t, cov, e, de):
-        tau = t["feedforward"] + t["gravity"] + t["damping"] + t["pd"]
-        if cov is not None:
-            tau = tau - self.adaptive_gain.apply(cov, e + de)
-        return tau
 
     def adaptive_gain_now(self, x, x_d, vdot_d, terms=None):
         """``K(Sigma)`` (N, N) at these inputs (``None`` without an adaptive gain)."""
@@ -289,18 +306,12 @@ class ProjectorPDController(LeafSystem):
         ``gain``: the adaptive gain ``K`` to use ((N, N) or a scalar; e.g. the held one a
         ``gain_update_period`` system used, read on its ``"gain"`` port); None: ``K(Sigma)`` now.
         """
-        n = self._n
-        t = self.feedback_terms(x, x_d, vdot_d)
-        e, de = x[:n] - x_d[:n], x[n:] - x_d[n:]
-        if self.adaptive_gain is not None and gain is not None:
-            return self._law_from_terms(t, None, e, de) - np.asarray(gain) @ (e + de) if np.ndim(gain) \
-                else self._law_from_terms(t, None, e, de) - float(gain) * (e + de)
-        cov = None if self.adaptive_gain is None else self.torque_covariance(x, x_d, vdot_d, t)
-        return self._law_from_terms(t, cov, e, de)
-
-    def _held_gain(self, context):
-        n = self._n
-        return context.get_discrete_state(self._gain_index).CopyToVector().reshape(n, n)
+        tau, err = self._static_law(x, x_d, vdot_d)
+        if self.adaptive_gain is None:
+            return tau
+        if gain is not None:
+            return tau - (np.asarray(gain) @ err if np.ndim(gain) else float(gain) * err)
+        return tau - self.adaptive_gain.apply(self.torque_covariance(x, x_d, vdot_d), err)
 
     def _update_gain(self, context, discrete_state):
         inputs = [p.Eval(context) for p in self._policy.inputs_ports]
@@ -313,17 +324,15 @@ class ProjectorPDController(LeafSystem):
         return EventStatus.Succeeded()
 
     def _calc_tau(self, context, output):
-        tau = self._tau.value(context)
-        if self._gain_index is not None:
-            x, x_d, _ = self._policy.inputs(context)
-            n = self._n
-            tau = tau - self._held_gain(context) @ (x[:n] - x_d[:n] + x[n:] - x_d[n:])
-        output.SetFromVector(tau)
+        value = self._tau.value(context)
+        if self._gain_index is None:
+            output.SetFromVector(value)
+            return
+        n = self._n  # value = [law without the gain; e + edot] at the same (live or held) inputs
+        held_gain = context.get_discrete_state(self._gain_index).value().reshape(n, n)
+        output.SetFromVector(value[:n] - held_gain @ value[n:])
 
     def _calc_gain(self, context, output):
-        if self._gain_index is not None:
-            output.SetFromVector(self._held_gain(context).reshape(-1))
-            return
         gain = self.adaptive_gain_now(*self._policy.inputs(context))  # live, or the held inputs
         if not all_finite(gain):
             gain = self.adaptive_gain.gain(np.zeros((self._n, self._n)))
