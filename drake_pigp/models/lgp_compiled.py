@@ -216,6 +216,18 @@ class CompiledLagrangianGP:
             raise ValueError(f"{name}: expected finite values, found NaN or inf")
         return x
 
+    def _single_states(self, names, args):
+        """``args`` stacked as a (len(args), N) float array when each is a finite single state (N,),
+        else None (then :meth:`_check` names the culprit): one check instead of one per argument
+        on the hot path of a Drake callback."""
+        try:
+            X = np.array(args, dtype=float)
+        except (TypeError, ValueError):
+            return None
+        if X.shape != (len(args), self.num_dof) or not np.isfinite(X).all():
+            return None
+        return X
+
     def _batch(self, fn, names, *args):
         args = [self._check(n, a) for n, a in zip(names, args)]
         if max(a.ndim for a in args) == 1:
@@ -236,7 +248,7 @@ class CompiledLagrangianGP:
         return self._jax_model
 
     # --- GP parts at one state (the one NumPy path of each quantity) ------------------------------
-    def _kinetic(self, q, v=None, w=None):
+    def _kinetic(self, q, v=None, w=None, X=None):
         """``M̃(q)``, and with ``v`` also ``C̃(q, q̇) w`` (``w = q̇`` when None), in a few BLAS calls.
 
         One ``X Pᵀ`` product with ``X = [q; q̇; w]`` gives ``k_i`` and ``s_i, t_i`` with their
@@ -247,11 +259,13 @@ class CompiledLagrangianGP:
             C̃(q, q̇) w = 1/2 [(∂_q̇ M̃) w + (∂_w M̃) q̇ - ∇_q (q̇ᵀ M̃ w)],
 
         whose last term is ``∇_q Σ_i k_i (e1 + s e2 - 1/2 t e3)`` with ``e = T vec(Σ ∘ sym(q̇ wᵀ))``.
+        ``X``: ``[q; q̇; w]`` already stacked (r + 1, N), when the caller has it.
         """
         if self._per_entry:
             return self._entry_T.mass_and_christoffel(q, v, w)
         n = self._n
-        X = np.array((q,) if v is None else (q, v) if w is None else (q, v, w))  # (r + 1, N)
+        if X is None:
+            X = np.array((q,) if v is None else (q, v) if w is None else (q, v, w))  # (r + 1, N)
         r1 = X.shape[0]
         wq = self._wT * q
         Y = (X @ self._PT).reshape(r1, 3, n)  # x·(W q_i), x·(W q̇_i), x·(W α_i)
@@ -419,12 +433,15 @@ class CompiledLagrangianGP:
         One kinetic-kernel evaluation (as :meth:`control_terms`) and one gravity-kernel pass over
         the two configurations ``[q; e]`` (:meth:`_gravity_gp_rows`), instead of separate calls.
         """
-        q, v, w, e, edot = (self._check(name, x) for name, x in
-                            (("q", q), ("v", v), ("w", w), ("e", e), ("edot", edot)))
-        if q.ndim != 1 or v.ndim != 1 or w.ndim != 1 or e.ndim != 1 or edot.ndim != 1:
+        names = ("q", "v", "w", "e", "edot")
+        X = self._single_states(names, (q, v, w, e, edot))
+        if X is None:
+            for name, x in zip(names, (q, v, w, e, edot)):
+                self._check(name, x)
             raise ValueError("q, v, w, e, edot: expected single states (N,) for projector_terms")
-        M, Cw = self._kinetic(q, v, w)
-        g = self._gravity_gp_rows(np.array((q, e)))
+        q, v, w, e, edot = X
+        M, Cw = self._kinetic(q, v, w, X=X[:3])
+        g = self._gravity_gp_rows(X[[0, 3]])  # [q; e]
         g_q, g_e = g[0], g[1]
         if self.prior is None:
             M = M + self._m0I
@@ -591,6 +608,9 @@ class CompiledLagrangianGP:
         """
         if self._jax_covariance():
             return self._model().torque_variance(q, v, vdot)
+        X = self._single_states(("q", "v", "vdot"), (q, v, vdot)) if self._solve_L is not None else None
+        if X is not None:  # the Drake hot path: one finite single state
+            return self._one_torque_variance(*X)
         if self._solve_L is None:
             from scipy.linalg.blas import dtrsm
 
