@@ -168,6 +168,7 @@ class CompiledLagrangianGP:
         # precomputed for squared distances: |q - q_i|²_w = qᵀWq - 2 (Wq)·q_i + q_iᵀWq_i
         self._QW = self._Q * self._wT
         self._QWG = self._Q * self._wG
+        self._diag_wG = np.diag(self._wG)
         self._QwQ_G = np.sum(self._Q * self._Q * self._wG, axis=1)
         self._hQwQ_T = -0.5 * np.sum(self._Q * self._Q * self._wT, axis=1)
         self._hQwQ_G = -0.5 * self._QwQ_G
@@ -283,7 +284,7 @@ class CompiledLagrangianGP:
         if v is None:
             return S[0]
         ww = v if w is None else w
-        o = np.outer(v, ww)
+        o = v[:, None] * ww  # vwᵀ
         y = ((o + o.T) * self._halfSigma_packed).take(self._iu_flat)  # Σ ∘ sym(v wᵀ), packed
         ke = (self._T @ y).reshape(3, n) * k  # k ∘ [e1; e2; -e3/2]
         ke[0] += st[0] * ke[1] + st[1] * ke[2]  # c = k (e1 + s e2 - t e3 / 2)
@@ -302,13 +303,13 @@ class CompiledLagrangianGP:
         wGq = Qs * wG
         a = Qs @ self._PGT  # (r, 2n)
         z = np.empty_like(a)
-        kG = np.exp(a[:, :n] + (self._hQwQ_G - 0.5 * np.sum(Qs * wGq, axis=1)[:, None]))
+        kG = np.exp(a[:, :n] + (self._hQwQ_G - 0.5 * (Qs * wGq).sum(axis=1)[:, None]))
         z[:, :n] = kG * (a[:, n:] - self._ctG)
         z[:, n:] = kG
         g = z @ self._PGT.T - wGq * z[:, :n].sum(axis=1)[:, None]
         d = Qs - self._anchor
         ue = d * wG
-        ke = np.exp(-0.5 * np.sum(ue * d, axis=1))
+        ke = np.exp(-0.5 * (ue * d).sum(axis=1))
         ge = ue * -self._ae[0]
         if self._eq:
             ge = ge + wG * self._ae[1:] - ue * (ue @ self._ae[1:])[:, None]
@@ -495,9 +496,9 @@ class CompiledLagrangianGP:
         n2 = Q2.shape[0]
         d = q - Q2
         u = d * w
-        k = np.exp(-0.5 * np.einsum("jk,jk->j", d, u))
+        k = np.exp(-0.5 * (d * u).sum(axis=1))
         s1 = u @ v
-        s2 = np.einsum("jk,jk->j", V2, u)
+        s2 = (V2 * u).sum(axis=1)
         e5 = V2 @ (v * w) - s1 * s2
         XY = np.empty((4, n2, N))
         np.multiply(A2, a, out=XY[0])
@@ -505,7 +506,7 @@ class CompiledLagrangianGP:
         np.multiply(A2, v, out=XY[2])
         np.multiply(V2, v, out=XY[3])
         Saa, Sav, Sva, Svv = (XY.reshape(4 * n2, N) @ S).reshape(4, n2, N)
-        c9 = np.einsum("jk,jk->j", XY[3], Svv)
+        c9 = (XY[3] * Svv).sum(axis=1)
         s1c, s2c = s1[:, None], s2[:, None]
         diag = 0.5 * (Saa + Sav * s2c - Sva * s1c + Svv * e5[:, None]) + 0.25 * c9[:, None] * w
         Y = np.empty((n2, N, 2))  # Σ ∘ (y_a aᵀ + y_v vᵀ)
@@ -530,7 +531,7 @@ class CompiledLagrangianGP:
         K *= k[:, None, None]
         # potential: σ_G² (W_G - u uᵀ) k_G
         uG = d * self._wG
-        kG = self._varG * np.exp(-0.5 * np.einsum("jk,jk->j", d, uG))
+        kG = self._varG * np.exp(-0.5 * (d * uG).sum(axis=1))
         K -= (kG[:, None] * uG)[:, :, None] * uG[:, None, :]
         dg = kG[:, None] * self._wG
         kind = self.dissipation_kind
@@ -555,7 +556,7 @@ class CompiledLagrangianGP:
         Svv = (v * v) @ S
         c9 = float((v * v) @ Svv)
         hA = -0.5 * v * Svv
-        K = S * (0.5 * np.outer(a, a) + (0.5 * e5) * np.outer(v, v)) + np.outer(hA, vw) + np.outer(vw, hA)
+        K = S * (0.5 * (a[:, None] * a) + (0.5 * e5) * (v[:, None] * v)) + hA[:, None] * vw + vw[:, None] * hA
         dg = 0.5 * (Saa + Svv * e5) + 0.25 * c9 * w + self._varG * self._wG
         kind = self.dissipation_kind
         diss = self._dissipation
@@ -574,7 +575,7 @@ class CompiledLagrangianGP:
         ke = math.exp(-0.5 * float(ue @ (q - self._anchor)))
         Ka = (-self._varG * ke * ue)[:, None]
         if self._eq:
-            Ka = np.concatenate([Ka, self._varG * ke * (np.diag(self._wG) - np.outer(ue, ue))], axis=1)
+            Ka = np.concatenate([Ka, self._varG * ke * (self._diag_wG - ue[:, None] * ue)], axis=1)
         Kss = self._torque_prior_block(q, v, a)
         Z = self._solve_L(np.concatenate([Kx, Ka], axis=1).T)  # the transpose of a C array is Fortran-ordered
         cov = posterior_covariance(Kss, Z) + self._discrepancy
