@@ -74,3 +74,20 @@ def test_compiled_torque_variance_includes_the_discrepancy():
     qs, vs, as_ = (rng.uniform(-1, 1, 2) for _ in range(3))
     np.testing.assert_allclose(model.compile().torque_variance(qs, vs, as_),
                                np.asarray(model.torque_variance(qs, vs, as_)), rtol=1e-9, atol=1e-12)
+
+
+def test_single_state_fast_paths_equal_the_batched_paths(two_link_lgp):
+    """The one-check fast paths of a Drake callback (a single finite state) give the batched path's
+    values, and bad single states still get the error naming the argument."""
+    ev = two_link_lgp.compile()
+    rng = np.random.default_rng(4)
+    q, v, a = (rng.uniform(-1.5, 1.5, (6, 2)) for _ in range(3))
+    batched = ev.torque_variance(q, v, a)
+    for i in range(6):
+        np.testing.assert_allclose(ev.torque_variance(q[i], v[i], a[i]), batched[i], atol=1e-12, rtol=0)
+    with pytest.raises(ValueError, match="vdot: expected finite"):
+        ev.torque_variance(q[0], v[0], np.array([np.nan, 0.0]))
+    with pytest.raises(ValueError, match="e: expected finite"):
+        ev.projector_terms(q[0], v[0], a[0], np.array([0.0, np.inf]), v[1])
+    with pytest.raises(ValueError, match=r"edot: expected shape \(2,\)"):
+        ev.projector_terms(q[0], v[0], a[0], q[1], np.zeros(3))
