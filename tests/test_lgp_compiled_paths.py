@@ -91,3 +91,22 @@ def test_single_state_fast_paths_equal_the_batched_paths(two_link_lgp):
         ev.projector_terms(q[0], v[0], a[0], np.array([0.0, np.inf]), v[1])
     with pytest.raises(ValueError, match=r"edot: expected shape \(2,\)"):
         ev.projector_terms(q[0], v[0], a[0], q[1], np.zeros(3))
+
+
+def test_compiled_multibody_projector_terms_equal_the_separate_calls():
+    """A compiled MultibodyModel gives the projector law's six terms in one call (positions set
+    twice): the values of the protocol's separate calls, on its joint-damping shortcut and on the
+    general force-element path."""
+    rng = np.random.default_rng(5)
+    fast = MultibodyModel(make_two_link_plant(damping=(0.5, 1.5))).compile()
+    general = MultibodyModel(make_two_link_plant(damping=(0.5, 1.5))).compile()
+    general._simple = False  # CalcForceElementsContribution, as for a plant with springs
+    for model in (fast, general):
+        for _ in range(5):
+            q, v, w, e, de = (rng.uniform(-1.5, 1.5, 2) for _ in range(5))
+            got = model.projector_terms(q, v, w, e, de)
+            want = (model.mass_matrix(q), 0.25 * (model.bias_term(q, v + w) - model.bias_term(q, v - w)),
+                    model.gravity(q), model.gravity(e), model.dissipation(q, v), model.dissipation(q, de))
+            for a, b in zip(got, want):
+                np.testing.assert_allclose(a, b, atol=1e-12, rtol=0)
+            np.testing.assert_allclose(got[4], [0.5, 1.5] * v, atol=1e-12, rtol=0)

@@ -206,6 +206,8 @@ class CompiledLagrangianGP:
             self._VAl = self._V * self._Al
         self._prior_dissipation = self.prior.dissipation if has_prior_dissipation(self.prior, self.dissipation_kind) \
             else None
+        # a prior that gives the projector law's terms in one call (a compiled MultibodyModel)
+        self._prior_projector_terms = getattr(self.prior, "projector_terms", None)
 
     # --- helpers --------------------------------------------------------------------------------
     def _check(self, name, x):
@@ -444,6 +446,12 @@ class CompiledLagrangianGP:
         M, Cw = self._kinetic(q, v, w, X=X[:3])
         g = self._gravity_gp_rows(X[[0, 3]])  # [q; e]
         g_q, g_e = g[0], g[1]
+        if self._prior_projector_terms is not None:  # the prior's six terms in one call
+            M0, C0w, g0, g0_e, d0, d0_e = self._prior_projector_terms(q, v, w, e, edot)
+            d, d_e = self._dissipation_gp(q, v), self._dissipation_gp(q, edot)
+            if self._prior_dissipation is not None:
+                d, d_e = d + d0, d_e + d0_e
+            return M + M0, Cw + C0w, g_q + g0, g_e + g0_e, d, d_e
         if self.prior is None:
             M = M + self._m0I
         else:

@@ -356,6 +356,24 @@ class _CompiledMultibodyModel:
         self.plant.SetVelocities(self._context, self._zero)
         return -self.plant.CalcGravityGeneralizedForces(self._context) - self._elements()
 
+    def projector_terms(self, q, v, w, e, edot):
+        """``(M(q), C(q, v) w, g(q), g(e), tau_f(q, v), tau_f(q, edot))``: the projector-based PD+
+        law's model terms (the compiled L-GP's ``projector_terms``), the same values as the separate
+        calls (``C(q, v) w`` by polarization), with the positions set twice instead of five times."""
+        if not self._simple:
+            return (self.mass_matrix(q), 0.25 * (self.bias_term(q, v + w) - self.bias_term(q, v - w)),
+                    self.gravity(q), self.gravity(e), self.dissipation(q, v), self.dissipation(q, edot))
+        p, c = self.plant, self._context
+        p.SetPositions(c, q)
+        p.SetVelocities(c, v + w)
+        plus = p.CalcBiasTerm(c)
+        p.SetVelocities(c, v - w)
+        c_w = 0.25 * (plus - p.CalcBiasTerm(c))
+        M = p.CalcMassMatrix(c)
+        g = -p.CalcGravityGeneralizedForces(c)
+        p.SetPositions(c, e)
+        return M, c_w, g, -p.CalcGravityGeneralizedForces(c), self._damping * v, self._damping * edot
+
     def potential_energy(self, q):
         self.plant.SetPositions(self._context, q)
         return float(self.plant.CalcPotentialEnergy(self._context))
