@@ -215,7 +215,7 @@ class ProjectorPDController(LeafSystem):
         else:  # [law without the gain; e + edot] held by the policy; K_held from the Context
             self._gain_index = self.DeclareDiscreteState(adaptive_gain.gain(np.zeros((n, n))).reshape(-1))
             self.DeclarePeriodicDiscreteUpdateEvent(gain_update_period, 0.0, self._update_gain)
-            self._tau = self._policy.hold_law("tau", 2 * n, lambda *inputs: np.concatenate(self._static_law(*inputs)))
+            self._tau = self._policy.hold_law("tau", 2 * n, self._law_and_error)
             self.DeclareVectorOutputPort("tau", n, self._calc_tau, prerequisites_of_calc=(
                 self._tau.tickets | {self.discrete_state_ticket(self._gain_index)}))
             self.DeclareStateOutputPort("gain", self._gain_index)  # vec(K_held): no callback
@@ -275,7 +275,7 @@ class ProjectorPDController(LeafSystem):
         tau = (M @ vdot_d + c_v_d) + (projected_compensation(e, g, eps) - g_e)
         if d is not None:
             tau = tau + (projected_compensation(de, d, eps) - d_e)
-        return tau + (-self.kp @ e - self.kd @ de), e + v - x_d[n:]
+        return tau + (-self.kp @ e - self.kd @ de), e + de
 
     def torque_covariance(self, x, x_d, vdot_d, terms=None):
         """``Sigma``: the model's torque covariance at the state and the chosen acceleration
@@ -322,6 +322,11 @@ class ProjectorPDController(LeafSystem):
             return EventStatus.DidNothing()
         discrete_state.get_mutable_vector(self._gain_index).SetFromVector(gain.reshape(-1))
         return EventStatus.Succeeded()
+
+    def _law_and_error(self, x, x_d, vdot_d):
+        """``[law without the gain; e + edot]`` (2N), what a sample-and-hold system holds."""
+        n = self._n
+        return np.concatenate((self._static_law(x, x_d, vdot_d)[0], x[:n] - x_d[:n] + x[n:] - x_d[n:]))
 
     def _calc_tau(self, context, output):
         value = self._tau.value(context)
