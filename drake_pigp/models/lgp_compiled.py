@@ -194,12 +194,17 @@ class CompiledLagrangianGP:
         # dissipation: the GP's weights (viscous: one coefficient vector) and the prior's term
         d = hp.dissipation
         self._dissipation = d
+        # the torque covariance's training-set factors (NumPy once, not per call)
+        self._hV, self._VwT = -0.5 * self._V, self._V * self._wT
         if self.dissipation_kind == "viscous":
+            self._viscous_variance = np.asarray(d.variance)
             self._viscous = np.asarray(d.variance) * np.sum(self._V * self._Al, axis=0)
         elif self.dissipation_kind == "viscous_coulomb":
             width = d.coulomb_width  # φ: sign, or tanh(q̇/ε) (ViscousCoulombDissipation.coulomb_feature)
             self._coulomb = np.sign if width is None else (lambda v: np.tanh(v / width))
             self._viscous = np.asarray(d.viscous_variance) * np.sum(self._V * self._Al, axis=0)
+            self._viscous_variance = np.asarray(d.viscous_variance)
+            self._coulomb_variance, self._coulomb_V = np.asarray(d.coulomb_variance), self._coulomb(self._V)
             self._coulomb_weights = np.asarray(d.coulomb_variance) * np.sum(self._coulomb(self._V) * self._Al, axis=0)
         elif self.dissipation_kind in ("rayleigh", "black_box"):
             self._dSigma, self._dw = np.asarray(d.sigma), np.asarray(d.weights)
@@ -494,13 +499,15 @@ class CompiledLagrangianGP:
             return M @ a + Cv + g + self._one_dissipation(q, v)
         return self._batch(one, ("q", "v", "vdot"), q, v, vdot)
 
-    def _torque_blocks(self, q, v, a, Q2, V2, A2):
-        """``Cov(τ(q, v, a), τ(x2_j))`` as (n2, N, N) ``[j, a, b]``: NumPy port, for one query state,
-        of :func:`.lgp_kernels.torque_gram` (kinetic + potential + viscous/Coulomb parts; the
-        variable names follow ``kinetic_torque_gram``). The four ``Σ(x∘y)`` products are one
-        ``(4 n2, N) @ (N, N)`` matmul, and the Σ-weighted and the five rank-one terms of every block
-        two batched ``(N, r) @ (r, N)`` matmuls."""
+    def _torque_blocks(self, q, v, a):
+        """``Cov(τ(q, v, a), τ(x_j))`` against the training states ``x_j = (Q2, V2, A2)`` as (n2, N, N)
+        ``[j, a, b]``: NumPy port, for one query state, of :func:`.lgp_kernels.torque_gram` (kinetic +
+        potential + viscous/Coulomb parts; the variable names follow ``kinetic_torque_gram``). The four
+        ``Σ(x∘y)`` products are one ``(4 n2, N) @ (N, N)`` matmul, and the Σ-weighted and the five
+        rank-one terms of every block two batched ``(N, r) @ (r, N)`` matmuls; the factors of the
+        training set alone are precomputed."""
         S, w, N = self._Sigma, self._wT, self._N
+        Q2, V2, A2 = self._Q, self._V, self._A
         n2 = Q2.shape[0]
         d = q - Q2
         u = d * w
@@ -521,13 +528,13 @@ class CompiledLagrangianGP:
         Y[:, :, 0] = 0.5 * (A2 + V2 * s2c)
         Y[:, :, 1] = 0.5 * (V2 * e5[:, None] - A2 * s1c)
         K = S * (Y @ np.array((a, v)))
-        hA = -0.5 * V2 * Svv
+        hA = self._hV * Svv
         Ls = np.empty((n2, N, 5))
         Rs = np.empty((n2, 5, N))
-        Ls[:, :, 0] = -0.5 * V2 * Sav - s1c * hA
+        Ls[:, :, 0] = self._hV * Sav - s1c * hA
         Ls[:, :, 1] = hA
         Ls[:, :, 2] = u
-        Ls[:, :, 3] = V2 * w - u * s2c
+        Ls[:, :, 3] = self._VwT - u * s2c
         Ls[:, :, 4] = -0.25 * c9[:, None] * u
         Rs[:, 0] = u
         Rs[:, 1] = v * w
@@ -543,12 +550,11 @@ class CompiledLagrangianGP:
         K -= (kG[:, None] * uG)[:, :, None] * uG[:, None, :]
         dg = kG[:, None] * self._wG
         kind = self.dissipation_kind
-        diss = self._dissipation
         if kind == "viscous":
-            dg = dg + np.asarray(diss.variance) * v * V2
+            dg = dg + self._viscous_variance * v * V2
         elif kind == "viscous_coulomb":
-            dg = dg + np.asarray(diss.viscous_variance) * v * V2
-            dg = dg + np.asarray(diss.coulomb_variance) * self._coulomb(v) * self._coulomb(V2)
+            dg = dg + self._viscous_variance * v * V2
+            dg = dg + self._coulomb_variance * self._coulomb(v) * self._coulomb_V
         K[:, self._diag_rows, self._diag_rows] += dg
         return K
 
@@ -567,18 +573,17 @@ class CompiledLagrangianGP:
         K = S * (0.5 * (a[:, None] * a) + (0.5 * e5) * (v[:, None] * v)) + hA[:, None] * vw + vw[:, None] * hA
         dg = 0.5 * (Saa + Svv * e5) + 0.25 * c9 * w + self._varG * self._wG
         kind = self.dissipation_kind
-        diss = self._dissipation
         if kind == "viscous":
-            dg = dg + np.asarray(diss.variance) * v * v
+            dg = dg + self._viscous_variance * v * v
         elif kind == "viscous_coulomb":
-            dg = dg + np.asarray(diss.viscous_variance) * v * v
-            dg = dg + np.asarray(diss.coulomb_variance) * self._coulomb(v) ** 2
+            dg = dg + self._viscous_variance * v * v
+            dg = dg + self._coulomb_variance * self._coulomb(v) ** 2
         K[self._diag_rows, self._diag_rows] += dg
         return K
 
     def _one_torque_variance(self, q, v, a):
         N, n = self._N, self._n
-        Kx = self._torque_blocks(q, v, a, self._Q, self._V, self._A).transpose(1, 0, 2).reshape(N, n * N)
+        Kx = self._torque_blocks(q, v, a).transpose(1, 0, 2).reshape(N, n * N)
         ue = self._wG * (q - self._anchor)
         ke = math.exp(-0.5 * float(ue @ (q - self._anchor)))
         Ka = (-self._varG * ke * ue)[:, None]
