@@ -151,6 +151,9 @@ class CompiledLagrangianGP:
         self._anchor = post.anchor
         self._ae = post.alpha_anchor
         self._eq = post.equilibrium
+        # the anchor's virtual observations in the gravity: -α_e0 and (with the equilibrium) W_G α_e', α_e'
+        self._ae_value, self._ae_grad = -self._ae[0], self._ae[1:]
+        self._wG_ae_grad = self._wG * self._ae_grad
         self._SU = None if hp.elastic is None else np.asarray(hp.elastic.sigma)
         self._wU = None if hp.elastic is None else np.asarray(hp.elastic.weights)
         # the seed's per-entry kernels (own SE per entry of M, S): NumPy means, the JAX covariance
@@ -317,9 +320,9 @@ class CompiledLagrangianGP:
         d = Qs - self._anchor
         ue = d * wG
         ke = np.exp(-0.5 * (ue * d).sum(axis=1))
-        ge = ue * -self._ae[0]
+        ge = ue * self._ae_value
         if self._eq:
-            ge = ge + wG * self._ae[1:] - ue * (ue @ self._ae[1:])[:, None]
+            ge = ge + self._wG_ae_grad - ue * (ue @ self._ae_grad)[:, None]
         g = self._varG * (g + ke[:, None] * ge)
         if self._SU is not None:
             g = g + np.stack([self._elastic(x)[1] for x in Qs])
