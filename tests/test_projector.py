@@ -272,3 +272,10 @@ def test_sample_and_hold_gain_lives_in_the_context(model):
     t1, n1 = _closed_loop(held, x0, 3.0)
     t2, n2 = _closed_loop(cont, x0, 3.0)
     assert abs(np.interp(3.0, t1, n1) - np.interp(3.0, t2, n2)) < 1e-4 * n1[0]
+
+
+def test_projected_compensation_propagates_nan():
+    # the shortcut for x^T f <= 0 (f unchanged) must not turn a NaN error into a finite torque
+    assert np.all(np.isnan(projected_compensation(np.array([np.nan, 0.0]), np.array([1.0, 2.0]))))
+    out = projected_compensation(np.zeros(2), np.array([1, 2]))
+    assert out.dtype == float and np.array_equal(out, [1.0, 2.0])

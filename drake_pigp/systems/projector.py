@@ -84,13 +84,15 @@ def projected_compensation(x, force, epsilon=EPSILON):
     ``H`` is the Heaviside step with ``H(0) = 1/2``. ``x`` (N,) the error (``e`` or ``edot``),
     ``force`` (N,) the model's force along it (gravity or dissipation). Where ``x^T f <= 0`` the
     projected part ``H(x^T f) (x^T f) x / (eps + ||x||^2)`` is zero (at ``x^T f = 0`` because
-    ``x^T f`` is), so ``f`` comes back unchanged (a copy).
+    ``x^T f`` is), so ``f`` comes back unchanged (a float copy); a NaN in ``x^T f`` propagates.
     """
     x, force = np.asarray(x), np.asarray(force)
     s = x @ force
     if s > 0.0:
         return force - (s / (epsilon + x @ x)) * x
-    return force.copy()
+    if s <= 0.0:
+        return np.array(force, dtype=float)
+    return force - (0.5 * s / (epsilon + x @ x)) * x  # s is NaN: propagate it
 
 
 class VarianceAdaptiveGain:
