@@ -151,6 +151,9 @@ class CompiledLagrangianGP:
         self._anchor = post.anchor
         self._ae = post.alpha_anchor
         self._eq = post.equilibrium
+        # the anchor's virtual observations in the gravity: -α_e0 and (with the equilibrium) W_G α_e', α_e'
+        self._ae_value, self._ae_grad = -self._ae[0], self._ae[1:]
+        self._wG_ae_grad = self._wG * self._ae_grad
         self._SU = None if hp.elastic is None else np.asarray(hp.elastic.sigma)
         self._wU = None if hp.elastic is None else np.asarray(hp.elastic.weights)
         # the seed's per-entry kernels (own SE per entry of M, S): NumPy means, the JAX covariance
@@ -168,6 +171,7 @@ class CompiledLagrangianGP:
         # precomputed for squared distances: |q - q_i|²_w = qᵀWq - 2 (Wq)·q_i + q_iᵀWq_i
         self._QW = self._Q * self._wT
         self._QWG = self._Q * self._wG
+        self._diag_wG = np.diag(self._wG)
         self._QwQ_G = np.sum(self._Q * self._Q * self._wG, axis=1)
         self._hQwQ_T = -0.5 * np.sum(self._Q * self._Q * self._wT, axis=1)
         self._hQwQ_G = -0.5 * self._QwQ_G
@@ -193,18 +197,25 @@ class CompiledLagrangianGP:
         # dissipation: the GP's weights (viscous: one coefficient vector) and the prior's term
         d = hp.dissipation
         self._dissipation = d
+        # the torque covariance's training-set factors (NumPy once, not per call)
+        self._hV, self._VwT = -0.5 * self._V, self._V * self._wT
         if self.dissipation_kind == "viscous":
+            self._viscous_variance = np.asarray(d.variance)
             self._viscous = np.asarray(d.variance) * np.sum(self._V * self._Al, axis=0)
         elif self.dissipation_kind == "viscous_coulomb":
             width = d.coulomb_width  # φ: sign, or tanh(q̇/ε) (ViscousCoulombDissipation.coulomb_feature)
             self._coulomb = np.sign if width is None else (lambda v: np.tanh(v / width))
             self._viscous = np.asarray(d.viscous_variance) * np.sum(self._V * self._Al, axis=0)
+            self._viscous_variance = np.asarray(d.viscous_variance)
+            self._coulomb_variance, self._coulomb_V = np.asarray(d.coulomb_variance), self._coulomb(self._V)
             self._coulomb_weights = np.asarray(d.coulomb_variance) * np.sum(self._coulomb(self._V) * self._Al, axis=0)
         elif self.dissipation_kind in ("rayleigh", "black_box"):
             self._dSigma, self._dw = np.asarray(d.sigma), np.asarray(d.weights)
             self._VAl = self._V * self._Al
         self._prior_dissipation = self.prior.dissipation if has_prior_dissipation(self.prior, self.dissipation_kind) \
             else None
+        # a prior that gives the projector law's terms in one call (a compiled MultibodyModel)
+        self._prior_projector_terms = getattr(self.prior, "projector_terms", None)
 
     # --- helpers --------------------------------------------------------------------------------
     def _check(self, name, x):
@@ -215,6 +226,18 @@ class CompiledLagrangianGP:
         if not np.isfinite(x).all():
             raise ValueError(f"{name}: expected finite values, found NaN or inf")
         return x
+
+    def _single_states(self, names, args):
+        """``args`` stacked as a (len(args), N) float array when each is a finite single state (N,),
+        else None (then :meth:`_check` names the culprit): one check instead of one per argument
+        on the hot path of a Drake callback."""
+        try:
+            X = np.array(args, dtype=float)
+        except (TypeError, ValueError):
+            return None
+        if X.shape != (len(args), self.num_dof) or not np.isfinite(X).all():
+            return None
+        return X
 
     def _batch(self, fn, names, *args):
         args = [self._check(n, a) for n, a in zip(names, args)]
@@ -236,7 +259,7 @@ class CompiledLagrangianGP:
         return self._jax_model
 
     # --- GP parts at one state (the one NumPy path of each quantity) ------------------------------
-    def _kinetic(self, q, v=None, w=None):
+    def _kinetic(self, q, v=None, w=None, X=None):
         """``M̃(q)``, and with ``v`` also ``C̃(q, q̇) w`` (``w = q̇`` when None), in a few BLAS calls.
 
         One ``X Pᵀ`` product with ``X = [q; q̇; w]`` gives ``k_i`` and ``s_i, t_i`` with their
@@ -247,11 +270,13 @@ class CompiledLagrangianGP:
             C̃(q, q̇) w = 1/2 [(∂_q̇ M̃) w + (∂_w M̃) q̇ - ∇_q (q̇ᵀ M̃ w)],
 
         whose last term is ``∇_q Σ_i k_i (e1 + s e2 - 1/2 t e3)`` with ``e = T vec(Σ ∘ sym(q̇ wᵀ))``.
+        ``X``: ``[q; q̇; w]`` already stacked (r + 1, N), when the caller has it.
         """
         if self._per_entry:
             return self._entry_T.mass_and_christoffel(q, v, w)
         n = self._n
-        X = np.array((q,) if v is None else (q, v) if w is None else (q, v, w))  # (r + 1, N)
+        if X is None:
+            X = np.array((q,) if v is None else (q, v) if w is None else (q, v, w))  # (r + 1, N)
         r1 = X.shape[0]
         wq = self._wT * q
         Y = (X @ self._PT).reshape(r1, 3, n)  # x·(W q_i), x·(W q̇_i), x·(W α_i)
@@ -269,7 +294,7 @@ class CompiledLagrangianGP:
         if v is None:
             return S[0]
         ww = v if w is None else w
-        o = np.outer(v, ww)
+        o = v[:, None] * ww  # vwᵀ
         y = ((o + o.T) * self._halfSigma_packed).take(self._iu_flat)  # Σ ∘ sym(v wᵀ), packed
         ke = (self._T @ y).reshape(3, n) * k  # k ∘ [e1; e2; -e3/2]
         ke[0] += st[0] * ke[1] + st[1] * ke[2]  # c = k (e1 + s e2 - t e3 / 2)
@@ -288,16 +313,16 @@ class CompiledLagrangianGP:
         wGq = Qs * wG
         a = Qs @ self._PGT  # (r, 2n)
         z = np.empty_like(a)
-        kG = np.exp(a[:, :n] + (self._hQwQ_G - 0.5 * np.sum(Qs * wGq, axis=1)[:, None]))
+        kG = np.exp(a[:, :n] + (self._hQwQ_G - 0.5 * (Qs * wGq).sum(axis=1)[:, None]))
         z[:, :n] = kG * (a[:, n:] - self._ctG)
         z[:, n:] = kG
         g = z @ self._PGT.T - wGq * z[:, :n].sum(axis=1)[:, None]
         d = Qs - self._anchor
         ue = d * wG
-        ke = np.exp(-0.5 * np.sum(ue * d, axis=1))
-        ge = ue * -self._ae[0]
+        ke = np.exp(-0.5 * (ue * d).sum(axis=1))
+        ge = ue * self._ae_value
         if self._eq:
-            ge = ge + wG * self._ae[1:] - ue * (ue @ self._ae[1:])[:, None]
+            ge = ge + self._wG_ae_grad - ue * (ue @ self._ae_grad)[:, None]
         g = self._varG * (g + ke[:, None] * ge)
         if self._SU is not None:
             g = g + np.stack([self._elastic(x)[1] for x in Qs])
@@ -419,13 +444,22 @@ class CompiledLagrangianGP:
         One kinetic-kernel evaluation (as :meth:`control_terms`) and one gravity-kernel pass over
         the two configurations ``[q; e]`` (:meth:`_gravity_gp_rows`), instead of separate calls.
         """
-        q, v, w, e, edot = (self._check(name, x) for name, x in
-                            (("q", q), ("v", v), ("w", w), ("e", e), ("edot", edot)))
-        if q.ndim != 1 or v.ndim != 1 or w.ndim != 1 or e.ndim != 1 or edot.ndim != 1:
+        names = ("q", "v", "w", "e", "edot")
+        X = self._single_states(names, (q, v, w, e, edot))
+        if X is None:
+            for name, x in zip(names, (q, v, w, e, edot)):
+                self._check(name, x)
             raise ValueError("q, v, w, e, edot: expected single states (N,) for projector_terms")
-        M, Cw = self._kinetic(q, v, w)
-        g = self._gravity_gp_rows(np.array((q, e)))
+        q, v, w, e, edot = X
+        M, Cw = self._kinetic(q, v, w, X=X[:3])
+        g = self._gravity_gp_rows(X[[0, 3]])  # [q; e]
         g_q, g_e = g[0], g[1]
+        if self._prior_projector_terms is not None:  # the prior's six terms in one call
+            M0, C0w, g0, g0_e, d0, d0_e = self._prior_projector_terms(q, v, w, e, edot)
+            d, d_e = self._dissipation_gp(q, v), self._dissipation_gp(q, edot)
+            if self._prior_dissipation is not None:
+                d, d_e = d + d0, d_e + d0_e
+            return M + M0, Cw + C0w, g_q + g0, g_e + g0_e, d, d_e
         if self.prior is None:
             M = M + self._m0I
         else:
@@ -468,19 +502,21 @@ class CompiledLagrangianGP:
             return M @ a + Cv + g + self._one_dissipation(q, v)
         return self._batch(one, ("q", "v", "vdot"), q, v, vdot)
 
-    def _torque_blocks(self, q, v, a, Q2, V2, A2):
-        """``Cov(τ(q, v, a), τ(x2_j))`` as (n2, N, N) ``[j, a, b]``: NumPy port, for one query state,
-        of :func:`.lgp_kernels.torque_gram` (kinetic + potential + viscous/Coulomb parts; the
-        variable names follow ``kinetic_torque_gram``). The four ``Σ(x∘y)`` products are one
-        ``(4 n2, N) @ (N, N)`` matmul, and the Σ-weighted and the five rank-one terms of every block
-        two batched ``(N, r) @ (r, N)`` matmuls."""
+    def _torque_blocks(self, q, v, a):
+        """``Cov(τ(q, v, a), τ(x_j))`` against the training states ``x_j = (Q2, V2, A2)`` as (n2, N, N)
+        ``[j, a, b]``: NumPy port, for one query state, of :func:`.lgp_kernels.torque_gram` (kinetic +
+        potential + viscous/Coulomb parts; the variable names follow ``kinetic_torque_gram``). The four
+        ``Σ(x∘y)`` products are one ``(4 n2, N) @ (N, N)`` matmul, and the Σ-weighted and the five
+        rank-one terms of every block two batched ``(N, r) @ (r, N)`` matmuls; the factors of the
+        training set alone are precomputed."""
         S, w, N = self._Sigma, self._wT, self._N
+        Q2, V2, A2 = self._Q, self._V, self._A
         n2 = Q2.shape[0]
         d = q - Q2
         u = d * w
-        k = np.exp(-0.5 * np.einsum("jk,jk->j", d, u))
+        k = np.exp(-0.5 * (d * u).sum(axis=1))
         s1 = u @ v
-        s2 = np.einsum("jk,jk->j", V2, u)
+        s2 = (V2 * u).sum(axis=1)
         e5 = V2 @ (v * w) - s1 * s2
         XY = np.empty((4, n2, N))
         np.multiply(A2, a, out=XY[0])
@@ -488,20 +524,20 @@ class CompiledLagrangianGP:
         np.multiply(A2, v, out=XY[2])
         np.multiply(V2, v, out=XY[3])
         Saa, Sav, Sva, Svv = (XY.reshape(4 * n2, N) @ S).reshape(4, n2, N)
-        c9 = np.einsum("jk,jk->j", XY[3], Svv)
+        c9 = (XY[3] * Svv).sum(axis=1)
         s1c, s2c = s1[:, None], s2[:, None]
         diag = 0.5 * (Saa + Sav * s2c - Sva * s1c + Svv * e5[:, None]) + 0.25 * c9[:, None] * w
         Y = np.empty((n2, N, 2))  # Σ ∘ (y_a aᵀ + y_v vᵀ)
         Y[:, :, 0] = 0.5 * (A2 + V2 * s2c)
         Y[:, :, 1] = 0.5 * (V2 * e5[:, None] - A2 * s1c)
         K = S * (Y @ np.array((a, v)))
-        hA = -0.5 * V2 * Svv
+        hA = self._hV * Svv
         Ls = np.empty((n2, N, 5))
         Rs = np.empty((n2, 5, N))
-        Ls[:, :, 0] = -0.5 * V2 * Sav - s1c * hA
+        Ls[:, :, 0] = self._hV * Sav - s1c * hA
         Ls[:, :, 1] = hA
         Ls[:, :, 2] = u
-        Ls[:, :, 3] = V2 * w - u * s2c
+        Ls[:, :, 3] = self._VwT - u * s2c
         Ls[:, :, 4] = -0.25 * c9[:, None] * u
         Rs[:, 0] = u
         Rs[:, 1] = v * w
@@ -513,16 +549,15 @@ class CompiledLagrangianGP:
         K *= k[:, None, None]
         # potential: σ_G² (W_G - u uᵀ) k_G
         uG = d * self._wG
-        kG = self._varG * np.exp(-0.5 * np.einsum("jk,jk->j", d, uG))
+        kG = self._varG * np.exp(-0.5 * (d * uG).sum(axis=1))
         K -= (kG[:, None] * uG)[:, :, None] * uG[:, None, :]
         dg = kG[:, None] * self._wG
         kind = self.dissipation_kind
-        diss = self._dissipation
         if kind == "viscous":
-            dg = dg + np.asarray(diss.variance) * v * V2
+            dg = dg + self._viscous_variance * v * V2
         elif kind == "viscous_coulomb":
-            dg = dg + np.asarray(diss.viscous_variance) * v * V2
-            dg = dg + np.asarray(diss.coulomb_variance) * self._coulomb(v) * self._coulomb(V2)
+            dg = dg + self._viscous_variance * v * V2
+            dg = dg + self._coulomb_variance * self._coulomb(v) * self._coulomb_V
         K[:, self._diag_rows, self._diag_rows] += dg
         return K
 
@@ -538,26 +573,25 @@ class CompiledLagrangianGP:
         Svv = (v * v) @ S
         c9 = float((v * v) @ Svv)
         hA = -0.5 * v * Svv
-        K = S * (0.5 * np.outer(a, a) + (0.5 * e5) * np.outer(v, v)) + np.outer(hA, vw) + np.outer(vw, hA)
+        K = S * (0.5 * (a[:, None] * a) + (0.5 * e5) * (v[:, None] * v)) + hA[:, None] * vw + vw[:, None] * hA
         dg = 0.5 * (Saa + Svv * e5) + 0.25 * c9 * w + self._varG * self._wG
         kind = self.dissipation_kind
-        diss = self._dissipation
         if kind == "viscous":
-            dg = dg + np.asarray(diss.variance) * v * v
+            dg = dg + self._viscous_variance * v * v
         elif kind == "viscous_coulomb":
-            dg = dg + np.asarray(diss.viscous_variance) * v * v
-            dg = dg + np.asarray(diss.coulomb_variance) * self._coulomb(v) ** 2
+            dg = dg + self._viscous_variance * v * v
+            dg = dg + self._coulomb_variance * self._coulomb(v) ** 2
         K[self._diag_rows, self._diag_rows] += dg
         return K
 
     def _one_torque_variance(self, q, v, a):
         N, n = self._N, self._n
-        Kx = self._torque_blocks(q, v, a, self._Q, self._V, self._A).transpose(1, 0, 2).reshape(N, n * N)
+        Kx = self._torque_blocks(q, v, a).transpose(1, 0, 2).reshape(N, n * N)
         ue = self._wG * (q - self._anchor)
         ke = math.exp(-0.5 * float(ue @ (q - self._anchor)))
         Ka = (-self._varG * ke * ue)[:, None]
         if self._eq:
-            Ka = np.concatenate([Ka, self._varG * ke * (np.diag(self._wG) - np.outer(ue, ue))], axis=1)
+            Ka = np.concatenate([Ka, self._varG * ke * (self._diag_wG - ue[:, None] * ue)], axis=1)
         Kss = self._torque_prior_block(q, v, a)
         Z = self._solve_L(np.concatenate([Kx, Ka], axis=1).T)  # the transpose of a C array is Fortran-ordered
         cov = posterior_covariance(Kss, Z) + self._discrepancy
@@ -591,6 +625,9 @@ class CompiledLagrangianGP:
         """
         if self._jax_covariance():
             return self._model().torque_variance(q, v, vdot)
+        X = self._single_states(("q", "v", "vdot"), (q, v, vdot)) if self._solve_L is not None else None
+        if X is not None:  # the Drake hot path: one finite single state
+            return self._one_torque_variance(*X)
         if self._solve_L is None:
             from scipy.linalg.blas import dtrsm
 
