@@ -300,6 +300,33 @@ def test_black_box_gp_interpolates_and_is_uncertain_away_from_data():
     assert gp.info["num_fit_samples"] == 60
 
 
+def test_compiled_black_box_gp_mean_equals_the_posterior_mean():
+    """The mean-only NumPy deploy path (α = K⁻¹y, one kernel row per joint and query) against the JAX
+    posterior mean of :meth:`BlackBoxGP.inverse_dynamics`, at one state and a batch, for a zero and a
+    constant mean."""
+    from drake_pigp.gp import GaussianProcess, SquaredExponential
+    from drake_pigp.models.baselines import CompiledBlackBoxGP
+
+    q, v, a, tau = _pendulums(40)
+    X = np.hstack([q, v, a])
+    posteriors = [GaussianProcess(SquaredExponential(lengthscale=np.linspace(0.5, 2.0, 6) * (1 + j), variance=2.0 + j),
+                                  mean=mean, noise=1e-3).condition(X, tau[:, j]) for j, mean in enumerate([None, 0.7])]
+    gp = BlackBoxGP(posteriors)
+    compiled = gp.compile()
+    assert isinstance(compiled, CompiledBlackBoxGP) and compiled.num_samples == 40
+    qs, vs, as_ = _states(np.random.default_rng(1), 25, box=1.2)
+    expected = gp.inverse_dynamics(qs, vs, as_)[0]
+    # k α sums n terms of size up to σ² |α_i|: the two paths' kernel rows differ by rounding, so they
+    # agree to a few ulps of σ² Σ|α| (large: the small noise makes K ill-conditioned).
+    scale = np.array([float(p.kernel.variance) * np.abs(np.asarray(p.alpha)).sum() for p in posteriors])
+    tol = 16 * np.finfo(float).eps * scale
+    assert np.all(np.abs(compiled.torque_mean(qs, vs, as_) - expected) <= tol)
+    assert np.all(np.abs(compiled.torque_mean(qs[3], vs[3], as_[3]) - expected[3]) <= tol)
+    assert np.max(np.abs(expected[:, 1] - 0.7)) > 0.1  # the data, not only the constant mean, are in it
+    with pytest.raises(ValueError, match="posteriors"):
+        CompiledBlackBoxGP(posteriors[:1])  # one joint's GP on the inputs [q, v, vdot] of two joints
+
+
 # --- the benchmark ---------------------------------------------------------------------------------
 @pytest.mark.skipif(not DELAN_PATH.exists(), reason="needs ../shared/data/delan_character.npz")
 def test_delan_compare_quick(tmp_path):

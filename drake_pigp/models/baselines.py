@@ -8,7 +8,10 @@
   ``x = [q, q̇, q̈] ∈ R^{3N}`` (the project's :class:`~drake_pigp.gp.GaussianProcess`), hyperparameters
   by the log marginal likelihood on a seeded subsample, conditioned on all samples; ``cov`` is the
   diagonal of the independent outputs' latent posterior variances (no observation noise, like
-  :meth:`~drake_pigp.models.LagrangianGP.torque_variance`).
+  :meth:`~drake_pigp.models.LagrangianGP.torque_variance`). :meth:`BlackBoxGP.compile` gives its
+  mean-only deploy path, :class:`CompiledBlackBoxGP` (NumPy, ``alpha = K⁻¹ y`` precomputed, one
+  kernel row per joint and query): what :class:`~drake_pigp.models.lgp_compiled.CompiledLagrangianGP`
+  is for the L-GP.
 
 Never imports pydrake.
 """
@@ -27,7 +30,7 @@ from drake_pigp.models.nn_training import train_adam
 
 jax.config.update("jax_enable_x64", True)
 
-__all__ = ["MLPInverseDynamics", "BlackBoxGP"]
+__all__ = ["MLPInverseDynamics", "BlackBoxGP", "CompiledBlackBoxGP"]
 
 
 class MLPInverseDynamics:
@@ -184,5 +187,73 @@ class BlackBoxGP:
     def torque_variance(self, q, v, vdot):
         return self.inverse_dynamics(q, v, vdot)[1]
 
+    def compile(self):
+        """The mean-only NumPy evaluator :class:`CompiledBlackBoxGP` (no JAX, no variances)."""
+        return CompiledBlackBoxGP(self._posteriors)
+
     def __repr__(self):
         return f"BlackBoxGP(num_dof={self.num_dof}, num_samples={self._info.get('num_samples')})"
+
+
+class CompiledBlackBoxGP:
+    """The black-box GP's posterior-mean torque in NumPy: its deploy path, mean only.
+
+    Joint ``j``'s mean at ``x = [q, q̇, q̈]`` is ``τ̂_j(x) = m_j + k_j(x, X) α_j`` with ``α_j = K_j⁻¹ (y_j − m_j)``
+    precomputed at conditioning (Rasmussen & Williams 2006, eq. 2.25) and the SE-ARD kernel row
+    ``k_j(x, X_i) = σ_j² exp(−½ Σ_k w_jk (x_k − X_ik)²)``, ``w_j = 1/ℓ_j²``: the squared distances of
+    every joint are one ``(n, 3N) @ (3N, N)`` product ``(x − X)² W`` (from differences, like
+    :class:`~drake_pigp.gp.SquaredExponential`'s Gram: no cancellation), so a query costs ``O(n N²)``
+    (one kernel row per joint), with no ``n × n`` work and no variance.
+
+    Args:
+      posteriors: one :class:`drake_pigp.gp.regression.Posterior` per joint on the same inputs
+        ``X`` (n, 3N), each of a :class:`~drake_pigp.gp.SquaredExponential` kernel with a zero or
+        constant mean (what :meth:`BlackBoxGP.fit` builds); others are refused with a ``ValueError``.
+    """
+
+    def __init__(self, posteriors):
+        from drake_pigp.gp import SquaredExponential
+        from drake_pigp.gp.means import ConstantMean, ZeroMean
+
+        posteriors = tuple(posteriors)
+        if not posteriors:
+            raise ValueError("posteriors: expected one posterior per joint, found none")
+        N = len(posteriors)
+        X = np.asarray(posteriors[0].X, dtype=float)
+        if X.ndim != 2 or X.shape[1] != 3 * N:
+            raise ValueError(f"posteriors: expected inputs [q, v, vdot] of shape (n, {3 * N}), found {X.shape}")
+        weights, variances, alphas, means = [], [], [], []
+        for j, post in enumerate(posteriors):
+            kernel, mean = post.kernel, post.gp.mean
+            if not isinstance(kernel, SquaredExponential):
+                raise ValueError(f"posteriors[{j}]: expected a SquaredExponential kernel, found {type(kernel).__name__}")
+            if not isinstance(mean, (ZeroMean, ConstantMean)):
+                raise ValueError(f"posteriors[{j}]: expected a zero or constant mean, found {type(mean).__name__}")
+            if not np.array_equal(np.asarray(post.X, dtype=float), X):
+                raise ValueError(f"posteriors[{j}]: expected the inputs X of posteriors[0], found other inputs")
+            ell = np.broadcast_to(np.asarray(kernel.lengthscale, dtype=float), (3 * N,))
+            weights.append(1.0 / ell**2)
+            variances.append(float(kernel.variance))
+            alphas.append(np.asarray(post.alpha, dtype=float))
+            means.append(0.0 if isinstance(mean, ZeroMean) else float(mean.constant))
+        self.num_dof, self.num_samples = N, X.shape[0]
+        self._X = X  # (n, 3N)
+        self._weights = np.stack(weights, axis=1)  # (3N, N): column j is w_j
+        self._variance = np.asarray(variances)  # (N,)
+        self._alpha = np.stack(alphas, axis=1)  # (n, N)
+        self._mean = np.asarray(means)  # (N,)
+
+    def _one(self, x):
+        """``τ̂`` (N,) at one input ``x = [q, q̇, q̈]`` (3N,)."""
+        d = x - self._X  # (n, 3N)
+        k = self._variance * np.exp(-0.5 * ((d * d) @ self._weights))  # (n, N): k_j(x, X_i)
+        return self._mean + np.einsum("ij,ij->j", k, self._alpha)
+
+    def torque_mean(self, q, v, vdot):
+        """``τ̂`` at one state (N,) each, or at a batch (b, N) each, one kernel row per joint and state."""
+        (q, v, vdot), single = check_states(self.num_dof, q=q, v=v, vdot=vdot)
+        X = np.hstack([q, v, vdot])
+        return _unbatch(np.stack([self._one(x) for x in X]), single)
+
+    def __repr__(self):
+        return f"CompiledBlackBoxGP(num_dof={self.num_dof}, num_samples={self.num_samples})"
