@@ -11,13 +11,21 @@ Every entry is trained on exactly the samples it is given and returns a :class:`
   ``torque_variance``.
 * ``gp``: :class:`drake_pigp.models.BlackBoxGP`, the black-box GP ``(q, v, vdot) → τ_j``, one
   independent squared-exponential ARD GP per joint, hyperparameters (lengthscales, variance,
-  noise) by the log marginal likelihood. Its covariance is diagonal (independent outputs).
+  noise) by the log marginal likelihood. Its covariance is diagonal (independent outputs). Mean
+  torque of fewer than ``LGP_BATCHED_FROM`` states (a controller's query) by its mean-only NumPy
+  evaluator (:meth:`~drake_pigp.models.BlackBoxGP.compile`, like the L-GP's), of larger batches
+  by the JAX posterior means.
 * ``delan``, ``ensemble``, ``mlp``: :class:`drake_pigp.models.DeepLagrangianNetwork` (structured
   DeLaN), :class:`~drake_pigp.models.DelanEnsemble` (5 members) and
   :class:`~drake_pigp.models.MLPInverseDynamics` (protocol: ``Model.fit(q, v, vdot, tau, seed=,
   **options)`` → ``trained.inverse_dynamics(q, v, vdot) → (τ (b, N), cov (b, N, N))``, cov zeros
   for DeLaN and the MLP). Imported when first used; :class:`ModelUnavailable` when equinox or
   optax is missing.
+* ``sparse`` (in :data:`SCALE_MODELS`, not in :data:`MODELS`: only the efficiency study runs it):
+  :class:`drake_pigp.models.SparseLagrangianGP` with the ``lgp`` entry's structure (no prior, no
+  dissipation) and :data:`SPARSE_OPTIONS` (``benchmarks.lgp_scale``'s ``M = 256`` inducing states,
+  at most ``n``), the same mean and covariance paths as ``lgp`` (it is a ``LagrangianGP`` whose
+  posterior lives on the inducing states).
 
 No setting here is tuned on a test grid: the GP hyperparameters come from the training data's
 marginal likelihood, the optimiser budgets below are fixed for every data set.
@@ -31,13 +39,16 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["BatchedLagrangianGPMean", "MODELS", "ModelUnavailable", "Predictor", "available", "fit_model"]
+__all__ = ["BatchedLagrangianGPMean", "MODELS", "ModelUnavailable", "Predictor", "SCALE_MODELS", "available",
+           "fit_model"]
 
 #: Fixed optimiser budgets (the same for every data set and data size). The L-GP's likelihood is
 #: multimodal on the seed's q̇ = q̈ = 1 data; on the tuning data set (seed 100, never reported),
 #: 8 restarts reached a better optimum than 2 or 4 at D = 200 (judged by the likelihood only).
 LGP_OPTIONS = {"restarts": 8, "maxiter": 500, "max_fit_samples": 300}
 GP_OPTIONS = {"restarts": 4, "maxiter": 500}
+#: ``benchmarks.lgp_scale.SPARSE_OPTIONS`` without its friction (``num_inducing`` is capped at ``n``).
+SPARSE_OPTIONS = {"restarts": 1, "num_inducing": 256, "equilibrium": True}
 
 
 class ModelUnavailable(RuntimeError):
@@ -190,25 +201,47 @@ class BatchedLagrangianGPMean:
 LGP_BATCHED_FROM = 32
 
 
+def _is_small(q):
+    """A controller's query: one state or fewer than ``LGP_BATCHED_FROM``."""
+    return np.ndim(q) == 1 or np.shape(q)[0] < LGP_BATCHED_FROM
+
+
+def _lgp_predictor(name, model):
+    """A trained (exact or sparse) L-GP: its compiled evaluator for small queries, batched means otherwise."""
+    compiled, batched = model.compile(), BatchedLagrangianGPMean(model)
+
+    def torque(q, v, vdot):
+        return compiled.torque_mean(q, v, vdot) if _is_small(q) else batched.torque(q, v, vdot)
+
+    return Predictor(name, model, model.num_dof, torque, batched.torque_and_cov, has_covariance=True)
+
+
 def _fit_lgp(q, v, vdot, tau, seed, **options):
     from drake_pigp.models import LagrangianGP
 
     model = LagrangianGP.fit(q, v, vdot, tau, prior=None, dissipation=None, seed=seed, **{**LGP_OPTIONS, **options})
-    compiled, batched = model.compile(), BatchedLagrangianGPMean(model)
+    return _lgp_predictor("lgp", model)
 
-    def torque(q, v, vdot):
-        small = np.ndim(q) == 1 or np.shape(q)[0] < LGP_BATCHED_FROM
-        return compiled.torque_mean(q, v, vdot) if small else batched.torque(q, v, vdot)
 
-    return Predictor("lgp", model, q.shape[1], torque, batched.torque_and_cov, has_covariance=True)
+def _fit_sparse(q, v, vdot, tau, seed, **options):
+    from drake_pigp.models import SparseLagrangianGP
+
+    options = {**SPARSE_OPTIONS, **options}
+    options["num_inducing"] = min(int(options["num_inducing"]), q.shape[0])
+    model = SparseLagrangianGP.fit(q, v, vdot, tau, prior=None, dissipation=None, seed=seed, **options)
+    return _lgp_predictor("sparse", model)
 
 
 def _fit_gp(q, v, vdot, tau, seed, **options):
     from drake_pigp.models import BlackBoxGP
 
     model = BlackBoxGP.fit(q, v, vdot, tau, seed=seed, **{**GP_OPTIONS, **options})
-    return Predictor("gp", model, q.shape[1], lambda *x: model.inverse_dynamics(*x)[0], model.inverse_dynamics,
-                     has_covariance=True)
+    compiled = model.compile()
+
+    def torque(q, v, vdot):
+        return compiled.torque_mean(q, v, vdot) if _is_small(q) else model.inverse_dynamics(q, v, vdot)[0]
+
+    return Predictor("gp", model, q.shape[1], torque, model.inverse_dynamics, has_covariance=True)
 
 
 def _model_class(name):
@@ -240,31 +273,38 @@ MODELS = {
     "mlp": _protocol_fit("mlp", "MLPInverseDynamics", has_covariance=False),
     "gp": _fit_gp,
 }
+#: name → fit function of the models that scale to large ``n``, run by the efficiency study only
+#: (kept out of :data:`MODELS`, the generalisation study's default list).
+SCALE_MODELS = {"sparse": _fit_sparse}
+_REGISTRY = {**MODELS, **SCALE_MODELS}
 #: display names for tables and plots.
-LABELS = {"lgp": "L-GP", "delan": "DeLaN", "ensemble": "DeLaN ensemble", "mlp": "MLP", "gp": "black-box GP"}
+LABELS = {"lgp": "L-GP", "sparse": "sparse L-GP", "delan": "DeLaN", "ensemble": "DeLaN ensemble", "mlp": "MLP",
+          "gp": "black-box GP"}
+_CLASSES = {"delan": "DeepLagrangianNetwork", "ensemble": "DelanEnsemble", "mlp": "MLPInverseDynamics",
+            "sparse": "SparseLagrangianGP"}
 
 
 def available(name) -> bool:
     """Whether ``name``'s implementation imports here (``lgp`` and ``gp`` always do)."""
-    if name not in MODELS:
-        raise ValueError(f"name: expected one of {list(MODELS)}, found {name!r}")
+    if name not in _REGISTRY:
+        raise ValueError(f"name: expected one of {list(_REGISTRY)}, found {name!r}")
     if name in ("lgp", "gp"):
         return True
     try:
-        _model_class({"delan": "DeepLagrangianNetwork", "ensemble": "DelanEnsemble",
-                      "mlp": "MLPInverseDynamics"}[name])
-    except ModelUnavailable:
+        _model_class(_CLASSES[name])
+    except (ModelUnavailable, AttributeError):
         return False
     return True
 
 
 def fit_model(name, q, v, vdot, tau, seed, **options) -> Predictor:
-    """Train registry model ``name`` on ``(q, v, vdot, tau)`` (n, N) each; ``ModelUnavailable`` if absent."""
-    if name not in MODELS:
-        raise ValueError(f"name: expected one of {list(MODELS)}, found {name!r}")
+    """Train registry model ``name`` (of :data:`MODELS` or :data:`SCALE_MODELS`) on ``(q, v, vdot, tau)``
+    (n, N) each; ``ModelUnavailable`` if absent."""
+    if name not in _REGISTRY:
+        raise ValueError(f"name: expected one of {list(_REGISTRY)}, found {name!r}")
     arrays = [np.asarray(x, dtype=float) for x in (q, v, vdot, tau)]
     shape = arrays[0].shape
     for label, x in zip(("q", "v", "vdot", "tau"), arrays):
         if x.ndim != 2 or x.shape != shape:
             raise ValueError(f"{label}: expected an (n, N) array of the shape of q {shape}, found {x.shape}")
-    return MODELS[name](*arrays, seed=seed, **options)
+    return _REGISTRY[name](*arrays, seed=seed, **options)

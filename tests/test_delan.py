@@ -227,6 +227,20 @@ def test_small_fit_reduces_loss_and_recovers_the_pendulums(tiny_model):
     assert rel < 0.1  # held-out torques of the same box within 10 % of their spread
 
 
+def test_torque_scale_weights_the_loss_per_joint_or_pooled():
+    """``1/s_j`` of the loss: ``s_j = var(τ_j)`` (DeLaN's) or ``mean_j var(τ_j)`` (pooled), and the fit records it."""
+    from drake_pigp.models.delan import torque_loss_weights
+
+    tau = np.array([[1.0, 10.0], [3.0, 10.0], [5.0, 40.0]])  # variances 8/3 and 200
+    np.testing.assert_allclose(torque_loss_weights(tau), [3 / 8, 1 / 200], rtol=1e-15)
+    np.testing.assert_allclose(torque_loss_weights(tau, "pooled"), [1 / (4 / 3 + 100)] * 2, rtol=1e-15)
+    np.testing.assert_array_equal(torque_loss_weights(np.ones((4, 2))), [1.0, 1.0])  # zero variance counts as 1
+    m = DeepLagrangianNetwork.fit(*_pendulums(), seed=7, epochs=5, torque_scale="pooled", **TINY)  # the shapes of
+    assert m.info["torque_scale"] == "pooled"                                     # test_same_seed_same_model's fit
+    with pytest.raises(ValueError, match="torque_scale"):
+        DeepLagrangianNetwork.fit(*_pendulums(), epochs=1, progress=False, torque_scale="max")
+
+
 def test_validation_keeps_the_best_epoch_and_stops_early():
     data = _pendulums(64)
     val = _pendulums(32, seed=5)

@@ -159,6 +159,17 @@ def _batched(net, method, *args):
     return jax.vmap(getattr(net, method))(*args)
 
 
+def torque_loss_weights(tau, torque_scale="per_joint"):
+    """``1 / s_j`` of :func:`torque_loss` for training torques ``tau`` (n, N): ``s_j = var(τ_j)``
+    (``"per_joint"``, DeLaN's) or ``s_j = mean_k var(τ_k)`` (``"pooled"``); a zero variance counts as 1."""
+    if torque_scale not in ("per_joint", "pooled"):
+        raise ValueError(f"torque_scale: expected 'per_joint' or 'pooled', found {torque_scale!r}")
+    var = np.var(np.asarray(tau, dtype=float), axis=0)
+    if torque_scale == "pooled":
+        var = np.full_like(var, np.mean(var))
+    return 1.0 / np.where(var > 0, var, 1.0)
+
+
 def torque_loss(net, batch, aux):
     """DeLaN's inverse-model loss ``mean_b Σ_j (τ_j − τ̂_j)² / var(τ_j)``; ``aux = (1 / var(τ),)``."""
     q, v, vdot, tau = batch
@@ -231,7 +242,7 @@ class DeepLagrangianNetwork:
     @classmethod
     def fit(cls, q, v=None, vdot=None, tau=None, seed=0, *, width=64, depth=2, activation="tanh",
             diagonal_epsilon=0.1, diagonal_shift=2.0, learning_rate=1e-4, weight_decay=1e-5, minibatch=512,
-            epochs=5000, validation=None, patience=None, chunk=25, progress=True):
+            epochs=5000, validation=None, patience=None, chunk=25, progress=True, torque_scale="per_joint"):
         """Train a DeLaN on ``τ = M q̈ + C q̇ + g`` samples (defaults: DeLaN's JAX example, see the module).
 
         Args:
@@ -243,8 +254,13 @@ class DeepLagrangianNetwork:
           validation: optional ``(q, v, vdot, tau)``: return the weights of the lowest validation loss
             (checked every ``chunk`` epochs); with ``patience``, stop early.
           progress: tqdm progress bar.
+          torque_scale: the loss's ``var(τ_j)``: ``"per_joint"`` (DeLaN's, each joint's own training
+            variance) or ``"pooled"`` (their mean for every joint: the plain torque MSE over a
+            constant; for arms whose joints' torques differ by orders of magnitude, where the
+            per-joint weights let the smallest joint's error dominate the loss).
         """
         q, v, vdot, tau = check_training_data(q, v, vdot, tau)
+        inv_var = jnp.asarray(torque_loss_weights(tau, torque_scale))
         if activation not in ACTIVATIONS:
             raise ValueError(f"activation: expected one of {sorted(ACTIVATIONS)}, found {activation!r}")
         for name, val in (("width", width), ("depth", depth), ("minibatch", minibatch)):
@@ -257,7 +273,6 @@ class DeepLagrangianNetwork:
                  "diagonal_epsilon": float(diagonal_epsilon), "diagonal_shift": float(diagonal_shift)}
         net = LagrangianNetworks.create(N, jax.random.PRNGKey(int(seed)), **{k: hyper[k] for k in hyper if k != "num_dof"})
         tau_var = np.var(tau, axis=0)
-        inv_var = jnp.asarray(1.0 / np.where(tau_var > 0, tau_var, 1.0))
         if validation is not None:
             validation = tuple(check_training_data(*validation))
         t0 = time.perf_counter()
@@ -267,7 +282,8 @@ class DeepLagrangianNetwork:
                                progress=progress, desc=f"DeLaN seed {seed}")
         info.update(fit_s=time.perf_counter() - t0, seed=int(seed), num_samples=int(q.shape[0]),
                     learning_rate=float(learning_rate), weight_decay=float(weight_decay),
-                    minibatch=int(minibatch), max_epochs=int(epochs), torque_variance=tau_var.tolist())
+                    minibatch=int(minibatch), max_epochs=int(epochs), torque_variance=tau_var.tolist(),
+                    torque_scale=torque_scale)
         return cls(net, hyper, info)
 
     # --- read-only attributes -------------------------------------------------------------------
