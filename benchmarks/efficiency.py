@@ -31,9 +31,10 @@ L-GP (an ``nN × nN`` torque Gram, cubic in ``n``) and the black-box GP stop at
   per-joint weights make the wrist's error the whole loss and no other joint is learned (with the
   published loss the validation RMS stayed within 1 % of the torque std in every setting tried:
   up to 20 000 steps, learning rates 1e-4 and 1e-3, ``diagonal_epsilon`` 0.1 and 0.01, shift 2 and −4).
-* ``gp``: :class:`drake_pigp.models.BlackBoxGP`; hyperparameters on a seeded subsample of at
-  most 500 samples (its ``max_fit_samples``), conditioned on all ``n``: at ``n = 1000`` it is fitted
-  on the same number of samples as at ``n = 500`` (its error still falls, less than from 200 to 500).
+* ``gp``: :class:`drake_pigp.models.BlackBoxGP`, hyperparameters on all ``n`` samples
+  (``max_fit_samples = EXACT_MAX_N``; the class's default subsample of 500 left the n = 1000 fit with
+  the hyperparameters of 500 samples and three times the error of a fit on all 1000, 0.55 against
+  0.18 N·m), conditioned on all ``n``.
 
 One job of :mod:`drake_pigp.studies` = one (model, n), each in a *fresh* spawned process
 (``max_tasks_per_child=1``), run one at a time (``--workers 1`` by default, so that jobs do not
@@ -95,7 +96,8 @@ LGP_FIT_SAMPLES = 100
 #: :func:`delan_epochs`): see the module docstring for how it was chosen.
 DELAN_STEPS = 10_000
 FIT_OPTIONS = {"lgp": {"restarts": 1, "maxiter": 60, "max_fit_samples": LGP_FIT_SAMPLES},
-               "gp": {"restarts": 1, "maxiter": 200}, "sparse": {}, "delan": {"torque_scale": "pooled"}}
+               "gp": {"restarts": 1, "maxiter": 200, "max_fit_samples": EXACT_MAX_N}, "sparse": {},
+               "delan": {"torque_scale": "pooled"}}
 NUM_QUERIES = 200
 NUM_TEST = 1000
 SEED = 0
