@@ -227,6 +227,20 @@ def test_small_fit_reduces_loss_and_recovers_the_pendulums(tiny_model):
     assert rel < 0.1  # held-out torques of the same box within 10 % of their spread
 
 
+def test_torque_scale_weights_the_loss_per_joint_or_pooled():
+    """``1/s_j`` of the loss: ``s_j = var(τ_j)`` (DeLaN's) or ``mean_j var(τ_j)`` (pooled), and the fit records it."""
+    from drake_pigp.models.delan import torque_loss_weights
+
+    tau = np.array([[1.0, 10.0], [3.0, 10.0], [5.0, 40.0]])  # variances 8/3 and 200
+    np.testing.assert_allclose(torque_loss_weights(tau), [3 / 8, 1 / 200], rtol=1e-15)
+    np.testing.assert_allclose(torque_loss_weights(tau, "pooled"), [1 / (4 / 3 + 100)] * 2, rtol=1e-15)
+    np.testing.assert_array_equal(torque_loss_weights(np.ones((4, 2))), [1.0, 1.0])  # zero variance counts as 1
+    m = DeepLagrangianNetwork.fit(*_pendulums(), seed=7, epochs=5, torque_scale="pooled", **TINY)  # the shapes of
+    assert m.info["torque_scale"] == "pooled"                                     # test_same_seed_same_model's fit
+    with pytest.raises(ValueError, match="torque_scale"):
+        DeepLagrangianNetwork.fit(*_pendulums(), epochs=1, progress=False, torque_scale="max")
+
+
 def test_validation_keeps_the_best_epoch_and_stops_early():
     data = _pendulums(64)
     val = _pendulums(32, seed=5)
@@ -298,6 +312,33 @@ def test_black_box_gp_interpolates_and_is_uncertain_away_from_data():
     far = gp.torque_variance(q + 4.0, v + 4.0, a + 4.0)
     assert np.all(np.diagonal(far, axis1=1, axis2=2).mean(0) > 10 * np.diagonal(c, axis1=1, axis2=2).mean(0))
     assert gp.info["num_fit_samples"] == 60
+
+
+def test_compiled_black_box_gp_mean_equals_the_posterior_mean():
+    """The mean-only NumPy deploy path (α = K⁻¹y, one kernel row per joint and query) against the JAX
+    posterior mean of :meth:`BlackBoxGP.inverse_dynamics`, at one state and a batch, for a zero and a
+    constant mean."""
+    from drake_pigp.gp import GaussianProcess, SquaredExponential
+    from drake_pigp.models.baselines import CompiledBlackBoxGP
+
+    q, v, a, tau = _pendulums(40)
+    X = np.hstack([q, v, a])
+    posteriors = [GaussianProcess(SquaredExponential(lengthscale=np.linspace(0.5, 2.0, 6) * (1 + j), variance=2.0 + j),
+                                  mean=mean, noise=1e-3).condition(X, tau[:, j]) for j, mean in enumerate([None, 0.7])]
+    gp = BlackBoxGP(posteriors)
+    compiled = gp.compile()
+    assert isinstance(compiled, CompiledBlackBoxGP) and compiled.num_samples == 40
+    qs, vs, as_ = _states(np.random.default_rng(1), 25, box=1.2)
+    expected = gp.inverse_dynamics(qs, vs, as_)[0]
+    # k α sums n terms of size up to σ² |α_i|: the two paths' kernel rows differ by rounding, so they
+    # agree to a few ulps of σ² Σ|α| (large: the small noise makes K ill-conditioned).
+    scale = np.array([float(p.kernel.variance) * np.abs(np.asarray(p.alpha)).sum() for p in posteriors])
+    tol = 16 * np.finfo(float).eps * scale
+    assert np.all(np.abs(compiled.torque_mean(qs, vs, as_) - expected) <= tol)
+    assert np.all(np.abs(compiled.torque_mean(qs[3], vs[3], as_[3]) - expected[3]) <= tol)
+    assert np.max(np.abs(expected[:, 1] - 0.7)) > 0.1  # the data, not only the constant mean, are in it
+    with pytest.raises(ValueError, match="posteriors"):
+        CompiledBlackBoxGP(posteriors[:1])  # one joint's GP on the inputs [q, v, vdot] of two joints
 
 
 # --- the benchmark ---------------------------------------------------------------------------------
