@@ -28,6 +28,9 @@ __all__ = [
     "cho_solve",
     "logdet_from_cholesky",
     "posterior_covariance",
+    "small_cholesky",
+    "small_forward_solve",
+    "small_spd_trace_solve",
     "JITTER_LADDER",
 ]
 
@@ -125,3 +128,53 @@ def posterior_covariance(prior_cov, Z):
     diag = np.einsum("...ii->...i", cov)  # a writable view of the diagonal
     np.maximum(diag, 0.0, out=diag)
     return cov
+
+
+# --- batches of small matrices, in plain array operations -------------------------------------
+# jaxlib 0.10's batched LAPACK kernels on CPU (``jnp.linalg.cholesky``/``solve`` and
+# ``triangular_solve`` of a (..., N, N) batch) split the batch over XLA's intra-op thread pool and
+# wait for it from inside a pool thread. Two such calls running at once (independent branches of
+# one program, e.g. a scan body's per-sample factor and solves) can hold every pool thread while
+# their sub-tasks wait in the queue: the program deadlocks (observed on this project's 2-core
+# machine, in the sparse L-GP's bound, intermittently; gdb showed both pool threads in
+# ``jax::ParallelBatchMap`` under ``lapack_dtrsm_ffi``). For the per-sample N x N blocks
+# (N = the number of joints) the unrolled recursions below are as cheap, exact to rounding,
+# differentiable, and never leave XLA's fused kernels.
+def small_cholesky(S):
+    """Lower Cholesky factors ``L`` (..., N, N) of a batch of small SPD matrices ``S`` (..., N, N),
+    ``L Lᵀ = S``: the Cholesky-Banachiewicz recursion ``L_jj = sqrt(S_jj - Σ_{k<j} L_jk²)``,
+    ``L_ij = (S_ij - Σ_{k<j} L_ik L_jk) / L_jj``, unrolled over the static ``N`` (NaN where ``S`` is
+    not positive definite, like ``jnp.linalg.cholesky``). Like it, the factor is of the symmetrised
+    ``(S + Sᵀ)/2``, so gradients are symmetric."""
+    S = 0.5 * (S + jnp.swapaxes(S, -1, -2))
+    N = S.shape[-1]
+    L = [[None] * N for _ in range(N)]
+    for j in range(N):
+        d = jnp.sqrt(S[..., j, j] - sum((L[j][k] ** 2 for k in range(j)), jnp.zeros_like(S[..., j, j])))
+        L[j][j] = d
+        for i in range(j + 1, N):
+            L[i][j] = (S[..., i, j] - sum((L[i][k] * L[j][k] for k in range(j)), jnp.zeros_like(d))) / d
+    zero = jnp.zeros_like(S[..., 0, 0])
+    return jnp.stack([jnp.stack([L[i][j] if j <= i else zero for j in range(N)], axis=-1) for i in range(N)],
+                     axis=-2)
+
+
+def small_forward_solve(L, B):
+    """``X = L⁻¹ B`` for a batch of small lower-triangular ``L`` (..., N, N) and ``B`` (..., N, K):
+    forward substitution ``X_i = (B_i - Σ_{k<i} L_ik X_k) / L_ii`` unrolled over ``N``."""
+    N = L.shape[-1]
+    rows = []
+    for i in range(N):
+        x = B[..., i, :]
+        for k in range(i):
+            x = x - L[..., i, k, None] * rows[k]
+        rows.append(x / L[..., i, i, None])
+    return jnp.stack(rows, axis=-2)
+
+
+def small_spd_trace_solve(L, K):
+    """``tr(S⁻¹ K)`` (...) for ``S = L Lᵀ`` (``L`` from :func:`small_cholesky`) and symmetric ``K``
+    (..., N, N): ``tr(L⁻¹ K L⁻ᵀ)`` by two forward substitutions."""
+    Y = small_forward_solve(L, K)  # L⁻¹ K
+    Z = small_forward_solve(L, jnp.swapaxes(Y, -1, -2))  # L⁻¹ (L⁻¹ K)ᵀ = L⁻¹ K L⁻ᵀ
+    return jnp.trace(Z, axis1=-2, axis2=-1)

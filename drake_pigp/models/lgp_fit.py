@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from drake_pigp.gp.linalg import small_cholesky, small_forward_solve
 from drake_pigp.gp.regression import free_indices, train_hyperparameters, unconstrained_bounds
 from drake_pigp.models.lgp_hyperparameters import (
     BlackBoxDissipation, ElasticEnergyKernel, KineticEnergyKernel, LagrangianGPHyperparameters,
@@ -213,8 +214,8 @@ def validation_nlpd(hyperparameters, data):
     prior_blocks = jax.vmap(lambda x1, x2, x3: torque_gram(hp, (x1[None], x2[None], x3[None]),
                                                            (x1[None], x2[None], x3[None])))(qv, vv, av)
     S = prior_blocks - jnp.einsum("kbi,kbj->bij", Z, Z) + hp.noise_blocks(M0v, vv)
-    Ls = jnp.linalg.cholesky(S)
-    w = jax.scipy.linalg.solve_triangular(Ls, r[..., None], lower=True)[..., 0]
+    Ls = small_cholesky(S)  # per-sample blocks: no batched LAPACK call (drake_pigp.gp.linalg)
+    w = small_forward_solve(Ls, r[..., None])[..., 0]
     logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(Ls, axis1=1, axis2=2)), axis=1)
     return jnp.mean(0.5 * (N * math.log(2 * math.pi) + logdet + jnp.sum(w * w, axis=1)))
 

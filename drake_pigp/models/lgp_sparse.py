@@ -68,7 +68,7 @@ import numpy as np
 import scipy.linalg
 
 from drake_pigp._npz import read_npz_with_header
-from drake_pigp.gp.linalg import cholesky
+from drake_pigp.gp.linalg import cholesky, small_cholesky, small_forward_solve, small_spd_trace_solve
 from drake_pigp.gp.regression import train_hyperparameters
 from drake_pigp.models.lgp import LagrangianGP, _torque_prior_blocks, _tree_from_arrays
 from drake_pigp.models.lgp_fit import fit_subsample, fixed_names, legacy_bounds, restart_points
@@ -171,16 +171,18 @@ def _accumulate(hp, data, L):
         Kuf = torque_gram(hp, Z, (q, v, a)) - (Kue / kee) @ Kfe.T  # K^e_uf (MN, cN)
         W = jax.scipy.linalg.solve_triangular(L, Kuf, lower=True)
         S = hp.noise_blocks(M0)  # Σ_n blocks (c, N, N)
-        LS = jnp.linalg.cholesky(S)
+        # per-sample N x N blocks by unrolled recursions, not batched LAPACK calls (which can
+        # deadlock on CPU when two run at once: drake_pigp.gp.linalg, "batches of small matrices")
+        LS = small_cholesky(S)
         r = (torque_residual(hp, tau, a, mtau).reshape(-1) - Kfe @ w_anchor).reshape(c, N)
-        rt = jax.lax.linalg.triangular_solve(LS, r[..., None], left_side=True, lower=True)[..., 0] * mask[:, None]
+        rt = small_forward_solve(LS, r[..., None])[..., 0] * mask[:, None]
         Wc = jnp.transpose(W.reshape(MN, c, N), (1, 2, 0))  # (c, N, MN)
-        Vt = jax.lax.linalg.triangular_solve(LS, Wc, left_side=True, lower=True) * mask[:, None, None]
+        Vt = small_forward_solve(LS, Wc) * mask[:, None, None]
         Vt = Vt.reshape(c * N, MN)
         Kff = _torque_prior_blocks(hp, q, v, a)
         Kfe3 = Kfe.reshape(c, N, -1)
         Kff = Kff - jnp.einsum("cie,cje->cij", Kfe3 / kee, Kfe3)  # K^e_ii
-        tr = jnp.trace(jnp.linalg.solve(S, Kff), axis1=1, axis2=2)
+        tr = small_spd_trace_solve(LS, Kff)  # tr(Σ_n⁻¹ K^e_ii)
         A, cvec, rr, logdet, trK, count = carry
         return (A + Vt.T @ Vt, cvec + Vt.T @ rt.reshape(-1), rr + jnp.sum(rt * rt),
                 logdet + jnp.sum(mask * 2.0 * jnp.sum(jnp.log(jnp.diagonal(LS, axis1=1, axis2=2)), axis=1)),
