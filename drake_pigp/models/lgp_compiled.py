@@ -33,6 +33,7 @@ import math
 import numpy as np
 
 from drake_pigp.gp.linalg import posterior_covariance
+from drake_pigp.models import _lgp_numba
 from drake_pigp.models.lgp_posterior import LagrangianGPPosterior, has_prior_dissipation, prior_potential
 
 __all__ = ["CompiledLagrangianGP"]
@@ -117,11 +118,17 @@ class CompiledLagrangianGP:
     """Same protocol as :class:`~drake_pigp.models.LagrangianGP` (``mass_matrix``, ``bias_term``,
     ``gravity``, ...), in NumPy, from precomputed weights of a posterior.
 
+    With numba (``use_numba``), the single-state hot paths -- the kinetic pass (``M̃``, ``C̃ w``), the
+    gravity ``g̃`` and the torque covariance -- run as compiled loops (:mod:`._lgp_numba`); the NumPy
+    methods below are the reference and the path without numba, the same values to round-off.
+
     Args:
       posterior: a :class:`.LagrangianGPPosterior` (or a ``LagrangianGP``, whose posterior is taken).
+      use_numba: None (default: numba when importable and ``DRAKE_PIGP_NO_NUMBA`` is not set),
+        True (numba; an ImportError without it) or False (NumPy only).
     """
 
-    def __init__(self, posterior):
+    def __init__(self, posterior, *, use_numba=None):
         if not isinstance(posterior, LagrangianGPPosterior):
             posterior = getattr(posterior, "posterior", posterior)
         if not isinstance(posterior, LagrangianGPPosterior):
@@ -216,6 +223,50 @@ class CompiledLagrangianGP:
             else None
         # a prior that gives the projector law's terms in one call (a compiled MultibodyModel)
         self._prior_projector_terms = getattr(self.prior, "projector_terms", None)
+        if use_numba is None:
+            use_numba = _lgp_numba.enabled()
+        elif use_numba and not _lgp_numba.available():
+            raise ImportError("use_numba=True: numba is not importable (pip install numba)")
+        self.use_numba = bool(use_numba)
+        self._nb_projector = None
+        if self.use_numba:
+            self._numba_arrays()
+            _lgp_numba.warm_up(per_entry=self._per_entry, covariance=not self._jax_covariance())
+
+    def _numba_arrays(self):
+        """The arrays the numba kernels read, as writable C-ordered float copies: the types
+        :func:`._lgp_numba.warm_up` compiles for (a read-only array would be another specialization,
+        compiled on first use)."""
+        def c(x):
+            return np.array(x, dtype=float, order="C")
+
+        N, n = self._N, self._n
+        self._nb_Q, self._nb_V, self._nb_A, self._nb_Al = c(self._Q), c(self._V), c(self._A), c(self._Al)
+        self._nb_WV, self._nb_WAl = c(self._V * self._wT), c(self._Al * self._wT)
+        self._nb_T = c(self._T.reshape(3, n, -1))
+        self._nb_iu = tuple(np.array(i, dtype=np.intp) for i in np.triu_indices(N))
+        self._nb_Sigma, self._nb_wT, self._nb_wG = c(self._Sigma), c(self._wT), c(self._wG)
+        self._nb_anchor = c(self._anchor)
+        self._nb_ae_grad = c(self._ae_grad) if self._eq else np.zeros(N)
+        if self._per_entry:
+            et = self._entry_T
+            self._nb_entry = (c(np.asarray(self.posterior.hyperparameters.kinetic.weights)),
+                              c(et._Sigma.reshape(N, N)), *(c(e.reshape(n, N, N)) for e in et._E))
+        zeros = np.zeros(N)
+        kind = self.dissipation_kind
+        self._nb_visc_var = c(self._viscous_variance) if kind in ("viscous", "viscous_coulomb") else zeros
+        self._nb_coul_var = c(self._coulomb_variance) if kind == "viscous_coulomb" else zeros
+        self._nb_phi_V = c(self._coulomb_V) if kind == "viscous_coulomb" else np.zeros((n, N))
+        self._nb_discrepancy = c(self._discrepancy)
+        # projector_terms' GP part in one call: shared kinetic kernel, no elastic energy, viscous or no
+        # dissipation, and a prior with projector_terms (a compiled MultibodyModel)
+        self._nb_projector = None
+        if not self._per_entry and self._SU is None and kind in (None, "viscous") and \
+                self._prior_projector_terms is not None:
+            self._nb_projector = (self._nb_Q, self._nb_V, self._nb_Al, self._nb_WV, self._nb_WAl, self._nb_wT,
+                                  self._nb_Sigma, self._nb_T, *self._nb_iu, self._nb_wG, self._varG, self._nb_anchor,
+                                  float(self._ae_value), self._nb_ae_grad, bool(self._eq),
+                                  c(self._viscous) if kind == "viscous" else zeros)
 
     # --- helpers --------------------------------------------------------------------------------
     def _check(self, name, x):
@@ -272,6 +323,8 @@ class CompiledLagrangianGP:
         whose last term is ``∇_q Σ_i k_i (e1 + s e2 - 1/2 t e3)`` with ``e = T vec(Σ ∘ sym(q̇ wᵀ))``.
         ``X``: ``[q; q̇; w]`` already stacked (r + 1, N), when the caller has it.
         """
+        if self.use_numba:
+            return self._kinetic_numba(q, v, w)
         if self._per_entry:
             return self._entry_T.mass_and_christoffel(q, v, w)
         n = self._n
@@ -301,6 +354,19 @@ class CompiledLagrangianGP:
         grad = self._PT @ ke.reshape(-1) - wq * ke[0].sum()  # ∇_q (vᵀ M̃ w)
         return S[0], 0.5 * (S[1] @ ww + S[-1] @ v - grad)
 
+    def _kinetic_numba(self, q, v, w):
+        """:meth:`_kinetic` by the numba kernels (``M̃`` alone: at ``q̇ = w = 0``)."""
+        vv = np.zeros(self._N) if v is None else v
+        ww = vv if w is None else w
+        if self._per_entry:
+            Wt, Sigma, E1, E2, E3 = self._nb_entry
+            M, Cw = _lgp_numba.kinetic_per_entry(q, vv, ww, self._nb_Q, self._nb_V, self._nb_Al, Wt, Sigma, E1, E2,
+                                                 E3)
+        else:
+            M, Cw = _lgp_numba.kinetic_shared(q, vv, ww, self._nb_Q, self._nb_V, self._nb_Al, self._nb_WV, self._nb_WAl,
+                                              self._nb_wT, self._nb_Sigma, self._nb_T, *self._nb_iu)
+        return M if v is None else (M, Cw)
+
     def _gravity_gp(self, q):
         """``g̃(q) = ∇Ṽ`` at one configuration (:meth:`_gravity_gp_rows`)."""
         return self._gravity_gp_rows(q[None])[0]
@@ -309,6 +375,13 @@ class CompiledLagrangianGP:
         """``g̃ = ∇Ṽ`` at the rows of ``Qs`` (r, N) at once: one ``(r, N) @ (N, 2n)`` product and one
         back (``[W_G q_i; W_G α_i]`` stacked), the anchor's virtual observations, and the elastic
         energy's gradient."""
+        if self.use_numba:
+            g = _lgp_numba.gravity_rows(np.ascontiguousarray(Qs, dtype=float), self._nb_Q, self._nb_Al, self._nb_wG,
+                                        self._varG, self._nb_anchor, float(self._ae_value), self._nb_ae_grad,
+                                        bool(self._eq))
+            if self._SU is not None:
+                g = g + np.stack([self._elastic(x)[1] for x in Qs])
+            return g
         n, wG = self._n, self._wG
         wGq = Qs * wG
         a = Qs @ self._PGT  # (r, 2n)
@@ -445,7 +518,21 @@ class CompiledLagrangianGP:
         the two configurations ``[q; e]`` (:meth:`_gravity_gp_rows`), instead of separate calls.
         """
         names = ("q", "v", "w", "e", "edot")
-        X = self._single_states(names, (q, v, w, e, edot))
+        if self._nb_projector:  # the GP part in one numba call, which also checks finiteness
+            try:
+                X = np.array((q, v, w, e, edot), dtype=float)
+            except (TypeError, ValueError):
+                X = None
+            if X is not None and X.shape == (5, self._N):
+                M, Cw, g, d = _lgp_numba.projector_gp(X, *self._nb_projector)
+                if M is not None:
+                    M0, C0w, g0, g0_e, d0, d0_e = self._prior_projector_terms(*X)
+                    if self._prior_dissipation is not None:
+                        return M + M0, Cw + C0w, g[0] + g0, g[1] + g0_e, d[0] + d0, d[1] + d0_e
+                    return M + M0, Cw + C0w, g[0] + g0, g[1] + g0_e, d[0], d[1]
+            X = None
+        else:
+            X = self._single_states(names, (q, v, w, e, edot))
         if X is None:
             for name, x in zip(names, (q, v, w, e, edot)):
                 self._check(name, x)
@@ -585,6 +672,19 @@ class CompiledLagrangianGP:
         return K
 
     def _one_torque_variance(self, q, v, a):
+        if self.use_numba:
+            phi_v = self._coulomb(v) if self.dissipation_kind == "viscous_coulomb" else self._nb_coul_var
+            cov = _lgp_numba.torque_covariance(
+                q, v, a, self._nb_Q, self._nb_V, self._nb_A, self._nb_wT, self._nb_Sigma, self._nb_wG, self._varG,
+                self._nb_visc_var, self._nb_coul_var, phi_v, self._nb_phi_V, self._nb_anchor, bool(self._eq),
+                self._L, self._nb_discrepancy)
+        else:
+            cov = self._one_torque_variance_numpy(q, v, a)
+        if self._low_speed is not None:
+            cov[self._diag_rows, self._diag_rows] += self._low_speed[0] * np.exp(self._low_speed[1] * v * v)
+        return cov
+
+    def _one_torque_variance_numpy(self, q, v, a):
         N, n = self._N, self._n
         Kx = self._torque_blocks(q, v, a).transpose(1, 0, 2).reshape(N, n * N)
         ue = self._wG * (q - self._anchor)
@@ -594,10 +694,7 @@ class CompiledLagrangianGP:
             Ka = np.concatenate([Ka, self._varG * ke * (self._diag_wG - ue[:, None] * ue)], axis=1)
         Kss = self._torque_prior_block(q, v, a)
         Z = self._solve_L(np.concatenate([Kx, Ka], axis=1).T)  # the transpose of a C array is Fortran-ordered
-        cov = posterior_covariance(Kss, Z) + self._discrepancy
-        if self._low_speed is not None:
-            cov[self._diag_rows, self._diag_rows] += self._low_speed[0] * np.exp(self._low_speed[1] * v * v)
-        return cov
+        return posterior_covariance(Kss, Z) + self._discrepancy
 
     def _jax_covariance(self):
         """Whether the covariances go through the JAX model (the parts this NumPy port lacks)."""
@@ -631,6 +728,7 @@ class CompiledLagrangianGP:
         if self._solve_L is None:
             from scipy.linalg.blas import dtrsm
 
+            self._L = np.array(self.posterior.cholesky, dtype=float, order="C")  # numba: writable, row by row
             L = np.asfortranarray(self.posterior.cholesky)  # BLAS trsm: L⁻¹ B, B (n_tot, N) Fortran-ordered
             self._solve_L = lambda B: dtrsm(1.0, L, B, lower=1)
         return self._batch(self._one_torque_variance, ("q", "v", "vdot"), q, v, vdot)
