@@ -24,6 +24,12 @@ There is one NumPy path per quantity, each tested against the JAX model (which u
 for ``∂M̃``). The torque covariance of the elastic energy and of the Rayleigh and black-box
 dissipation kernels goes through the JAX model.
 Single states ``(N,)`` are the fast path; a leading batch axis is accepted and looped over.
+
+Where numba is importable, the same closed forms run as compiled loops over the training points
+(:mod:`._lgp_numba`: the kinetic pass, the gravity, the projector law's GP terms in one call, the
+torque covariance with its forward substitution), since at ``N`` = 2–7 and ``n`` of a few hundred
+the vectorised NumPy calls cost more in dispatch than in arithmetic. The NumPy methods stay the
+reference and the path without numba (``use_numba=False`` or ``DRAKE_PIGP_NO_NUMBA=1``).
 """
 
 from __future__ import annotations
