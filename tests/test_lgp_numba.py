@@ -8,6 +8,7 @@ import pytest
 
 from drake_pigp.models import LagrangianGP, _lgp_numba
 from drake_pigp.models.lgp_compiled import CompiledLagrangianGP
+from drake_pigp.models.lgp_posterior import LagrangianGPPosterior
 from drake_pigp.models.lgp_hyperparameters import (
     KineticEnergyKernel, LagrangianGPHyperparameters, PerEntryKineticEnergyKernel, PotentialEnergyKernel,
     ViscousCoulombDissipation, ViscousDissipation,
@@ -19,7 +20,7 @@ pytestmark = pytest.mark.skipif(not _lgp_numba.available(), reason="numba is not
 RTOL = 1e-12  # relative to each quantity's largest entry: only the summation order differs
 
 
-def _hyperparameters(rng, N, *, per_entry, dissipation, m0=None):
+def _hyperparameters(rng, N, *, per_entry, dissipation, m0=None, discrepancy=None):
     """Random hyperparameters (every entry of a per-entry kernel its own lengthscales)."""
     m = N * (N + 1) // 2
     factor = np.tril(rng.uniform(0.2, 1.0, (N, N)))[np.tril_indices(N)]
@@ -29,8 +30,21 @@ def _hyperparameters(rng, N, *, per_entry, dissipation, m0=None):
             "viscous_coulomb": ViscousCoulombDissipation(rng.uniform(0.1, 1.0, N), rng.uniform(0.1, 1.0, N),
                                                          coulomb_width=0.3)}[dissipation]
     return LagrangianGPHyperparameters(kinetic, PotentialEnergyKernel(1.5, rng.uniform(0.5, 2.0, N)),
-                                       dissipation=diss, noise_tau=0.1, noise_acc=0.01,
-                                       m0=m0)
+                                       dissipation=diss, noise_tau=0.1, noise_acc=0.01, m0=m0,
+                                       discrepancy=discrepancy)
+
+
+def _random_posterior(rng, hyperparameters, num_samples, prior, equilibrium):
+    """A posterior with random weights, anchor and Cholesky factor: the NumPy and the numba paths
+    evaluate the same closed forms of any such weights (no conditioning needed to compare them)."""
+    N = hyperparameters.num_dof
+    n_e = 1 + N if equilibrium else 1
+    q, v, a, tau, alpha = (rng.uniform(-1.5, 1.5, (num_samples, N)) for _ in range(5))
+    L = np.tril(rng.uniform(-0.3, 0.3, (num_samples * N + n_e,) * 2), -1) + np.diag(
+        rng.uniform(4.0, 8.0, num_samples * N + n_e))  # k** - k*ᵀK⁻¹k* well inside (0, k**)
+    return LagrangianGPPosterior(hyperparameters=hyperparameters, q=q, v=v, vdot=a, tau=tau, alpha=alpha,
+                                 anchor=rng.uniform(-0.5, 0.5, N), alpha_anchor=rng.standard_normal(n_e),
+                                 equilibrium=equilibrium, cholesky=L, prior=prior)
 
 
 @pytest.fixture(scope="module")
@@ -38,26 +52,25 @@ def prior():
     return MultibodyModel(make_two_link_plant(masses=(1.5, 0.5), lengths=(1.5, 0.5), damping=(0.5, 1.5)))
 
 
-# (label, num_dof, per_entry, dissipation, with the prior): the tracking diagram's case first
-CASES = [("shared-viscous-prior", 2, False, "viscous", True),
-         ("shared-coulomb", 3, False, "viscous_coulomb", False),
-         ("per_entry-none", 3, True, None, False)]
+# (label, num_dof, per_entry, dissipation, with the prior, equilibrium): the tracking diagram's case first
+CASES = [("shared-viscous-prior", 2, False, "viscous", True, True),
+         ("shared-coulomb-gauge", 3, False, "viscous_coulomb", False, False),
+         ("per_entry-viscous-prior", 2, True, "viscous", True, True),
+         ("per_entry-none", 3, True, None, False, True)]
 
 
 @pytest.fixture(scope="module")
 def posteriors(prior):
-    """One posterior per case (conditioned on 12 random samples), built on first use."""
+    """One random posterior per case (12 training points), built on first use."""
     cache = {}
 
     def get(case):
         if case not in cache:
-            label, N, per_entry, dissipation, with_prior = case
+            label, N, per_entry, dissipation, with_prior, equilibrium = case
             rng = np.random.default_rng(len(label))
-            q, v, a = (rng.uniform(-1.5, 1.5, (12, N)) for _ in range(3))
             hp = _hyperparameters(rng, N, per_entry=per_entry, dissipation=dissipation,
-                                  m0=None if with_prior else 2.0)
-            cache[case] = LagrangianGP.condition(hp, q, v, a, rng.standard_normal((12, N)),
-                                                 prior=prior if with_prior else None).posterior
+                                  m0=None if with_prior else 2.0, discrepancy=None if with_prior else 0.1 * np.ones(N))
+            cache[case] = _random_posterior(rng, hp, 12, prior if with_prior else None, equilibrium)
         return cache[case]
     return get
 
@@ -112,7 +125,8 @@ def test_numba_torque_covariance_equals_numpy(evaluators):
         # k** - k*ᵀK⁻¹k* subtracts two numbers of the prior's size: round-off is relative to k**
         np.testing.assert_allclose(got, want, rtol=0, atol=RTOL * np.abs(reference.torque_prior_variance(q, v, a)).max())
         np.testing.assert_array_equal(got, got.T)
-        assert np.all(np.diag(got) >= 0)
+        prior_diag = np.diag(reference.torque_prior_variance(q, v, a))
+        assert np.all((np.diag(got) > 0) & (np.diag(got) < prior_diag))  # nothing clipped: a real comparison
 
 
 def test_the_numpy_switch(posteriors, monkeypatch):

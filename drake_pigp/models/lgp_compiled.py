@@ -166,7 +166,7 @@ class CompiledLagrangianGP:
         self._eq = post.equilibrium
         # the anchor's virtual observations in the gravity: -α_e0 and (with the equilibrium) W_G α_e', α_e'
         self._ae_value, self._ae_grad = -self._ae[0], self._ae[1:]
-        self._wG_ae_grad = self._wG * self._ae_grad
+        self._wG_ae_grad = self._wG * self._ae_grad if self._eq else np.zeros(N)  # (0,) α_e' without equilibrium
         self._SU = None if hp.elastic is None else np.asarray(hp.elastic.sigma)
         self._wU = None if hp.elastic is None else np.asarray(hp.elastic.weights)
         # the seed's per-entry kernels (own SE per entry of M, S): NumPy means, the JAX covariance
