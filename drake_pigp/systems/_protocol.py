@@ -9,7 +9,7 @@ integrator changes nothing, and a Monte-Carlo run that reuses a diagram gives th
 freshly built ones.
 
 **Non-finite-input policy** (every system of this package; the MPC reports it in its own
-``MpcStatus`` layout, with the code ``NON_FINITE_INPUT`` and a final ``NON_FINITE_COUNT``). A
+``MpcStatus`` layout, with the code ``NON_FINITE_INPUT`` and the count ``NON_FINITE_COUNT``). A
 system never raises on a non-finite input (NaN or inf) during a simulation:
 
 * it *holds* a value while an input it reads is non-finite: a controller its last finite output;
