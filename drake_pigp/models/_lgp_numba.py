@@ -53,6 +53,20 @@ def _jit(fn):
 
 
 @_jit
+def _coriolis_product(DvM, DwM, grad, v, w):
+    """``C̃(q, q̇) w = 1/2 (D_v M̃ w + D_w M̃ q̇ - ∇_q(q̇ᵀ M̃ w))`` from the directional derivatives
+    ``D_v M̃``, ``D_w M̃`` and the gradient term (both kinetic kernels' last step)."""
+    N = v.shape[0]
+    Cw = np.empty(N)
+    for b in range(N):
+        acc = 0.0
+        for c in range(N):
+            acc += DvM[b, c] * w[c] + DwM[b, c] * v[c]
+        Cw[b] = 0.5 * (acc - grad[b])
+    return Cw
+
+
+@_jit
 def kinetic_shared(q, v, w, Q, V, Al, WV, WAl, wT, Sigma, T, iu0, iu1):
     """``(M̃(q), C̃(q, q̇) w)`` of the shared-SE kinetic GP.
 
@@ -131,13 +145,7 @@ def kinetic_shared(q, v, w, Q, V, Al, WV, WAl, wT, Sigma, T, iu0, iu1):
         M[b, c] = M[c, b] = Sigma[b, c] * Mp[p]
         DvM[b, c] = DvM[c, b] = Sigma[b, c] * Dv[p]
         DwM[b, c] = DwM[c, b] = Sigma[b, c] * Dw[p]
-    Cw = np.empty(N)
-    for b in range(N):
-        acc = 0.0
-        for c in range(N):
-            acc += DvM[b, c] * w[c] + DwM[b, c] * v[c]
-        Cw[b] = 0.5 * (acc - grad[b])
-    return M, Cw
+    return M, _coriolis_product(DvM, DwM, grad, v, w)
 
 
 @_jit
@@ -197,13 +205,7 @@ def kinetic_per_entry(q, v, w, Q, V, Al, Wt, Sigma, E1, E2, E3):
             M[b, c] = 0.5 * (Sigma[b, c] * H[b, c] + Sigma[c, b] * H[c, b])
             DvM[b, c] = 0.5 * (Sigma[b, c] * Dv[b, c] + Sigma[c, b] * Dv[c, b])
             DwM[b, c] = 0.5 * (Sigma[b, c] * Dw[b, c] + Sigma[c, b] * Dw[c, b])
-    Cw = np.empty(N)
-    for b in range(N):
-        acc = 0.0
-        for c in range(N):
-            acc += DvM[b, c] * w[c] + DwM[b, c] * v[c]
-        Cw[b] = 0.5 * (acc - grad[b])
-    return M, Cw
+    return M, _coriolis_product(DvM, DwM, grad, v, w)
 
 
 @_jit
