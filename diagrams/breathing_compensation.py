@@ -496,49 +496,6 @@ def _make_systems():
     return CoupledMpcState, NeedleTaskSpace
 
 
-def joint_damping(plant):
-    """The viscous damping ``D`` (one per velocity) of the plant's one-DoF joints."""
-    from pydrake.multibody.tree import JointIndex
-
-    D = np.zeros(plant.num_velocities())
-    for i in range(plant.num_joints()):
-        joint = plant.get_joint(JointIndex(i))
-        if joint.num_velocities() == 1:
-            D[joint.velocity_start()] = joint.default_damping_vector()[0]
-    return D
-
-
-def add_arm_actuation(builder, plant, task, time_step, implicit_damping=True):
-    """The arm follows ``task``'s ``"vdot_desired"``: Drake's ``InverseDynamicsController``
-    (feedforward only) plus, on a discrete plant, ``h D vdot_d``.
-
-    Drake's discrete plant integrates the joint damping ``D`` implicitly,
-    ``(M + h D)(v+ - v) = h (tau - C v + g - D v+)``, while the inverse dynamics compensate it
-    explicitly (``tau_ID = M vdot_d + C v - g + D v``); with ``tau_ID`` alone the plant reaches
-    ``v+ - v = h (M + h D)^-1 M vdot_d``, and ``tau_ID + h D vdot_d`` gives ``h vdot_d`` exactly.
-    ``implicit_damping=False`` leaves the term out (tests). Returns the controller.
-    """
-    from pydrake.systems.controllers import InverseDynamicsController
-    from pydrake.systems.primitives import Adder, MatrixGain
-
-    nq = plant.num_positions()
-    idc = builder.AddSystem(InverseDynamicsController(plant, np.zeros(nq), np.zeros(nq),
-                                                      np.zeros(nq), True))
-    builder.Connect(task.GetOutputPort("vdot_desired"), idc.get_input_port_desired_acceleration())
-    builder.Connect(plant.get_state_output_port(), idc.get_input_port_estimated_state())
-    builder.Connect(plant.get_state_output_port(), idc.get_input_port_desired_state())
-    if time_step > 0 and implicit_damping:
-        damping = builder.AddSystem(MatrixGain(time_step * np.diag(joint_damping(plant))))
-        actuation = builder.AddSystem(Adder(2, nq))
-        builder.Connect(task.GetOutputPort("vdot_desired"), damping.get_input_port())
-        builder.Connect(idc.get_output_port_control(), actuation.get_input_port(0))
-        builder.Connect(damping.get_output_port(), actuation.get_input_port(1))
-        builder.Connect(actuation.get_output_port(), plant.get_actuation_input_port())
-    else:
-        builder.Connect(idc.get_output_port_control(), plant.get_actuation_input_port())
-    return idc
-
-
 Q_NOMINAL = np.array([0.0, 0.55, 0.0, -1.45, 0.0, 1.15, 0.0])
 NEEDLE_OFFSET = np.array([0.0, 0.0, 0.15])  # needle tip in the flange (iiwa_link_7) frame
 
@@ -582,7 +539,7 @@ def build_loop(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False, 
 
     from drake_pigp.models.reference import integrator_chain_flatness
     from drake_pigp.plants import make_iiwa14_plant
-    from drake_pigp.systems import GPReferenceGenerator
+    from drake_pigp.systems import GPReferenceGenerator, add_inverse_dynamics_actuation
 
     patient = HARD_PATIENT if patient is None else patient
     duration = float(patient.duration if duration is None else duration)
@@ -614,7 +571,7 @@ def build_loop(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False, 
     task = builder.AddSystem(NeedleTaskSpace(plant, flange, NEEDLE_OFFSET, Q_NOMINAL))
     L = lateral_map(task.R0)
     nq = plant.num_positions()
-    idc = add_arm_actuation(builder, plant, task, time_step)
+    idc = add_inverse_dynamics_actuation(builder, plant, task.GetOutputPort("vdot_desired"), time_step)
     # half a plant step before the loggers' and the plant's instants t_k = k PERIOD: the MPC
     # reads the state x(t_k) the plant's step at t_k starts from, and that step already applies
     # the new acceleration, so stage i of the plan is the state at t_k + i PERIOD (at the same
@@ -889,7 +846,7 @@ def report(out, figures, logs, mean_only, logs_mo, fit_seconds):
 __all__ = ["HORIZON", "PERIOD", "V_MAX", "A_MAX", "P_BOX", "task_space_model",
            "make_breathing_mpc", "rpy_rate_matrix", "rpy_rate_matrix_dot", "trackability_boxes",
            "learn_reference", "dense_grid", "lateral_map", "coupled_mpc_problem",
-           "make_coupled_mpc", "skin_offsets", "joint_damping", "add_arm_actuation", "build_loop",
+           "make_coupled_mpc", "skin_offsets", "build_loop",
            "run", "main"]
 
 if __name__ == "__main__":

@@ -249,7 +249,8 @@ def test_arm_follows_the_task_acceleration_on_the_discrete_plant_with_joint_damp
     from pydrake.systems.primitives import ConstantVectorSource
 
     from diagrams import breathing_compensation as bc
-    from drake_pigp.plants import make_iiwa14_plant
+    from drake_pigp.plants import joint_damping, make_iiwa14_plant
+    from drake_pigp.systems import add_inverse_dynamics_actuation
 
     _, NeedleTaskSpace = bc._make_systems()
     a = np.array([0.0, 0.0, -0.1, -0.066, 0.0, 0.0])   # z braking, yaw braking (m/s^2, rad/s^2)
@@ -259,7 +260,8 @@ def test_arm_follows_the_task_acceleration_on_the_discrete_plant_with_joint_damp
         plant = builder.AddSystem(make_iiwa14_plant(friction=True, time_step=1e-3))
         task = builder.AddSystem(NeedleTaskSpace(plant, plant.GetFrameByName("iiwa_link_7"),
                                                  bc.NEEDLE_OFFSET, bc.Q_NOMINAL))
-        bc.add_arm_actuation(builder, plant, task, 1e-3, implicit_damping=implicit_damping)
+        add_inverse_dynamics_actuation(builder, plant, task.GetOutputPort("vdot_desired"), 1e-3,
+                                       implicit_damping=implicit_damping)
         src = builder.AddSystem(ConstantVectorSource(a))
         builder.Connect(src.get_output_port(), task.GetInputPort("task_acceleration"))
         builder.Connect(plant.get_state_output_port(), task.GetInputPort("plant_state"))
@@ -276,7 +278,7 @@ def test_arm_follows_the_task_acceleration_on_the_discrete_plant_with_joint_damp
         sim.AdvanceTo(bc.PERIOD)
         return (task.GetOutputPort("task_state").Eval(tc)[6:] - x0[6:]) / bc.PERIOD
 
-    np.testing.assert_array_equal(bc.joint_damping(make_iiwa14_plant(friction=True)), 0.5)
+    np.testing.assert_array_equal(joint_damping(make_iiwa14_plant(friction=True)), 0.5)
     np.testing.assert_allclose(measured(True), a, atol=1e-4 * np.abs(a).max())
     without = measured(False)
     assert abs(without[3] - a[3]) > 0.1 * abs(a[3])   # the yaw brakes > 10 % less

@@ -284,7 +284,7 @@ class CompiledLagrangianGP:
             raise ValueError(f"{name}: expected finite values, found NaN or inf")
         return x
 
-    def _single_states(self, names, args):
+    def _single_states(self, args):
         """``args`` stacked as a (len(args), N) float array when each is a finite single state (N,),
         else None (then :meth:`_check` names the culprit): one check instead of one per argument
         on the hot path of a Drake callback."""
@@ -538,7 +538,7 @@ class CompiledLagrangianGP:
                     return M + M0, Cw + C0w, g[0] + g0, g[1] + g0_e, d[0], d[1]
             X = None
         else:
-            X = self._single_states(names, (q, v, w, e, edot))
+            X = self._single_states((q, v, w, e, edot))
         if X is None:
             for name, x in zip(names, (q, v, w, e, edot)):
                 self._check(name, x)
@@ -728,7 +728,7 @@ class CompiledLagrangianGP:
         """
         if self._jax_covariance():
             return self._model().torque_variance(q, v, vdot)
-        X = self._single_states(("q", "v", "vdot"), (q, v, vdot)) if self._solve_L is not None else None
+        X = self._single_states((q, v, vdot)) if self._solve_L is not None else None
         if X is not None:  # the Drake hot path: one finite single state
             return self._one_torque_variance(*X)
         if self._solve_L is None:

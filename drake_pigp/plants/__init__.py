@@ -16,7 +16,7 @@
   on prismatic joints and its port-Hamiltonian form (:mod:`.spring_chain`).
 """
 
-from .adapter import MultibodyModel, set_rotor_inertia
+from .adapter import MultibodyModel, joint_damping, set_rotor_inertia
 from .friction import ModelWithFriction, StribeckCoulombFriction
 from .iiwa import make_iiwa14_plant
 from .robot_log import RobotLog, SavitzkyGolay, Sensors, cached_robot_log, log_excitation, simulate_robot_log
@@ -24,7 +24,7 @@ from .soft_chain import PiecewiseConstantCurvature, make_soft_chain_plant
 from .spring_chain import make_spring_chain_plant, spring_chain_port_hamiltonian
 from .two_link import make_two_link_plant, two_link_closed_form
 
-__all__ = ["ModelWithFriction", "MultibodyModel", "PiecewiseConstantCurvature", "RobotLog", "SavitzkyGolay",
+__all__ = ["ModelWithFriction", "MultibodyModel", "joint_damping", "PiecewiseConstantCurvature", "RobotLog", "SavitzkyGolay",
            "Sensors", "StribeckCoulombFriction", "cached_robot_log", "log_excitation", "simulate_robot_log",
            "make_iiwa14_plant", "make_soft_chain_plant", "make_spring_chain_plant", "make_two_link_plant",
            "set_rotor_inertia", "spring_chain_port_hamiltonian", "two_link_closed_form"]

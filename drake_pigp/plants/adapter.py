@@ -37,7 +37,7 @@ from pydrake.autodiffutils import AutoDiffXd, ExtractGradient, ExtractValue, Ini
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import JointActuatorIndex, JointIndex, MultibodyForces_
 
-__all__ = ["MultibodyModel", "set_rotor_inertia"]
+__all__ = ["MultibodyModel", "joint_damping", "set_rotor_inertia"]
 
 
 def set_rotor_inertia(plant, context, rotor_inertia, gear_ratio=1.0):
@@ -103,6 +103,19 @@ def _batched(*names):
     return wrap
 
 
+def joint_damping(plant, context=None):
+    """The joints' viscous damping coefficients ``D`` (one per generalized velocity) of ``plant``, from
+    ``context`` (default: the plant's default context)."""
+    context = plant.CreateDefaultContext() if context is None else context
+    D = np.zeros(plant.num_velocities())
+    for i in range(plant.num_joints()):
+        joint = plant.get_joint(JointIndex(i))
+        if joint.num_velocities():
+            start = joint.velocity_start()
+            D[start:start + joint.num_velocities()] = joint.GetDampingVector(context)
+    return D
+
+
 class MultibodyModel:
     """The model protocol (``mass_matrix``, ``bias_term``, ``gravity``, ...) of a ``MultibodyPlant``.
 
@@ -144,13 +157,7 @@ class MultibodyModel:
         self._zero = np.zeros(self._n)
         # Joint damping coefficients per velocity, and whether the plant has no force element
         # besides gravity (then tau_f = D v exactly; the compiled evaluator uses this shortcut).
-        self.joint_damping = np.zeros(self._n)
-        for i in range(plant.num_joints()):
-            joint = plant.get_joint(JointIndex(i))
-            if joint.num_velocities():
-                start = joint.velocity_start()
-                self.joint_damping[start:start + joint.num_velocities()] = \
-                    joint.GetDampingVector(self._context)
+        self.joint_damping = joint_damping(plant, self._context)
         self.only_joint_damping = plant.num_force_elements() == 1
 
     # --- internals -------------------------------------------------------------------------

@@ -7,7 +7,8 @@
 
 Every system keeps its memory in its Context and follows one non-finite-input policy, stated in
 :mod:`drake_pigp.systems._protocol`.
-* :class:`AugmentedPDController` -- the seed's augmented PD tracking law.
+* :class:`AugmentedPDController` -- the seed's augmented PD tracking law;
+  :func:`add_inverse_dynamics_actuation` -- Drake's inverse dynamics with the discrete plant's implicit damping.
 * :class:`ProjectorPDController` -- projector-based PD+ (Evangelisti, Della Santina & Hirche
   2024), optionally with the variance-adaptive gain :class:`VarianceAdaptiveGain`.
 * :class:`MomentumObserver` -- generalized-momentum observer, static or Σ-adaptive gain.
@@ -26,7 +27,7 @@ Helpers: :class:`MemoizingEvaluator` and :class:`FrozenVariance` wrap a model fo
 (:func:`replay_observers`, :func:`contact_free_residual_covariance`).
 """
 
-from .controllers import AugmentedPDController
+from .controllers import AugmentedPDController, add_inverse_dynamics_actuation
 from .dynamics import LagrangianGPDynamics, LagrangianGPDynamics_
 from .energy import EnergyShapingController, upright_lqr
 from .evaluators import FrozenVariance, MemoizingEvaluator
@@ -39,7 +40,7 @@ from .projector import ProjectorPDController, VarianceAdaptiveGain
 from .reference import GPReferenceGenerator
 from .replay import contact_free_residual_covariance, replay_observers
 
-__all__ = ["AugmentedPDController", "EnergyShapingController", "FrozenVariance", "GPReferenceGenerator",
+__all__ = ["AugmentedPDController", "add_inverse_dynamics_actuation", "EnergyShapingController", "FrozenVariance", "GPReferenceGenerator",
            "JointFriction", "LagrangianGPDynamics", "LagrangianGPDynamics_", "MemoizingEvaluator",
            "ModelPredictiveController", "MomentumObserver", "MpcStatus", "PincDynamics", "PortHamiltonianGPDynamics",
            "PortHamiltonianGPDynamics_", "ProjectorPDController", "VarianceAdaptiveGain",

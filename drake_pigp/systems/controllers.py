@@ -33,7 +33,7 @@ from pydrake.systems.framework import LeafSystem
 
 from ._protocol import ModelTerms, NonFinitePolicy, gain_matrix, renamed_keywords, resolve_model
 
-__all__ = ["AugmentedPDController"]
+__all__ = ["AugmentedPDController", "add_inverse_dynamics_actuation"]
 
 
 class AugmentedPDController(LeafSystem):
@@ -107,3 +107,38 @@ class AugmentedPDController(LeafSystem):
 
     def _calc_tau(self, context, output):
         output.SetFromVector(self._tau.value(context))
+
+
+def add_inverse_dynamics_actuation(builder, plant, vdot_desired, time_step, implicit_damping=True):
+    """Drive ``plant`` to the accelerations on the output port ``vdot_desired``: Drake's
+    ``InverseDynamicsController`` (feedforward only) on the plant's state, plus, on a discrete
+    plant (``time_step > 0``), ``h D vdot_d``. Returns the controller.
+
+    Drake's discrete plant integrates the joint damping ``D`` implicitly,
+    ``(M + h D)(v+ - v) = h (tau - C v + g - D v+)``, while the inverse dynamics compensate it
+    explicitly (``tau_ID = M vdot_d + C v - g + D v``); with ``tau_ID`` alone the plant reaches
+    ``v+ - v = h (M + h D)^-1 M vdot_d``, and ``tau_ID + h D vdot_d`` gives ``h vdot_d`` exactly.
+    ``implicit_damping=False`` leaves the term out (tests). ``D``:
+    :func:`drake_pigp.plants.joint_damping`.
+    """
+    import numpy as np
+    from pydrake.systems.controllers import InverseDynamicsController
+    from pydrake.systems.primitives import Adder, MatrixGain
+
+    from ..plants.adapter import joint_damping
+
+    nq = plant.num_positions()
+    idc = builder.AddSystem(InverseDynamicsController(plant, np.zeros(nq), np.zeros(nq), np.zeros(nq), True))
+    builder.Connect(vdot_desired, idc.get_input_port_desired_acceleration())
+    builder.Connect(plant.get_state_output_port(), idc.get_input_port_estimated_state())
+    builder.Connect(plant.get_state_output_port(), idc.get_input_port_desired_state())
+    if time_step > 0 and implicit_damping:
+        damping = builder.AddSystem(MatrixGain(time_step * np.diag(joint_damping(plant))))
+        actuation = builder.AddSystem(Adder(2, nq))
+        builder.Connect(vdot_desired, damping.get_input_port())
+        builder.Connect(idc.get_output_port_control(), actuation.get_input_port(0))
+        builder.Connect(damping.get_output_port(), actuation.get_input_port(1))
+        builder.Connect(actuation.get_output_port(), plant.get_actuation_input_port())
+    else:
+        builder.Connect(idc.get_output_port_control(), plant.get_actuation_input_port())
+    return idc

@@ -327,8 +327,7 @@ class ProjectorPDController(LeafSystem):
 
     def _law_and_error(self, x, x_d, vdot_d):
         """``[law without the gain; e + edot]`` (2N), what a sample-and-hold system holds."""
-        n = self._n
-        return np.concatenate((self._static_law(x, x_d, vdot_d)[0], x[:n] - x_d[:n] + x[n:] - x_d[n:]))
+        return np.concatenate(self._static_law(x, x_d, vdot_d))
 
     def _calc_tau(self, context, output):
         value = self._tau.value(context)
