@@ -772,10 +772,12 @@ def plot(logs, logs_mean_only=None):
                     label="reference +-2 std")
     dd = np.diff(logs["data"], axis=0, prepend=np.zeros((1, 2)))
     rej = logs["t_data"][dd[:, 1] > 0]
-    ax.plot(rej, np.interp(rej, logs["t_ref"], r), "rx", ms=4, label=f"rejected update ({len(rej)})")
+    # markers where the Context's counters rose between two log samples; the totals are the counters
+    accepted, rejected = (int(round(x)) for x in logs["data"][-1])
+    ax.plot(rej, np.interp(rej, logs["t_ref"], r), "rx", ms=4, label=f"rejected update ({rejected})")
     acc = logs["t_data"][dd[:, 0] > 0]
     ax.plot(acc, np.full(acc.shape, ax.get_ylim()[0]), "g|", ms=4,
-            label=f"accepted update ({len(acc)})")
+            label=f"accepted update ({accepted})")
     ax.set_ylabel("z [mm]")
     ax.legend(loc="upper right", fontsize=7, ncol=3)
     ax = axes[2, 0]
