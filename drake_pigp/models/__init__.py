@@ -20,6 +20,8 @@
   PINN of an autonomous system such as :class:`DampedPendulum` (:mod:`.pinn`);
   :class:`InputConvexNetwork`, :class:`MonotoneNetwork` -- networks constrained by structure
   (:mod:`.constrained_nn`). Lazily imported as well.
+* :class:`TwoLinkModel` -- the seed's planar two-link arm of uniform rods in closed form, with the
+  model protocol (:mod:`.two_link`): a parametric model and L-GP prior that costs a few flops per call.
 """
 
 from drake_pigp.models.degp import DEConstrainedGP, PhysicalParameters
@@ -27,6 +29,7 @@ from drake_pigp.models.lgp import LagrangianGP
 from drake_pigp.models.lgp_hyperparameters import LagrangianGPHyperparameters
 from drake_pigp.models.lgp_posterior import LagrangianGPPosterior
 from drake_pigp.models.lgp_sparse import SparseLagrangianGP
+from drake_pigp.models.two_link import TwoLinkModel
 from drake_pigp.models.phgp import PortHamiltonianGP, PortHamiltonianGPPosterior, PortHamiltonianStructure
 
 _LAZY = {"DeepLagrangianNetwork": "delan", "DelanEnsemble": "delan",
@@ -39,7 +42,7 @@ __all__ = ["BlackBoxGP", "DEConstrainedGP", "DampedPendulum", "DeepLagrangianNet
            "InputConvexNetwork", "LagrangianGP", "LagrangianGPHyperparameters", "LagrangianGPPosterior",
            "MLPInverseDynamics", "MonotoneNetwork", "PhysicalParameters", "PhysicsInformedControlNetwork",
            "PhysicsInformedNetwork", "PortHamiltonianGP", "PortHamiltonianGPPosterior", "PortHamiltonianStructure",
-           "SparseLagrangianGP", "TwoLinkArm", "VanDerPol"]
+           "SparseLagrangianGP", "TwoLinkArm", "TwoLinkModel", "VanDerPol"]
 
 
 def __getattr__(name):
