@@ -11,6 +11,9 @@ closed forms as plain loops over the training points, in one compiled call each:
   :class:`.lgp_compiled._EntryTerms`);
 * :func:`gravity_rows`: ``g̃ = σ_G² [Σ_i k_i (W_G α_i - t_i u_i) + anchor]`` at a few configurations;
 * :func:`projector_gp`: the two above and the viscous dissipation for the projector law, one call;
+* :func:`projector_law`: the whole projector PD+ law (GP part, the two-link prior's closed form, the
+  projector arithmetic) in one call, ``[tau_static; e + edot]``;
+* :func:`adaptive_gain`: the variance-adaptive gain ``K(Sigma)`` of that covariance, one call;
 * :func:`torque_covariance`: ``k** - k*ᵀ (K + Σ_n)⁻¹ k*`` at one state, the cross-covariance blocks of
   :meth:`.lgp_compiled.CompiledLagrangianGP._torque_blocks` and the forward substitution with the
   posterior's Cholesky factor in loops.
@@ -403,6 +406,213 @@ def torque_covariance(q, v, a, Q, V, A, wT, Sigma, wG, var_G, visc_var, coul_var
     return cov
 
 
+# projector_law's parameter vector: these named blocks in this order (pack_projector_params); sizes in N
+_LAW_BLOCKS = (("wT", 1), ("Sigma", 2), ("wG", 1), ("anchor", 1), ("ae_grad", 1), ("viscous", 1), ("kp", 2),
+               ("kd", 2))
+_LAW_SCALARS = ("var_G", "ae_value", "equilibrium", "epsilon", "damping", "prior_damping")
+PRIOR_TWO_LINK_SIZE = 7  # [a1, a2, a3, b1, b2, d1, d2] of models.two_link.TwoLinkModel.closed_form
+
+
+def pack_projector_params(N, prior, **blocks):
+    """The flat float vector :func:`projector_law` reads: the blocks of ``_LAW_BLOCKS`` (each of
+    ``N`` or ``N*N`` entries, row-major), the scalars of ``_LAW_SCALARS`` (flags as 0/1), then the
+    two-link prior's 7 closed-form constants ``prior``. One array instead of twenty arguments: a
+    numba call pays for every argument it unboxes."""
+    parts = []
+    for name, dims in _LAW_BLOCKS:
+        x = np.asarray(blocks[name], dtype=float).reshape(-1)
+        if x.size != N ** dims:
+            raise ValueError(f"{name}: expected {N ** dims} entries, found {x.size}")
+        parts.append(x)
+    parts.append(np.array([float(blocks[name]) for name in _LAW_SCALARS]))
+    prior = np.asarray(prior, dtype=float).reshape(-1)
+    if prior.size != PRIOR_TWO_LINK_SIZE:
+        raise ValueError(f"prior: expected the two-link's {PRIOR_TWO_LINK_SIZE} constants, found {prior.size}")
+    parts.append(prior)
+    return np.ascontiguousarray(np.concatenate(parts))
+
+
+@_jit
+def _projected(x, f, eps):
+    """``(I - H(x^T f) x x^T / (eps + ||x||^2)) f`` with ``H(0) = 1/2`` (systems.projector.projected_compensation):
+    ``f`` where ``x^T f <= 0`` (at 0 the projected part ``s x / 2`` vanishes with ``s``)."""
+    s = 0.0
+    xx = 0.0
+    for m in range(x.shape[0]):
+        s += x[m] * f[m]
+        xx += x[m] * x[m]
+    out = f.copy()
+    if s > 0.0:
+        c = s / (eps + xx)
+        for m in range(x.shape[0]):
+            out[m] = f[m] - c * x[m]
+    elif not s <= 0.0:  # NaN: propagate (the caller reports a non-finite result)
+        for m in range(x.shape[0]):
+            out[m] = f[m] - 0.5 * s * x[m]
+    return out
+
+
+@_jit
+def projector_law(x, x_d, vdot_d, data, T, params, out):
+    """``out = [tau_static; e + edot]`` (2N) by :func:`_projector_law_into` (its docstring); False
+    where an input or the result is not finite."""
+    return _projector_law_into(x, x_d, vdot_d, data, T, params, out)
+
+
+@_jit
+def projector_law_gain(x, x_d, vdot_d, gain, data, T, params, out):
+    """``out = tau_static - K (e + edot)`` (N) with the held gain ``K`` (``gain``: ``vec(K)``,
+    row-major, N*N): the sample-and-hold variance-adaptive law (systems.projector) in one call;
+    False where an input or the result is not finite (``out`` unspecified)."""
+    N = data.shape[2]
+    buf = np.empty(2 * N)
+    if not _projector_law_into(x, x_d, vdot_d, data, T, params, buf):
+        return False
+    for b in range(N):
+        acc = 0.0
+        for c in range(N):
+            acc += gain[b * N + c] * buf[N + c]
+        out[b] = buf[b] - acc
+        if not math.isfinite(out[b]):
+            return False
+    return True
+
+
+@_jit
+def _projector_law_into(x, x_d, vdot_d, data, T, params, out):
+    """The projector PD+ law without the adaptive gain and the error it multiplies, fused:
+    ``out = [tau_static; e + edot]`` (2N) for the compiled L-GP with the two-link closed-form prior.
+
+    ``tau_static = (M vdot_d + C(q, v) v_d) + (Pi(e, g(q)) g(q) - g(e)) + (Pi(edot, d(q, v)) d(q, v)
+    - d(q, edot)) - K_p e - K_d edot`` (systems.projector, module docstring; the damping terms only
+    with ``damping``), each model term the GP part (:func:`kinetic_shared`, :func:`gravity_rows`, the
+    viscous ``D q̇``) plus the prior's closed form (models.two_link: ``M0``, ``C0(q, v) w``, ``g0``,
+    ``D0 v`` with ``prior_damping``). ``data`` (5, n, N): ``Q, V, Al, W q̇_i, W α_i``; ``T`` the packed
+    kinetic tensor; ``params`` from :func:`pack_projector_params`. Returns False (``out``
+    unspecified) when an input or the result is not finite.
+    """
+    N = data.shape[2]
+    for m in range(2 * N):
+        if not (math.isfinite(x[m]) and math.isfinite(x_d[m])):
+            return False
+    for m in range(N):
+        if not math.isfinite(vdot_d[m]):
+            return False
+    o = 0
+    wT = params[o:o + N]
+    o += N
+    Sigma = params[o:o + N * N].reshape((N, N))
+    o += N * N
+    wG = params[o:o + N]
+    o += N
+    anchor = params[o:o + N]
+    o += N
+    ae_grad = params[o:o + N]
+    o += N
+    viscous = params[o:o + N]
+    o += N
+    kp = params[o:o + N * N].reshape((N, N))
+    o += N * N
+    kd = params[o:o + N * N].reshape((N, N))
+    o += N * N
+    var_G, ae_value, equilibrium = params[o], params[o + 1], params[o + 2] > 0.5
+    eps, damping, prior_damping = params[o + 3], params[o + 4] > 0.5, params[o + 5] > 0.5
+    pr = params[o + 6:o + 6 + PRIOR_TWO_LINK_SIZE]
+    q = x[:N]
+    v = x[N:]
+    v_d = x_d[N:]
+    e = q - x_d[:N]
+    de = v - v_d
+    P = N * (N + 1) // 2
+    iu0 = np.empty(P, dtype=np.intp)
+    iu1 = np.empty(P, dtype=np.intp)
+    p = 0
+    for b in range(N):
+        for c in range(b, N):
+            iu0[p] = b
+            iu1[p] = c
+            p += 1
+    M, Cw = kinetic_shared(q, v, v_d, data[0], data[1], data[2], data[3], data[4], wT, Sigma, T, iu0, iu1)
+    Qs = np.empty((2, N))
+    Qs[0] = q
+    Qs[1] = e
+    g2 = gravity_rows(Qs, data[0], data[2], wG, var_G, anchor, ae_value, ae_grad, equilibrium)
+    g = g2[0].copy()
+    g_e = g2[1].copy()
+    d = viscous * v
+    d_e = viscous * de
+    # the two-link prior (models.two_link): M0, C0(q, v) v_d, g0(q), g0(e), D0 v, D0 edot
+    a1, a2, a3, b1, b2 = pr[0], pr[1], pr[2], pr[3], pr[4]
+    c2 = math.cos(q[1])
+    h = -a2 * math.sin(q[1])
+    M[0, 0] += a1 + 2.0 * a2 * c2
+    M[0, 1] += a3 + a2 * c2
+    M[1, 0] += a3 + a2 * c2
+    M[1, 1] += a3
+    Cw[0] += h * (v[1] * v_d[0] + v[0] * v_d[1] + v[1] * v_d[1])
+    Cw[1] += -h * v[0] * v_d[0]
+    s12 = b2 * math.sin(q[0] + q[1])
+    g[0] += b1 * math.sin(q[0]) + s12
+    g[1] += s12
+    s12 = b2 * math.sin(e[0] + e[1])
+    g_e[0] += b1 * math.sin(e[0]) + s12
+    g_e[1] += s12
+    if prior_damping:
+        d[0] += pr[5] * v[0]
+        d[1] += pr[6] * v[1]
+        d_e[0] += pr[5] * de[0]
+        d_e[1] += pr[6] * de[1]
+    # the law, summed in systems.projector's order
+    gp = _projected(e, g, eps)
+    dp = _projected(de, d, eps)
+    for b in range(N):
+        ff = 0.0
+        pd_p = 0.0
+        pd_d = 0.0
+        for c in range(N):
+            ff += M[b, c] * vdot_d[c]
+            pd_p += kp[b, c] * e[c]
+            pd_d += kd[b, c] * de[c]
+        tau = (ff + Cw[b]) + (gp[b] - g_e[b])
+        if damping:
+            tau = tau + (dp[b] - d_e[b])
+        tau = tau + (-pd_p - pd_d)
+        if not math.isfinite(tau):
+            return False
+        out[b] = tau
+        out[N + b] = e[b] + de[b]
+    return True
+
+
+@_jit
+def adaptive_gain(x, x_d, vdot_d, Q, V, A, wT, Sigma, wG, var_G, visc_var, coul_var, phi_V, anchor, equilibrium, L,
+                  discrepancy, k1, k2, k3, out):
+    """The variance-adaptive gain ``K(Sigma) = K_1 - K_1 (K_3 (K_2 + Sigma) K_3 + K_1)^-1 K_1``
+    (systems.projector.VarianceAdaptiveGain.gain) at ``Sigma`` = :func:`torque_covariance` at
+    ``(q, v, vdot_d)``, written to ``out`` (``vec(K)``, row-major) in one call, for a model without
+    Coulomb friction (``phi_v = 0``). False (``out`` unspecified) where an input (``x``, ``x_d``,
+    ``vdot_d``: all the law's inputs, as the policy checks them) or ``K`` is not finite."""
+    N = Q.shape[1]
+    for m in range(2 * N):
+        if not (math.isfinite(x[m]) and math.isfinite(x_d[m])):
+            return False
+    for m in range(N):
+        if not math.isfinite(vdot_d[m]):
+            return False
+    q = x[:N].copy()
+    v = x[N:].copy()
+    cov = torque_covariance(q, v, vdot_d, Q, V, A, wT, Sigma, wG, var_G, visc_var, coul_var, np.zeros(N), phi_V,
+                            anchor, equilibrium, L, discrepancy)
+    a = k3 @ (k2 + cov) @ k3 + k1
+    K = k1 - k1 @ np.linalg.solve(a, k1)
+    for b in range(N):
+        for c in range(N):
+            if not math.isfinite(K[b, c]):
+                return False
+            out[b * N + c] = K[b, c]
+    return True
+
+
 def warm_up(per_entry=False, covariance=True):
     """Compile (or load from numba's cache) the kernels a model uses once, on tiny inputs of the hot
     path's types, so that no compilation falls inside a timed simulation: the kinetic kernel of the
@@ -429,9 +639,22 @@ def warm_up(per_entry=False, covariance=True):
         projector_gp(np.zeros((5, N)), Q, Q, Q, Q, Q, x, S, np.zeros((3, n, iu[0].size)), iu[0], iu[1], x + 1.0,
                      1.0, x, 0.0, x, True, x)
         _warm.add("projector_gp")
+    if not per_entry and "projector_law" not in _warm:
+        z, p = np.zeros(2 * N), np.zeros(6 * N + 3 * N * N + len(_LAW_SCALARS) + PRIOR_TWO_LINK_SIZE)
+        data, T = np.zeros((5, n, N)), np.zeros((3, n, N * (N + 1) // 2))
+        projector_law(z, z, x, data, T, p, np.empty(2 * N))
+        held = np.zeros(N * N)
+        projector_law_gain(z, z, x, held, data, T, p, np.empty(N))
+        held.setflags(write=False)  # a Context's discrete state, read in place, is a read-only view
+        projector_law_gain(z, z, x, held, data, T, p, np.empty(N))
+        _warm.add("projector_law")
     if covariance and "torque_covariance" not in _warm:
         torque_covariance(x, x, x, Q, Q, Q, x, S, x, 1.0, x, x, x, Q, x, False, np.eye(n * N + 1), S)
         _warm.add("torque_covariance")
+    if covariance and not per_entry and "adaptive_gain" not in _warm:
+        z = np.zeros(2 * N)
+        adaptive_gain(z, z, x, Q, Q, Q, x, S, x, 1.0, x, x, Q, x, False, np.eye(n * N + 1), S, S, S, S, np.empty(N * N))
+        _warm.add("adaptive_gain")
 
 
 _warm = set()  # the kernels warm_up has run in this process

@@ -562,6 +562,68 @@ class CompiledLagrangianGP:
         return (M, Cw + self._prior_bias(q, v, w), g_q, g_e, self._one_dissipation(q, v),
                 self._one_dissipation(q, edot))
 
+    def fused_projector_law(self, kp, kd, epsilon, use_dissipation=True):
+        """The projector PD+ law without the adaptive gain as one numba call, or None where this model
+        cannot fuse it (no numba, a kinetic kernel other than the shared one, an elastic energy, a
+        dissipation other than viscous or none, or a prior without the two-link ``closed_form``).
+
+        Returns ``law(x, x_d, vdot_d) -> [tau_static; e + edot]`` (2N,) or None when an input or the
+        result is not finite (:func:`._lgp_numba.projector_law`): the same values as
+        :class:`drake_pigp.systems.ProjectorPDController`'s generic path over :meth:`projector_terms`
+        (to round-off), with the gains ``kp``, ``kd`` (N, N), ``epsilon`` and the damping terms
+        (``use_dissipation``) fixed here. ``x``, ``x_d`` (2N,), ``vdot_d`` (N,): float64 arrays.
+        """
+        closed = getattr(self.prior, "closed_form", None)
+        if not self._nb_projector or closed is None or closed[0] != "two_link" or self._N != 2:
+            return None
+        N = self._N
+        kind = self.dissipation_kind
+        data = np.ascontiguousarray(np.stack([self._nb_Q, self._nb_V, self._nb_Al, self._nb_WV, self._nb_WAl]))
+        T = self._nb_T
+        params = _lgp_numba.pack_projector_params(
+            N, closed[1], wT=self._nb_wT, Sigma=self._nb_Sigma, wG=self._nb_wG, anchor=self._nb_anchor,
+            ae_grad=self._nb_ae_grad, viscous=self._viscous if kind == "viscous" else np.zeros(N),
+            kp=kp, kd=kd, var_G=self._varG, ae_value=self._ae_value, equilibrium=bool(self._eq),
+            epsilon=epsilon, damping=bool(use_dissipation), prior_damping=self._prior_dissipation is not None)
+        kernel, with_gain = _lgp_numba.projector_law, _lgp_numba.projector_law_gain
+
+        def law(x, x_d, vdot_d):
+            out = np.empty(2 * N)
+            return out if kernel(x, x_d, vdot_d, data, T, params, out) else None
+
+        def law_with_gain(x, x_d, vdot_d, gain, out):
+            """``out[:] = tau_static - K (e + edot)`` (``gain`` = ``vec(K)``); False where not finite."""
+            return with_gain(x, x_d, vdot_d, gain, data, T, params, out)
+
+        law.with_gain = law_with_gain
+        return law
+
+    def fused_adaptive_gain(self, k1, k2, k3):
+        """The variance-adaptive gain ``K(Sigma) = K_1 - K_1 (K_3 (K_2 + Sigma) K_3 + K_1)^-1 K_1`` at
+        this model's torque covariance ``Sigma(q, v, vdot_d)`` as one numba call
+        (:func:`._lgp_numba.adaptive_gain`), or None where the covariance is not the numba kernel's
+        (no numba, the JAX covariances, Coulomb friction, a state-dependent discrepancy).
+
+        Returns ``gain(x, x_d, vdot_d, out) -> bool``: ``vec(K)`` (row-major) into ``out`` (N*N,),
+        False where an input or ``K`` is not finite; ``k1``, ``k2``, ``k3`` (N, N) as in
+        :class:`drake_pigp.systems.VarianceAdaptiveGain`.
+        """
+        if not self.use_numba or self._jax_covariance() or self.dissipation_kind == "viscous_coulomb" \
+                or self._low_speed is not None:
+            return None
+        if self._solve_L is None:  # the Cholesky factor, built by the first covariance
+            self.torque_variance(np.zeros(self._N), np.zeros(self._N), np.zeros(self._N))
+        k1, k2, k3 = (np.array(k, dtype=float, order="C") for k in (k1, k2, k3))
+        args = (self._nb_Q, self._nb_V, self._nb_A, self._nb_wT, self._nb_Sigma, self._nb_wG, self._varG,
+                self._nb_visc_var, self._nb_coul_var, self._nb_phi_V, self._nb_anchor, bool(self._eq), self._L,
+                self._nb_discrepancy, k1, k2, k3)
+        kernel = _lgp_numba.adaptive_gain
+
+        def gain(x, x_d, vdot_d, out):
+            return kernel(x, x_d, vdot_d, *args, out)
+
+        return gain
+
     def coriolis_matrix(self, q, v):
         """``Ĉ(q, q̇)`` (N, N): Christoffel form from the directional derivatives of ``M̃`` along each axis."""
         def one(q, v):

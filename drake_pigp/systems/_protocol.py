@@ -211,8 +211,9 @@ class HeldLaw:
     either. A cache entry.
     """
 
-    def __init__(self, policy, name, size, law):
+    def __init__(self, policy, name, size, law, checks_finite=False):
         self.name, self.size, self._law, self._policy = name, int(size), law, policy
+        self._checks_finite = bool(checks_finite)
         system = policy._system
         self._cache = system.DeclareCacheEntry(
             f"{name} (value, holding)",
@@ -220,17 +221,24 @@ class HeldLaw:
             policy.input_tickets())
         self.tickets = {self._cache.ticket()}
 
+    def _checked_law(self, inputs):
+        """``law(*inputs)`` (size,), or None where an input or the result is not finite."""
+        if self._checks_finite:
+            return self._law(*inputs)
+        if not all_finite(*inputs):
+            return None
+        value = np.asarray(self._law(*inputs)).reshape(-1)
+        return value if all_finite(value) else None
+
     def _calc(self, context, abstract):
-        live = [p.Eval(context) for p in self._policy.inputs_ports]
-        if all_finite(*live):
-            value = np.asarray(self._law(*live)).reshape(-1)
-            if all_finite(value):
-                abstract.set_value((value, False))
-                return
+        value = self._checked_law([p.Eval(context) for p in self._policy.inputs_ports])
+        if value is not None:
+            abstract.set_value((value, False))
+            return
         value = np.zeros(self.size)  # before the first finite step, or if the law fails there too
         if self._policy.has_held_inputs(context):
-            held = np.asarray(self._law(*self._policy.held_inputs(context))).reshape(-1)
-            value = held if all_finite(held) else value
+            held = self._checked_law(self._policy.held_inputs(context))
+            value = value if held is None else held
         abstract.set_value((value, True))
 
     def value(self, context):
@@ -302,10 +310,12 @@ class NonFinitePolicy:
         self._held.append(held)
         return held
 
-    def hold_law(self, name, size, law):
+    def hold_law(self, name, size, law, *, checks_finite=False):
         """Declare a static law ``law(*inputs) -> (size,)`` of the watched inputs held at its last
-        finite output (needs ``hold_inputs``). Returns the :class:`HeldLaw`."""
-        held = HeldLaw(self, name, size, law)
+        finite output (needs ``hold_inputs``). ``checks_finite``: the law itself returns None when an
+        input or its result is not finite (a compiled law that checks in the same call), so the
+        policy skips its own checks. Returns the :class:`HeldLaw`."""
+        held = HeldLaw(self, name, size, law, checks_finite)
         self._laws.append(held)
         return held
 

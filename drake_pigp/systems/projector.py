@@ -59,6 +59,13 @@ an update whose inputs are non-finite is skipped), so the covariance costs one e
 as before, ``e`` and ``edot`` from the same (live or held) inputs. The ``"gain"`` output port
 (N*N, ``vec(K)``, row-major) reads the gain in use.
 
+*Compiled path.* A model whose evaluator offers ``fused_projector_law(kp, kd, eps, damping)`` (a
+compiled L-GP with the closed-form two-link prior, numba) gives ``[law without the gain; e + edot]``
+in one compiled call that also checks finiteness; the torque port then calls it with the held gain
+straight into the output, and ``fused_adaptive_gain`` gives the sampled gain's update in one call.
+The values are the generic path's to round-off (tests/test_projector_fused.py); on a non-finite
+input or result the torque comes from the policy's held law as before.
+
 Ports as :class:`AugmentedPDController`: inputs ``"state"`` ``[q; v]``, ``"desired_state"``
 ``[q_d; v_d]``, ``"desired_acceleration"`` ``vdot_d``; outputs ``"tau"`` (direct feedthrough from
 all three: a static law) and ``"status"`` ``[nonfinite, count]``. Non-finite inputs follow the
@@ -182,7 +189,13 @@ class ProjectorPDController(LeafSystem):
         self._model_terms = ModelTerms(self._evaluator)  # (M, C(q, v) v_d, g), cheapest path
         # a compiled L-GP gives all of the law's model terms in one pass (same values)
         self._projector_terms = getattr(self._evaluator, "projector_terms", None)
+        # a compiled L-GP with a closed-form prior gives [law without the gain; e + edot] in one
+        # compiled call (None on a non-finite input or result; same values as the path below)
+        fuse = getattr(self._evaluator, "fused_projector_law", None)
+        self._fused = fuse(self.kp, self.kd, self.epsilon, self._dissipation is not None) if callable(fuse) \
+            else None
         self._covariance = None
+        self._fused_gain = None
         if adaptive_gain is not None:
             ev = self._evaluator
             if callable(getattr(ev, "torque_variance", None)):
@@ -194,6 +207,10 @@ class ProjectorPDController(LeafSystem):
                                 "nor inverse_dynamics (the torque covariance)")
             if variance_at == "predicted" and not callable(getattr(ev, "forward_dynamics", None)):
                 raise TypeError(f"variance_at='predicted': {type(model).__name__} has no forward_dynamics")
+            # a compiled L-GP gives K(Sigma(q, v, vdot_d)) in one compiled call (the sampled gain's update)
+            fuse = getattr(ev, "fused_adaptive_gain", None)
+            if variance_at == "desired" and callable(fuse):
+                self._fused_gain = fuse(adaptive_gain.k1, adaptive_gain.k2, adaptive_gain.k3)
 
         if gain_update_period is not None:
             gain_update_period = float(gain_update_period)
@@ -217,11 +234,20 @@ class ProjectorPDController(LeafSystem):
         else:  # [law without the gain; e + edot] held by the policy; K_held from the Context
             self._gain_index = self.DeclareDiscreteState(adaptive_gain.gain(np.zeros((n, n))).reshape(-1))
             self.DeclarePeriodicDiscreteUpdateEvent(gain_update_period, 0.0, self._update_gain)
-            self._tau = self._policy.hold_law("tau", 2 * n, self._law_and_error)
+            if self._fused is not None:  # the fused law reports non-finite inputs and results itself
+                self._tau = self._policy.hold_law("tau", 2 * n, self._fused, checks_finite=True)
+            else:
+                self._tau = self._policy.hold_law("tau", 2 * n, self._law_and_error)
             self.DeclareVectorOutputPort("tau", n, self._calc_tau, prerequisites_of_calc=(
                 self._tau.tickets | {self.discrete_state_ticket(self._gain_index)}))
             self.DeclareStateOutputPort("gain", self._gain_index)  # vec(K_held): no callback
         self._policy.declare_status_port()
+        # the fused law computes the torque itself where the law is static in the inputs and the held
+        # gain (the held law and its cache still answer the status port and non-finite inputs)
+        self._direct = None
+        if self._fused is not None and (adaptive_gain is None or gain_update_period is not None):
+            self._direct = self._fused.with_gain
+            self._zero_gain = np.zeros(n * n)
 
     @property
     def num_dof(self):
@@ -271,6 +297,10 @@ class ProjectorPDController(LeafSystem):
         """``(tau_static, e + edot)``: the law without the adaptive gain (:meth:`feedback_terms`
         summed in the same order, without building the dict) and the error the gain multiplies."""
         n, eps = self._n, self.epsilon
+        if self._fused is not None:
+            value = self._fused(*(np.ascontiguousarray(a, dtype=float) for a in (x, x_d, vdot_d)))
+            if value is not None:
+                return value[:n], value[n:]
         q, v = x[:n], x[n:]
         e, de = q - x_d[:n], v - x_d[n:]
         M, c_v_d, g, g_e, d, d_e = self._model_terms_at(q, v, x_d[n:], e, de)
@@ -317,6 +347,12 @@ class ProjectorPDController(LeafSystem):
 
     def _update_gain(self, context, discrete_state):
         inputs = [p.Eval(context) for p in self._policy.inputs_ports]
+        if self._fused_gain is not None:  # K(Sigma) in one call; False: a non-finite input or gain
+            gain = np.empty(self._n * self._n)
+            if not self._fused_gain(*inputs, gain):
+                return EventStatus.DidNothing()
+            discrete_state.get_mutable_vector(self._gain_index).SetFromVector(gain)
+            return EventStatus.Succeeded()
         if not all_finite(*inputs):  # the non-finite-input policy: the gain holds
             return EventStatus.DidNothing()
         gain = self.adaptive_gain_now(*inputs)
@@ -330,6 +366,13 @@ class ProjectorPDController(LeafSystem):
         return np.concatenate(self._static_law(x, x_d, vdot_d))
 
     def _calc_tau(self, context, output):
+        if self._direct is not None:  # the fused law with the held gain (or none), straight into the output
+            gain = self._zero_gain if self._gain_index is None else \
+                context.get_discrete_state(self._gain_index).get_value()
+            if self._direct(*(p.Eval(context) for p in self._policy.inputs_ports), gain,
+                            output.get_mutable_value()):
+                return
+            # a non-finite input or result: the policy's held law, as the generic path
         value = self._tau.value(context)
         if self._gain_index is None:
             output.SetFromVector(value)
