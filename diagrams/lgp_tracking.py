@@ -16,8 +16,9 @@ every controller uses the same gains and the same L-GP fit. The closed loops (``
 ``exact`` in the comparison table), ``nat_param``, ``nat_lgp`` (projector PD+), ``natvar_lgp``
 (variance-adaptive projector PD+). The models:
 
-* **parametric** -- a ``MultibodyModel`` of the two-link whose parameters are off by ±50 %
-  (masses ``(1.5, 0.5)`` kg, lengths ``(1.5, 0.5)`` m, dampings ``(0.5, 1.5)`` N m s/rad);
+* **parametric** -- the two-link whose parameters are off by ±50 % (masses ``(1.5, 0.5)`` kg,
+  lengths ``(1.5, 0.5)`` m, dampings ``(0.5, 1.5)`` N m s/rad), in closed form (:func:`prior_model`,
+  the values of a ``MultibodyModel`` of that plant to round-off);
 * **L-GP** -- ``LagrangianGP.fit(..., prior=<the parametric model>, dissipation="viscous")`` on
   ``D = 34`` noisy samples (``sigma_tau = 0.1 N m``, ``sigma_alpha = pi/180 rad/s^2``);
 * **exact** -- a ``MultibodyModel`` of the ground truth (the best any model can do).
@@ -65,7 +66,6 @@ The script reads as scenario (the reference, the true and the ±50 % plant, :fun
 
 from __future__ import annotations
 
-import math
 import time
 
 import numpy as np
@@ -101,30 +101,27 @@ def reference(t, omega=1.0):
     return AMPLITUDE * s, AMPLITUDE * omega * c, -AMPLITUDE * omega ** 2 * s
 
 
-def _sine_reference_system(omega=1.0):
-    from pydrake.systems.framework import LeafSystem
+def prior_model():
+    """The parametric model of the study (module docstring: the two-link with its parameters off by
+    ±50 %, ``PRIOR``), also the L-GP's prior: the closed-form :class:`~drake_pigp.models.TwoLinkModel`
+    (the same values as ``MultibodyModel(make_two_link_plant(**PRIOR))`` to round-off, a few flops per
+    call, and what lets the compiled L-GP fuse the projector law into one call). One constructor for
+    this diagram and :mod:`diagrams.tracking_frequency_sweep`, so both are the same study."""
+    from drake_pigp.models import TwoLinkModel
 
-    class SineReference(LeafSystem):
-        """Outputs "desired_state" [q_d; v_d] (4) and "desired_acceleration" vdot_d (2)."""
+    return TwoLinkModel(**PRIOR)
 
-        def __init__(self):
-            super().__init__()
-            self.DeclareVectorOutputPort("desired_state", 4, self._state,
-                                         prerequisites_of_calc={self.time_ticket()})
-            self.DeclareVectorOutputPort("desired_acceleration", 2, self._accel,
-                                         prerequisites_of_calc={self.time_ticket()})
 
-        # :func:`reference` for one time in scalar math (it runs twice per derivative evaluation)
-        def _state(self, context, out):
-            t = omega * context.get_time()
-            s, c = AMPLITUDE * math.sin(t), AMPLITUDE * omega * math.cos(t)
-            out.SetFromVector(np.array((s, s, c, c)))
+def add_sine_reference(builder, omega=1.0):
+    """``q_d = pi/2 sin(omega t)`` on both joints from Drake's ``Sine`` (C++; the values of
+    :func:`reference`): returns ``(desired_state port [q_d; v_d], desired_acceleration port)``."""
+    from pydrake.systems.primitives import Multiplexer, Sine
 
-        def _accel(self, context, out):
-            a = -AMPLITUDE * omega ** 2 * math.sin(omega * context.get_time())
-            out.SetFromVector(np.array((a, a)))
-
-    return SineReference()
+    sine = builder.AddSystem(Sine(np.full(2, AMPLITUDE), np.full(2, float(omega)), np.zeros(2)))
+    mux = builder.AddSystem(Multiplexer([2, 2]))
+    builder.Connect(sine.get_output_port(0), mux.get_input_port(0))  # a sin(w t)
+    builder.Connect(sine.get_output_port(1), mux.get_input_port(1))  # a w cos(w t)
+    return mux.get_output_port(0), sine.get_output_port(2)  # -a w^2 sin(w t)
 
 
 def make_controller(kind, model, gain_update_period=GAIN_UPDATE_PERIOD):
@@ -164,10 +161,10 @@ def closed_loop(model, duration, *, controller="pdp", meshcat=None, accuracy=1e-
     plant = make_two_link_plant(builder=builder) if meshcat is not None else \
         builder.AddSystem(make_two_link_plant())
     ctrl = builder.AddSystem(make_controller(controller, model, gain_update_period))
-    ref = builder.AddSystem(_sine_reference_system(omega))
+    desired_state, desired_acceleration = add_sine_reference(builder, omega)
     builder.Connect(plant.get_state_output_port(), ctrl.GetInputPort("state"))
-    builder.Connect(ref.GetOutputPort("desired_state"), ctrl.GetInputPort("desired_state"))
-    builder.Connect(ref.GetOutputPort("desired_acceleration"), ctrl.GetInputPort("desired_acceleration"))
+    builder.Connect(desired_state, ctrl.GetInputPort("desired_state"))
+    builder.Connect(desired_acceleration, ctrl.GetInputPort("desired_acceleration"))
     builder.Connect(ctrl.GetOutputPort("tau"), plant.get_actuation_input_port())
     x_log = builder.AddSystem(VectorLogSink(4))  # publish_period 0: every integrator step
     builder.Connect(plant.get_state_output_port(), x_log.get_input_port())
@@ -443,16 +440,16 @@ def run(duration, seed, *, restarts=3, maxiter=200, accuracy=1e-4, meshcat=None)
 
     rng = np.random.default_rng(seed)
     true_model = MultibodyModel(make_two_link_plant())
-    prior_model = MultibodyModel(make_two_link_plant(**PRIOR))
+    prior = prior_model()
 
     progress(f"collecting {NUM_SAMPLES} noisy samples from the parametric controller's run")
-    q, v, vdot, tau = collect_data(true_model, prior_model, rng)
+    q, v, vdot, tau = collect_data(true_model, prior, rng)
     progress("fitting the L-GP (marginal likelihood, restarts) ...")
     with Timer() as fit_timer:
-        lgp = LagrangianGP.fit(q, v, vdot, tau, prior=prior_model, dissipation="viscous",
+        lgp = LagrangianGP.fit(q, v, vdot, tau, prior=prior, dissipation="viscous",
                                seed=seed, restarts=restarts, maxiter=maxiter)
     progress(f"fitted in {fit_timer.seconds:.1f} s: {lgp}")
-    models = {"parametric": prior_model, "lgp": lgp.compile(), "exact": true_model}
+    models = {"parametric": prior, "lgp": lgp.compile(), "exact": true_model}
     runs = {}
     for key, (kind, model_key) in RUNS.items():
         progress(f"closed loop {key} ({kind} with the {model_key} model) for {duration:g} s ...")
@@ -466,7 +463,7 @@ def run(duration, seed, *, restarts=3, maxiter=200, accuracy=1e-4, meshcat=None)
 
         if sys.stdin.isatty():
             input(f"meshcat recording at {meshcat.web_url()} -- press Enter to exit ")
-    return {"duration": duration, "seed": seed, "true_model": true_model, "prior_model": prior_model,
+    return {"duration": duration, "seed": seed, "true_model": true_model, "prior_model": prior,
             "lgp": lgp, "models": models, "runs": runs, "fit_time_s": fit_timer.seconds,
             "meshcat": meshcat is not None}
 

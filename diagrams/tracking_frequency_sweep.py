@@ -75,9 +75,8 @@ def _models(model_path):
         jax.config.update("jax_enable_x64", True)
         from diagrams import lgp_tracking
         from drake_pigp.models import LagrangianGP
-        from drake_pigp.plants import MultibodyModel, make_two_link_plant
 
-        prior = MultibodyModel(make_two_link_plant(**lgp_tracking.PRIOR))
+        prior = lgp_tracking.prior_model()
         _MODELS[model_path] = {"parametric": prior,
                                "lgp": LagrangianGP.load(model_path, prior=prior).compile()}
     return _MODELS[model_path]
@@ -115,7 +114,7 @@ def fit_once(out, seed=0, restarts=3, maxiter=200):
 
     start = time.perf_counter()
     true_model = MultibodyModel(make_two_link_plant())
-    prior = MultibodyModel(make_two_link_plant(**lgp_tracking.PRIOR))
+    prior = lgp_tracking.prior_model()
     q, v, vdot, tau = lgp_tracking.collect_data(true_model, prior, np.random.default_rng(seed))
     lgp = LagrangianGP.fit(q, v, vdot, tau, prior=prior, dissipation="viscous", seed=seed,
                            restarts=restarts, maxiter=maxiter)
