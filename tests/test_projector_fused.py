@@ -163,3 +163,21 @@ def test_controller_ports_and_policy_unchanged(evaluators, period):
         np.testing.assert_array_equal(ctrl.GetOutputPort("status").Eval(ctx), [1.0, 0.0])
         ctrl.ExecuteForcedEvents(ctx)
         assert ctrl.nonfinite_count(ctx) == 1
+
+
+def test_two_link_model_alone_fuses_the_same_law():
+    # the closed-form two-link on its own (no GP: the same kernel with no training points) against the
+    # generic law over Drake's MultibodyPlant of the same arm
+    from drake_pigp.plants import MultibodyModel, make_two_link_plant
+
+    params = dict(masses=(1.5, 0.5), lengths=(1.5, 0.5), damping=(0.5, 1.5))
+    law = TwoLinkModel(**params).fused_projector_law(KP, KD, 1e-3)
+    drake = ProjectorPDController(MultibodyModel(make_two_link_plant(**params)), KP, KD)
+    assert drake._fused is None
+    rng = np.random.default_rng(5)
+    for x, x_d, a in _states(rng, 20):
+        tau, err = drake._static_law(x, x_d, a)
+        _close(law(x, x_d, a), np.r_[tau, err])
+    fused = ProjectorPDController(TwoLinkModel(**params), KP, KD)
+    assert fused._direct is not None
+    _close(fused.control_law(x, x_d, a), drake.control_law(x, x_d, a))

@@ -432,6 +432,23 @@ def pack_projector_params(N, prior, **blocks):
     return np.ascontiguousarray(np.concatenate(parts))
 
 
+def bind_projector_law(data, T, params):
+    """``law(x, x_d, vdot_d) -> [tau_static; e + edot]`` or None where not finite (:func:`projector_law`
+    on these arrays), with ``law.with_gain(x, x_d, vdot_d, vec(K), out) -> bool``
+    (:func:`projector_law_gain`): the callables a model's ``fused_projector_law`` returns."""
+    N = data.shape[2]
+
+    def law(x, x_d, vdot_d):
+        out = np.empty(2 * N)
+        return out if projector_law(x, x_d, vdot_d, data, T, params, out) else None
+
+    def with_gain(x, x_d, vdot_d, gain, out):
+        return projector_law_gain(x, x_d, vdot_d, gain, data, T, params, out)
+
+    law.with_gain = with_gain
+    return law
+
+
 @_jit
 def _projected(x, f, eps):
     """``(I - H(x^T f) x x^T / (eps + ||x||^2)) f`` with ``H(0) = 1/2`` (systems.projector.projected_compensation):

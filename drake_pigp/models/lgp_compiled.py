@@ -585,18 +585,7 @@ class CompiledLagrangianGP:
             ae_grad=self._nb_ae_grad, viscous=self._viscous if kind == "viscous" else np.zeros(N),
             kp=kp, kd=kd, var_G=self._varG, ae_value=self._ae_value, equilibrium=bool(self._eq),
             epsilon=epsilon, damping=bool(use_dissipation), prior_damping=self._prior_dissipation is not None)
-        kernel, with_gain = _lgp_numba.projector_law, _lgp_numba.projector_law_gain
-
-        def law(x, x_d, vdot_d):
-            out = np.empty(2 * N)
-            return out if kernel(x, x_d, vdot_d, data, T, params, out) else None
-
-        def law_with_gain(x, x_d, vdot_d, gain, out):
-            """``out[:] = tau_static - K (e + edot)`` (``gain`` = ``vec(K)``); False where not finite."""
-            return with_gain(x, x_d, vdot_d, gain, data, T, params, out)
-
-        law.with_gain = law_with_gain
-        return law
+        return _lgp_numba.bind_projector_law(data, T, params)
 
     def fused_adaptive_gain(self, k1, k2, k3):
         """The variance-adaptive gain ``K(Sigma) = K_1 - K_1 (K_3 (K_2 + Sigma) K_3 + K_1)^-1 K_1`` at

@@ -183,6 +183,23 @@ class TwoLinkModel:
         """The model itself: its single-state methods are already the cheap path."""
         return self
 
+    def fused_projector_law(self, kp, kd, epsilon, use_dissipation=True):
+        """The projector PD+ law of this model alone as one numba call (None without numba): the
+        compiled L-GP's kernel (:func:`._lgp_numba.projector_law`) with no training points and a zero
+        GP, so only this closed form remains. Returns ``law(x, x_d, vdot_d) -> [tau_static; e + edot]``
+        (None where not finite) with ``law.with_gain``, as ``CompiledLagrangianGP.fused_projector_law``."""
+        from drake_pigp.models import _lgp_numba
+
+        if not _lgp_numba.enabled():
+            return None
+        N, z = 2, np.zeros(2)
+        params = _lgp_numba.pack_projector_params(
+            N, self.closed_form[1], wT=z, Sigma=np.zeros((N, N)), wG=z, anchor=z, ae_grad=z, viscous=z, kp=kp,
+            kd=kd, var_G=0.0, ae_value=0.0, equilibrium=False, epsilon=epsilon, damping=bool(use_dissipation),
+            prior_damping=True)
+        _lgp_numba.warm_up(covariance=False)
+        return _lgp_numba.bind_projector_law(np.zeros((5, 0, N)), np.zeros((3, 0, N * (N + 1) // 2)), params)
+
     # --- the controllers' one-pass terms (single states) ---------------------------------------------
     def control_terms(self, q, v, w):
         """``(M(q), C(q, v) w, g(q))`` (the augmented PD law's feedforward)."""
