@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 import warnings
 
 import numpy as np
@@ -145,10 +146,16 @@ def _values(a):
     return ExtractValue(a).reshape(a.shape) if a.dtype == object else a
 
 
+_SMALL = 16  # up to this many entries a Python loop over math.isfinite beats the ufunc and its reduction
+
+
 def all_finite(*arrays):
     """True when every entry of every array (float or ``AutoDiffXd``) is finite."""
     for a in arrays:  # (runs in every callback: no generator, no np.all wrapper)
-        if not np.isfinite(_values(a)).all():
+        if type(a) is np.ndarray and a.ndim == 1 and a.dtype == np.float64 and a.size <= _SMALL:
+            if not all(map(math.isfinite, a)):  # a port's value: a few entries
+                return False
+        elif not np.isfinite(_values(a)).all():
             return False
     return True
 
@@ -272,6 +279,7 @@ class NonFinitePolicy:
         self._held = []
         self._laws = []
         self._scalar = _scalar(system)
+        self._one = np.array([self._scalar(1.0)], dtype=object) if self._scalar is not float else np.ones(1)
         self._input_indices = self._stored_index = None
         if hold_inputs:  # one group per watched input, and whether they were ever stored
             self._input_indices = [system.DeclareDiscreteState(p.size()) for p in self.inputs_ports]
@@ -348,8 +356,7 @@ class NonFinitePolicy:
         if not bad and self._input_indices is not None:
             for index, value in zip(self._input_indices, live):
                 discrete_state.get_mutable_vector(index).SetFromVector(value)
-            discrete_state.get_mutable_vector(self._stored_index).SetFromVector(
-                np.array([self._scalar(1.0)], dtype=object) if self._scalar is not float else [1.0])
+            discrete_state.get_mutable_vector(self._stored_index).SetFromVector(self._one)
         for held in self._held:
             value = held.candidate(context)
             if value is None:
