@@ -29,7 +29,10 @@ Where numba is importable, the same closed forms run as compiled loops over the 
 (:mod:`._lgp_numba`: the kinetic pass, the gravity, the projector law's GP terms in one call, the
 torque covariance with its forward substitution), since at ``N`` = 2–7 and ``n`` of a few hundred
 the vectorised NumPy calls cost more in dispatch than in arithmetic. The NumPy methods stay the
-reference and the path without numba (``use_numba=False`` or ``DRAKE_PIGP_NO_NUMBA=1``).
+reference and the path without numba (``use_numba=False`` or ``DRAKE_PIGP_NO_NUMBA=1``). With a
+prior that offers the two-link ``closed_form`` (:class:`~drake_pigp.models.TwoLinkModel`), the whole
+projector PD+ law (GP part, prior, projector arithmetic) and the variance-adaptive gain are one
+compiled call each (:meth:`CompiledLagrangianGP.fused_projector_law`, :meth:`~CompiledLagrangianGP.fused_adaptive_gain`).
 """
 
 from __future__ import annotations
