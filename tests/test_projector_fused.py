@@ -181,3 +181,15 @@ def test_two_link_model_alone_fuses_the_same_law():
     fused = ProjectorPDController(TwoLinkModel(**params), KP, KD)
     assert fused._direct is not None
     _close(fused.control_law(x, x_d, a), drake.control_law(x, x_d, a))
+
+
+def test_small_solve_equals_lapack():
+    # the adaptive gain kernel's own elimination (partial pivoting) against LAPACK's gesv
+    rng = np.random.default_rng(6)
+    for N in (1, 2, 3, 5):
+        A, B = rng.standard_normal((N, N)) + 0.1 * np.eye(N), rng.standard_normal((N, N))
+        want = np.linalg.solve(A, B)
+        np.testing.assert_allclose(_lgp_numba._solve_small(A, B), want, rtol=0,
+                                   atol=1e-12 * np.abs(want).max() * np.linalg.cond(A))
+    A = np.array([[0.0, 1.0], [1.0, 0.0]])  # needs the row swap
+    np.testing.assert_array_equal(_lgp_numba._solve_small(A, np.eye(2)), A)

@@ -620,14 +620,60 @@ def adaptive_gain(x, x_d, vdot_d, Q, V, A, wT, Sigma, wG, var_G, visc_var, coul_
     v = x[N:].copy()
     cov = torque_covariance(q, v, vdot_d, Q, V, A, wT, Sigma, wG, var_G, visc_var, coul_var, np.zeros(N), phi_V,
                             anchor, equilibrium, L, discrepancy)
-    a = k3 @ (k2 + cov) @ k3 + k1
-    K = k1 - k1 @ np.linalg.solve(a, k1)
+    # a = K_3 (K_2 + Sigma) K_3 + K_1, then K = K_1 - K_1 a^-1 K_1 (loops: numba's BLAS/LAPACK bindings
+    # would triple this kernel's compile time for 2x2 products)
+    S = k2 + cov
+    a = k1.copy()
     for b in range(N):
         for c in range(N):
-            if not math.isfinite(K[b, c]):
+            acc = 0.0
+            for i in range(N):
+                for j in range(N):
+                    acc += k3[b, i] * S[i, j] * k3[j, c]
+            a[b, c] += acc
+    X = _solve_small(a, k1)
+    for b in range(N):
+        for c in range(N):
+            acc = 0.0
+            for i in range(N):
+                acc += k1[b, i] * X[i, c]
+            K = k1[b, c] - acc
+            if not math.isfinite(K):
                 return False
-            out[b * N + c] = K[b, c]
+            out[b * N + c] = K
     return True
+
+
+@_jit
+def _solve_small(A, B):
+    """``A^-1 B`` for a small square ``A`` by Gaussian elimination with partial pivoting (LAPACK
+    ``gesv``'s method); a singular ``A`` gives inf/NaN, which the caller reports."""
+    N = A.shape[0]
+    M = A.copy()
+    X = B.copy()
+    for k in range(N):
+        p = k
+        for r in range(k + 1, N):
+            if abs(M[r, k]) > abs(M[p, k]):
+                p = r
+        if p != k:
+            for c in range(N):
+                M[k, c], M[p, c] = M[p, c], M[k, c]
+            for c in range(X.shape[1]):
+                X[k, c], X[p, c] = X[p, c], X[k, c]
+        for r in range(k + 1, N):
+            f = M[r, k] / M[k, k]
+            for c in range(k, N):
+                M[r, c] -= f * M[k, c]
+            for c in range(X.shape[1]):
+                X[r, c] -= f * X[k, c]
+    for k in range(N - 1, -1, -1):
+        for c in range(X.shape[1]):
+            acc = X[k, c]
+            for j in range(k + 1, N):
+                acc -= M[k, j] * X[j, c]
+            X[k, c] = acc / M[k, k]
+    return X
 
 
 def warm_up(per_entry=False, covariance=True):
