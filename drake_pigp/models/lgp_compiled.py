@@ -29,7 +29,10 @@ Where numba is importable, the same closed forms run as compiled loops over the 
 (:mod:`._lgp_numba`: the kinetic pass, the gravity, the projector law's GP terms in one call, the
 torque covariance with its forward substitution), since at ``N`` = 2–7 and ``n`` of a few hundred
 the vectorised NumPy calls cost more in dispatch than in arithmetic. The NumPy methods stay the
-reference and the path without numba (``use_numba=False`` or ``DRAKE_PIGP_NO_NUMBA=1``).
+reference and the path without numba (``use_numba=False`` or ``DRAKE_PIGP_NO_NUMBA=1``). With a
+prior that offers the two-link ``closed_form`` (:class:`~drake_pigp.models.TwoLinkModel`), the whole
+projector PD+ law (GP part, prior, projector arithmetic) and the variance-adaptive gain are one
+compiled call each (:meth:`CompiledLagrangianGP.fused_projector_law`, :meth:`~CompiledLagrangianGP.fused_adaptive_gain`).
 """
 
 from __future__ import annotations
@@ -561,6 +564,57 @@ class CompiledLagrangianGP:
             g_e = g_e + self.prior.gravity(e)
         return (M, Cw + self._prior_bias(q, v, w), g_q, g_e, self._one_dissipation(q, v),
                 self._one_dissipation(q, edot))
+
+    def fused_projector_law(self, kp, kd, epsilon, use_dissipation=True):
+        """The projector PD+ law without the adaptive gain as one numba call, or None where this model
+        cannot fuse it (no numba, a kinetic kernel other than the shared one, an elastic energy, a
+        dissipation other than viscous or none, or a prior without the two-link ``closed_form``).
+
+        Returns ``law(x, x_d, vdot_d) -> [tau_static; e + edot]`` (2N,) or None when an input or the
+        result is not finite (:func:`._lgp_numba.projector_law`): the same values as
+        :class:`drake_pigp.systems.ProjectorPDController`'s generic path over :meth:`projector_terms`
+        (to round-off), with the gains ``kp``, ``kd`` (N, N), ``epsilon`` and the damping terms
+        (``use_dissipation``) fixed here. ``x``, ``x_d`` (2N,), ``vdot_d`` (N,): float64 arrays.
+        """
+        closed = getattr(self.prior, "closed_form", None)
+        if not self._nb_projector or closed is None or closed[0] != "two_link" or self._N != 2:
+            return None
+        N = self._N
+        kind = self.dissipation_kind
+        data = np.ascontiguousarray(np.stack([self._nb_Q, self._nb_V, self._nb_Al, self._nb_WV, self._nb_WAl]))
+        T = self._nb_T
+        params = _lgp_numba.pack_projector_params(
+            N, closed[1], wT=self._nb_wT, Sigma=self._nb_Sigma, wG=self._nb_wG, anchor=self._nb_anchor,
+            ae_grad=self._nb_ae_grad, viscous=self._viscous if kind == "viscous" else np.zeros(N),
+            kp=kp, kd=kd, var_G=self._varG, ae_value=self._ae_value, equilibrium=bool(self._eq),
+            epsilon=epsilon, damping=bool(use_dissipation), prior_damping=self._prior_dissipation is not None)
+        return _lgp_numba.bind_projector_law(data, T, params)
+
+    def fused_adaptive_gain(self, k1, k2, k3):
+        """The variance-adaptive gain ``K(Sigma) = K_1 - K_1 (K_3 (K_2 + Sigma) K_3 + K_1)^-1 K_1`` at
+        this model's torque covariance ``Sigma(q, v, vdot_d)`` as one numba call
+        (:func:`._lgp_numba.adaptive_gain`), or None where the covariance is not the numba kernel's
+        (no numba, the JAX covariances, Coulomb friction, a state-dependent discrepancy).
+
+        Returns ``gain(x, x_d, vdot_d, out) -> bool``: ``vec(K)`` (row-major) into ``out`` (N*N,),
+        False where an input or ``K`` is not finite; ``k1``, ``k2``, ``k3`` (N, N) as in
+        :class:`drake_pigp.systems.VarianceAdaptiveGain`.
+        """
+        if not self.use_numba or self._jax_covariance() or self.dissipation_kind == "viscous_coulomb" \
+                or self._low_speed is not None:
+            return None
+        if self._solve_L is None:  # the Cholesky factor, built by the first covariance
+            self.torque_variance(np.zeros(self._N), np.zeros(self._N), np.zeros(self._N))
+        k1, k2, k3 = (np.array(k, dtype=float, order="C") for k in (k1, k2, k3))
+        args = (self._nb_Q, self._nb_V, self._nb_A, self._nb_wT, self._nb_Sigma, self._nb_wG, self._varG,
+                self._nb_visc_var, self._nb_coul_var, self._nb_phi_V, self._nb_anchor, bool(self._eq), self._L,
+                self._nb_discrepancy, k1, k2, k3)
+        kernel = _lgp_numba.adaptive_gain
+
+        def gain(x, x_d, vdot_d, out):
+            return kernel(x, x_d, vdot_d, *args, out)
+
+        return gain
 
     def coriolis_matrix(self, q, v):
         """``Ĉ(q, q̇)`` (N, N): Christoffel form from the directional derivatives of ``M̃`` along each axis."""

@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 import warnings
 
 import numpy as np
@@ -145,10 +146,16 @@ def _values(a):
     return ExtractValue(a).reshape(a.shape) if a.dtype == object else a
 
 
+_SMALL = 16  # up to this many entries a Python loop over math.isfinite beats the ufunc and its reduction
+
+
 def all_finite(*arrays):
     """True when every entry of every array (float or ``AutoDiffXd``) is finite."""
     for a in arrays:  # (runs in every callback: no generator, no np.all wrapper)
-        if not np.isfinite(_values(a)).all():
+        if type(a) is np.ndarray and a.ndim == 1 and a.dtype == np.float64 and a.size <= _SMALL:
+            if not all(map(math.isfinite, a)):  # a port's value: a few entries
+                return False
+        elif not np.isfinite(_values(a)).all():
             return False
     return True
 
@@ -211,8 +218,9 @@ class HeldLaw:
     either. A cache entry.
     """
 
-    def __init__(self, policy, name, size, law):
+    def __init__(self, policy, name, size, law, checks_finite=False):
         self.name, self.size, self._law, self._policy = name, int(size), law, policy
+        self._checks_finite = bool(checks_finite)
         system = policy._system
         self._cache = system.DeclareCacheEntry(
             f"{name} (value, holding)",
@@ -220,17 +228,24 @@ class HeldLaw:
             policy.input_tickets())
         self.tickets = {self._cache.ticket()}
 
+    def _checked_law(self, inputs):
+        """``law(*inputs)`` (size,), or None where an input or the result is not finite."""
+        if self._checks_finite:
+            return self._law(*inputs)
+        if not all_finite(*inputs):
+            return None
+        value = np.asarray(self._law(*inputs)).reshape(-1)
+        return value if all_finite(value) else None
+
     def _calc(self, context, abstract):
-        live = [p.Eval(context) for p in self._policy.inputs_ports]
-        if all_finite(*live):
-            value = np.asarray(self._law(*live)).reshape(-1)
-            if all_finite(value):
-                abstract.set_value((value, False))
-                return
+        value = self._checked_law([p.Eval(context) for p in self._policy.inputs_ports])
+        if value is not None:
+            abstract.set_value((value, False))
+            return
         value = np.zeros(self.size)  # before the first finite step, or if the law fails there too
         if self._policy.has_held_inputs(context):
-            held = np.asarray(self._law(*self._policy.held_inputs(context))).reshape(-1)
-            value = held if all_finite(held) else value
+            held = self._checked_law(self._policy.held_inputs(context))
+            value = value if held is None else held
         abstract.set_value((value, True))
 
     def value(self, context):
@@ -264,6 +279,7 @@ class NonFinitePolicy:
         self._held = []
         self._laws = []
         self._scalar = _scalar(system)
+        self._one = np.array([self._scalar(1.0)], dtype=object) if self._scalar is not float else np.ones(1)
         self._input_indices = self._stored_index = None
         if hold_inputs:  # one group per watched input, and whether they were ever stored
             self._input_indices = [system.DeclareDiscreteState(p.size()) for p in self.inputs_ports]
@@ -302,10 +318,12 @@ class NonFinitePolicy:
         self._held.append(held)
         return held
 
-    def hold_law(self, name, size, law):
+    def hold_law(self, name, size, law, *, checks_finite=False):
         """Declare a static law ``law(*inputs) -> (size,)`` of the watched inputs held at its last
-        finite output (needs ``hold_inputs``). Returns the :class:`HeldLaw`."""
-        held = HeldLaw(self, name, size, law)
+        finite output (needs ``hold_inputs``). ``checks_finite``: the law itself returns None when an
+        input or its result is not finite (a compiled law that checks in the same call), so the
+        policy skips its own checks. Returns the :class:`HeldLaw`."""
+        held = HeldLaw(self, name, size, law, checks_finite)
         self._laws.append(held)
         return held
 
@@ -338,8 +356,7 @@ class NonFinitePolicy:
         if not bad and self._input_indices is not None:
             for index, value in zip(self._input_indices, live):
                 discrete_state.get_mutable_vector(index).SetFromVector(value)
-            discrete_state.get_mutable_vector(self._stored_index).SetFromVector(
-                np.array([self._scalar(1.0)], dtype=object) if self._scalar is not float else [1.0])
+            discrete_state.get_mutable_vector(self._stored_index).SetFromVector(self._one)
         for held in self._held:
             value = held.candidate(context)
             if value is None:
