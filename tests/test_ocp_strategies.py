@@ -115,7 +115,8 @@ def test_solve_arguments_are_checked():
         strategy.solve(np.array([np.nan, 0.0]), np.zeros(42))
     with pytest.raises(ValueError, match=r"guess: expected None or a pair"):
         strategy.solve(np.zeros(2), np.zeros(42), guess=np.zeros(3))
-    with pytest.raises(ValueError, match=r"solver: expected one of \('osqp', 'clarabel'\)"):
+    with pytest.raises(ValueError, match=r"solver: expected one of \('osqp', 'clarabel', "
+                                         r"'osqp_persistent', 'daqp'\), found 'ipopt'"):
         CondensedQP(constrained_double_integrator(), solver="ipopt")
     with pytest.raises(ValueError, match="CondensedQP needs affine dynamics"):
         CondensedQP(unicycle_ocp())
@@ -180,6 +181,93 @@ def test_a_strategy_keeps_no_step_to_step_state():
     a, b = used.solve(x0, ref), fresh.solve(x0, ref)
     np.testing.assert_array_equal(a.inputs, b.inputs)
     assert a.qp_solves == 1  # constrained: OSQP ran, from the same (cold) start in both
+
+
+# --------------------------------------------------------------------------- set-up-once QP solvers
+def _closed_loop(strategies, steps, x0, tight):
+    """``steps`` MPC steps on the constrained double integrator from ``x0``, each strategy fed
+    its own shifted plan as the guess (what the controller's Context holds); the plans per
+    step against a tight Clarabel solve of the same OCP."""
+    ref, x = np.zeros((21, 2)), np.array(x0, float)
+    guesses = [None] * len(strategies)
+    errors, active = [], 0.0
+    for _ in range(steps):
+        exact = tight.solve(x, ref)
+        sols = [s.solve(x, ref, guess=g) for s, g in zip(strategies, guesses)]
+        assert exact.success and all(sol.success for sol in sols), [sol.code for sol in sols]
+        errors.append([np.abs(sol.inputs - exact.inputs).max() for sol in sols])
+        active = max(active, np.abs(exact.inputs).max(), 2.0 * np.abs(exact.states[1:, 1]).max())
+        guesses = [(np.vstack([sol.states[1:], sol.states[-1:]]),
+                    np.vstack([sol.inputs[1:], sol.inputs[-1:]])) for sol in sols]
+        x = A_DI @ x + B_DI @ sols[0].inputs[0]
+    return np.array(errors), active
+
+
+def test_persistent_osqp_solves_what_drakes_osqp_solves_to_solver_tolerance():
+    """OSQP set up once and updated per step (``solver="osqp_persistent"``) against OSQP through
+    Drake (set up per solve) and a tight Clarabel solve, on the closed loop of a constrained OCP
+    with the input box and the velocity box active: at eps 1e-10 both OSQP paths are within 1e-7
+    of Clarabel on every plan; at the default settings (eps 1e-6, polished) within the issue's
+    1e-4 (measured 3.7e-5 and 1.6e-5)."""
+    ocp = constrained_double_integrator()
+    tight = CondensedQP(ocp, "clarabel", TIGHT_CLARABEL, unconstrained_first=False)
+    eps = {"eps_abs": 1e-10, "eps_rel": 1e-10}
+    errors, active = _closed_loop(
+        [CondensedQP(ocp, "osqp_persistent", eps, unconstrained_first=False),
+         CondensedQP(ocp, "osqp", eps, unconstrained_first=False)], 25, [3.0, 0.0], tight)
+    assert active >= 1.0 - 1e-8          # a box is active (|u| = 1 or |v| = 0.5) along the run
+    assert errors.max() < 1e-7, errors.max(axis=0)
+    errors, _ = _closed_loop([CondensedQP(ocp, "osqp_persistent", unconstrained_first=False),
+                              CondensedQP(ocp, "osqp", unconstrained_first=False)], 25,
+                             [3.0, 0.0], tight)
+    assert errors.max() < 1e-4, errors.max(axis=0)
+
+
+def test_persistent_osqp_result_depends_on_the_guess_not_on_what_it_solved_before():
+    """The workspace is a cache: a used one and a fresh one give the same bits for the same
+    arguments, a cold start or a guess that is not its own last plan (its dual start is then
+    zero, and rho is back at its setting); an infeasible OCP reports Drake's OSQP code, and the
+    workspace then solves the next OCP as a fresh one does."""
+    ocp = constrained_double_integrator(terminal_set=Box([-0.6, -0.3], [0.6, 0.3]))
+    ref = np.zeros((21, 2))
+    used, fresh = (CondensedQP(ocp, "osqp_persistent", unconstrained_first=False)
+                   for _ in range(2))
+    guess = None
+    for x in ([1.2, 0.0], [1.1, -0.3], [-1.0, 0.5]):
+        sol = used.solve(np.array(x), ref, guess=guess)
+        guess = (sol.states, sol.inputs)
+    x0 = np.array([1.0, 0.45])
+    a, b = used.solve(x0, ref), fresh.solve(x0, ref)
+    np.testing.assert_array_equal(a.inputs, b.inputs)
+    assert a.qp_solves == 1 and a.iterations == b.iterations
+    a, b = used.solve(x0, ref, guess=guess), fresh.solve(x0, ref, guess=guess)
+    np.testing.assert_array_equal(a.inputs, b.inputs)
+    # the terminal box is out of reach from x = 3 (velocity <= 0.5 for 2 s): infeasible
+    drake = CondensedQP(ocp, "osqp", unconstrained_first=False).solve(np.array([3.0, 0.0]), ref)
+    failed = used.solve(np.array([3.0, 0.0]), ref)
+    assert drake.code == failed.code == -2 and not failed.success   # kInfeasibleConstraints
+    a, b = used.solve(x0, ref), CondensedQP(ocp, "osqp_persistent",
+                                            unconstrained_first=False).solve(x0, ref)
+    np.testing.assert_array_equal(a.inputs, b.inputs)
+    with pytest.raises(ValueError, match=r"solver: expected one of \('osqp', 'clarabel'\)"):
+        SparseQP(ocp, solver="osqp_persistent")
+
+
+def test_daqp_solves_the_constrained_ocp_exactly_and_reports_infeasibility():
+    """DAQP (dual active set, cold on every solve) on the closed loop of the constrained OCP:
+    within 1e-8 of a tight Clarabel solve on every plan (an active-set method ends on the exact
+    KKT point of its working set; Clarabel's own 1e-12 gap leaves ~1e-10), so the plan is a
+    function of the arguments only; an unreachable terminal box gives Drake's infeasible code."""
+    ocp = constrained_double_integrator(terminal_set=Box([-0.6, -0.3], [0.6, 0.3]))
+    tight = CondensedQP(ocp, "clarabel", TIGHT_CLARABEL, unconstrained_first=False)
+    daqp = CondensedQP(ocp, "daqp", unconstrained_first=False)
+    errors, active = _closed_loop([daqp], 25, [1.2, 0.0], tight)
+    assert active >= 1.0 - 1e-8 and errors.max() < 1e-8, errors.max()
+    ref = np.zeros((21, 2))
+    failed = daqp.solve(np.array([3.0, 0.0]), ref)
+    assert failed.code == -2 and failed.qp_solves == 1    # kInfeasibleConstraints
+    drake = CondensedQP(ocp, "osqp", unconstrained_first=False).solve(np.array([3.0, 0.0]), ref)
+    assert drake.code == failed.code
 
 
 # --------------------------------------------------------------------------- RTI and the NLP

@@ -60,7 +60,8 @@ def choose_strategy(ocp, method="auto", formulation="auto", solver=None, solver_
     For ``"qp"``, ``formulation``: ``"auto"`` picks ``"condensed"`` (:class:`CondensedQP`) when
     the terminal set is not an ellipsoid and ``A``'s spectral radius is <= 1 (condensing stays
     well conditioned), else ``"sparse"`` (:class:`SparseQP`). ``solver``: ``"osqp"`` (default)
-    or ``"clarabel"`` for QPs, ``"ipopt"`` (default) or ``"snopt"`` for ``"nlp"``.
+    or ``"clarabel"`` for QPs (and, condensed only, ``"osqp_persistent"``: OSQP set up once per
+    block), ``"ipopt"`` (default) or ``"snopt"`` for ``"nlp"``.
     ``decouple``, ``unconstrained_first``, ``feasibility_tolerance`` go to :class:`CondensedQP`,
     ``rti_initial_iterations`` to :class:`RealTimeIteration` (ignored by the others).
     """

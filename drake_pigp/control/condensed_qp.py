@@ -13,7 +13,10 @@ when :func:`~drake_pigp.control.choose_strategy` picks it.
   become separate programs (six decoupled axes: six small QPs instead of one large one), each
   built once with a fixed ``QuadraticCost``, a ``LinearCost`` (``UpdateCoefficients`` per step),
   one ``LinearConstraint`` (``set_bounds`` per step) and the fixed input box; warm-started from
-  ``guess`` (Drake's OSQP wrapper passes the primal guess on to OSQP).
+  ``guess`` (Drake's OSQP wrapper passes the primal guess on to OSQP). Drake's wrapper sets OSQP
+  up again on every solve; ``solver="osqp_persistent"`` keeps one OSQP instance per block, set
+  up once (the block's ``H`` and rows are fixed) and given only the step's ``f`` and bounds
+  (:mod:`~drake_pigp.control.osqp_workspace`).
 * ``unconstrained_first=True``: each block's ``H`` is positive definite and fixed, so before
   calling the QP solver each step minimises the block's cost without its inequality rows -- the
   same cost bindings in a second program with no constraints, solved by Drake's
@@ -32,13 +35,20 @@ import time
 import numpy as np
 import scipy.linalg
 import scipy.sparse
-from pydrake.solvers import ChooseBestSolver, MakeSolver, MathematicalProgram
+from pydrake.solvers import ChooseBestSolver, MakeSolver, MathematicalProgram, SolutionResult
 from scipy.sparse.csgraph import connected_components
 
 from .ocp import Ellipsoid
-from .strategy import Strategy, failure_code, iterations_of
+from .strategy import (DAQP, NON_FINITE_SOLUTION, PERSISTENT_OSQP, Strategy, failure_code,
+                       iterations_of)
 
 __all__ = ["CondensedQP"]
+
+#: DAQP's infinity, and its exit flags as Drake's SolutionResult: 1 optimal, 2 optimal with soft
+#: constraints violated (none here), -1 infeasible, -3 unbounded, -4 iteration limit
+_DAQP_INF = 1e30
+_DAQP_CODES = {1: 0, 2: 0, -1: int(SolutionResult.kInfeasibleConstraints),
+               -3: int(SolutionResult.kUnbounded), -4: int(SolutionResult.kIterationLimit)}
 
 
 class CondensedQP(Strategy):
@@ -46,7 +56,11 @@ class CondensedQP(Strategy):
 
     Args:
         ocp: an OCP with affine dynamics, a linear output map and no ellipsoidal terminal set.
-        solver, solver_options: ``"osqp"`` (default) or ``"clarabel"``, options over the defaults.
+        solver, solver_options: ``"osqp"`` (default), ``"clarabel"`` or ``"osqp_persistent"``
+            (OSQP from the ``osqp`` package, one instance per block set up once and updated per
+            step: :class:`~drake_pigp.control.osqp_workspace.OsqpWorkspace`, Drake's OSQP
+            settings) or ``"daqp"`` (the dual active-set solver DAQP, called directly, cold),
+            options over the defaults.
         decouple: one program per decoupled block (``True``) or one for all inputs.
         unconstrained_first: try each block's unconstrained minimiser before the QP solver.
         feasibility_tolerance: absolute slack (in the rows' units) of that test.
@@ -55,7 +69,7 @@ class CondensedQP(Strategy):
     ``blocks`` lists the blocks (``inputs``: their input indices).
     """
 
-    solvers = ("osqp", "clarabel")
+    solvers = ("osqp", "clarabel", PERSISTENT_OSQP, DAQP)
 
     def __init__(self, ocp, solver=None, solver_options=None, *, decouple=True,
                  unconstrained_first=True, feasibility_tolerance=1e-9, record_profile=False):
@@ -111,27 +125,34 @@ class CondensedQP(Strategy):
         self._f_w = 2.0 * Gam.T @ Qbar @ w
         self._Phi, self._Gam, self._w = Phi, Gam, w
         # inequality rows: x_{1..N} boxes, y_{1..N} boxes, terminal box; node = graph vertex
-        rows_M, rows_lo, rows_hi, rows_node = [], [], [], []
+        # and each row's (kind, stage): the warm start's shift of the duals (osqp_persistent)
+        rows_M, rows_lo, rows_hi, rows_node, rows_kind, rows_stage = [], [], [], [], [], []
 
-        def add_rows(M_state, lo, hi, nodes):  # M_state: rows acting on X (N nx)
+        def add_rows(M_state, lo, hi, nodes, kinds, stages):  # M_state: rows acting on X (N nx)
             keep = np.isfinite(lo) | np.isfinite(hi)
             rows_M.append(M_state[keep]), rows_lo.append(lo[keep]), rows_hi.append(hi[keep])
-            rows_node.append(nodes[keep])
+            rows_node.append(nodes[keep]), rows_kind.append(kinds[keep])
+            rows_stage.append(stages[keep])
 
         I_X = np.eye(N * nx)
+        stage = np.repeat(np.arange(N), nx)
         add_rows(I_X, np.tile(ocp.x_bounds.lower, N), np.tile(ocp.x_bounds.upper, N),
-                 np.tile(np.arange(nx), N))
+                 np.tile(np.arange(nx), N), np.tile(np.arange(nx), N), stage)
         if ocp.y_bounds.is_bounded:
             add_rows(np.kron(np.eye(N), C), np.tile(ocp.y_bounds.lower, N),
-                     np.tile(ocp.y_bounds.upper, N), np.tile(nx + nu + np.arange(ny), N))
+                     np.tile(ocp.y_bounds.upper, N), np.tile(nx + nu + np.arange(ny), N),
+                     np.tile(nx + np.arange(ny), N), np.repeat(np.arange(N), ny))
         if ocp.terminal_set is not None:
             add_rows(I_X[(N - 1) * nx:], np.asarray(ocp.terminal_set.lower),
-                     np.asarray(ocp.terminal_set.upper), np.arange(nx))
+                     np.asarray(ocp.terminal_set.upper), np.arange(nx),
+                     nx + ny + np.arange(nx), np.full(nx, N - 1))
         M_rows = np.vstack(rows_M)
         self._row_G = M_rows @ Gam                      # rows acting on U
         self._row_off = (M_rows @ Phi, M_rows @ w)      # offset O x0 + o
         self._row_lo, self._row_hi = np.concatenate(rows_lo), np.concatenate(rows_hi)
         self._row_node = np.concatenate(rows_node).astype(int)
+        self._row_kind = np.concatenate(rows_kind).astype(int)
+        self._row_stage = np.concatenate(rows_stage).astype(int)
         self._coupling = (A, B, C, Q, R, P, H_stage, H_term)
 
     def _components(self):
@@ -186,14 +207,45 @@ class CondensedQP(Strategy):
                 prog.AddBoundingBoxConstraint(lo_u, hi_u, Ub)
             if self.unconstrained_first and self._free_solver is None:
                 self._free_solver = MakeSolver(ChooseBestSolver(free))  # equality-constrained QP
-            self.blocks.append(dict(prog=prog, free=free, U=Ub, cols=cols, rows=rows, G=G_b,
-                                    lin=lin, con=con, lo_u=lo_u, hi_u=hi_u, inputs=inputs))
+            blk = dict(prog=prog, free=free, U=Ub, cols=cols, rows=rows, G=G_b, lin=lin,
+                       con=con, lo_u=lo_u, hi_u=hi_u, inputs=inputs,
+                       box=bool(np.any(np.isfinite(lo_u)) or np.any(np.isfinite(hi_u))))
+            if self.solver == PERSISTENT_OSQP:
+                blk["workspace"] = self._workspace(blk)
+            if self.solver == DAQP:
+                blk["H"] = np.ascontiguousarray(self._H[np.ix_(cols, cols)])
+            self.blocks.append(blk)
         # the blocks must not couple through the rows (true by construction; checked)
         covered = np.zeros(self._row_G.shape, bool)
         for blk in self.blocks:
             covered[np.ix_(blk["rows"], blk["cols"])] = True
         if np.any(self._row_G[~covered] != 0):
             raise AssertionError("condensed blocks couple through constraint rows")
+
+    def _workspace(self, blk):
+        """The block's QP as an :class:`~drake_pigp.control.osqp_workspace.OsqpWorkspace`: the
+        rows ``G U`` then (if bounded) the input box, as Drake's wrapper stacks them; set up
+        at ``x0 = 0`` (the rows' kinds do not depend on ``x0``), with the stage shifts of the
+        plan and of the duals for the warm start."""
+        from .osqp_workspace import OsqpWorkspace
+
+        N, cols, rows = self.ocp.horizon, blk["cols"], blk["rows"]
+        nb = len(blk["inputs"])
+        A = [blk["G"]] + ([np.eye(len(cols))] if blk["box"] else [])
+        lo = [self._row_lo[rows] - self._row_off[1][rows]] + ([blk["lo_u"]] if blk["box"] else [])
+        hi = [self._row_hi[rows] - self._row_off[1][rows]] + ([blk["hi_u"]] if blk["box"] else [])
+        # a stage-major vector moved one stage on, the last stage kept (the MPC's shift)
+        stage_u, within = np.divmod(np.arange(len(cols)), nb)
+        primal_shift = np.minimum(stage_u + 1, N - 1) * nb + within
+        kind = np.concatenate([self._row_kind[rows]] + (
+            [-1 - blk["inputs"][within]] if blk["box"] else []))
+        stage = np.concatenate([self._row_stage[rows]] + ([stage_u] if blk["box"] else []))
+        where = {(k, i): r for r, (k, i) in enumerate(zip(kind, stage))}
+        dual_shift = np.array([where.get((k, min(i + 1, N - 1)), r)
+                               for r, (k, i) in enumerate(zip(kind, stage))], dtype=int)
+        return OsqpWorkspace(self._H[np.ix_(cols, cols)], np.vstack(A), np.zeros(len(cols)),
+                             np.concatenate(lo), np.concatenate(hi), self._options,
+                             primal_shift=primal_shift, dual_shift=dual_shift)
 
     # ------------------------------------------------------------------ the step
     def _timed_solve(self, solver, prog, guess, options, profile):
@@ -211,6 +263,40 @@ class CondensedQP(Strategy):
                                            getattr(details, "solve_time", wall))
         profile["solver_setup_s"] += getattr(details, "setup_time", 0.0)
         return result
+
+    def _persistent_solve(self, blk, f, lo, hi, U_guess, profile):
+        """``(code, U_block, iterations)`` from the block's OSQP workspace (bounds: the rows'
+        then the input box's)."""
+        if blk["box"]:
+            lo, hi = np.concatenate([lo, blk["lo_u"]]), np.concatenate([hi, blk["hi_u"]])
+        t0 = time.perf_counter()
+        code, Ub, iterations, info = blk["workspace"].solve(f, lo, hi, U_guess)
+        if profile is not None:
+            profile["solve_wall_s"] += time.perf_counter() - t0
+            profile["solver_own_s"] += info.run_time
+            profile["solver_setup_s"] += info.setup_time
+        return code, (Ub if code == 0 else np.full(len(Ub), np.nan)), iterations
+
+    def _daqp_solve(self, blk, f, lo, hi, profile):
+        """``(code, U_block, iterations)`` by DAQP, cold (a dual active-set method: it starts
+        from the unconstrained minimiser and adds the violated rows; nothing kept between
+        solves). The input box goes in as DAQP's simple bounds (listed before the rows)."""
+        import daqp
+
+        if blk["box"]:
+            lo, hi = np.concatenate([blk["lo_u"], lo]), np.concatenate([blk["hi_u"], hi])
+        t0 = time.perf_counter()
+        x, _, flag, info = daqp.solve(blk["H"], np.ascontiguousarray(f),
+                                      np.ascontiguousarray(blk["G"]),
+                                      np.minimum(hi, _DAQP_INF), np.maximum(lo, -_DAQP_INF),
+                                      np.zeros(len(hi), dtype=np.int32), **self._options)
+        if profile is not None:
+            profile["solve_wall_s"] += time.perf_counter() - t0
+            profile["solver_own_s"] += info["solve_time"]
+            profile["solver_setup_s"] += info["setup_time"]
+        code = _DAQP_CODES.get(int(flag), int(SolutionResult.kSolverSpecificError))
+        x = np.asarray(x, dtype=float)
+        return code, (x if code == 0 else np.full(len(x), np.nan)), int(info["iterations"])
 
     def _solve(self, x0, reference, input_reference, guess):
         ocp = self.ocp
@@ -239,18 +325,27 @@ class CondensedQP(Strategy):
                     if (GU >= lo[rows] - tol).all() and (GU <= hi[rows] + tol).all():
                         U[cols] = Ub
                         continue
-            if blk["con"] is not None:
-                blk["con"].evaluator().set_bounds(lo[rows], hi[rows])
-            result = self._timed_solve(self._solver, blk["prog"],
-                                       None if U_guess is None else U_guess[cols],
-                                       self._options, profile)
             qp_solves += 1
-            iterations += iterations_of(result)
-            Ub = result.GetSolution()
+            if "workspace" in blk:
+                block_code, Ub, block_iterations = self._persistent_solve(
+                    blk, f[cols], lo[rows], hi[rows], None if U_guess is None else U_guess[cols],
+                    profile)
+            elif "H" in blk:
+                block_code, Ub, block_iterations = self._daqp_solve(blk, f[cols], lo[rows],
+                                                                    hi[rows], profile)
+            else:
+                if blk["con"] is not None:
+                    blk["con"].evaluator().set_bounds(lo[rows], hi[rows])
+                result = self._timed_solve(self._solver, blk["prog"],
+                                           None if U_guess is None else U_guess[cols],
+                                           self._options, profile)
+                Ub, block_iterations = result.GetSolution(), iterations_of(result)
+                block_code = 0 if result.is_success() else failure_code(result)
+            iterations += block_iterations
             finite = np.isfinite(Ub).all()
-            if not result.is_success() or not finite:
+            if block_code != 0 or not finite:
                 if code == 0:
-                    code = failure_code(result)
+                    code = block_code if block_code != 0 else NON_FINITE_SOLUTION
                 Ub = Ub if finite else np.zeros(len(cols))
             U[cols] = Ub
         X = self._Phi @ x0 + self._Gam @ U + self._w

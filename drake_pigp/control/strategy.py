@@ -24,7 +24,7 @@ from pydrake.solvers import (
     SolverOptions,
 )
 
-__all__ = ["DEFAULT_SOLVER_OPTIONS", "OcpSolution", "Strategy"]
+__all__ = ["DAQP", "DEFAULT_SOLVER_OPTIONS", "OcpSolution", "PERSISTENT_OSQP", "Strategy"]
 
 # Accuracy-first defaults: Drake's OSQP defaults (eps 1e-3) were measured (issue 5) far off in
 # a constrained transient; polishing with eps 1e-6 gave first inputs within the issue's 1e-4 of
@@ -35,6 +35,10 @@ DEFAULT_SOLVER_OPTIONS = {
     "clarabel": {},
     "ipopt": {"tol": 1e-8, "print_level": 0},
     "snopt": {},
+    # DAQP's primal_tol (default 1e-6) is the row violation it accepts before adding the row to
+    # its working set: 1e-6 let a 0.77 um excess through on the breathing OCP's 1 mm coupling
+    # rows, so 1e-9 (the working set's KKT point is exact to rounding; no extra cost measured)
+    "daqp": {"primal_tol": 1e-9},
 }
 
 _SOLVERS = {"osqp": OsqpSolver, "clarabel": ClarabelSolver, "ipopt": IpoptSolver,
@@ -73,11 +77,25 @@ class OcpSolution:
         return self.code == 0
 
 
+#: OSQP through the ``osqp`` package, one instance set up once per program and updated per step
+#: (:class:`~drake_pigp.control.osqp_workspace.OsqpWorkspace`); Drake's OSQP settings apply
+PERSISTENT_OSQP = "osqp_persistent"
+#: DAQP (Arnström, Bemporad and Axehill 2022), a dual active-set QP solver for small dense QPs,
+#: called directly (no Drake wrapper)
+DAQP = "daqp"
+
+
 def make_solver(name, allowed, solver_options=None):
-    """``(solver, SolverOptions)`` for ``name`` in ``allowed``, options over the defaults."""
+    """``(name, solver, SolverOptions)`` for ``name`` in ``allowed``, options over the defaults;
+    for :data:`PERSISTENT_OSQP` and :data:`DAQP`, ``(name, None, settings dict)`` (for the
+    former OSQP's settings over ``DEFAULT_SOLVER_OPTIONS["osqp"]``)."""
     if not isinstance(name, str) or name.lower() not in allowed:
         raise ValueError(f"solver: expected one of {allowed}, found {name!r}")
     name = name.lower()
+    if name == PERSISTENT_OSQP:
+        return name, None, {**DEFAULT_SOLVER_OPTIONS["osqp"], **(solver_options or {})}
+    if name == DAQP:
+        return name, None, {**DEFAULT_SOLVER_OPTIONS["daqp"], **(solver_options or {})}
     solver = _SOLVERS[name]()
     if not solver.available() or not solver.enabled():
         raise ValueError(f"solver: {name!r} is not available/enabled in this Drake build")
