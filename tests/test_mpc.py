@@ -483,7 +483,9 @@ def test_non_finite_input_holds_the_input_and_contexts_stay_independent():
         for (u1, st1, plan1), (u2, st2, plan2) in zip(alone, both):
             np.testing.assert_array_equal(u1, u2)
             np.testing.assert_array_equal(plan1, plan2)
-            keep = ~np.isin(np.arange(MpcStatus.SIZE), [MpcStatus.SOLVE_TIME, MpcStatus.CPU_TIME])
+            timings = [MpcStatus.SOLVE_TIME, MpcStatus.CPU_TIME, MpcStatus.INPUT_TIME,
+                       MpcStatus.INPUT_CPU_TIME]
+            keep = ~np.isin(np.arange(MpcStatus.SIZE), timings)
             np.testing.assert_array_equal(st1[keep], st2[keep])
     # the NaN step held the previous input and plan, said so, and counted once
     (u1, _, plan1), (u2, st2, plan2), (_, st3, _) = both_b[1:4]

@@ -58,7 +58,7 @@ _log = logging.getLogger("drake_pigp.systems")
 class MpcStatus:
     """Layout of the ``"status"`` output port:
     ``[code, solve_time_s, iterations, fallback_level, qp_solves, non_finite_count, cpu_time_s,
-    fallback_count]``.
+    fallback_count, input_time_s, input_cpu_time_s]``.
 
     ``code`` is Drake's ``SolutionResult`` as an int (0 = solved, -2 infeasible, -6 iteration
     limit, ...), ``NOT_RUN`` before the first update, or ``NON_FINITE_INPUT`` on a step whose
@@ -72,11 +72,16 @@ class MpcStatus:
     ``solve_time_s`` is the wall time of the whole update, ``cpu_time_s`` its process CPU time
     (``time.process_time``): on a shared machine the wall time also counts waiting for a core.
     ``fallback_count``: steps so far whose solve failed (fallback levels 1, 2 and 4).
+    ``input_time_s``, ``input_cpu_time_s``: the part of ``solve_time_s`` and ``cpu_time_s``
+    spent evaluating the input ports, i.e. the upstream systems computing this instant's state
+    and references where no other system had asked for them first (Drake caches port values:
+    which reader pays depends on the event order); the controller's own time is the
+    difference.
     """
 
     CODE, SOLVE_TIME, ITERATIONS, FALLBACK, QP_SOLVES, NON_FINITE_COUNT, CPU_TIME, \
-        FALLBACK_COUNT = range(8)
-    SIZE = 8
+        FALLBACK_COUNT, INPUT_TIME, INPUT_CPU_TIME = range(10)
+    SIZE = 10
     NOT_RUN = 1.0
     NON_FINITE_INPUT = 2.0
     SOLVED, SHIFTED_PLAN, SAFE_INPUT, HELD_INPUT, RELAXED_PLAN = 0, 1, 2, 3, 4
@@ -258,6 +263,7 @@ class ModelPredictiveController(LeafSystem):
         plan_valid, shift = meta[-1] > 0.5, int(meta[-2])
         U_prev = meta[:-2].reshape(N, nu)
         X_prev = np.asarray(context.get_discrete_state(self._g_xplan).value()).reshape(N + 1, nx)
+        inputs_time = [time.perf_counter() - t0, time.process_time() - c0]
 
         if not (np.isfinite(x).all() and np.isfinite(ref).all() and np.isfinite(uref).all()):
             if count == 0:
@@ -267,7 +273,8 @@ class ModelPredictiveController(LeafSystem):
             s = shift + 1
             discrete_state.get_mutable_vector(self._g_status).SetFromVector(np.array(
                 [MpcStatus.NON_FINITE_INPUT, time.perf_counter() - t0, 0.0,
-                 MpcStatus.HELD_INPUT, 0.0, count + 1, time.process_time() - c0, failures]))
+                 MpcStatus.HELD_INPUT, 0.0, count + 1, time.process_time() - c0, failures,
+                 *inputs_time]))
             discrete_state.get_mutable_vector(self._g_uplan).SetFromVector(np.concatenate(
                 [U_prev.ravel(), [float(s), float(plan_valid and s < N)]]))
             return  # "u" and "predicted_trajectory" keep their values
@@ -318,7 +325,7 @@ class ModelPredictiveController(LeafSystem):
         # tolerance: a larger excess means the solve failed and was caught above).
         u = np.clip(u, ocp.u_bounds.lower, ocp.u_bounds.upper)
         status = np.array([sol.code, time.perf_counter() - t0, iterations, fallback, qp_solves,
-                           count, time.process_time() - c0, failures], dtype=float)
+                           count, time.process_time() - c0, failures, *inputs_time], dtype=float)
         discrete_state.get_mutable_vector(self._g_u).SetFromVector(u)
         discrete_state.get_mutable_vector(self._g_status).SetFromVector(status)
         discrete_state.get_mutable_vector(self._g_xplan).SetFromVector(xplan)
