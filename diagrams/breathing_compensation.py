@@ -74,6 +74,10 @@ V_MAX = np.array([0.01, 0.01, 0.013, 1.5 * _DEG, 1.5 * _DEG, 1.5 * _DEG])
 A_MAX = np.array([0.2, 0.2, 0.2, 10 * _DEG, 10 * _DEG, 10 * _DEG])
 P_BOX = np.array([0.02, 0.02, 0.02, 3 * _DEG, 3 * _DEG, 3 * _DEG])
 
+#: OSQP settings of the breathing MPCs, for Drake's wrapper ("osqp") and the persistent
+#: workspace ("osqp_persistent") alike (:func:`make_breathing_mpc` says why)
+OSQP_OPTIONS = {"polishing": 0, "scaling": 5, "eps_abs": 3e-7, "eps_rel": 3e-7}
+
 NAME = "breathing_compensation"
 #: measurements and safe data updates (Hz), the reference's data window (s), the record before
 #: the intervention the hyperparameters are learned on (s)
@@ -129,8 +133,7 @@ def make_breathing_mpc(center=None, solver="osqp", solver_options=None, period=P
     # weights: 1 mm (or 1 mrad) of error costs 1e-2 per stage, like 1 m/s^2 of acceleration
     Q = np.concatenate([np.full(6, 1e4), np.full(6, 1.0)])
     R = np.full(6, 1e-2)
-    options = {"polishing": 0, "scaling": 5, "eps_abs": 3e-7, "eps_rel": 3e-7} \
-        if solver == "osqp" else {}
+    options = dict(OSQP_OPTIONS) if solver in ("osqp", "osqp_persistent") else {}
     options.update(solver_options or {})
     x_lo = np.concatenate([center - P_BOX, -V_MAX])
     x_hi = np.concatenate([center + P_BOX, V_MAX])
@@ -339,11 +342,16 @@ def coupled_mpc_problem(R0, center=None, radius=SKIN_RADIUS, depth=NEEDLE_DEPTH,
                                  y_bounds=(y_lo, y_hi))
 
 
-def make_coupled_mpc(R0, solver="osqp", offset=0.0, **problem):
+def make_coupled_mpc(R0, solver="daqp", offset=0.0, **problem):
     """:class:`~drake_pigp.systems.ModelPredictiveController` on :func:`coupled_mpc_problem`:
     condensed QPs, one per decoupled block ((x, B) and (y, C) with their entry-point rows, z,
     A), unconstrained minimiser first, OSQP settings of
-    :func:`make_breathing_mpc`; updates at ``offset + k PERIOD``.
+    :func:`make_breathing_mpc`; updates at ``offset + k PERIOD``. ``solver``: ``"daqp"``
+    (default: the dual active-set solver, cold; the block QPs have 30 or 60 inputs and 90 or
+    240 rows, of which an MPC step activates few: measured 10-20x faster on them than OSQP's
+    hundreds of ADMM iterations at eps 3e-7), ``"osqp_persistent"`` (one OSQP instance
+    per block, set up once and updated per step), ``"osqp"`` (Drake's wrapper, set up on every
+    solve) or ``"clarabel"``.
 
     Fallback after a failed solve (:class:`~drake_pigp.systems.mpc.ModelPredictiveController`):
     the shifted previous plan, then the relaxed problems -- without the coupling rows (an
@@ -357,8 +365,7 @@ def make_coupled_mpc(R0, solver="osqp", offset=0.0, **problem):
     from drake_pigp.systems.mpc import ModelPredictiveController
 
     ocp = coupled_mpc_problem(R0, **problem)
-    options = {"polishing": 0, "scaling": 5, "eps_abs": 3e-7, "eps_rel": 3e-7} \
-        if solver == "osqp" else {}
+    options = dict(OSQP_OPTIONS) if solver in ("osqp", "osqp_persistent") else {}
     relaxed = [choose_strategy(ocp.replace(**drop), solver=solver, solver_options=options)
                for drop in (dict(y_bounds=None), dict(y_bounds=None, x_bounds=None))]
     return ModelPredictiveController(
@@ -500,8 +507,8 @@ Q_NOMINAL = np.array([0.0, 0.55, 0.0, -1.45, 0.0, 1.15, 0.0])
 NEEDLE_OFFSET = np.array([0.0, 0.0, 0.15])  # needle tip in the flange (iiwa_link_7) frame
 
 
-def run(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False, solver="osqp",
-        time_step=0.001, learned=None, log=progress, mpc_offset=None):
+def run(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False,
+        solver="daqp", time_step=0.001, learned=None, log=progress, mpc_offset=None):
     """Learn the reference (unless ``learned`` = :func:`learn_reference`'s result is given),
     build, simulate and measure one closed loop; ``level=None`` runs mean-only (variances
     unused); ``mpc_offset``: time of the MPC's first update (default half a plant step before
@@ -523,8 +530,9 @@ def run(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False, solver=
     return _measure(loop)
 
 
-def build_loop(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False, solver="osqp",
-               time_step=0.001, learned=None, log=progress, mpc_offset=None):
+def build_loop(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False,
+               solver="daqp", time_step=0.001, learned=None, log=progress,
+               mpc_offset=None):
     """The closed loop of :func:`run`, built and not simulated: a dict of its parts (``sim``,
     ``diagram``, ``ctx``, the systems ``mpc``, ``gen``, ``task``, ``state``, the loggers, ...)
     and settings, which :func:`_measure` reads after the simulation."""
@@ -708,6 +716,11 @@ def _measure(L):
     ms = st[:, MpcStatus.SOLVE_TIME] * 1e3
     cpu = st[:, MpcStatus.CPU_TIME] * 1e3
     level = st[:, MpcStatus.FALLBACK]
+    # the controller's own step: the update less the evaluation of its input ports (the GP
+    # reference, the task-space kinematics: upstream systems, computed where first asked for)
+    ms_in = st[:, MpcStatus.INPUT_TIME] * 1e3
+    cpu_in = st[:, MpcStatus.INPUT_CPU_TIME] * 1e3
+    own, own_cpu = ms - ms_in, cpu - cpu_in
     tightening = L["log_tightening"].FindLog(ctx).data().T[1:]
     fit = L["fit"]
     figures.update({
@@ -727,6 +740,17 @@ def _measure(L):
         "solve_cpu_p99_ms": float(np.percentile(cpu, 99)),
         "solve_cpu_max_ms": float(cpu.max()),
         "within_budget_share_cpu": float(np.mean(cpu <= PERIOD * 1e3)),
+        "solve_own_median_ms": float(np.median(own)),
+        "solve_own_p99_ms": float(np.percentile(own, 99)),
+        "solve_own_max_ms": float(own.max()),
+        "within_budget_share_own": float(np.mean(own <= PERIOD * 1e3)),
+        "solve_own_cpu_median_ms": float(np.median(own_cpu)),
+        "solve_own_cpu_p99_ms": float(np.percentile(own_cpu, 99)),
+        "solve_own_cpu_max_ms": float(own_cpu.max()),
+        "within_budget_share_own_cpu": float(np.mean(own_cpu <= PERIOD * 1e3)),
+        "input_eval_cpu_median_ms": float(np.median(cpu_in)),
+        "input_eval_cpu_p99_ms": float(np.percentile(cpu_in, 99)),
+        "mpc_solver": L["solver"],
         "fallback_steps": int(np.sum(st[:, MpcStatus.FALLBACK] > 0)),
         "fallback_shifted_plan_steps": int(np.sum(level == MpcStatus.SHIFTED_PLAN)),
         "fallback_relaxed_steps": int(np.sum(level == MpcStatus.RELAXED_PLAN)),
@@ -814,7 +838,11 @@ def plot(logs, logs_mean_only=None):
 
 def main(argv=None):
     parser = make_parser(NAME, default_duration=HARD_PATIENT.duration, description=__doc__)
-    parser.add_argument("--solver", default="osqp", choices=["osqp", "clarabel"])
+    parser.add_argument("--solver", default="daqp",
+                        choices=["daqp", "osqp_persistent", "osqp", "clarabel"],
+                        help="the coupled MPC's QP solver: DAQP, a dual active-set method "
+                             "(default), OSQP set up once per block and updated per step, OSQP "
+                             "through Drake's wrapper (set up on every solve), or Clarabel")
     parser.add_argument("--level", type=float, default=LEVEL,
                         help="confidence level of the cautious tightening (default %(default)s)")
     args = parser.parse_args(argv)
@@ -834,7 +862,8 @@ def report(out, figures, logs, mean_only, logs_mo, fit_seconds):
     for key in [k for k in figures if k.startswith("e_") and not k.endswith("_max")] + [
             "violations", "coupling_violations", "coupling_max_offset_mm", "solve_median_ms",
             "solve_p99_ms", "within_budget_share", "updates_accepted", "updates_rejected",
-            "solve_cpu_median_ms", "solve_cpu_p99_ms", "fallback_steps", "failed_solves",
+            "solve_cpu_median_ms", "solve_cpu_p99_ms", "solve_own_cpu_median_ms",
+            "solve_own_cpu_p99_ms", "within_budget_share_own_cpu", "fallback_steps", "failed_solves",
             "tightening_dropped_steps", "velocity_box_use"]:
         figures[f"{key}_mean_only"] = mean_only[key]
     for key, value in SEED_TABLE.items():

@@ -312,3 +312,69 @@ def test_an_empty_tightened_band_is_left_untightened_and_reported():
     mean_only.GetInputPort("reference_std").FixValue(ctx2, std.ravel())
     np.testing.assert_array_equal(mean_only.GetOutputPort("tightening_status").Eval(ctx2),
                                   [0.0, 0.0])
+
+
+def test_coupled_ocp_solvers_agree_on_a_constrained_closed_loop():
+    """The coupled breathing OCP (blocks of 60 and 30 inputs) along 40 steps of its own model,
+    the needle chasing an x reference faster than its velocity box with the entry point 0.4 mm
+    off, so that the velocity box and the coupling rows are active: DAQP, OSQP set up once per
+    block (``osqp_persistent``) and OSQP through Drake (set up per solve), each warm-started
+    from its own shifted plan, against a tight Clarabel solve. DAQP ends on an exact KKT point:
+    rows met to 1e-12 and its cost not above Clarabel's (their plans differ by ~1e-6 along a
+    direction the cost barely sees, 1e-13); the OSQP paths (eps 3e-7) give first inputs within
+    the issue's 1e-4 (ADMM stops anywhere inside its tolerance: the two OSQP paths' errors
+    differ by a factor of up to 5 from step to step, either way)."""
+    from diagrams import breathing_compensation as bc
+    from drake_pigp.control import CondensedQP
+
+    R0 = np.array([[-1.0, 0.0, -0.0084], [0.0, 1.0, 0.0], [0.0084, 0.0, -1.0]])  # ~the nominal
+    ocp = bc.coupled_mpc_problem(R0)
+    A, B = ocp.dynamics.affine[:2]
+    L, N, h = bc.lateral_map(R0), bc.HORIZON, bc.PERIOD
+    tight = {"tol_gap_abs": 1e-11, "tol_gap_rel": 1e-11, "tol_feas": 1e-11, "tol_ktratio": 1e-9}
+    exact = CondensedQP(ocp, "clarabel", tight)
+    names = ("daqp", "osqp_persistent", "osqp")
+    strategies = [CondensedQP(ocp, name, None if name == "daqp" else bc.OSQP_OPTIONS)
+                  for name in names]
+    assert [len(b["inputs"]) for b in exact.blocks] == [2, 2, 1, 1]
+    w, amp = 2 * np.pi, 0.002         # x: 12.6 mm/s peak against the 10 mm/s box
+
+    def derivatives(t):               # x and y reference positions, velocities, accelerations
+        return np.array([[amp * np.sin(w * t), 0.5 * amp * np.sin(0.7 * w * t)],
+                         [amp * w * np.cos(w * t), 0.35 * amp * w * np.cos(0.7 * w * t)],
+                         [-amp * w * w * np.sin(w * t),
+                          -0.245 * amp * w * w * np.sin(0.7 * w * t)]])
+
+    x = np.zeros(20)
+    x[0], x[6], x[7] = -0.0005, 0.0099, derivatives(0.0)[1, 1]
+    guesses = [None] * len(names)
+    u0_err, cost_gap, row_excess, active = np.zeros(len(names)), -np.inf, -np.inf, np.zeros(2)
+    for k in range(40):
+        ts = k * h + h * np.arange(N + 1)
+        ref = np.zeros((N + 1, ocp.num_outputs))
+        for i, t in enumerate(ts):
+            ref[i, [0, 1, 6, 7]] = derivatives(t)[:2].ravel(order="F")[[0, 2, 1, 3]]
+        for j, D in enumerate(derivatives(k * h)):   # the entry point e = L p_ref and its rates
+            x[12 + 2 * j:14 + 2 * j] = L[:, :2] @ D
+        x[18:] = 2e-4                                # tightening margins
+        c = exact.solve(x, ref)
+        sols = [s.solve(x, ref, guess=g) for s, g in zip(strategies, guesses)]
+        assert c.success and all(s.success for s in sols), [s.code for s in sols]
+        guesses = [(np.vstack([s.states[1:], s.states[-1:]]), np.vstack([s.inputs[1:], s.inputs[-1:]]))
+                   for s in sols]
+        u0_err = np.maximum(u0_err, [np.abs(s.inputs[0] - c.inputs[0]).max() for s in sols])
+        # DAQP against Clarabel: the condensed cost 1/2 U'HU + f'U and the rows
+        f = exact._F_x @ x + exact._F_r @ ref.ravel() + exact._f_w
+        off = exact._row_off[0] @ x + exact._row_off[1]
+        cost = [0.5 * U @ exact._H @ U + f @ U for U in (sols[0].inputs.ravel(), c.inputs.ravel())]
+        cost_gap = max(cost_gap, cost[0] - cost[1])
+        GU = exact._row_G @ sols[0].inputs.ravel()
+        row_excess = max(row_excess, np.max(GU - (exact._row_hi - off)),
+                         np.max(exact._row_lo - off - GU))
+        y = c.states[1:] @ ocp.output_map.matrix.T   # coupling rows: |n'(L x - e)| + m <= r
+        active = np.maximum(active, [np.abs(c.states[1:, 6]).max() / bc.V_MAX[0],
+                                     np.max(np.abs(y[:, 12:14] - x[18:])) + x[18]])
+        x = A @ x + B @ c.inputs[0]
+    assert active[0] >= 1.0 - 1e-9 and active[1] >= bc.SKIN_RADIUS - 1e-9, active  # not vacuous
+    assert row_excess <= 1e-12 and cost_gap <= 1e-12, (row_excess, cost_gap)
+    assert u0_err[0] < 1e-5 and u0_err[1] < 1e-4 and u0_err[2] < 1e-4, u0_err
