@@ -863,8 +863,8 @@ def report(out, figures, logs, mean_only, logs_mo, fit_seconds):
             "violations", "coupling_violations", "coupling_max_offset_mm", "solve_median_ms",
             "solve_p99_ms", "within_budget_share", "updates_accepted", "updates_rejected",
             "solve_cpu_median_ms", "solve_cpu_p99_ms", "solve_own_cpu_median_ms",
-            "solve_own_cpu_p99_ms", "within_budget_share_own_cpu", "fallback_steps", "failed_solves",
-            "tightening_dropped_steps", "velocity_box_use"]:
+            "solve_own_cpu_p99_ms", "within_budget_share_own_cpu", "fallback_steps",
+            "failed_solves", "tightening_dropped_steps", "velocity_box_use"]:
         figures[f"{key}_mean_only"] = mean_only[key]
     for key, value in SEED_TABLE.items():
         figures[f"seed_{key}"] = value

@@ -360,8 +360,8 @@ def test_coupled_ocp_solvers_agree_on_a_constrained_closed_loop():
         c = exact.solve(x, ref)
         sols = [s.solve(x, ref, guess=g) for s, g in zip(strategies, guesses)]
         assert c.success and all(s.success for s in sols), [s.code for s in sols]
-        guesses = [(np.vstack([s.states[1:], s.states[-1:]]), np.vstack([s.inputs[1:], s.inputs[-1:]]))
-                   for s in sols]
+        guesses = [(np.vstack([s.states[1:], s.states[-1:]]),
+                    np.vstack([s.inputs[1:], s.inputs[-1:]])) for s in sols]
         u0_err = np.maximum(u0_err, [np.abs(s.inputs[0] - c.inputs[0]).max() for s in sols])
         # DAQP against Clarabel: the condensed cost 1/2 U'HU + f'U and the rows
         f = exact._F_x @ x + exact._F_r @ ref.ravel() + exact._f_w

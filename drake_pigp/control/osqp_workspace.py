@@ -45,14 +45,16 @@ from pydrake.solvers import SolutionResult
 __all__ = ["OsqpWorkspace", "osqp_code"]
 
 #: OSQP's status_val -> Drake's SolutionResult, as Drake's OsqpSolver maps them
+_INFEASIBLE = int(SolutionResult.kInfeasibleConstraints)
 _CODES = {1: 0, 2: 0,                                           # solved, solved inaccurate
-          3: int(SolutionResult.kInfeasibleConstraints), 4: int(SolutionResult.kInfeasibleConstraints),
+          3: _INFEASIBLE, 4: _INFEASIBLE,
           5: int(SolutionResult.kDualInfeasible), 6: int(SolutionResult.kDualInfeasible),
           7: int(SolutionResult.kIterationLimit)}
 
 
 def osqp_code(status_val):
-    """Drake's ``SolutionResult`` (as an int) for an OSQP ``status_val``, as ``OsqpSolver`` maps it."""
+    """Drake's ``SolutionResult`` (as an int) for OSQP's ``status_val``, as ``OsqpSolver``
+    maps it."""
     return _CODES.get(int(status_val), int(SolutionResult.kSolverSpecificError))
 
 
