@@ -18,9 +18,11 @@ when :func:`~drake_pigp.control.choose_strategy` picks it.
   up once (the block's ``H`` and rows are fixed) and given only the step's ``f`` and bounds
   (:mod:`~drake_pigp.control.osqp_workspace`).
 * ``unconstrained_first=True``: each block's ``H`` is positive definite and fixed, so before
-  calling the QP solver each step minimises the block's cost without its inequality rows -- the
-  same cost bindings in a second program with no constraints, solved by Drake's
-  ``EqualityConstrainedQPSolver`` (one linear solve). If that minimiser satisfies every row and
+  calling the QP solver each step minimises the block's cost without its inequality rows,
+  ``U = -H_b^-1 f_b`` by one Cholesky solve with ``H_b`` factored once at construction (it
+  replaced a second Drake program solved by ``EqualityConstrainedQPSolver``: the same linear
+  solve, without the 0.1 ms per block of Drake's per-solve program setup, measured on the
+  breathing OCP). If that minimiser satisfies every row and
   input bound (to ``feasibility_tolerance``), it satisfies the KKT conditions of the constrained
   QP with zero multipliers, so it *is* the optimum of the convex QP, exactly, and the QP solver
   is not called for that block (``qp_solves`` counts the blocks that needed it). It is the first
@@ -35,7 +37,7 @@ import time
 import numpy as np
 import scipy.linalg
 import scipy.sparse
-from pydrake.solvers import ChooseBestSolver, MakeSolver, MathematicalProgram, SolutionResult
+from pydrake.solvers import MathematicalProgram, SolutionResult
 from scipy.sparse.csgraph import connected_components
 
 from .ocp import Ellipsoid
@@ -181,7 +183,6 @@ class CondensedQP(Strategy):
         nx, nu, N = ocp.num_states, ocp.num_inputs, ocp.horizon
         label = self._components()
         self.blocks = []
-        self._free_solver = None
         for b in sorted(set(label[nx:nx + nu])):
             inputs = np.flatnonzero(label[nx:nx + nu] == b)
             cols = (np.arange(N)[:, None] * nu + inputs[None, :]).ravel()  # stage-major
@@ -192,12 +193,6 @@ class CondensedQP(Strategy):
             quad = prog.AddQuadraticCost(self._H[np.ix_(cols, cols)], np.zeros(len(cols)), 0.0,
                                          Ub, is_convex=True)
             lin = prog.AddLinearCost(np.zeros(len(cols)), 0.0, Ub)
-            # the same cost bindings without the inequality rows: its minimiser, when feasible,
-            # is the block's optimum (the costs are shared: one UpdateCoefficients serves both)
-            free = MathematicalProgram()
-            free.AddDecisionVariables(Ub)
-            free.AddCost(quad)
-            free.AddCost(lin)
             con = None
             if len(rows):
                 con = prog.AddLinearConstraint(G_b, self._row_lo[rows], self._row_hi[rows], Ub)
@@ -205,9 +200,11 @@ class CondensedQP(Strategy):
             hi_u = np.tile(ocp.u_bounds.upper, N)[cols]
             if np.any(np.isfinite(lo_u)) or np.any(np.isfinite(hi_u)):
                 prog.AddBoundingBoxConstraint(lo_u, hi_u, Ub)
-            if self.unconstrained_first and self._free_solver is None:
-                self._free_solver = MakeSolver(ChooseBestSolver(free))  # equality-constrained QP
-            blk = dict(prog=prog, free=free, U=Ub, cols=cols, rows=rows, G=G_b, lin=lin,
+            # the cost without the inequality rows: its minimiser, when feasible, is the
+            # block's optimum; H_b is fixed and positive definite (R > 0), so factored once
+            chol = (scipy.linalg.cho_factor(self._H[np.ix_(cols, cols)])
+                    if self.unconstrained_first else None)
+            blk = dict(prog=prog, chol=chol, U=Ub, cols=cols, rows=rows, G=G_b, lin=lin,
                        con=con, lo_u=lo_u, hi_u=hi_u, inputs=inputs,
                        box=bool(np.any(np.isfinite(lo_u)) or np.any(np.isfinite(hi_u))))
             if self.solver == PERSISTENT_OSQP:
@@ -313,14 +310,11 @@ class CondensedQP(Strategy):
         tol = self.feasibility_tolerance
         for blk in self.blocks:
             cols, rows = blk["cols"], blk["rows"]
-            blk["lin"].evaluator().UpdateCoefficients(f[cols], 0.0)
-            if self._free_solver is not None:
+            if blk["chol"] is not None:
                 # the exact minimiser without the inequality rows; feasible => optimal (KKT
                 # with zero multipliers), so the QP solver is not needed for this block
-                free = self._timed_solve(self._free_solver, blk["free"], None, None, profile)
-                Ub = free.GetSolution(blk["U"])
-                if free.is_success() and (Ub >= blk["lo_u"] - tol).all() and \
-                        (Ub <= blk["hi_u"] + tol).all():
+                Ub = -scipy.linalg.cho_solve(blk["chol"], f[cols])
+                if (Ub >= blk["lo_u"] - tol).all() and (Ub <= blk["hi_u"] + tol).all():
                     GU = blk["G"] @ Ub
                     if (GU >= lo[rows] - tol).all() and (GU <= hi[rows] + tol).all():
                         U[cols] = Ub
@@ -334,6 +328,7 @@ class CondensedQP(Strategy):
                 block_code, Ub, block_iterations = self._daqp_solve(blk, f[cols], lo[rows],
                                                                     hi[rows], profile)
             else:
+                blk["lin"].evaluator().UpdateCoefficients(f[cols], 0.0)
                 if blk["con"] is not None:
                     blk["con"].evaluator().set_bounds(lo[rows], hi[rows])
                 result = self._timed_solve(self._solver, blk["prog"],
