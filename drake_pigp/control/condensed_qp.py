@@ -190,8 +190,8 @@ class CondensedQP(Strategy):
             G_b = self._row_G[np.ix_(rows, cols)]
             prog = MathematicalProgram()
             Ub = prog.NewContinuousVariables(len(cols), f"u_block{b}")
-            quad = prog.AddQuadraticCost(self._H[np.ix_(cols, cols)], np.zeros(len(cols)), 0.0,
-                                         Ub, is_convex=True)
+            prog.AddQuadraticCost(self._H[np.ix_(cols, cols)], np.zeros(len(cols)), 0.0, Ub,
+                                  is_convex=True)
             lin = prog.AddLinearCost(np.zeros(len(cols)), 0.0, Ub)
             con = None
             if len(rows):
@@ -201,9 +201,13 @@ class CondensedQP(Strategy):
             if np.any(np.isfinite(lo_u)) or np.any(np.isfinite(hi_u)):
                 prog.AddBoundingBoxConstraint(lo_u, hi_u, Ub)
             # the cost without the inequality rows: its minimiser, when feasible, is the
-            # block's optimum; H_b is fixed and positive definite (R > 0), so factored once
-            chol = (scipy.linalg.cho_factor(self._H[np.ix_(cols, cols)])
-                    if self.unconstrained_first else None)
+            # block's optimum; H_b is fixed, so factored once (no shortcut if it is singular)
+            chol = None
+            if self.unconstrained_first:
+                try:
+                    chol = scipy.linalg.cho_factor(self._H[np.ix_(cols, cols)])
+                except np.linalg.LinAlgError:
+                    chol = None
             blk = dict(prog=prog, chol=chol, U=Ub, cols=cols, rows=rows, G=G_b, lin=lin,
                        con=con, lo_u=lo_u, hi_u=hi_u, inputs=inputs,
                        box=bool(np.any(np.isfinite(lo_u)) or np.any(np.isfinite(hi_u))))
