@@ -341,3 +341,26 @@ def test_the_control_package_does_not_import_the_systems_framework():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_osqp_workspace_takes_new_matrix_values_on_its_pattern():
+    """``OsqpWorkspace.solve(P=, A=)``: new values on the set-up pattern give what a workspace
+    set up on them gives (to OSQP's eps 1e-10 here, and the closed form of the box-free
+    optimum when no row is active); another pattern is refused."""
+    from drake_pigp.control.osqp_workspace import OsqpWorkspace
+
+    P0, A0 = np.array([[2.0, 0.5], [0.5, 1.0]]), np.array([[1.0, 1.0], [1.0, 0.0]])
+    q, lo, hi = np.array([1.0, -1.0]), np.array([-1.0, -0.2]), np.array([0.5, 0.2])
+    eps = {"eps_abs": 1e-10, "eps_rel": 1e-10, "polishing": 1}
+    ws = OsqpWorkspace(P0, A0, q, lo, hi, eps)
+    P1, A1 = np.array([[3.0, 0.2], [0.2, 2.0]]), np.array([[1.0, 2.0], [0.5, 0.0]])
+    code, x, _, _ = ws.solve(q, lo, hi, P=P1, A=A1)
+    code_f, x_f, _, _ = OsqpWorkspace(P1, A1, q, lo, hi, eps).solve(q, lo, hi)
+    assert code == code_f == 0
+    np.testing.assert_allclose(x, x_f, atol=1e-9)
+    assert abs((A1 @ x)[0] - hi[0]) < 1e-9          # the first row is active
+    wide = np.full(2, 10.0)
+    code, x, _, _ = ws.solve(q, -wide, wide, P=P1, A=A1)
+    np.testing.assert_allclose(x, -np.linalg.solve(P1, q), atol=1e-9)
+    with pytest.raises(ValueError, match="A: expected the set-up sparsity pattern"):
+        ws.solve(q, lo, hi, A=np.array([[1.0, 0.0], [1.0, 0.0]]))
