@@ -496,6 +496,18 @@ def projector_law_gain(x, x_d, vdot_d, gain, data, T, params, out):
 
 
 @_jit
+def _law_inputs_finite(x, x_d, vdot_d, N):
+    """True when every entry of the law's inputs ``x``, ``x_d`` (2N,) and ``vdot_d`` (N,) is finite."""
+    for m in range(2 * N):
+        if not (math.isfinite(x[m]) and math.isfinite(x_d[m])):
+            return False
+    for m in range(N):
+        if not math.isfinite(vdot_d[m]):
+            return False
+    return True
+
+
+@_jit
 def _projector_law_into(x, x_d, vdot_d, data, T, params, out):
     """The projector PD+ law without the adaptive gain and the error it multiplies, fused:
     ``out = [tau_static; e + edot]`` (2N) for the compiled L-GP with the two-link closed-form prior.
@@ -509,12 +521,8 @@ def _projector_law_into(x, x_d, vdot_d, data, T, params, out):
     unspecified) when an input or the result is not finite.
     """
     N = data.shape[2]
-    for m in range(2 * N):
-        if not (math.isfinite(x[m]) and math.isfinite(x_d[m])):
-            return False
-    for m in range(N):
-        if not math.isfinite(vdot_d[m]):
-            return False
+    if not _law_inputs_finite(x, x_d, vdot_d, N):
+        return False
     o = 0
     wT = params[o:o + N]
     o += N
@@ -610,12 +618,8 @@ def adaptive_gain(x, x_d, vdot_d, Q, V, A, wT, Sigma, wG, var_G, visc_var, coul_
     Coulomb friction (``phi_v = 0``). False (``out`` unspecified) where an input (``x``, ``x_d``,
     ``vdot_d``: all the law's inputs, as the policy checks them) or ``K`` is not finite."""
     N = Q.shape[1]
-    for m in range(2 * N):
-        if not (math.isfinite(x[m]) and math.isfinite(x_d[m])):
-            return False
-    for m in range(N):
-        if not math.isfinite(vdot_d[m]):
-            return False
+    if not _law_inputs_finite(x, x_d, vdot_d, N):
+        return False
     q = x[:N].copy()
     v = x[N:].copy()
     cov = torque_covariance(q, v, vdot_d, Q, V, A, wT, Sigma, wG, var_G, visc_var, coul_var, np.zeros(N), phi_V,

@@ -47,6 +47,23 @@ def _pair(value, name):
     return arr
 
 
+def two_link_parameters(masses, lengths, gravity, damping, as_pair):
+    """The two-link's parameters checked: ``(masses, lengths, damping)`` as (2,) arrays through
+    ``as_pair(value, name)`` and ``gravity`` as a float; masses and lengths positive, damping and
+    gravity non-negative (one check for :class:`TwoLinkModel` and ``plants.make_two_link_plant``)."""
+    m, length, d = as_pair(masses, "masses"), as_pair(lengths, "lengths"), as_pair(damping, "damping")
+    if np.any(m <= 0):
+        raise ValueError(f"masses: expected positive values, found {m}")
+    if np.any(length <= 0):
+        raise ValueError(f"lengths: expected positive values, found {length}")
+    if np.any(d < 0):
+        raise ValueError(f"damping: expected non-negative values, found {d}")
+    gravity = float(gravity)
+    if not (np.isfinite(gravity) and gravity >= 0):
+        raise ValueError(f"gravity: expected a finite magnitude >= 0, found {gravity}")
+    return m, length, d, gravity
+
+
 class TwoLinkModel:
     """The planar two-link arm of uniform rods in closed form (module docstring).
 
@@ -59,16 +76,7 @@ class TwoLinkModel:
     num_dof = 2
 
     def __init__(self, masses=(1.0, 1.0), lengths=(1.0, 1.0), gravity=10.0, damping=(1.0, 1.0)):
-        m, length, d = _pair(masses, "masses"), _pair(lengths, "lengths"), _pair(damping, "damping")
-        if np.any(m <= 0):
-            raise ValueError(f"masses: expected positive values, found {m}")
-        if np.any(length <= 0):
-            raise ValueError(f"lengths: expected positive values, found {length}")
-        if np.any(d < 0):
-            raise ValueError(f"damping: expected non-negative values, found {d}")
-        gravity = float(gravity)
-        if not (np.isfinite(gravity) and gravity >= 0):
-            raise ValueError(f"gravity: expected a finite magnitude >= 0, found {gravity}")
+        m, length, d, gravity = two_link_parameters(masses, lengths, gravity, damping, _pair)
         self.masses, self.lengths, self.gravity_magnitude, self.joint_damping = m, length, gravity, d
         (m1, m2), (l1, l2) = m, length
         lc1, lc2 = 0.5 * l1, 0.5 * l2

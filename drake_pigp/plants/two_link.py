@@ -29,6 +29,7 @@ from pydrake.multibody.tree import (
     SpatialInertia,
 )
 
+from drake_pigp.models.two_link import two_link_parameters
 from drake_pigp.plants._params import per_joint
 
 __all__ = ["make_two_link_plant", "two_link_closed_form"]
@@ -61,18 +62,8 @@ def make_two_link_plant(
       the finalized plant; both joints are actuated, actuator order = joint order, so the
       actuation input is the generalized force ``tau`` (N m).
     """
-    m = per_joint(masses, "masses", 2)
-    length = per_joint(lengths, "lengths", 2)
-    d = per_joint(damping, "damping", 2)
-    if np.any(m <= 0):
-        raise ValueError(f"masses: expected positive values, found {m}")
-    if np.any(length <= 0):
-        raise ValueError(f"lengths: expected positive values, found {length}")
-    if np.any(d < 0):
-        raise ValueError(f"damping: expected non-negative values, found {d}")
-    gravity = float(gravity)
-    if not np.isfinite(gravity) or gravity < 0:
-        raise ValueError(f"gravity: expected a finite magnitude >= 0, found {gravity}")
+    m, length, d, gravity = two_link_parameters(masses, lengths, gravity, damping,
+                                                lambda value, name: per_joint(value, name, 2))
 
     if builder is None:
         plant = MultibodyPlant(time_step=time_step)
