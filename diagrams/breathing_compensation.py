@@ -666,6 +666,14 @@ def skin_offsets(L, needle6, patient6):
     return np.abs((np.asarray(needle6) - np.asarray(patient6)) @ (COUPLING_DIRECTIONS @ L).T)
 
 
+def _step_times(prefix, budget_suffix, ms):
+    """``<prefix>_median_ms``, ``_p99_ms``, ``_max_ms`` of the per-step times ``ms`` and
+    ``within_budget_share<budget_suffix>``: the share of steps inside the 4 ms period."""
+    return {f"{prefix}_median_ms": float(np.median(ms)),
+            f"{prefix}_p99_ms": float(np.percentile(ms, 99)), f"{prefix}_max_ms": float(ms.max()),
+            f"within_budget_share{budget_suffix}": float(np.mean(ms <= PERIOD * 1e3))}
+
+
 def _measure(L):
     from drake_pigp.systems.mpc import MpcStatus
 
@@ -732,22 +740,11 @@ def _measure(L):
         "reference_dense_violation_online_start": float(L["online_violation"]),
         "constrained_fit_status": fit.status, "constrained_fit_s": float(fit.solve_time),
         "reference_period_s": float(L["problem"].periods(fit.theta)[0]),
-        "solve_median_ms": float(np.median(ms)), "solve_p99_ms": float(np.percentile(ms, 99)),
-        "solve_max_ms": float(ms.max()),
-        "within_budget_share": float(np.mean(ms <= PERIOD * 1e3)),
+        **_step_times("solve", "", ms),
         "qp_solve_steps_share": float(np.mean(st[:, MpcStatus.QP_SOLVES] > 0)),
-        "solve_cpu_median_ms": float(np.median(cpu)),
-        "solve_cpu_p99_ms": float(np.percentile(cpu, 99)),
-        "solve_cpu_max_ms": float(cpu.max()),
-        "within_budget_share_cpu": float(np.mean(cpu <= PERIOD * 1e3)),
-        "solve_own_median_ms": float(np.median(own)),
-        "solve_own_p99_ms": float(np.percentile(own, 99)),
-        "solve_own_max_ms": float(own.max()),
-        "within_budget_share_own": float(np.mean(own <= PERIOD * 1e3)),
-        "solve_own_cpu_median_ms": float(np.median(own_cpu)),
-        "solve_own_cpu_p99_ms": float(np.percentile(own_cpu, 99)),
-        "solve_own_cpu_max_ms": float(own_cpu.max()),
-        "within_budget_share_own_cpu": float(np.mean(own_cpu <= PERIOD * 1e3)),
+        **_step_times("solve_cpu", "_cpu", cpu),
+        **_step_times("solve_own", "_own", own),
+        **_step_times("solve_own_cpu", "_own_cpu", own_cpu),
         "input_eval_cpu_median_ms": float(np.median(cpu_in)),
         "input_eval_cpu_p99_ms": float(np.percentile(cpu_in, 99)),
         "mpc_solver": L["solver"],
