@@ -221,5 +221,8 @@ class TwoLinkModel:
                 self._damping(v), self._damping(edot))
 
     def __repr__(self):
-        return (f"TwoLinkModel(masses={tuple(self.masses)}, lengths={tuple(self.lengths)}, "
-                f"gravity={self.gravity_magnitude}, damping={tuple(self.joint_damping)})")
+        def pair(a):
+            return tuple(float(x) for x in a)
+
+        return (f"TwoLinkModel(masses={pair(self.masses)}, lengths={pair(self.lengths)}, "
+                f"gravity={self.gravity_magnitude}, damping={pair(self.joint_damping)})")
