@@ -52,7 +52,17 @@ def test_every_method_equals_the_multibody_plant(params, seed):
 def test_single_states_structure_and_errors():
     model = TwoLinkModel(masses=(1.5, 0.5), lengths=(1.5, 0.5), damping=(0.5, 1.5))
     q, v = np.array([0.4, -1.1]), np.array([0.7, 0.2])
-    assert model.compile() is model and model.num_dof == 2
+    assert model.num_dof == 2
+    compiled = model.compile()  # the trusted single-state form: the same values as the validated methods
+    a, w = np.array([0.3, -0.9]), np.array([-0.2, 0.5])
+    for name, args in (("mass_matrix", (q,)), ("bias_term", (q, v)), ("gravity", (q,)), ("dissipation", (q, v)),
+                       ("coriolis_matrix", (q, v)), ("mass_matrix_derivative", (q, v)),
+                       ("potential_energy", (q,)), ("kinetic_energy", (q, v)), ("forward_dynamics", (q, v, a)),
+                       ("control_terms", (q, v, w)), ("inverse_dynamics", (q, v, a))):
+        got, want = getattr(compiled, name)(*args), getattr(model, name)(*args)
+        for g, e in zip(got, want) if isinstance(want, tuple) else [(got, want)]:
+            np.testing.assert_allclose(g, e, rtol=0, atol=1e-15)
+    assert compiled.num_dof == 2 and compiled.closed_form is model.closed_form
     M = model.mass_matrix(q)
     np.testing.assert_array_equal(M, M.T)
     assert np.all(np.linalg.eigvalsh(M) > 0)

@@ -24,8 +24,8 @@ check every method against ``MultibodyModel(make_two_link_plant(...))``.
 :class:`TwoLinkModel` offers the protocol of :class:`drake_pigp.plants.MultibodyModel`
 (``mass_matrix``, ``bias_term``, ``gravity``, ``dissipation``, ``coriolis_matrix``,
 ``mass_matrix_derivative``, ``potential_energy``, ``kinetic_energy``, ``inverse_dynamics``,
-``forward_dynamics``; single states (2,) or a leading batch axis), ``compile()`` (itself: it is
-already cheap), the one-pass ``control_terms``/``projector_terms`` of the controllers, and
+``forward_dynamics``; single states (2,) or a leading batch axis), ``compile()`` (the same for
+trusted single states, unvalidated), the one-pass ``control_terms``/``projector_terms`` of the controllers, and
 ``closed_form`` (``("two_link", [a1, a2, a3, b1, b2, d1, d2])``) through which a compiled L-GP with
 this prior fuses the projector law into one numba call (:func:`._lgp_numba.projector_law`).
 """
@@ -188,8 +188,10 @@ class TwoLinkModel:
         return self._batch(one, ("q", "v", "tau"), q, v, tau)
 
     def compile(self):
-        """The model itself: its single-state methods are already the cheap path."""
-        return self
+        """The protocol for trusted single float states (2,), without the validation and batching of
+        these methods (as ``MultibodyModel.compile()``): what a Drake callback and a compiled L-GP's
+        prior call on every evaluation. The same values."""
+        return _CompiledTwoLinkModel(self)
 
     def fused_projector_law(self, kp, kd, epsilon, use_dissipation=True):
         """The projector PD+ law of this model alone as one numba call (None without numba): the
@@ -226,3 +228,44 @@ class TwoLinkModel:
 
         return (f"TwoLinkModel(masses={pair(self.masses)}, lengths={pair(self.lengths)}, "
                 f"gravity={self.gravity_magnitude}, damping={pair(self.joint_damping)})")
+
+
+class _CompiledTwoLinkModel:
+    """``TwoLinkModel.compile()``: the protocol on trusted single float states (2,), no validation."""
+
+    num_dof = 2
+
+    def __init__(self, model: TwoLinkModel):
+        m = self._model = model
+        self.closed_form = m.closed_form
+        self.mass_matrix, self.gravity, self.coriolis_matrix = m._mass, m._gravity, m._coriolis
+        self.mass_matrix_derivative = m._mass_dot
+        self.projector_terms, self.fused_projector_law = m.projector_terms, m.fused_projector_law
+
+    def bias_term(self, q, v):
+        return self._model._coriolis_product(q, v, v)
+
+    def dissipation(self, q, v):
+        return self._model._damping(v)
+
+    def potential_energy(self, q):
+        return self._model._potential(q)
+
+    def kinetic_energy(self, q, v):
+        return 0.5 * v @ self._model._mass(q) @ v
+
+    def control_terms(self, q, v, w):
+        m = self._model
+        return m._mass(q), m._coriolis_product(q, v, w), m._gravity(q)
+
+    def inverse_dynamics(self, q, v, vdot):
+        m = self._model
+        tau = m._mass(q) @ vdot + m._coriolis_product(q, v, v) + m._gravity(q) + m._damping(v)
+        return tau, np.zeros((2, 2))
+
+    def forward_dynamics(self, q, v, tau):
+        m = self._model
+        return np.linalg.solve(m._mass(q), tau - m._coriolis_product(q, v, v) - m._gravity(q) - m._damping(v))
+
+    def __repr__(self):
+        return f"{self._model!r}.compile()"
