@@ -593,7 +593,8 @@ def build_loop(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False,
         fit.gps, t_on[before][-W:], y_on[before][-W:], horizon=HORIZON, period=PERIOD,
         flatness=integrator_chain_flatness(6, 2), window=W, update_period=1.0 / ONLINE_RATE,
         update_offset=1.0 / ONLINE_RATE, safe_bounds=trackability_boxes(), safe_grid=safe_grid,
-        error_check=RECENT, error_tolerance=RECENT_TOLERANCE, std_output=True))
+        error_check=RECENT, error_tolerance=RECENT_TOLERANCE, std_output=True,
+        read_offset=mpc_offset))  # the MPC reads the reference at its updates: a table per data update
     meas = builder.AddSystem(TrajectorySource(
         PiecewisePolynomial.ZeroOrderHold(t_on[~before], y_on[~before].T)))
     state = builder.AddSystem(CoupledMpcState(L, level))
@@ -640,6 +641,7 @@ def build_loop(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False,
     log_std = LogVectorOutput(held["std"].get_output_port(), builder, PERIOD)
     log_margin = LogVectorOutput(held["margin"].get_output_port(), builder, PERIOD)
     log_data = LogVectorOutput(gen.GetOutputPort("data_status"), builder, 1.0 / ONLINE_RATE)
+    log_update_time = LogVectorOutput(gen.GetOutputPort("update_time"), builder, 1.0 / ONLINE_RATE)
     diagram = builder.Build()
 
     # the reference the loop starts from, on the dense grid (later ones pass the same check)
@@ -730,6 +732,10 @@ def _measure(L):
     cpu_in = st[:, MpcStatus.INPUT_CPU_TIME] * 1e3
     own, own_cpu = ms - ms_in, cpu - cpu_in
     tightening = L["log_tightening"].FindLog(ctx).data().T[1:]
+    # the reference's data updates (12.5 Hz: checks, factors, the std and reference tables), each
+    # logged after its event; in a real-time deployment they run beside the 4 ms loop
+    update_log = L["log_update_time"].FindLog(ctx)
+    update_times = update_log.data().T[update_log.sample_times() >= 1.0 / ONLINE_RATE - 1e-9] * 1e3
     fit = L["fit"]
     figures.update({
         "duration_s": float(duration), "mpc_steps": int(len(st)),
@@ -747,6 +753,10 @@ def _measure(L):
         **_step_times("solve_own_cpu", "_own_cpu", own_cpu),
         "input_eval_cpu_median_ms": float(np.median(cpu_in)),
         "input_eval_cpu_p99_ms": float(np.percentile(cpu_in, 99)),
+        "data_update_median_ms": float(np.median(update_times[:, 0])),
+        "data_update_p99_ms": float(np.percentile(update_times[:, 0], 99)),
+        "data_update_cpu_median_ms": float(np.median(update_times[:, 1])),
+        "data_update_cpu_p99_ms": float(np.percentile(update_times[:, 1], 99)),
         "mpc_solver": L["solver"],
         "fallback_steps": int(np.sum(st[:, MpcStatus.FALLBACK] > 0)),
         "fallback_shifted_plan_steps": int(np.sum(level == MpcStatus.SHIFTED_PLAN)),

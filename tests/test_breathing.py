@@ -227,6 +227,7 @@ def test_coupled_mpc_meets_the_coupling_constraint_in_a_short_run(online_referen
     learned = dict(fit=ref["fit"], problem=ref["problem"], theta_ml=ref["problem"].theta0, seconds=0.0)
     figures, logs = bc.run(duration=0.2, learned=learned, log=lambda msg: None)
     assert figures["mpc_steps"] == 50  # 0.2 s at 4 ms
+    assert 0.0 < figures["data_update_median_ms"] <= figures["data_update_p99_ms"] < 1e4  # 2 updates
     assert figures["violations"] == 0 and figures["failed_solves"] == 0
     assert figures["fallback_steps"] == 0
     # the coupling rows: the shaft within r - margin of the REFERENCE entry point (what the MPC

@@ -355,6 +355,59 @@ def test_online_updates_through_the_measurement_port_and_the_safety_check(learni
     assert gen2.window_data(ctx2)[0][-1] == 18.0
 
 
+@pytest.mark.parametrize("std_output", [False, True])  # the update's short path and its full one
+def test_tabulated_reference_equals_the_direct_evaluation(learning, std_output):
+    """With ``read_offset`` the ports at the read times slice the table of the last update; the
+    values equal a generator that evaluates every read (the same window, the same updates) to
+    time rounding (the table's times are ``t_0 + m·period``: ~1e-14 s, slopes O(10)), at reads
+    inside the table, after an accepted and a rejected update (event and ``add_data``), and a
+    read at any other time evaluates directly."""
+    from drake_pigp.systems.reference import GPReferenceGenerator
+
+    problem, _, fit, t, Y = learning
+    kw = dict(horizon=5, period=0.2, flatness=unicycle_flatness(), angle_states=(2,), update_period=0.5,
+              update_offset=18.0, safe_bounds=(problem.y_box, problem.x_box, problem.u_box),
+              safe_grid=np.linspace(0.0, PERIOD, 60), std_output=std_output)
+    direct = GPReferenceGenerator(fit.gps, t, Y, **kw)
+    table = GPReferenceGenerator(fit.gps, t, Y, read_offset=0.05, **kw)
+    cd, ct = direct.CreateDefaultContext(), table.CreateDefaultContext()
+    names = ("reference", "reference_derivatives", "state_reference", "input_reference")
+
+    def agree(time, tabulated):
+        cd.SetTime(time)
+        ct.SetTime(time)
+        assert (table._tabulated(ct) is not None) == tabulated, time
+        for name in names:
+            np.testing.assert_allclose(_port(table, ct, name), _port(direct, cd, name), rtol=1e-10,
+                                       atol=1e-10, err_msg=f"{name} at t = {time}")
+
+    # the initial table (t_u = 17.5): reads at 17.65, 17.85, 18.05 (0.05 + k 0.2 after t_u)
+    for time in (17.65, 17.85, 18.05):
+        agree(time, True)
+    agree(17.7, False)       # not a read time
+    agree(18.25, False)      # after the table's last read
+    agree(17.45, False)      # before its first
+    # an accepted update through add_data at 18.0: the table moves on with the new window
+    assert direct.add_data(cd, 18.0, _target(18.0)) and table.add_data(ct, 18.0, _target(18.0))
+    for time in (18.05, 18.25, 18.45):
+        agree(time, True)
+    # a rejected update through the event (a measurement 10 m away): the old window, a new table
+    for gen, ctx in ((direct, cd), (table, ct)):
+        ctx.SetTime(18.5)
+        gen.GetInputPort("measurement").FixValue(ctx, np.array([10.0, 10.0]))
+        ctx.SetDiscreteState(gen.EvalUniquePeriodicDiscreteUpdate(ctx))
+    np.testing.assert_array_equal(_port(table, ct, "data_status"), [1.0, 1.0])
+    wall, cpu = _port(table, ct, "update_time")            # the event's own time, on its port
+    assert 0.0 < wall < 60.0 and 0.0 <= cpu < 60.0
+    for time in (18.65, 18.85, 19.05):
+        agree(time, True)
+    agree(18.45, False)
+    with pytest.raises(ValueError, match="read_offset: needs update_period"):
+        GPReferenceGenerator(fit.gps, t, Y, horizon=5, period=0.2, read_offset=0.0)
+    with pytest.raises(ValueError, match="read_offset: expected a finite"):
+        GPReferenceGenerator(fit.gps, t, Y, horizon=5, period=0.2, update_period=0.5, read_offset=np.nan)
+
+
 def test_bad_inputs_raise_clear_errors(learning):
     from drake_pigp.models.reference import ReferenceLearningProblem
     from drake_pigp.systems.reference import GPReferenceGenerator, learn_constrained_hyperparameters

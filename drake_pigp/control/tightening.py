@@ -7,8 +7,9 @@ Regression" (IEEE TCST 28(6)), Sections III-IV: with the prediction error ``x_k 
 
     aᵀ x̄_k ≤ b - Φ⁻¹(level) · sqrt(aᵀ Σ_k a),
 
-``Φ⁻¹ = scipy.stats.norm.ppf``. ``Σ_k`` is propagated along the horizon by linearisation about
-the plan,
+``Φ⁻¹ = scipy.special.ndtri`` (the same values as ``scipy.stats.norm.ppf``, without its
+argument checking: a few µs per call, where ``norm.ppf`` takes ~0.1 ms in a 4 ms MPC step).
+``Σ_k`` is propagated along the horizon by linearisation about the plan,
 
     Σ_0 = 0 (x_0 is measured),   Σ_{k+1} = A_k Σ_k A_kᵀ + Σ_w,k,
 
@@ -26,7 +27,7 @@ of that stage (for a learned torque model, ``Σ_w,k = B_k Σ_τ,k B_kᵀ`` with 
 from __future__ import annotations
 
 import numpy as np
-import scipy.stats
+import scipy.special
 
 __all__ = ["propagate_covariance", "tighten_box", "tightening_margin"]
 
@@ -63,7 +64,7 @@ def tightening_margin(covariance, rows=None, level=0.95):
         var = np.einsum("mi,...ij,mj->...m", a, S, a)
     if np.any(var < -1e-12 * (1.0 + np.abs(var).max())):
         raise ValueError(f"covariance: expected positive semidefinite, found aᵀΣa = {var.min():.3g}")
-    return scipy.stats.norm.ppf(level) * np.sqrt(np.maximum(var, 0.0))
+    return scipy.special.ndtri(level) * np.sqrt(np.maximum(var, 0.0))
 
 
 def propagate_covariance(A, disturbance_covariance, initial=None):

@@ -214,11 +214,19 @@ class GPReferenceGenerator(LeafSystem):
         deviation of the latent reference at ``t + i·period`` (``i = 0..N``), computed at each
         update event for the window it keeps over the times until the next update, so the port
         reads a table.
+      read_offset: if given (needs ``update_period``), the reference is *tabulated*: the ports
+        are read at the times ``read_offset + k·period`` (an MPC's update times: its ``offset``),
+        so each update (event or :meth:`add_data`) evaluates the posterior mean, ``Φ`` and ``Ψ``
+        once for the window it keeps, at every such time until the next update plus a horizon,
+        and a read at one of those times slices that table instead of evaluating the GPs (the
+        same values up to rounding: the table's times are ``t_0 + m·period``). A read at any
+        other time (a logger, a user's ``Eval``) evaluates directly, as without it.
 
     Context: the data window as discrete-state groups ``"window_times"`` ``χ`` (W),
     ``"window_outputs"`` ``γ`` (W n_y, output-major), ``"weights"`` ``α`` (n_y W) and
     ``"data_updates"`` ``[accepted, rejected]``; with ``std_output`` the table ``[t_u, std (M n_y)]``
-    of the last update; with ``update_period`` also the non-finite-input
+    of the last update; with ``read_offset`` the table ``[t_0, D, x_ref, u_ref]`` of the last
+    update (its rows at ``t_0 + m·period``; the heading unwrapped when read); with ``update_period`` also the non-finite-input
     policy's ``nonfinite_count`` (:mod:`drake_pigp.systems._protocol`): an update whose
     measurement is non-finite is skipped (the window holds) and the steps with a non-finite
     measurement are counted.
@@ -234,17 +242,23 @@ class GPReferenceGenerator(LeafSystem):
       ``"data_status"``: ``[accepted_updates, rejected_updates]``.
       ``"reference_std"`` (with ``std_output``): ``((N+1) n_y,)`` stage-major posterior std.
       ``"status"`` (with ``update_period``): ``[nonfinite, count]`` of the ``"measurement"`` input.
+      ``"update_time"`` (with ``update_period``): ``[wall_s, cpu_s]`` of the last update event
+        (``time.perf_counter``, ``time.process_time``): the checks, the factors and the tables
+        cost their time once per update, not per read.
 
     Per evaluation: one jitted call (closed-form derivative cross-covariances of the kernel,
     ``∂^k_t k(t, χ) α``), compiled once in the constructor; it is a cache entry of the Context
-    (prerequisites: time and the window), so the ports share one evaluation.
+    (prerequisites: time, the window and the table), so the ports share one evaluation. With
+    ``read_offset`` a read at a tabulated time costs a slice (the breathing MPC's reference
+    evaluation: one jitted call per 4 ms step before, one per 80 ms data update with it).
     """
 
     def __init__(self, gps, times, outputs, *, horizon: int, period: float, order: int | None = None,
                  flatness: FlatnessMap | None = None, angle_states=(), window: int | None = None,
                  update_period: float | None = None, update_offset: float = 0.0,
                  safe_bounds=None, safe_grid=None, error_check: int | None = None,
-                 error_tolerance: float = 0.0, std_output: bool = False):
+                 error_tolerance: float = 0.0, std_output: bool = False,
+                 read_offset: float | None = None):
         super().__init__()
         gps = list(gps) if isinstance(gps, (list, tuple)) else [gps]
         for j, gp in enumerate(gps):
@@ -358,6 +372,12 @@ class GPReferenceGenerator(LeafSystem):
             raise ValueError("std_output: needs update_period (the table is refreshed by the update events)")
         self.error_check, self.error_tolerance = error_check, float(error_tolerance)
         self.std_output = bool(std_output)
+        if read_offset is not None:
+            if update_period is None:
+                raise ValueError("read_offset: needs update_period (the table is refreshed by the updates)")
+            if not (np.isscalar(read_offset) and np.isfinite(read_offset)):
+                raise ValueError(f"read_offset: expected a finite number of seconds or None, found {read_offset!r}")
+        self.read_offset = None if read_offset is None else float(read_offset)
 
         # --- the data window: one discrete-state group per quantity
         X0, Y0 = times[-W:], outputs[-W:]
@@ -374,7 +394,15 @@ class GPReferenceGenerator(LeafSystem):
             t_u0 = float(update_offset) - float(update_period)
             table0 = self._std_table(X0, self.window_factors(X0, Y0)[0], t_u0)
             self._std_index = self.DeclareDiscreteState(np.concatenate([[t_u0], table0.reshape(-1)]))
+        self._table_index = None
+        if self.read_offset is not None:
+            # reads at t_0 + m·period, m = 0 .. floor(update_period / period), each N + 1 rows
+            self._table_rows = int(np.floor(float(update_period) / self.period + 1e-9)) + 1 + N
+            t_u0 = float(update_offset) - float(update_period)
+            self._table_index = self.DeclareDiscreteState(self._reference_table(X0, alpha0, t_u0))
         window = {self.discrete_state_ticket(i) for i in (self._times_index, self._weights_index)}
+        if self._table_index is not None:
+            window.add(self.discrete_state_ticket(self._table_index))
         self._evaluation = self.DeclareCacheEntry(
             "reference evaluation (D, x_ref, u_ref)",
             ValueProducer(allocate=lambda: Value[object](None), calc=self._calc_evaluation),
@@ -400,6 +428,11 @@ class GPReferenceGenerator(LeafSystem):
             if not (np.isscalar(update_period) and np.isfinite(update_period) and update_period > 0):
                 raise ValueError(f"update_period: expected a positive number of seconds, found {update_period!r}")
             self._measurement_port = self.DeclareVectorInputPort("measurement", ny)
+            self._update_time_index = self.DeclareDiscreteState(np.zeros(2))  # [wall_s, cpu_s]
+            self.DeclareVectorOutputPort(
+                "update_time", 2, lambda context, output: output.SetFromVector(
+                    context.get_discrete_state(self._update_time_index).get_value()),
+                prerequisites_of_calc={self.discrete_state_ticket(self._update_time_index)})
             self.DeclarePeriodicDiscreteUpdateEvent(float(update_period), float(update_offset), self._on_update)
             self._policy = NonFinitePolicy(self, [self._measurement_port], hold_inputs=False)
             self._policy.declare_status_port()
@@ -426,6 +459,39 @@ class GPReferenceGenerator(LeafSystem):
     def _std_table(self, X, Ls, t_u):
         """Latent posterior std ``(M, n_y)`` at ``t_u + τ_m`` (the std table of the update at ``t_u``)."""
         return np.asarray(self._latent_std(jnp.asarray(t_u + self._std_offsets), jnp.asarray(X), jnp.asarray(Ls)))
+
+    def _reference_table(self, X, alpha, t_u):
+        """``[t_0, D, x_ref, u_ref]`` flattened: the evaluation at ``t_0 + m·period``,
+        ``m < M``, ``t_0`` the first read time ``read_offset + k·period`` at or after ``t_u``."""
+        k = np.ceil((t_u - self.read_offset) / self.period - 1e-9)
+        t0 = self.read_offset + k * self.period
+        D, xs, us = self._evaluate(jnp.asarray(t0 + self.period * np.arange(self._table_rows)),
+                                   jnp.asarray(X), jnp.asarray(alpha))
+        parts = [np.array([t0]), np.asarray(D).reshape(-1)]
+        if xs is not None:
+            parts += [np.asarray(xs).reshape(-1), np.asarray(us).reshape(-1)]
+        return np.concatenate(parts)
+
+    def _tabulated(self, context):
+        """The evaluation at the context's time sliced from the table, or None when the time is
+        not one of the table's (then the caller evaluates directly)."""
+        value = context.get_discrete_state(self._table_index).get_value()
+        m = (context.get_time() - value[0]) / self.period
+        k = int(np.rint(m))
+        N, M = self.horizon, self._table_rows
+        if not (abs(m - k) <= 1e-6 and 0 <= k and k + N < M):
+            return None
+        ny, beta = self.num_outputs, self.order + 1
+        size_d = beta * M * ny
+        D = value[1:1 + size_d].reshape(beta, M, ny)[:, k:k + N + 1]
+        if self.flatness is None:
+            return D, None, None
+        nx, nu = self.flatness.num_states, self.flatness.num_inputs
+        xs = value[1 + size_d:1 + size_d + M * nx].reshape(M, nx)[k:k + N + 1].copy()
+        us = value[1 + size_d + M * nx:].reshape(M, nu)[k:k + N]
+        for i in self.angle_states:
+            xs[:, i] = np.unwrap(xs[:, i])
+        return D, xs, us
 
     def recent_error(self, Ls, alphas, count, skip=0):
         """``Σ_ij (r_ij / σ_j)²`` of leave-one-out residuals on ``count`` recent window samples,
@@ -500,7 +566,13 @@ class GPReferenceGenerator(LeafSystem):
     def _update_on(self, context, t, y, vectors) -> bool:
         """The whole update (checks, window, std table) written through ``vectors``; accepted?"""
         if self.error_check is None and not self.std_output:
-            return self._apply(context, self._candidate(context, t, y), vectors)
+            candidate = self._candidate(context, t, y)
+            self._apply(context, candidate, vectors)
+            if self._table_index is not None:
+                X, _, alpha, _ = self._window(context)
+                Xk, alpha_k = (X, alpha) if candidate is None else (candidate[0], candidate[2].reshape(alpha.shape))
+                vectors(self._table_index).SetFromVector(self._reference_table(Xk, alpha_k, t))
+            return candidate is not None
         X, Y, _, _ = self._window(context)
         y = np.asarray(y, dtype=np.float64).reshape(-1)
         if y.shape != (self.num_outputs,) or not np.all(np.isfinite(y)) or not np.isfinite(t):
@@ -529,13 +601,19 @@ class GPReferenceGenerator(LeafSystem):
             else:
                 Xk, Ls = X, (current if current is not None else self.window_factors(X, Y))[0]
             vectors(self._std_index).SetFromVector(np.concatenate([[t], self._std_table(Xk, Ls, t).reshape(-1)]))
+        if self._table_index is not None:
+            Xk, alpha_k = (Xn, alpha_n) if accept else (X, self._window(context)[2])
+            vectors(self._table_index).SetFromVector(self._reference_table(Xk, alpha_k, t))
         return accept
 
     def _on_update(self, context, discrete_state):
+        t0, c0 = time.perf_counter(), time.process_time()
         y = self._measurement_port.Eval(context)
         if not all_finite(y):  # the non-finite-input policy: the window holds (counted per step)
             return EventStatus.DidNothing()
         self._update_on(context, context.get_time(), y, discrete_state.get_mutable_vector)
+        discrete_state.get_mutable_vector(self._update_time_index).SetFromVector(
+            [time.perf_counter() - t0, time.process_time() - c0])
         return EventStatus.Succeeded()
 
     # --- evaluation ------------------------------------------------------------------------------
@@ -551,8 +629,11 @@ class GPReferenceGenerator(LeafSystem):
         return D, xs, np.asarray(us)[: self.horizon]
 
     def _calc_evaluation(self, context, abstract):
-        X, _, alpha, _ = self._window(context)
-        abstract.set_value(self.evaluate(context.get_time(), X, alpha))
+        value = self._tabulated(context) if self._table_index is not None else None
+        if value is None:
+            X, _, alpha, _ = self._window(context)
+            value = self.evaluate(context.get_time(), X, alpha)
+        abstract.set_value(value)
 
     def _evaluated(self, context):
         return self._evaluation.Eval(context)
