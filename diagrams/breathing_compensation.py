@@ -508,14 +508,17 @@ NEEDLE_OFFSET = np.array([0.0, 0.0, 0.15])  # needle tip in the flange (iiwa_lin
 
 
 def run(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False,
-        solver="daqp", time_step=0.001, learned=None, log=progress, mpc_offset=None):
+        solver="daqp", time_step=0.001, learned=None, log=progress, mpc_offset=None,
+        force_after=None):
     """Learn the reference (unless ``learned`` = :func:`learn_reference`'s result is given),
     build, simulate and measure one closed loop; ``level=None`` runs mean-only (variances
     unused); ``mpc_offset``: time of the MPC's first update (default half a plant step before
-    ``PERIOD``, :func:`build_loop`). Returns ``(figures, logs)``."""
+    ``PERIOD``, :func:`build_loop`); ``force_after``: the reference's
+    ``GPReferenceGenerator(force_after=...)`` (None: a data update that leaves the trackable set
+    is always rejected). Returns ``(figures, logs)``."""
     loop = build_loop(duration=duration, seed=seed, level=level, patient=patient,
                       meshcat=meshcat, solver=solver, time_step=time_step, learned=learned,
-                      log=log, mpc_offset=mpc_offset)
+                      log=log, mpc_offset=mpc_offset, force_after=force_after)
     sim, duration = loop["sim"], loop["duration"]
     sim.Initialize()
     log("simulating %.1f s (%s; MPC at %.0f Hz, horizon %d) ..."
@@ -532,7 +535,7 @@ def run(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False,
 
 def build_loop(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False,
                solver="daqp", time_step=0.001, learned=None, log=progress,
-               mpc_offset=None):
+               mpc_offset=None, force_after=None):
     """The closed loop of :func:`run`, built and not simulated: a dict of its parts (``sim``,
     ``diagram``, ``ctx``, the systems ``mpc``, ``gen``, ``task``, ``state``, the loggers, ...)
     and settings, which :func:`_measure` reads after the simulation."""
@@ -594,7 +597,8 @@ def build_loop(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False,
         flatness=integrator_chain_flatness(6, 2), window=W, update_period=1.0 / ONLINE_RATE,
         update_offset=1.0 / ONLINE_RATE, safe_bounds=trackability_boxes(), safe_grid=safe_grid,
         error_check=RECENT, error_tolerance=RECENT_TOLERANCE, std_output=True,
-        read_offset=mpc_offset))  # the MPC reads the reference at its updates: a table per data update
+        read_offset=mpc_offset,  # the MPC reads the reference at its updates: a table per data update
+        force_after=force_after))
     meas = builder.AddSystem(TrajectorySource(
         PiecewisePolynomial.ZeroOrderHold(t_on[~before], y_on[~before].T)))
     state = builder.AddSystem(CoupledMpcState(L, level))
@@ -740,6 +744,9 @@ def _measure(L):
     figures.update({
         "duration_s": float(duration), "mpc_steps": int(len(st)),
         "updates_accepted": int(data[-1, 0]), "updates_rejected": int(data[-1, 1]),
+        "updates_forced": (int(L["gen"].GetOutputPort("forced_updates").Eval(L["gen"].GetMyContextFromRoot(ctx))[0])
+                           if L["force_after"] is not None else 0),
+        "force_after": -1 if L["force_after"] is None else int(L["force_after"]),
         "reference_feasible_dense": int(fit.dense_violations["max"] <= 0.0
                                         and L["online_violation"] <= 0.0),
         "reference_dense_violation_offline": float(fit.dense_violations["max"]),
@@ -852,12 +859,15 @@ def main(argv=None):
                              "through Drake's wrapper (set up on every solve), or Clarabel")
     parser.add_argument("--level", type=float, default=LEVEL,
                         help="confidence level of the cautious tightening (default %(default)s)")
+    parser.add_argument("--force-after", type=int, default=None, metavar="K",
+                        help="accept a data update that leaves the trackable set after K "
+                             "consecutive such rejections (default: never)")
     args = parser.parse_args(argv)
     figures, logs = run(duration=args.duration, seed=args.seed, level=args.level,
-                        meshcat=args.meshcat, solver=args.solver)
+                        meshcat=args.meshcat, solver=args.solver, force_after=args.force_after)
     learned = logs.pop("learned")
     mean_only, logs_mo = run(duration=args.duration, seed=args.seed, level=None,
-                             solver=args.solver, learned=learned)
+                             solver=args.solver, learned=learned, force_after=args.force_after)
     logs_mo.pop("learned")
     return report(args.out, figures, logs, mean_only, logs_mo, learned["seconds"])
 

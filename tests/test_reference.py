@@ -408,6 +408,38 @@ def test_tabulated_reference_equals_the_direct_evaluation(learning, std_output):
         GPReferenceGenerator(fit.gps, t, Y, horizon=5, period=0.2, update_period=0.5, read_offset=np.nan)
 
 
+def test_force_after_accepts_untrackable_data_after_a_run_of_rejections(learning):
+    """``force_after=2``: measurements 10 m away fail the trackability check; the third of a run
+    is accepted (the streak restarts), unless the error check rejects it too."""
+    from drake_pigp.systems.reference import GPReferenceGenerator
+
+    problem, _, fit, t, Y = learning
+    kw = dict(horizon=5, period=0.2, flatness=unicycle_flatness(), update_period=0.5, update_offset=18.0,
+              safe_bounds=(problem.y_box, problem.x_box, problem.u_box),
+              safe_grid=np.linspace(0.0, PERIOD, 60), force_after=2)
+    far = np.array([10.0, 10.0])
+    gen = GPReferenceGenerator(fit.gps, t, Y, **kw)
+    ctx = gen.CreateDefaultContext()
+    accepted = [gen.add_data(ctx, time, far) for time in (18.0, 18.5, 19.0, 19.5)]
+    assert accepted == [False, False, True, False]
+    np.testing.assert_array_equal(_port(gen, ctx, "data_status"), [1.0, 3.0])
+    np.testing.assert_array_equal(_port(gen, ctx, "forced_updates"), [1.0, 1.0])
+    assert gen.window_data(ctx)[0][-1] == 19.0 and np.all(gen.window_data(ctx)[1][-1] == far)
+    # the error check still applies to a forced update: an outlier spoils its neighbours' fit
+    # (by orders of magnitude: a slack of 100 % lets the clean sample below through)
+    checked = GPReferenceGenerator(fit.gps, t, Y, error_check=3, error_tolerance=1.0, **kw)
+    ctx = checked.CreateDefaultContext()
+    assert not any(checked.add_data(ctx, time, far) for time in (18.0, 18.5, 19.0, 19.5))
+    np.testing.assert_array_equal(_port(checked, ctx, "forced_updates"), [0.0, 4.0])
+    # a trackable sample ends the streak
+    assert checked.add_data(ctx, 18.0, _target(18.0))
+    np.testing.assert_array_equal(_port(checked, ctx, "forced_updates"), [0.0, 0.0])
+    with pytest.raises(ValueError, match="force_after: expected a positive integer"):
+        GPReferenceGenerator(fit.gps, t, Y, **{**kw, "force_after": 0})
+    with pytest.raises(ValueError, match="force_after: needs safe_bounds"):
+        GPReferenceGenerator(fit.gps, t, Y, horizon=5, period=0.2, force_after=2)
+
+
 def test_bad_inputs_raise_clear_errors(learning):
     from drake_pigp.models.reference import ReferenceLearningProblem
     from drake_pigp.systems.reference import GPReferenceGenerator, learn_constrained_hyperparameters

@@ -210,6 +210,12 @@ class GPReferenceGenerator(LeafSystem):
         noise std). Accepted when ``e_candidate ≤ (1 + error_tolerance) e_current``: a sample
         that does not fit the recent motion (an outlier) spoils its neighbours' predictions.
       error_tolerance: the relative slack of that test (default 0: "does not grow").
+      force_after: optional ``K >= 1``: after ``K`` consecutive updates rejected by the
+        ``safe_bounds`` check (data the robot cannot follow, e.g. a breath faster than the
+        velocity box), the next update that passes the ``error_check`` is accepted although the
+        reference then leaves the trackable set: the reference follows the data instead of going
+        stale, and only the controller's own constraints bound the motion (``None``, the
+        default: never). Counted on ``"forced_updates"``.
       std_output: declare ``"reference_std"`` (needs ``update_period``): the posterior standard
         deviation of the latent reference at ``t + i·period`` (``i = 0..N``), computed at each
         update event for the window it keeps over the times until the next update, so the port
@@ -242,6 +248,8 @@ class GPReferenceGenerator(LeafSystem):
       ``"data_status"``: ``[accepted_updates, rejected_updates]``.
       ``"reference_std"`` (with ``std_output``): ``((N+1) n_y,)`` stage-major posterior std.
       ``"status"`` (with ``update_period``): ``[nonfinite, count]`` of the ``"measurement"`` input.
+      ``"forced_updates"`` (with ``force_after``): ``[forced, streak]``: the updates accepted by
+        ``force_after`` and the current run of consecutive ``safe_bounds`` rejections.
       ``"update_time"`` (with ``update_period``): ``[wall_s, cpu_s]`` of the last update event
         (``time.perf_counter``, ``time.process_time``): the checks, the factors and the tables
         cost their time once per update, not per read.
@@ -258,7 +266,7 @@ class GPReferenceGenerator(LeafSystem):
                  update_period: float | None = None, update_offset: float = 0.0,
                  safe_bounds=None, safe_grid=None, error_check: int | None = None,
                  error_tolerance: float = 0.0, std_output: bool = False,
-                 read_offset: float | None = None):
+                 read_offset: float | None = None, force_after: int | None = None):
         super().__init__()
         gps = list(gps) if isinstance(gps, (list, tuple)) else [gps]
         for j, gp in enumerate(gps):
@@ -378,6 +386,12 @@ class GPReferenceGenerator(LeafSystem):
             if not (np.isscalar(read_offset) and np.isfinite(read_offset)):
                 raise ValueError(f"read_offset: expected a finite number of seconds or None, found {read_offset!r}")
         self.read_offset = None if read_offset is None else float(read_offset)
+        if force_after is not None:
+            if safe_bounds is None:
+                raise ValueError("force_after: needs safe_bounds (it overrides their check)")
+            if isinstance(force_after, bool) or not isinstance(force_after, (int, np.integer)) or force_after < 1:
+                raise ValueError(f"force_after: expected a positive integer or None, found {force_after!r}")
+        self.force_after = None if force_after is None else int(force_after)
 
         # --- the data window: one discrete-state group per quantity
         X0, Y0 = times[-W:], outputs[-W:]
@@ -394,6 +408,9 @@ class GPReferenceGenerator(LeafSystem):
             t_u0 = float(update_offset) - float(update_period)
             table0 = self._std_table(X0, self.window_factors(X0, Y0)[0], t_u0)
             self._std_index = self.DeclareDiscreteState(np.concatenate([[t_u0], table0.reshape(-1)]))
+        self._forced_index = None
+        if self.force_after is not None:
+            self._forced_index = self.DeclareDiscreteState(np.zeros(2))      # [forced, streak]
         self._table_index = None
         if self.read_offset is not None:
             # reads at t_0 + m·period, m = 0 .. floor(update_period / period), each N + 1 rows
@@ -423,6 +440,11 @@ class GPReferenceGenerator(LeafSystem):
                                                                 self.discrete_state_ticket(self._std_index)})
         self.DeclareVectorOutputPort("data_status", 2, self._calc_data_status,
                                      prerequisites_of_calc={self.discrete_state_ticket(self._updates_index)})
+        if self._forced_index is not None:
+            self.DeclareVectorOutputPort(
+                "forced_updates", 2, lambda context, output: output.SetFromVector(
+                    context.get_discrete_state(self._forced_index).get_value()),
+                prerequisites_of_calc={self.discrete_state_ticket(self._forced_index)})
         self._measurement_port = self._policy = None
         if update_period is not None:
             if not (np.isscalar(update_period) and np.isfinite(update_period) and update_period > 0):
@@ -565,7 +587,7 @@ class GPReferenceGenerator(LeafSystem):
 
     def _update_on(self, context, t, y, vectors) -> bool:
         """The whole update (checks, window, std table) written through ``vectors``; accepted?"""
-        if self.error_check is None and not self.std_output:
+        if self.error_check is None and not self.std_output and self.force_after is None:
             candidate = self._candidate(context, t, y)
             self._apply(context, candidate, vectors)
             if self._table_index is not None:
@@ -580,12 +602,17 @@ class GPReferenceGenerator(LeafSystem):
         Xn = np.concatenate([X[1:], [float(t)]])
         Yn = np.concatenate([Y[1:], y[None, :]])
         Ls_n, alpha_n = self.window_factors(Xn, Yn)
-        accept = True
+        trackable = True
         if self._safe is not None:
             (yb, xb, ub), grid = self._safe
             D, xs, us = self._evaluate(jnp.asarray(t + grid), jnp.asarray(Xn), jnp.asarray(alpha_n))
-            accept = max(yb.violation(np.asarray(D)[0]), xb.violation(np.asarray(xs)),
-                         ub.violation(np.asarray(us))) <= 0.0
+            trackable = max(yb.violation(np.asarray(D)[0]), xb.violation(np.asarray(xs)),
+                            ub.violation(np.asarray(us))) <= 0.0
+        forcing = False
+        if not trackable and self._forced_index is not None:
+            forced, streak = context.get_discrete_state(self._forced_index).get_value()
+            forcing = streak >= self.force_after
+        accept = trackable or forcing
         current = None
         if accept and self.error_check is not None:
             current = self.window_factors(X, Y)
@@ -595,6 +622,10 @@ class GPReferenceGenerator(LeafSystem):
             accept = e_new <= (1.0 + self.error_tolerance) * e_cur
         candidate = (Xn, Yn.T.reshape(-1), alpha_n.reshape(-1)) if accept else None
         self._apply(context, candidate, vectors)
+        if self._forced_index is not None:
+            forced, streak = context.get_discrete_state(self._forced_index).get_value()
+            vectors(self._forced_index).SetFromVector(
+                [forced + float(accept and not trackable), 0.0 if trackable or accept else streak + 1.0])
         if self.std_output:
             if accept:
                 Xk, Ls = Xn, Ls_n
