@@ -26,6 +26,16 @@ def model():
     return MultibodyModel(make_two_link_plant())
 
 
+@pytest.fixture(scope="module")
+def closed_form_model():
+    """The same arm in closed form (``TwoLinkModel``, equal to ``model`` to 1e-12:
+    tests/test_two_link_model.py): the long observer loops below evaluate it ~10^5 times, where
+    the ``MultibodyPlant`` adapter's Coriolis matrix costs most of their time."""
+    from drake_pigp.models import TwoLinkModel
+
+    return TwoLinkModel()
+
+
 # --- AugmentedPDController ---------------------------------------------------------------------
 
 
@@ -397,7 +407,8 @@ def test_adaptive_gain_formula_and_fallback(model):
                                atol=1e-5)
 
 
-def test_adaptive_observer_recovers_constant_torque_under_varying_gain(model):
+def test_adaptive_observer_recovers_constant_torque_under_varying_gain(closed_form_model):
+    model = closed_form_model
     # σ_ref = 0.5: the gain varies between ~1.4 and ~3.5 1/s with q_1 along the run; between
     # updates dr/dt = K_k (tau_ext - r) exactly, so r -> tau_ext with rate >= ~1.4 1/s:
     # after 8 s the lag left is <= e^{-11} ~ 2e-5 of |tau_ext|.
@@ -608,11 +619,13 @@ class ConstantVarianceModel(VarianceModel):
         return 0.01 * np.eye(2)
 
 
-def test_contact_test_restores_the_static_gain_and_joins_the_static_residual(model):
+def test_contact_test_restores_the_static_gain_and_joins_the_static_residual(closed_form_model):
     """With ``residual_covariance``, a residual the model's uncertainty does not explain switches
     the adaptive observer to ``K_0`` and onto the static residual; without contact the Σ-adaptive
     gain is back. Ground truth: a static observer in the same diagram and the closed-form lag."""
     from pydrake.systems.primitives import TrajectorySource
+
+    model = closed_form_model
     from pydrake.trajectories import PiecewisePolynomial
 
     tau_ext, k0 = np.r_[1.5, -0.8], 5.0
