@@ -546,11 +546,10 @@ def build_loop(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False,
     from pydrake.systems.framework import DiagramBuilder
     from pydrake.systems.primitives import (LogVectorOutput, MatrixGain, TrajectorySource,
                                             ZeroOrderHold)
-    from pydrake.trajectories import PiecewisePolynomial
 
     from drake_pigp.models.reference import integrator_chain_flatness
     from drake_pigp.plants import make_iiwa14_plant
-    from drake_pigp.systems import GPReferenceGenerator, add_inverse_dynamics_actuation
+    from drake_pigp.systems import GPReferenceGenerator, add_inverse_dynamics_actuation, sample_hold
 
     patient = HARD_PATIENT if patient is None else patient
     duration = float(patient.duration if duration is None else duration)
@@ -599,7 +598,7 @@ def build_loop(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False,
         error_check=RECENT, error_tolerance=RECENT_TOLERANCE, std_output=True,
         read_offset=mpc_offset,  # the MPC reads the reference at its updates: a table per data update
         force_after=force_after))
-    meas = builder.AddSystem(TrajectorySource(measurement_hold(t_on[~before], y_on[~before])))
+    meas = builder.AddSystem(TrajectorySource(sample_hold(t_on[~before], y_on[~before])))
     state = builder.AddSystem(CoupledMpcState(L, level))
     K, N1 = len(COUPLING_DIRECTIONS), HORIZON + 1
     ny = 12 + 2 * K
@@ -663,23 +662,6 @@ def build_loop(duration=None, seed=0, level=LEVEL, patient=None, meshcat=False,
     online_violation = max(yb.violation(np.asarray(D0)[0]), xb.violation(np.asarray(x0s)),
                            ub.violation(np.asarray(u0s)))
     return dict(locals())
-
-
-#: how much earlier than its time stamp a sample is held (s): more than the rounding of the
-#: update events' times, far less than a plant step (:func:`measurement_hold`)
-HOLD_LEAD = 1e-6
-
-
-def measurement_hold(t, y):
-    """The measurements as a zero-order hold that the reference's update at ``t_i`` reads as
-    sample ``i``: each sample is held from ``t_i - HOLD_LEAD``. Held from ``t_i`` exactly, the
-    update events' times (``offset + k period``, rounded) fall just before ``t_i`` at about one
-    update in eight and read the previous sample under the new time stamp, a lagged point in
-    the data window (measured: 204 of 1,599 updates of the 130 s record)."""
-    from pydrake.trajectories import PiecewisePolynomial
-
-    t = np.asarray(t, dtype=float)
-    return PiecewisePolynomial.ZeroOrderHold(t - HOLD_LEAD, np.asarray(y, dtype=float).T)
 
 
 def skin_offsets(L, needle6, patient6):

@@ -220,42 +220,6 @@ def test_recent_error_is_the_leave_one_out_error_and_std_port_the_posterior_std(
         np.testing.assert_allclose(std[:, j], np.sqrt(np.asarray(var)), rtol=1e-6)
 
 
-def test_the_reference_update_at_each_sample_time_reads_that_sample():
-    """The measurement hold read at the update events' own times (Drake's ``offset + k period``)
-    gives sample ``k`` for every sample of a 130 s record (held from the sample's time exactly,
-    about one read in eight got the previous sample)."""
-    from pydrake.systems.analysis import Simulator
-    from pydrake.systems.framework import DiagramBuilder, LeafSystem
-    from pydrake.systems.primitives import TrajectorySource
-
-    from diagrams import breathing_compensation as bc
-
-    t, _, _ = bc.HARD_PATIENT.record(139.0, bc.ONLINE_RATE, t0=-bc.WINDOW)
-    t = t[t > 1e-12]
-    index = np.arange(t.size, dtype=float)[:, None]
-
-    class Reader(LeafSystem):  # records what a periodic update at the sample rate reads
-        def __init__(self):
-            super().__init__()
-            self.port = self.DeclareVectorInputPort("y", 1)
-            self.DeclareDiscreteState(np.zeros(2))  # [reads, mismatches]
-            self.DeclarePeriodicDiscreteUpdateEvent(1.0 / bc.ONLINE_RATE, 1.0 / bc.ONLINE_RATE, self.update)
-
-        def update(self, context, state):
-            reads, bad = context.get_discrete_state().get_value()
-            k = int(round(context.get_time() * bc.ONLINE_RATE)) - 1
-            state.get_mutable_vector().SetFromVector([reads + 1, bad + (self.port.Eval(context)[0] != k)])
-
-    builder = DiagramBuilder()
-    source = builder.AddSystem(TrajectorySource(bc.measurement_hold(t, index)))
-    reader = builder.AddSystem(Reader())
-    builder.Connect(source.get_output_port(), reader.get_input_port())
-    sim = Simulator(builder.Build())
-    sim.AdvanceTo(130.0)
-    reads, bad = reader.GetMyContextFromRoot(sim.get_context()).get_discrete_state().get_value()
-    assert reads >= 1624 and bad == 0  # every update of the 130 s run
-
-
 def test_coupled_mpc_meets_the_coupling_constraint_in_a_short_run(online_reference):
     from diagrams import breathing_compensation as bc
 

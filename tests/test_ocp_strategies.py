@@ -167,16 +167,23 @@ def test_unconstrained_first_equals_osqp_when_no_constraint_is_active():
     np.testing.assert_allclose(a.inputs[0], -K @ x0, rtol=1e-9)
 
 
+def _solve_in_turn(strategy, states, ref):
+    """Solve from each state in turn, each warm-started by the previous solution; returns the
+    last solution as a guess ``(states, inputs)``."""
+    guess = None
+    for x in states:
+        sol = strategy.solve(np.array(x), ref, guess=guess)
+        guess = (sol.states, sol.inputs)
+    return guess
+
+
 def test_a_strategy_keeps_no_step_to_step_state():
     """The same arguments give the same solution whatever was solved before (the warm start
     comes in through ``guess`` only)."""
     ocp = constrained_double_integrator()
     ref = np.zeros((21, 2))
     used, fresh = CondensedQP(ocp), CondensedQP(ocp)
-    guess = None
-    for x in ([3.0, 0.0], [2.9, -0.3], [-1.0, 0.5]):
-        sol = used.solve(np.array(x), ref, guess=guess)
-        guess = (sol.states, sol.inputs)
+    _solve_in_turn(used, ([3.0, 0.0], [2.9, -0.3], [-1.0, 0.5]), ref)
     x0 = np.array([2.0, 0.2])
     a, b = used.solve(x0, ref), fresh.solve(x0, ref)
     np.testing.assert_array_equal(a.inputs, b.inputs)
@@ -232,10 +239,7 @@ def test_persistent_osqp_result_depends_on_the_guess_not_on_what_it_solved_befor
     ref = np.zeros((21, 2))
     used, fresh = (CondensedQP(ocp, "osqp_persistent", unconstrained_first=False)
                    for _ in range(2))
-    guess = None
-    for x in ([1.2, 0.0], [1.1, -0.3], [-1.0, 0.5]):
-        sol = used.solve(np.array(x), ref, guess=guess)
-        guess = (sol.states, sol.inputs)
+    guess = _solve_in_turn(used, ([1.2, 0.0], [1.1, -0.3], [-1.0, 0.5]), ref)
     x0 = np.array([1.0, 0.45])
     a, b = used.solve(x0, ref), fresh.solve(x0, ref)
     np.testing.assert_array_equal(a.inputs, b.inputs)

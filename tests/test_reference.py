@@ -440,6 +440,48 @@ def test_force_after_accepts_untrackable_data_after_a_run_of_rejections(learning
         GPReferenceGenerator(fit.gps, t, Y, horizon=5, period=0.2, force_after=2)
 
 
+@pytest.mark.parametrize("lead, mismatches", [(None, 0), (0.0, 204)])
+def test_sample_hold_gives_each_periodic_update_its_own_sample(lead, mismatches):
+    """``sample_hold`` read by a periodic update at the sample rate (Drake's event times
+    ``offset + k period``): every update reads the sample of its own time, over the breathing
+    run's 12.5 Hz record (from -8 s, 130 s of updates). Held from the stamps exactly
+    (``lead=0``), 204 of the updates read the previous sample (what the breathing run had)."""
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder, LeafSystem
+    from pydrake.systems.primitives import TrajectorySource
+
+    from drake_pigp.systems import sample_hold
+
+    rate = 12.5
+    t = -8.0 + np.arange(int(round(139.0 * rate))) / rate   # as BreathingPatient.record stamps them
+    t = t[t > 1e-12]
+
+    class Reader(LeafSystem):  # counts the updates that read another sample than their own
+        def __init__(self):
+            super().__init__()
+            self.port = self.DeclareVectorInputPort("y", 1)
+            self.DeclareDiscreteState(np.zeros(2))  # [reads, mismatches]
+            self.DeclarePeriodicDiscreteUpdateEvent(1.0 / rate, 1.0 / rate, self.update)
+
+        def update(self, context, state):
+            reads, bad = context.get_discrete_state().get_value()
+            k = int(round(context.get_time() * rate)) - 1
+            state.get_mutable_vector().SetFromVector([reads + 1, bad + (self.port.Eval(context)[0] != k)])
+
+    index = np.arange(t.size, dtype=float)[:, None]
+    hold = sample_hold(t, index) if lead is None else sample_hold(t, index, lead=lead)
+    builder = DiagramBuilder()
+    source = builder.AddSystem(TrajectorySource(hold))
+    reader = builder.AddSystem(Reader())
+    builder.Connect(source.get_output_port(), reader.get_input_port())
+    sim = Simulator(builder.Build())
+    sim.AdvanceTo(130.0)
+    reads, bad = reader.GetMyContextFromRoot(sim.get_context()).get_discrete_state().get_value()
+    assert reads >= 1624 and bad == mismatches
+    with pytest.raises(ValueError, match=r"times, values: expected shapes \(m,\) and \(m, n\)"):
+        sample_hold(t, index[:-1])
+
+
 def test_bad_inputs_raise_clear_errors(learning):
     from drake_pigp.models.reference import ReferenceLearningProblem
     from drake_pigp.systems.reference import GPReferenceGenerator, learn_constrained_hyperparameters

@@ -16,7 +16,8 @@ Every system keeps its memory in its Context and follows one non-finite-input po
   ``"state"``, ``"y"``, ``"hamiltonian"`` out; float and AutoDiffXd).
 * :class:`ModelPredictiveController` -- a :mod:`drake_pigp.control` OCP and solver strategy as a
   periodic discrete-update system (status layout :class:`MpcStatus`).
-* :class:`GPReferenceGenerator` -- GP reference and its flat-output derivatives over a horizon.
+* :class:`GPReferenceGenerator` -- GP reference and its flat-output derivatives over a horizon;
+  :func:`sample_hold` -- sampled measurements for its ``"measurement"`` port.
 * :class:`EnergyShapingController` -- energy-shaping swing-up on a model's own energies, latching
   to the LQR of :func:`upright_lqr`.
 * :class:`PincDynamics` -- a PINC as a discrete-time block (period ``T_s``, ``"u"`` in, ``"state"``
@@ -37,11 +38,11 @@ from .observers import MomentumObserver
 from .pinc import PincDynamics, plant_flow
 from .port_hamiltonian import PortHamiltonianGPDynamics, PortHamiltonianGPDynamics_
 from .projector import ProjectorPDController, VarianceAdaptiveGain
-from .reference import GPReferenceGenerator
+from .reference import GPReferenceGenerator, sample_hold
 from .replay import contact_free_residual_covariance, replay_observers
 
 __all__ = ["AugmentedPDController", "add_inverse_dynamics_actuation", "EnergyShapingController", "FrozenVariance", "GPReferenceGenerator",
            "JointFriction", "LagrangianGPDynamics", "LagrangianGPDynamics_", "MemoizingEvaluator",
            "ModelPredictiveController", "MomentumObserver", "MpcStatus", "PincDynamics", "PortHamiltonianGPDynamics",
-           "PortHamiltonianGPDynamics_", "ProjectorPDController", "VarianceAdaptiveGain",
+           "PortHamiltonianGPDynamics_", "ProjectorPDController", "sample_hold", "VarianceAdaptiveGain",
            "contact_free_residual_covariance", "plant_flow", "replay_observers", "upright_lqr"]

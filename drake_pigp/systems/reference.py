@@ -31,7 +31,28 @@ from ._protocol import NonFinitePolicy, all_finite
 
 jax.config.update("jax_enable_x64", True)
 
-__all__ = ["ConstrainedFit", "learn_constrained_hyperparameters", "GPReferenceGenerator"]
+__all__ = ["ConstrainedFit", "learn_constrained_hyperparameters", "GPReferenceGenerator", "sample_hold"]
+
+#: how much earlier than its time stamp :func:`sample_hold` holds a sample (s): more than the
+#: rounding of periodic event times, far less than any control or plant step
+SAMPLE_HOLD_LEAD = 1e-6
+
+
+def sample_hold(times, values, lead=SAMPLE_HOLD_LEAD):
+    """Samples ``values`` (m, n) taken at ``times`` (m,) as a zero-order-hold
+    ``PiecewisePolynomial`` for a ``TrajectorySource`` that feeds :class:`GPReferenceGenerator`'s
+    ``"measurement"`` port: each sample is held from ``times[i] - lead``, so the periodic update
+    at ``times[i]`` reads sample ``i``. Held from ``times[i]`` exactly, Drake's event times
+    (``offset + k·period``, rounded) fall just before the stamp at some updates, which then
+    read the previous sample under the new stamp (measured on the breathing run's 12.5 Hz
+    record: 204 of 1,599 updates), a lagged point in the data window."""
+    from pydrake.trajectories import PiecewisePolynomial
+
+    times = np.asarray(times, dtype=float)
+    values = np.asarray(values, dtype=float)
+    if times.ndim != 1 or values.ndim != 2 or values.shape[0] != times.size:
+        raise ValueError(f"times, values: expected shapes (m,) and (m, n), found {times.shape} and {values.shape}")
+    return PiecewisePolynomial.ZeroOrderHold(times - float(lead), values.T)
 
 
 # --------------------------------------------------------------------------------------------
@@ -608,11 +629,10 @@ class GPReferenceGenerator(LeafSystem):
             D, xs, us = self._evaluate(jnp.asarray(t + grid), jnp.asarray(Xn), jnp.asarray(alpha_n))
             trackable = max(yb.violation(np.asarray(D)[0]), xb.violation(np.asarray(xs)),
                             ub.violation(np.asarray(us))) <= 0.0
-        forcing = False
-        if not trackable and self._forced_index is not None:
+        forced = streak = 0.0
+        if self._forced_index is not None:
             forced, streak = context.get_discrete_state(self._forced_index).get_value()
-            forcing = streak >= self.force_after
-        accept = trackable or forcing
+        accept = trackable or (self._forced_index is not None and streak >= self.force_after)
         current = None
         if accept and self.error_check is not None:
             current = self.window_factors(X, Y)
@@ -623,7 +643,6 @@ class GPReferenceGenerator(LeafSystem):
         candidate = (Xn, Yn.T.reshape(-1), alpha_n.reshape(-1)) if accept else None
         self._apply(context, candidate, vectors)
         if self._forced_index is not None:
-            forced, streak = context.get_discrete_state(self._forced_index).get_value()
             vectors(self._forced_index).SetFromVector(
                 [forced + float(accept and not trackable), 0.0 if trackable or accept else streak + 1.0])
         if self.std_output:
